@@ -1,0 +1,5 @@
+# A list of 2D detections, for a multi-object 2D detector.
+std_msgs/Header header
+
+# A list of the detected proposals.
+Detection2D[] detections

@@ -1,0 +1,44 @@
+"""``objcd fundamental``: estimate F between two image files."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from .estimate import ESTIMATORS, estimate_fundamental
+from .features import FEATURE_KINDS
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the geometry subcommands."""
+    p = sub.add_parser("fundamental", help="estimate the fundamental matrix between two images",
+                       description="Estimate F with x1^T F x0 = 0 between IMAGE0 and IMAGE1 "
+                                   "and print it as JSON.")
+    p.add_argument("image0")
+    p.add_argument("image1")
+    p.add_argument("--feature", choices=FEATURE_KINDS, default="rootsift")
+    p.add_argument("--estimator", choices=ESTIMATORS, default="poselib")
+    p.add_argument("--threshold", type=float, default=1.0, help="inlier epipolar error, px")
+    p.add_argument("--max-features", type=int, default=2000)
+    p.set_defaults(func=_fundamental)
+
+
+def _read(path: str) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path!r}")
+    return img
+
+
+def _fundamental(args: argparse.Namespace) -> int:
+    res = estimate_fundamental(_read(args.image0), _read(args.image1), feature=args.feature,
+                               estimator=args.estimator, threshold=args.threshold,
+                               max_features=args.max_features)
+    out = {"ok": res.ok, "reason": res.reason, "num_matches": res.num_matches,
+           "num_inliers": res.num_inliers, "inlier_ratio": round(res.inlier_ratio, 4),
+           "F": res.F.tolist() if res.F is not None else None}
+    print(json.dumps(out, indent=2))
+    return 0 if res.ok else 1

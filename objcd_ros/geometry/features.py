@@ -1,0 +1,105 @@
+"""Local features for fundamental-matrix estimation: RootSIFT (default), SIFT, ORB."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+FEATURE_KINDS = ("rootsift", "sift", "orb")
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints (N, 2) float32 pixel coordinates and their descriptors (N, D)."""
+
+    kind: str
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]  # (width, height)
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """uint8 single-channel copy of a grey, BGR or BGRA image.
+
+    Non-uint8 images (uint16, float) are min-max scaled to 0..255.
+    """
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
+        raise ValueError(f"image must be HxW, HxWx3 or HxWx4, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        img = cv2.cvtColor(np.ascontiguousarray(img), code)
+    return np.ascontiguousarray(img)
+
+
+_DETECTORS: dict[tuple[str, int], cv2.Feature2D] = {}
+
+
+def _detector(kind: str, max_features: int) -> cv2.Feature2D:
+    key = (kind, max_features)
+    if key not in _DETECTORS:
+        if kind in ("rootsift", "sift"):
+            _DETECTORS[key] = cv2.SIFT_create(nfeatures=max_features)
+        elif kind == "orb":
+            _DETECTORS[key] = cv2.ORB_create(nfeatures=max_features, fastThreshold=10)
+        else:
+            raise ValueError(f"unknown feature kind {kind!r}; choose one of {FEATURE_KINDS}")
+    return _DETECTORS[key]
+
+
+def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: int = 2000) -> Features:
+    """Detect keypoints and compute descriptors on a grey or colour image.
+
+    RootSIFT is SIFT with L1-normalised, square-rooted descriptors (Arandjelovic &
+    Zisserman 2012), matched with L2. An image without texture yields 0 features.
+    """
+    gray = to_gray(image)
+    h, w = gray.shape
+    det = _detector(kind, max_features)
+    if min(h, w) < 8:
+        kps, desc = [], None
+    else:
+        kps, desc = det.detectAndCompute(gray, None)
+    dim, dtype = (32, np.uint8) if kind == "orb" else (128, np.float32)
+    if desc is None or len(kps) == 0:
+        return Features(kind, np.zeros((0, 2), np.float32), np.zeros((0, dim), dtype), (w, h))
+    pts = np.array([kp.pt for kp in kps], dtype=np.float32)
+    if kind == "rootsift":
+        desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
+        desc = np.sqrt(desc).astype(np.float32)
+    return Features(kind, pts, desc, (w, h))
+
+
+def match_features(f0: Features, f1: Features, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours passing Lowe's ratio test; returns matched points (K,2) x2."""
+    if f0.kind != f1.kind:
+        raise ValueError(f"cannot match {f0.kind} features with {f1.kind} features")
+    empty = np.zeros((0, 2), np.float32)
+    if len(f0) < 2 or len(f1) < 2:
+        return empty, empty
+    norm = cv2.NORM_HAMMING if f0.kind == "orb" else cv2.NORM_L2
+    matcher = cv2.BFMatcher(norm)
+    knn = matcher.knnMatch(f0.descriptors, f1.descriptors, k=2)
+    back = matcher.match(f1.descriptors, f0.descriptors)
+    back_idx = np.full(len(f1), -1, dtype=np.int64)
+    for m in back:
+        back_idx[m.queryIdx] = m.trainIdx
+    i0, i1 = [], []
+    for pair in knn:
+        if len(pair) < 2:
+            continue
+        best, second = pair
+        if best.distance < ratio * second.distance and back_idx[best.trainIdx] == best.queryIdx:
+            i0.append(best.queryIdx)
+            i1.append(best.trainIdx)
+    if not i0:
+        return empty, empty
+    return f0.keypoints[i0], f1.keypoints[i1]

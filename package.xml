@@ -1,0 +1,43 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>objcd_ros</name>
+  <version>0.1.0</version>
+  <description>
+    Object-level scene change detection between a live drive-recorder frame and a
+    stored map keyframe seen from another viewpoint: OBJ-CDNet with the
+    epipolar-guided deep graph matching network EGMNet (Doi et al.).
+  </description>
+  <maintainer email="dev@objcd-ros.invalid">objcd_ros developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <buildtool_depend>ament_python</buildtool_depend>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rmw_fastrtps_cpp</exec_depend>
+  <exec_depend>vision_msgs</exec_depend>
+  <exec_depend>objcd_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- Not in rosdep's keys: installed with pip (see README). -->
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-torchvision</exec_depend>
+  <exec_depend>python3-poselib-pip</exec_depend>
+  <exec_depend>python3-safetensors-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-mcap-pip</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-mcap-ros2-support-pip</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
