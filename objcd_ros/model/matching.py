@@ -1,0 +1,139 @@
+"""Object matching: EGMNet (FC / DT) and the baselines NN, ENN and GMN of the paper.
+
+Graph 1 is the map keyframe (image 0), graph 2 the live frame (image 1); F follows
+``x_live^T F x_keyframe = 0`` and ``S[i, j]`` is the confidence that keyframe
+object i is live object j.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple, Union
+
+import torch
+from torch import Tensor, nn
+
+from ..geometry import epipolar_weight, normalized_epipolar_distance
+from .affinity import EdgeAffinity, node_affinity
+from .sinkhorn import log_sinkhorn_dustbin
+from .spectral import spectral_matching
+
+#: method -> (uses the epipolar term, uses graph matching)
+METHODS = {
+    "nn": (False, False),
+    "enn": (True, False),
+    "gmn": (False, True),
+    "egmnet_fc": (True, True),
+    "egmnet_dt": (True, True),
+}
+NORMALIZATIONS = ("none", "sinkhorn_dustbin")
+
+
+def method_graph_kind(method: str) -> str:
+    """Object graph of a method: full for EGMNet (FC), Delaunay otherwise (GMN as Zanfir et al.)."""
+    if method not in METHODS:
+        raise ValueError(f"matching method must be one of {sorted(METHODS)}, got {method!r}")
+    return "full" if method == "egmnet_fc" else "delaunay"
+
+
+@dataclass
+class ObjectGraph:
+    """One view's object graph: boxes (N, 4) xyxy pixels, node features (N, C+2),
+    directed edges (E, 2) and their features (E, C)."""
+
+    boxes: Tensor
+    node_feat: Tensor
+    edges: Tensor
+    edge_feat: Tensor
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+@dataclass
+class MatchOutput:
+    """Matching matrix S (n, m) in [0, 1]; with the dustbin extension also the log
+    assignment (n+1, m+1). D and W: epipolar distance and weight (None without F or term)."""
+
+    S: Tensor
+    log_assignment: Optional[Tensor] = None
+    D: Optional[Tensor] = None
+    W: Optional[Tensor] = None
+
+
+def _max_normalize(v: Tensor) -> Tensor:
+    """Scale a nonnegative score matrix so that its largest entry is 1 (the paper does not
+    state S's scale; this makes gamma a fraction of the best match's confidence)."""
+    if v.numel() == 0:
+        return v
+    return v / v.max().clamp_min(1e-12)
+
+
+class GraphMatcher(nn.Module):
+    """S = GraphMatch(Mp, Me) for the selected method.
+
+    - nn:  S from the node affinity relu(X1 X2^T) alone;
+    - enn: the same times the epipolar weight;
+    - gmn: spectral graph matching without the epipolar term (Delaunay graphs);
+    - egmnet_fc / egmnet_dt: spectral matching with the epipolar-weighted Mp.
+    ``normalization="sinkhorn_dustbin"`` (our extension) adds a dustbin Sinkhorn.
+    """
+
+    def __init__(self, edge_channels: int, method: str = "egmnet_dt", mu: Union[float, str] = 2.0,
+                 iterations: int = 50, normalization: str = "none", tau: float = 50.0,
+                 sinkhorn_iterations: int = 20) -> None:
+        super().__init__()
+        method_graph_kind(method)
+        if normalization not in NORMALIZATIONS:
+            raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+        self.method, self.mu, self.iterations = method, mu, int(iterations)
+        self.normalization, self.tau, self.sinkhorn_iterations = normalization, float(tau), sinkhorn_iterations
+        self.edge_affinity = EdgeAffinity(edge_channels)
+        if normalization == "sinkhorn_dustbin":
+            self.bin_score = nn.Parameter(torch.tensor(0.5 * self.tau))
+
+    @property
+    def uses_epipolar(self) -> bool:
+        return METHODS[self.method][0]
+
+    def epipolar(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor]) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+        """(D, W) for the two graphs, or (None, None) when unused or F is None."""
+        if not self.uses_epipolar or F is None:
+            return None, None
+        b1 = g1.boxes.detach().to(torch.float64)
+        b2 = g2.boxes.detach().to(torch.float64)
+        D = normalized_epipolar_distance(torch.as_tensor(F, dtype=torch.float64), b1, b2)
+        W = epipolar_weight(D, self.mu)
+        return D.to(g1.node_feat.dtype), W.to(g1.node_feat.dtype)
+
+    def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None) -> MatchOutput:
+        D, W = self.epipolar(g1, g2, F)
+        Mp = node_affinity(g1.node_feat, g2.node_feat, W)
+        if METHODS[self.method][1]:
+            Me = self.edge_affinity(g1.edge_feat, g2.edge_feat)
+            v = spectral_matching(Mp, Me, g1.edges, g2.edges, self.iterations)
+        else:
+            v = Mp
+        S = _max_normalize(v)
+        out = MatchOutput(S=S, D=D, W=W)
+        if self.normalization == "sinkhorn_dustbin":
+            out.log_assignment = log_sinkhorn_dustbin(self.tau * S, self.bin_score, self.sinkhorn_iterations)
+            out.S = out.log_assignment[:-1, :-1].exp()
+        return out
+
+
+def mutual_matches(S: Tensor, gamma: float = 0.5) -> Tuple[Tensor, Tensor]:
+    """Eq. matching_inf: pairs (i, j) with j = argmax_t S_it, i = argmax_t S_tj and S_ij > gamma.
+
+    Returns (K, 2) int64 pairs (keyframe index, live index) sorted by i, and their S (K,).
+    """
+    n, m = S.shape
+    if n == 0 or m == 0:
+        return torch.zeros((0, 2), dtype=torch.long), S.new_zeros((0,))
+    S = S.detach()
+    j_best = S.argmax(1)
+    i_best = S.argmax(0)
+    i = torch.arange(n)
+    keep = (i_best[j_best] == i) & (S[i, j_best] > gamma)
+    pairs = torch.stack([i[keep], j_best[keep]], 1)
+    return pairs, S[pairs[:, 0], pairs[:, 1]]
