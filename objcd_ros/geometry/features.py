@@ -78,28 +78,36 @@ def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: in
     return Features(kind, pts, desc, (w, h))
 
 
+def _distance_matrix(f0: Features, f1: Features) -> np.ndarray:
+    """All-pairs descriptor distances (N0, N1): squared L2, or Hamming for ORB."""
+    if f0.kind == "orb":
+        b0 = np.unpackbits(f0.descriptors, axis=1).astype(np.float32)
+        b1 = np.unpackbits(f1.descriptors, axis=1).astype(np.float32)
+        return b0.sum(1)[:, None] + b1.sum(1)[None, :] - 2.0 * (b0 @ b1.T)
+    d0, d1 = f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32)
+    sq = (d0 * d0).sum(1)[:, None] + (d1 * d1).sum(1)[None, :] - 2.0 * (d0 @ d1.T)
+    return np.maximum(sq, 0.0, out=sq)
+
+
 def match_features(f0: Features, f1: Features, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours passing Lowe's ratio test; returns matched points (K,2) x2."""
+    """Mutual nearest neighbours passing Lowe's ratio test; returns matched points (K,2) x2.
+
+    Brute force on one distance matrix (BLAS), which at a few thousand features is
+    several times faster than OpenCV's BFMatcher knnMatch plus a cross check.
+    """
     if f0.kind != f1.kind:
         raise ValueError(f"cannot match {f0.kind} features with {f1.kind} features")
     empty = np.zeros((0, 2), np.float32)
     if len(f0) < 2 or len(f1) < 2:
         return empty, empty
-    norm = cv2.NORM_HAMMING if f0.kind == "orb" else cv2.NORM_L2
-    matcher = cv2.BFMatcher(norm)
-    knn = matcher.knnMatch(f0.descriptors, f1.descriptors, k=2)
-    back = matcher.match(f1.descriptors, f0.descriptors)
-    back_idx = np.full(len(f1), -1, dtype=np.int64)
-    for m in back:
-        back_idx[m.queryIdx] = m.trainIdx
-    i0, i1 = [], []
-    for pair in knn:
-        if len(pair) < 2:
-            continue
-        best, second = pair
-        if best.distance < ratio * second.distance and back_idx[best.trainIdx] == best.queryIdx:
-            i0.append(best.queryIdx)
-            i1.append(best.trainIdx)
-    if not i0:
-        return empty, empty
-    return f0.keypoints[i0], f1.keypoints[i1]
+    dist = _distance_matrix(f0, f1)
+    rows = np.arange(dist.shape[0])
+    best = dist.argmin(1)
+    d1 = dist[rows, best]
+    back = dist.argmin(0)
+    dist[rows, best] = np.inf
+    d2 = dist.min(1)
+    if f0.kind != "orb":  # ratio on distances, not squared distances
+        d1, d2 = np.sqrt(d1), np.sqrt(d2)
+    keep = (d1 < ratio * d2) & (back[best] == rows)
+    return f0.keypoints[keep], f1.keypoints[best[keep]]
