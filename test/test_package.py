@@ -1,0 +1,79 @@
+"""Packaging: CLI, entry points, package.xml, ament index, core without rclpy."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def test_objcd_help_lists_subcommands():
+    out = subprocess.run([str(BIN / "objcd"), "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "fundamental" in out.stdout
+
+
+def test_objcd_fundamental_reports_unreadable_file_without_traceback(tmp_path):
+    out = subprocess.run([str(BIN / "objcd"), "fundamental", str(tmp_path / "a.png"),
+                          str(tmp_path / "b.png")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert "cannot read image" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_objcd_fundamental_on_image_files(tmp_path):
+    import cv2
+    import numpy as np
+
+    from objcd_ros.geometry.synthetic import intrinsics, pose, render, street_scene
+
+    scene = street_scene(np.random.default_rng(0))
+    K = intrinsics(640, 480)
+    cv2.imwrite(str(tmp_path / "a.png"), render(scene, K, np.eye(4), (640, 480)))
+    cv2.imwrite(str(tmp_path / "b.png"), render(scene, K, pose(yaw_deg=8, t=(0.5, 0, 0.3)), (640, 480)))
+    out = subprocess.run([str(BIN / "objcd"), "fundamental", str(tmp_path / "a.png"),
+                          str(tmp_path / "b.png")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    import json
+
+    res = json.loads(out.stdout)
+    assert res["ok"] and len(res["F"]) == 3 and res["num_inliers"] > 50
+
+
+def test_change_node_says_not_implemented_and_fails():
+    out = subprocess.run([str(BIN / "change_node")], capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    assert "not implemented" in out.stderr
+
+
+def test_package_xml_names_dependencies():
+    root = ET.parse(ROOT / "package.xml").getroot()
+    assert root.get("format") == "3"
+    assert root.findtext("name") == "objcd_ros"
+    execs = {e.text for e in root.findall("exec_depend")}
+    assert {"rclpy", "sensor_msgs", "geometry_msgs", "vision_msgs", "objcd_msgs"} <= execs
+    assert root.find("export/build_type").text == "ament_python"
+    assert (ROOT / "resource" / "objcd_ros").exists()
+
+
+def test_setup_cfg_installs_scripts_for_ros2_run():
+    text = (ROOT / "setup.cfg").read_text()
+    assert "install_scripts=$base/lib/objcd_ros" in text
+
+
+def test_ament_prefix_path_includes_the_venv():
+    assert sys.prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
+    from ament_index_python.packages import get_package_share_directory
+
+    assert Path(get_package_share_directory("objcd_msgs")).is_dir()
+
+
+def test_core_imports_no_rclpy():
+    code = ("import sys, objcd_ros.geometry, objcd_ros.cli; "
+            "import importlib; [importlib.import_module(m) for m in objcd_ros.cli.COMMAND_MODULES]; "
+            "bad = [m for m in sys.modules if m.startswith('rclpy')]; print(bad); sys.exit(bool(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
