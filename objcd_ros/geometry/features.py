@@ -78,36 +78,40 @@ def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: in
     return Features(kind, pts, desc, (w, h))
 
 
-def _distance_matrix(f0: Features, f1: Features) -> np.ndarray:
-    """All-pairs descriptor distances (N0, N1): squared L2, or Hamming for ORB."""
+def _nearest_two(f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For each descriptor of f0: best index in f1, best and second distance; and f1 -> f0 best.
+
+    Float descriptors: one BLAS distance matrix. ORB: OpenCV's popcount Hamming
+    matcher, which beats unpacking bits into a matrix product.
+    """
     if f0.kind == "orb":
-        b0 = np.unpackbits(f0.descriptors, axis=1).astype(np.float32)
-        b1 = np.unpackbits(f1.descriptors, axis=1).astype(np.float32)
-        return b0.sum(1)[:, None] + b1.sum(1)[None, :] - 2.0 * (b0 @ b1.T)
-    d0, d1 = f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32)
-    sq = (d0 * d0).sum(1)[:, None] + (d1 * d1).sum(1)[None, :] - 2.0 * (d0 @ d1.T)
-    return np.maximum(sq, 0.0, out=sq)
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        knn = bf.knnMatch(f0.descriptors, f1.descriptors, k=2)
+        best = np.array([p[0].trainIdx for p in knn])
+        d1 = np.array([p[0].distance for p in knn], np.float32)
+        d2 = np.array([p[1].distance if len(p) > 1 else np.inf for p in knn], np.float32)
+        back = np.full(len(f1), -1)
+        for m in bf.match(f1.descriptors, f0.descriptors):
+            back[m.queryIdx] = m.trainIdx
+        return best, d1, d2, back
+    d0, d1_ = f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32)
+    dist = (d0 * d0).sum(1)[:, None] + (d1_ * d1_).sum(1)[None, :] - 2.0 * (d0 @ d1_.T)
+    np.maximum(dist, 0.0, out=dist)
+    rows = np.arange(dist.shape[0])
+    best = dist.argmin(1)
+    back = dist.argmin(0)
+    first = np.sqrt(dist[rows, best])
+    dist[rows, best] = np.inf
+    return best, first, np.sqrt(dist.min(1)), back
 
 
 def match_features(f0: Features, f1: Features, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours passing Lowe's ratio test; returns matched points (K,2) x2.
-
-    Brute force on one distance matrix (BLAS), which at a few thousand features is
-    several times faster than OpenCV's BFMatcher knnMatch plus a cross check.
-    """
+    """Mutual nearest neighbours passing Lowe's ratio test; returns matched points (K,2) x2."""
     if f0.kind != f1.kind:
         raise ValueError(f"cannot match {f0.kind} features with {f1.kind} features")
     empty = np.zeros((0, 2), np.float32)
     if len(f0) < 2 or len(f1) < 2:
         return empty, empty
-    dist = _distance_matrix(f0, f1)
-    rows = np.arange(dist.shape[0])
-    best = dist.argmin(1)
-    d1 = dist[rows, best]
-    back = dist.argmin(0)
-    dist[rows, best] = np.inf
-    d2 = dist.min(1)
-    if f0.kind != "orb":  # ratio on distances, not squared distances
-        d1, d2 = np.sqrt(d1), np.sqrt(d2)
-    keep = (d1 < ratio * d2) & (back[best] == rows)
+    best, d1, d2, back = _nearest_two(f0, f1)
+    keep = (d1 < ratio * d2) & (back[best] == np.arange(len(best)))
     return f0.keypoints[keep], f1.keypoints[best[keep]]
