@@ -122,18 +122,39 @@ class GraphMatcher(nn.Module):
         return out
 
 
-def mutual_matches(S: Tensor, gamma: float = 0.5) -> Tuple[Tensor, Tensor]:
-    """Eq. matching_inf: pairs (i, j) with j = argmax_t S_it, i = argmax_t S_tj and S_ij > gamma.
+CONFIDENCES = ("softmax", "raw")
 
-    Returns (K, 2) int64 pairs (keyframe index, live index) sorted by i, and their S (K,).
+
+def match_confidence(S: Tensor, kind: str = "softmax", tau: float = 50.0) -> Tensor:
+    """Confidence compared with gamma at inference.
+
+    ``"raw"``: S itself. ``"softmax"``: ``min(R12, R21)`` with the row / column
+    softmax of ``tau * S`` that L_gm trains (the paper reads S as these two
+    probability matrices); it is the probability, both ways, that the pair is the
+    match. Row and column argmax are the same for S and R, only the scale differs.
+    """
+    if kind == "raw" or S.numel() == 0:
+        return S
+    if kind != "softmax":
+        raise ValueError(f"confidence must be one of {CONFIDENCES}, got {kind!r}")
+    logits = tau * S
+    return torch.minimum(torch.softmax(logits, 1), torch.softmax(logits, 0))
+
+
+def mutual_matches(S: Tensor, gamma: float = 0.5, confidence: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """Eq. matching_inf: pairs (i, j) with j = argmax_t S_it, i = argmax_t S_tj and
+    confidence_ij > gamma (confidence defaults to S).
+
+    Returns (K, 2) int64 pairs (keyframe index, live index) sorted by i, and their confidence (K,).
     """
     n, m = S.shape
     if n == 0 or m == 0:
         return torch.zeros((0, 2), dtype=torch.long), S.new_zeros((0,))
     S = S.detach()
+    C = S if confidence is None else confidence.detach()
     j_best = S.argmax(1)
     i_best = S.argmax(0)
     i = torch.arange(n)
-    keep = (i_best[j_best] == i) & (S[i, j_best] > gamma)
+    keep = (i_best[j_best] == i) & (C[i, j_best] > gamma)
     pairs = torch.stack([i[keep], j_best[keep]], 1)
-    return pairs, S[pairs[:, 0], pairs[:, 1]]
+    return pairs, C[pairs[:, 0], pairs[:, 1]]

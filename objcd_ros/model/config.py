@@ -1,0 +1,97 @@
+"""Model configuration: one dataclass, read from / written to YAML or JSON dicts."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Union
+
+from .matching import CONFIDENCES, METHODS, NORMALIZATIONS
+
+BACKBONES = ("tiny", "resnet18", "resnet50", "resnet101", "mobilenet_v3_large", "mobilenet_v2_imagenet")
+
+
+@dataclass
+class ModelConfig:
+    """Everything needed to rebuild an OBJ-CDNet; paper values are the defaults (section 5.1)."""
+
+    classes: List[str] = field(default_factory=lambda: ["object"])  # category names, label i = classes[i]
+    backbone: str = "tiny"  # see BACKBONES; the paper uses resnet101
+    segnet: bool = False  # OBJ-CDSegNet: Mask R-CNN mask branch replaces the object attention
+    min_size: int = 360  # detector input resize (torchvision GeneralizedRCNNTransform)
+    max_size: int = 640
+    score_threshold: float = 0.5  # detections kept at inference
+    detections_per_image: int = 50
+    tiny_channels: List[int] = field(default_factory=lambda: [16, 32, 64, 96, 128])
+    tiny_fpn_channels: int = 64
+    method: str = "egmnet_dt"  # nn | enn | gmn | egmnet_fc | egmnet_dt
+    mu: Union[float, str] = 2.0  # epipolar weight spread: mu_D = 2 (sec. 5.1) or "std" (sec. 3.4)
+    power_iterations: int = 50
+    tau: float = 50.0  # softmax temperature of L_gm (sec. 5.1)
+    gamma: float = 0.5  # matching confidence threshold
+    confidence: str = "softmax"  # what gamma thresholds: "softmax" min(R12, R21) | "raw" S
+    normalization: str = "none"  # "none" (paper) | "sinkhorn_dustbin" (our extension)
+    sinkhorn_iterations: int = 20
+    sinkhorn_threshold: float = 0.2  # replaces gamma with the dustbin extension
+    change_hidden: int = 64
+    change_threshold: float = 0.05  # changed when d > this
+    margin: float = 0.1  # contrastive margin tau_m
+    mask_threshold: float = 0.5  # of the max-normalised per-object mask
+
+    def __post_init__(self) -> None:
+        self.classes = [str(c) for c in self.classes]
+        self.tiny_channels = [int(c) for c in self.tiny_channels]
+        if not self.classes or len(set(self.classes)) != len(self.classes):
+            raise ValueError(f"classes must be a non-empty list of distinct names, got {self.classes}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {sorted(METHODS)}, got {self.method!r}")
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
+        if self.confidence not in CONFIDENCES:
+            raise ValueError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
+        if isinstance(self.mu, str):
+            if self.mu != "std":
+                raise ValueError(f"mu must be a positive number or 'std', got {self.mu!r}")
+        elif not float(self.mu) > 0:
+            raise ValueError(f"mu must be positive, got {self.mu}")
+        if len(self.tiny_channels) != 5:
+            raise ValueError(f"tiny_channels needs 5 stage widths, got {self.tiny_channels}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """Build from a mapping; unknown keys are an error naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown model config keys: {unknown}")
+        return cls(**dict(d))
+
+    @classmethod
+    def from_file(cls, path: Union[str, Path]) -> "ModelConfig":
+        """Read a YAML or JSON file (a top-level ``model:`` section is accepted too)."""
+        import yaml
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"model config not found: {path}")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"model config {path} is not a mapping")
+        if "model" in data and isinstance(data["model"], dict):
+            data = data["model"]
+        return cls.from_dict(data)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @property
+    def graph_kind(self) -> str:
+        from .matching import method_graph_kind
+
+        return method_graph_kind(self.method)

@@ -1,0 +1,235 @@
+"""OBJ-CDNet: detector -> object attention -> object graphs -> EGMNet -> change network.
+
+One ``nn.Module``: ``forward(pairs)`` returns the training losses (detector +
+L_gm + L_cd, summed unweighted), ``infer(live, keyframe, F)`` a ``ChangeResult``.
+The keyframe side can be encoded once (``encode``) and reused for many live frames.
+View 0 / graph G1 is always the map keyframe, view 1 / G2 the live frame; F has
+``x_live^T F x_keyframe = 0``.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Dict, Iterator, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .attention import ObjectAttention
+from .change_net import ChangeNet
+from .config import ModelConfig
+from .detector import DetectorPass, ObjectDetector
+from .graphs import build_graph
+from .losses import contrastive_loss, dustbin_matching_loss, graph_matching_loss
+from .masks import paste_masks
+from .matching import GraphMatcher, MatchOutput, ObjectGraph, match_confidence, mutual_matches
+from .result import ChangeResult, Detections, ObjectChange
+from .status import ChangeStatus
+
+ImageLike = Union[np.ndarray, Tensor]
+
+
+def image_to_tensor(image: ImageLike) -> Tensor:
+    """HxWx3 uint8 BGR numpy (OpenCV / ROS bgr8) -> 3xHxW float RGB in [0, 1];
+    a 3xHxW float tensor passes through unchanged."""
+    if isinstance(image, Tensor):
+        if image.ndim != 3 or image.shape[0] != 3 or not image.is_floating_point():
+            raise ValueError(f"image tensors must be 3xHxW float RGB in [0, 1], got {tuple(image.shape)} "
+                             f"{image.dtype}")
+        return image
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"images must be HxWx3 uint8 BGR arrays, got shape {image.shape} dtype {image.dtype}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"empty image of shape {image.shape}")
+    return torch.from_numpy(np.ascontiguousarray(image[:, :, ::-1].transpose(2, 0, 1))).float() / 255.0
+
+
+@dataclass
+class EncodedView:
+    """One image's objects, RoI features O (N, C, 7, 7), attention alpha (N, 7, 7) and
+    object graph; reusable (e.g. for a map keyframe) across many pairs."""
+
+    image_size: Tuple[int, int]
+    boxes: Tensor
+    labels: Tensor
+    scores: Tensor
+    O: Tensor
+    alpha: Tensor
+    graph: ObjectGraph
+
+    def detections(self, class_names: Sequence[str]) -> Detections:
+        return Detections(self.boxes.detach().cpu().numpy().astype(np.float32),
+                          self.labels.detach().cpu().numpy().astype(np.int64),
+                          self.scores.detach().cpu().numpy().astype(np.float32), list(class_names))
+
+
+class OBJCDNet(nn.Module):
+    """The paper's OBJ-CDNet (or OBJ-CDSegNet with ``cfg.segnet``) with EGMNet matching."""
+
+    def __init__(self, cfg: Optional[ModelConfig] = None, load_pretrained: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg or ModelConfig()
+        self.detector = ObjectDetector(self.cfg, load_pretrained)
+        C = self.detector.out_channels
+        self.attention = None if self.cfg.segnet else ObjectAttention(C)
+        self.matcher = GraphMatcher(C, self.cfg.method, self.cfg.mu, self.cfg.power_iterations,
+                                    self.cfg.normalization, self.cfg.tau, self.cfg.sinkhorn_iterations)
+        self.change_net = ChangeNet(C, self.cfg.change_hidden)
+
+    # ------------------------------------------------------------------ shared
+    def _encode(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
+                scores: Tensor) -> EncodedView:
+        boxes = boxes.float().reshape(-1, 4)
+        H, W = dpass.original_sizes[index]
+        O = self.detector.roi_features(dpass, index, boxes)
+        if self.attention is None:
+            alpha = self.detector.mask_attention(dpass, index, boxes, labels)
+            attended = torch.einsum("nhw,nchw->nc", alpha, O)
+        else:
+            alpha, attended = self.attention(O)
+        centres = (boxes[:, :2] + boxes[:, 2:]) * 0.5 / boxes.new_tensor([W, H])
+        node_feat = torch.cat([attended, centres], 1)
+        und, directed = build_graph(centres.detach().cpu().numpy(), self.cfg.graph_kind)
+        und_t = torch.as_tensor(und, device=boxes.device)
+        union = torch.cat([torch.minimum(boxes[und_t[:, 0], :2], boxes[und_t[:, 1], :2]),
+                           torch.maximum(boxes[und_t[:, 0], 2:], boxes[und_t[:, 1], 2:])], 1)
+        h = self.detector.roi_features(dpass, index, union).mean((2, 3))  # RoI pooling of the union box
+        graph = ObjectGraph(boxes, node_feat, torch.as_tensor(directed, device=boxes.device), torch.cat([h, h], 0))
+        return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph)
+
+    def _matching_loss(self, out: MatchOutput, matches: Tensor) -> Tensor:
+        if out.log_assignment is not None:
+            return dustbin_matching_loss(out.log_assignment, matches)
+        return graph_matching_loss(out.S, matches, self.cfg.tau)
+
+    def param_groups(self, detector_lr: float = 1e-3, matching_lr: float = 5e-4,
+                     change_lr: float = 5e-3) -> list:
+        """Adam parameter groups with the paper's learning rates (section 5.1): detection
+        network incl. object attention, graph matching network, change detection network."""
+        det = list(self.detector.parameters()) + (list(self.attention.parameters()) if self.attention else [])
+        return [{"params": det, "lr": detector_lr, "name": "detector"},
+                {"params": list(self.matcher.parameters()), "lr": matching_lr, "name": "matching"},
+                {"params": list(self.change_net.parameters()), "lr": change_lr, "name": "change"}]
+
+    # ------------------------------------------------------------------ training
+    def forward(self, pairs: Sequence[Mapping[str, Tensor]]) -> Dict[str, Tensor]:
+        """Training losses for a batch of pairs (call in ``train()`` mode).
+
+        Each pair: ``keyframe_image``, ``live_image`` (3xHxW float RGB [0, 1]);
+        ``keyframe_boxes``/``live_boxes`` (N, 4) xyxy pixels; ``keyframe_labels``/
+        ``live_labels`` (N,) 0-based class indices; ``F`` (3, 3); ``matches`` (K, 2)
+        ground-truth (keyframe index, live index); ``unchanged`` (K,) 1 = not changed.
+        Graphs are built on the ground-truth boxes; the change loss uses the
+        ground-truth matching (section 5.1). Returns every loss and their sum ``loss``.
+        """
+        if not pairs:
+            raise ValueError("empty batch")
+        images, targets = [], []
+        for p in pairs:
+            for side in ("keyframe", "live"):
+                images.append(image_to_tensor(p[f"{side}_image"]))
+                targets.append({"boxes": torch.as_tensor(p[f"{side}_boxes"], dtype=torch.float32).reshape(-1, 4),
+                                "labels": torch.as_tensor(p[f"{side}_labels"], dtype=torch.long).reshape(-1)})
+        dpass = self.detector(images, targets)
+        losses = dict(dpass.losses)
+        gm, cd = [], []
+        for k, p in enumerate(pairs):
+            views = [self._encode(dpass, 2 * k + s, targets[2 * k + s]["boxes"], targets[2 * k + s]["labels"],
+                                  torch.ones(len(targets[2 * k + s]["labels"]))) for s in (0, 1)]
+            F = p.get("F")
+            out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F))
+            matches = torch.as_tensor(p["matches"], dtype=torch.long).reshape(-1, 2)
+            gm.append(self._matching_loss(out, matches))
+            ch = self.change_net(views[0].O[matches[:, 0]], views[1].O[matches[:, 1]])
+            cd.append(contrastive_loss(ch.distance, torch.as_tensor(p["unchanged"]).reshape(-1), self.cfg.margin))
+        losses["loss_gm"] = torch.stack(gm).mean()
+        losses["loss_cd"] = torch.stack(cd).mean()
+        losses["loss"] = sum(losses.values())
+        return losses
+
+    # ------------------------------------------------------------------ inference
+    @contextlib.contextmanager
+    def _eval(self) -> Iterator[None]:
+        was = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                yield
+        finally:
+            self.train(was)
+
+    def encode(self, image: ImageLike, boxes: Optional[np.ndarray] = None, labels: Optional[np.ndarray] = None,
+               scores: Optional[np.ndarray] = None) -> EncodedView:
+        """Detect (or take the given ``boxes``, (N, 4) xyxy pixels) and encode one image."""
+        with self._eval():
+            x = image_to_tensor(image)
+            dpass = self.detector([x], detect=boxes is None)
+            if boxes is None:
+                d = dpass.detections[0]
+                b, l, s = d["boxes"], d["labels"], d["scores"]
+            else:
+                b = torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4)
+                l = torch.zeros(len(b), dtype=torch.long) if labels is None else torch.as_tensor(labels).long()
+                s = torch.ones(len(b)) if scores is None else torch.as_tensor(scores).float()
+                if len(l) != len(b) or len(s) != len(b):
+                    raise ValueError(f"{len(b)} boxes but {len(l)} labels and {len(s)} scores")
+                if len(l) and (l.min() < 0 or l.max() >= len(self.cfg.classes)):
+                    raise ValueError(f"labels must index the {len(self.cfg.classes)} classes")
+            return self._encode(dpass, 0, b, l, s)
+
+    def infer(self, live_image: Union[ImageLike, EncodedView], keyframe: Union[ImageLike, EncodedView],
+              F: Optional[np.ndarray]) -> ChangeResult:
+        """Changes between a live frame and a map keyframe (image or its ``encode`` result).
+
+        F (3, 3) with ``x_live^T F x_keyframe = 0``; None disables the epipolar term.
+        """
+        lv = live_image if isinstance(live_image, EncodedView) else self.encode(live_image)
+        kv = keyframe if isinstance(keyframe, EncodedView) else self.encode(keyframe)
+        with self._eval():
+            return self._compare(kv, lv, F)
+
+    def _compare(self, kv: EncodedView, lv: EncodedView, F: Optional[np.ndarray]) -> ChangeResult:
+        cfg = self.cfg
+        Ft = None if F is None else torch.as_tensor(np.asarray(F, np.float64))
+        out = self.matcher(kv.graph, lv.graph, Ft)
+        if cfg.normalization == "sinkhorn_dustbin":  # S is already an assignment probability
+            pairs, conf = mutual_matches(out.S, cfg.sinkhorn_threshold)
+        else:
+            pairs, conf = mutual_matches(out.S, cfg.gamma, match_confidence(out.S, cfg.confidence, cfg.tau))
+        ch = self.change_net(kv.O[pairs[:, 0]], lv.O[pairs[:, 1]])
+        dist = ch.distance
+        changed = dist > cfg.change_threshold
+        names = cfg.classes
+        kd, ld = kv.detections(names), lv.detections(names)
+        by_live = {int(j): k for k, j in enumerate(pairs[:, 1].tolist())}
+        matched_key = set(pairs[:, 0].tolist())
+        changes = []
+        for j in range(len(ld)):
+            k = by_live.get(j)
+            if k is None:
+                changes.append(ObjectChange(ChangeStatus.APPEARED, j, -1, ld.boxes[j], None, ld.name(j), None,
+                                            float(ld.scores[j]), None, 0.0, float("nan")))
+                continue
+            i = int(pairs[k, 0])
+            st = ChangeStatus.CHANGED if bool(changed[k]) else ChangeStatus.UNCHANGED
+            changes.append(ObjectChange(st, j, i, ld.boxes[j], kd.boxes[i], ld.name(j), kd.name(i),
+                                        float(ld.scores[j]), float(kd.scores[i]), float(conf[k]), float(dist[k])))
+        for i in range(len(kd)):
+            if i not in matched_key:
+                changes.append(ObjectChange(ChangeStatus.DISAPPEARED, -1, i, None, kd.boxes[i], None, kd.name(i),
+                                            None, float(kd.scores[i]), 0.0, float("nan")))
+        # masks: m = alpha * beta for changed pairs, alpha for unmatched objects
+        ck = changed.nonzero().flatten()
+        un_l = torch.tensor([j for j in range(len(ld)) if j not in by_live], dtype=torch.long)
+        un_k = torch.tensor([i for i in range(len(kd)) if i not in matched_key], dtype=torch.long)
+        live_maps = torch.cat([lv.alpha[pairs[ck, 1]] * ch.beta2[ck], lv.alpha[un_l]])
+        live_boxes = torch.cat([lv.boxes[pairs[ck, 1]], lv.boxes[un_l]])
+        key_maps = torch.cat([kv.alpha[pairs[ck, 0]] * ch.beta1[ck], kv.alpha[un_k]])
+        key_boxes = torch.cat([kv.boxes[pairs[ck, 0]], kv.boxes[un_k]])
+        return ChangeResult(
+            live=ld, keyframe=kd, S=out.S.detach().cpu().numpy(), matches=pairs.numpy().astype(np.int64),
+            match_confidence=conf.cpu().numpy().astype(np.float32), distances=dist.cpu().numpy().astype(np.float32),
+            changes=changes, live_mask=paste_masks(live_maps, live_boxes, lv.image_size, cfg.mask_threshold),
+            keyframe_mask=paste_masks(key_maps, key_boxes, kv.image_size, cfg.mask_threshold), method=cfg.method)
