@@ -71,7 +71,12 @@ import os, sys; _p = [x for x in os.environ.get("AMENT_PREFIX_PATH", "").split(o
 PTH
 
 build_interface() {  # build_interface NAME: cmake configure/build/install into the venv prefix
-  local name="$1" bdir="$VENV/.objcd-build/$1"
+  local name="$1" bdir="$VENV/.objcd-build/$1" marker="$PREFIX/share/$1/.built-by-objcd_ros" src
+  src="$( (cd "$ROOT/interfaces/$name" && find . -type f | sort | xargs cat) | sha256sum | cut -d' ' -f1)"
+  if [[ -f "$marker" && "$(cat "$marker")" == "$src" ]] && "$PY" -c "import $name.msg" >/dev/null 2>&1; then
+    step "interface package $name is up to date"
+    return 0
+  fi
   rm -rf "$bdir"; mkdir -p "$bdir"
   step "building interface package $name (cmake, rosidl) into $PREFIX"
   export AMENT_PREFIX_PATH="$PREFIX${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
@@ -81,7 +86,7 @@ build_interface() {  # build_interface NAME: cmake configure/build/install into 
     -DCMAKE_BUILD_TYPE=Release
   PATH="$VENV/bin:$PATH" run_logged "build-$name" cmake --build "$bdir" -j "$(nproc)"
   PATH="$VENV/bin:$PATH" run_logged "install-$name" cmake --install "$bdir"
-  touch "$PREFIX/share/$name/.built-by-objcd_ros"
+  echo "$src" >"$marker"
 }
 
 # vision_msgs: only where the upstream package is not installed already.
