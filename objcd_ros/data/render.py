@@ -1,0 +1,364 @@
+"""A z-buffered CPU ray-caster/rasterizer for street scenes (numpy + OpenCV).
+
+Per view it produces a BGR image, a per-pixel instance-id map and a depth map.
+The street "stuff" (road, curbs, sidewalks, facades) is intersected analytically
+per pixel; every "thing" primitive is a convex polytope whose front surface is
+found per pixel inside its screen box from its planes: with
+``w_i = (n_i . r) / c_i`` (affine in the pixel, camera-frame planes
+``n_i . X <= c_i``), the inverse depth of the ray's entry point is the minimum
+over front-facing planes, and the pixel is covered when that is >= the maximum
+over back-facing planes. Stuff and things meet in one inverse-depth z-buffer;
+shading (texture, Lambert sun + ambient, building and object shadows, white
+balance, haze, sensor noise) is deferred to one pass over the visible pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .scene import Layout, Lighting, Scene
+from .shapes import PlacedArrays, place
+from .textures import TILE, texture_bank
+
+NEAR = 0.2  # metres
+N_GROUND = 5  # stuff faces 0..4: road, sidewalk L/R, curb L/R; facades follow
+F32 = np.float32
+
+
+@dataclass
+class RenderResult:
+    image: np.ndarray  # (H, W, 3) uint8 BGR
+    instances: np.ndarray  # (H, W) int32, 0 = stuff / sky
+    depth: np.ndarray  # (H, W) float32 metres along the optical axis, 0 = sky
+
+
+@dataclass
+class _Faces:
+    uv: np.ndarray  # (F, 2, 4) float32: u, v = A . X + b
+    tex: np.ndarray  # (F,) int
+    tint: np.ndarray  # (F, 3) float32 RGB
+    repeat: np.ndarray  # (F,) bool
+    normal: np.ndarray  # (F, 3)
+    instance: np.ndarray  # (F,) int32
+
+
+@dataclass
+class PlacedScene:
+    """The primitives of both epochs placed once (shared by all views of a scene)."""
+
+    arrays: PlacedArrays
+    instance: np.ndarray  # (N,) instance id per primitive
+    present: np.ndarray  # (2, N) bool: primitive exists at epoch 0 / 1
+
+
+def place_scene(scene: Scene) -> PlacedScene:
+    """Place every primitive of both epochs once (unchanged objects share theirs)."""
+    prims, inst, seen = [], [], {}
+    pres: list[list[bool]] = []
+    for epoch in (0, 1):
+        for s in scene.slots:
+            for p in s.prims[epoch]:
+                k = seen.get(id(p))
+                if k is None:
+                    k = seen[id(p)] = len(prims)
+                    prims.append(p)
+                    inst.append(s.instance_id)
+                    pres.append([False, False])
+                pres[k][epoch] = True
+    present = np.array(pres, dtype=bool).reshape(-1, 2).T
+    return PlacedScene(place(prims), np.array(inst, dtype=np.int32), present)
+
+
+@lru_cache(maxsize=1)
+def _noise_bank() -> np.ndarray:
+    """A fixed 1024x1024 N(0, 1) field; views take random crops (cheap sensor noise)."""
+    return np.random.default_rng(7).standard_normal((1024, 1024)).astype(F32)
+
+
+@lru_cache(maxsize=1)
+def _bank_bgr_flat() -> np.ndarray:
+    bank, _ = texture_bank()
+    return np.ascontiguousarray(bank[..., ::-1]).reshape(-1, 3)
+
+
+def _stuff_faces(layout: Layout) -> _Faces:
+    """Face table of the stuff (world-aligned texture maps)."""
+    uv, tex, tint, nrm = [], [], [], []
+
+    def add(mat, A_u, A_v, n):
+        uv.append(np.array([[*A_u, 0.0], [*A_v, 0.0]]) / mat.tile_m)
+        tex.append(mat.tex)
+        tint.append(mat.tint)
+        nrm.append(n)
+
+    up = (0.0, 0.0, 1.0)
+    add(layout.road_mat, (1, 0, 0), (0, 1, 0), up)
+    add(layout.sidewalk_mats[0], (1, 0, 0), (0, 1, 0), up)
+    add(layout.sidewalk_mats[1], (1, 0, 0), (0, 1, 0), up)
+    add(layout.curb_mat, (1, 0, 0), (0, 0, -1), (0.0, -1.0, 0.0))  # left curb faces -y
+    add(layout.curb_mat, (1, 0, 0), (0, 0, -1), (0.0, 1.0, 0.0))
+    for side, b in zip((1, -1), layout.buildings):
+        for m in b.materials:
+            add(m, (1, 0, 0), (0, 0, -1), (0.0, -float(side), 0.0))
+    n = len(tex)
+    return _Faces(np.array(uv, F32), np.array(tex), np.array(tint, F32), np.ones(n, bool),
+                  np.array(nrm), np.zeros(n, dtype=np.int32))
+
+
+def _merge(stuff: _Faces, pa: PlacedArrays, plane_instance: np.ndarray) -> _Faces:
+    return _Faces(np.concatenate([stuff.uv, pa.uv]), np.concatenate([stuff.tex, pa.tex]),
+                  np.concatenate([stuff.tint, pa.tint]), np.concatenate([stuff.repeat, pa.repeat]),
+                  np.concatenate([stuff.normal, pa.planes[:, :3]]),
+                  np.concatenate([stuff.instance, plane_instance.astype(np.int32)]))
+
+
+def _stuff_layer(layout: Layout, C: tuple[float, float, float], d: tuple[np.ndarray, ...]):
+    """Depth (inf where none) and face id (-1 = sky) of the street stuff per pixel."""
+    dx, dy, dz = d
+    inf = F32(np.inf)
+    r, h, yb = F32(layout.road_half), F32(layout.curb_h), F32(layout.facade_y)
+    cx, cy, cz = (F32(c) for c in C)
+    left, right = layout.buildings
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_dz = F32(1) / dz
+        down = dz < 0
+        s_road = np.where(down, -cz * inv_dz, inf)
+        depth = np.where(np.abs(cy + s_road * dy) <= r, s_road, inf)
+        s_walk = np.where(down, (h - cz) * inv_dz, inf)
+        y_walk = cy + s_walk * dy
+        m = (np.abs(y_walk) > r) & (s_walk < depth)
+        depth = np.where(m, s_walk, depth)
+        fid = np.where(m, np.where(y_walk > 0, 1, 2), 0).astype(np.int32)
+        is_left = dy >= 0
+        side = np.where(is_left, F32(1), F32(-1))
+        inv_dy = F32(1) / dy
+        s_curb = (side * r - cy) * inv_dy
+        z_curb = cz + s_curb * dz
+        m = (s_curb > 0) & (z_curb >= 0) & (z_curb <= h) & (s_curb < depth)
+        depth = np.where(m, s_curb, depth)
+        fid = np.where(m, np.where(is_left, 3, 4), fid)
+        s_fac = (side * yb - cy) * inv_dy
+        z_fac = cz + s_fac * dz
+        x_fac = np.where(np.isfinite(s_fac), cx + s_fac * dx, F32(0))
+    il = left.index(x_fac)
+    ir = right.index(x_fac)
+    height = np.where(is_left, np.take(left.heights, il), np.take(right.heights, ir))
+    m = (s_fac > 0) & (z_fac >= h) & (z_fac < height) & (s_fac < depth)
+    depth = np.where(m, s_fac, depth)
+    fid = np.where(m, np.where(is_left, N_GROUND + il, N_GROUND + len(left.heights) + ir), fid)
+    fid = np.where(np.isfinite(depth), fid, -1).astype(np.int32)
+    return depth, fid
+
+
+def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-frame polygon (n, 3) to z >= near."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[2] >= near, b[2] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+def _object_shadows(pa: PlacedArrays, present: np.ndarray, light: Lighting, K: np.ndarray,
+                    R_cw: np.ndarray, C: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """uint8 mask of the primitives' cast shadows on their ground plane, in the image."""
+    H, W = shape
+    mask = np.zeros((H, W), np.uint8)
+    s = light.sun_dir
+    if not light.shadows or s[2] <= 0.05 or len(pa.verts) == 0:
+        return mask
+    V = pa.verts
+    starts = pa.prim_vert_start
+    ground = np.minimum.reduceat(V[:, 2], starts[:-1])  # each primitive's lowest point
+    base = np.repeat(ground, np.diff(starts))
+    G = V - ((V[:, 2] - base) / s[2])[:, None] * s[None, :]  # along the sun ray to the base plane
+    Gc = (G - C) @ R_cw.T
+    zc = Gc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = K[0, 0] * Gc[:, 0] / zc + K[0, 2]
+        py = K[1, 1] * Gc[:, 1] / zc + K[1, 2]
+    zmin = np.minimum.reduceat(zc, starts[:-1])
+    zmax = np.maximum.reduceat(zc, starts[:-1])
+    x0, x1 = np.minimum.reduceat(px, starts[:-1]), np.maximum.reduceat(px, starts[:-1])
+    y0, y1 = np.minimum.reduceat(py, starts[:-1]), np.maximum.reduceat(py, starts[:-1])
+    inside = (x1 >= 0) & (x0 < W) & (y1 >= 0) & (y0 < H)
+    todo = np.flatnonzero(present & (zmax >= NEAR) & (zmin < 150.0) & ((zmin < NEAR) | inside))
+    pts = np.stack([px, py], axis=1)
+    for k in todo:
+        a, b = starts[k], starts[k + 1]
+        if zmin[k] >= NEAR:
+            hull = cv2.convexHull(np.round(pts[a:b] * 16).astype(np.int32))
+        else:
+            order = cv2.convexHull(G[a:b, :2].astype(np.float32), returnPoints=False)[:, 0]
+            poly = _clip_near(Gc[a:b][order], NEAR)
+            if len(poly) < 3:
+                continue
+            uv = (poly[:, :2] / poly[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+            hull = np.round(np.clip(uv, -8 * W, 8 * W) * 16).astype(np.int32)
+        cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return mask
+
+
+def _building_shadow(layout: Layout, light: Lighting, P: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Per point: shadowed by the facades of the street side the sun shines over."""
+    s = light.sun_dir
+    if not light.shadows or abs(s[1]) < 1e-3 or s[2] <= 0:
+        return np.zeros(P[0].shape, bool)
+    side = 1 if s[1] > 0 else -1
+    b = layout.buildings[0 if side > 0 else 1]
+    k = (F32(side * layout.facade_y) - P[1]) * F32(1.0 / s[1])
+    x = P[0] + k * F32(s[0])
+    z = P[2] + k * F32(s[2])
+    return (k > 0) & (z < b.heights[b.index(x)]) & (np.abs(P[1]) < F32(layout.facade_y - 1e-3))
+
+
+def _road_markings(layout: Layout, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bool per road point: painted (lane lines, edge lines, crosswalks)."""
+    r = layout.road_half
+    lane_w = 2 * r / layout.lanes
+    ay = np.abs(y)
+    paint = np.abs(ay - F32(r - 0.3)) < 0.08
+    xq = x * F32(1 / 9.0)
+    dash = (xq - np.floor(xq)) < F32(1 / 3.0)
+    for k in range(1, layout.lanes):
+        yl = -r + k * lane_w
+        m = np.abs(y - F32(yl)) < 0.08
+        paint |= m if abs(yl) < 0.1 else (m & dash)
+    for xc in layout.crosswalks:
+        paint |= (np.abs(x - F32(xc)) < 2.0) & ((y - np.floor(y)) < 0.5)
+    return paint
+
+
+def _rasterize_prims(pa: PlacedArrays, K, R_cw, C, rx, ry, zinv, fid, n_stuff, size,
+                     present: np.ndarray | None = None) -> None:
+    """Z-buffer every (present) primitive into (zinv, fid), in place."""
+    W, H = size
+    Vc = (pa.verts - C) @ R_cw.T
+    starts = pa.prim_vert_start[:-1]
+    zmin = np.minimum.reduceat(Vc[:, 2], starts)
+    zmax = np.maximum.reduceat(Vc[:, 2], starts)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = K[0, 0] * Vc[:, 0] / Vc[:, 2] + K[0, 2]
+        py = K[1, 1] * Vc[:, 1] / Vc[:, 2] + K[1, 2]
+        xa_ = np.clip(np.floor(np.minimum.reduceat(px, starts)), 0, W)
+        xb_ = np.clip(np.ceil(np.maximum.reduceat(px, starts)) + 1, 0, W)
+        ya_ = np.clip(np.floor(np.minimum.reduceat(py, starts)), 0, H)
+        yb_ = np.clip(np.ceil(np.maximum.reduceat(py, starts)) + 1, 0, H)
+    clipped = zmin < NEAR  # box unbounded: scan the whole image
+    xa_[clipped], ya_[clipped], xb_[clipped], yb_[clipped] = 0, 0, W, H
+    n_c = pa.planes[:, :3] @ R_cw.T
+    c_c = pa.planes[:, 3] - pa.planes[:, :3] @ C
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coef = (n_c / c_c[:, None]).astype(F32)  # w = a x + b y + e
+    front = c_c < 0
+    pstart = pa.prim_plane_start
+    nfront = np.add.reduceat(front.astype(np.int32), pstart[:-1])
+    nplanes = np.diff(pstart)
+    ok = (zmax >= NEAR) & (nfront > 0) & (xb_ > xa_) & (yb_ > ya_)  # nfront == 0: camera inside
+    if present is not None:
+        ok &= present
+    todo = np.flatnonzero(ok)
+    boxes = np.stack([np.nan_to_num(v[todo]) for v in (xa_, xb_, ya_, yb_)], 1).astype(int).tolist()
+    zinv_max = F32(1.0 / NEAR)
+    for k, (xa, xb, ya, yb) in zip(todo.tolist(), boxes):
+        p0, p1 = int(pstart[k]), int(pstart[k + 1])
+        fr = front[p0:p1]
+        cf = coef[p0:p1][fr]
+        rxs, rys = rx[xa:xb], ry[ya:yb]
+        wf = cf[:, 0, None, None] * rxs + (cf[:, 1, None] * rys + cf[:, 2, None])[:, :, None]
+        w_in = wf.min(axis=0)
+        zr = zinv[ya:yb, xa:xb]
+        cover = (w_in > zr) & (w_in < zinv_max)
+        if nfront[k] < nplanes[k]:
+            cb = coef[p0:p1][~fr]
+            wb = cb[:, 0, None, None] * rxs + (cb[:, 1, None] * rys + cb[:, 2, None])[:, :, None]
+            cover &= w_in >= wb.max(axis=0)
+        if not cover.any():
+            continue
+        face_ids = (n_stuff + p0 + np.flatnonzero(fr)).astype(np.int32)
+        zr[cover] = w_in[cover]
+        fid[ya:yb, xa:xb][cover] = face_ids[wf[:, cover].argmin(axis=0)]
+
+
+def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray,
+                size: tuple[int, int], rng: np.random.Generator, noise: float = 0.02,
+                placed: PlacedScene | None = None) -> RenderResult:
+    """Render the scene at ``epoch`` (0 = map t0, 1 = live t1) from a camera pose.
+
+    Pass ``placed = place_scene(scene)`` when rendering several views of a scene.
+    ``rng`` only draws the sensor noise.
+    """
+    W, H = size
+    layout, light = scene.layout, scene.lighting[epoch]
+    R_wc = np.asarray(T_world_cam[:3, :3], dtype=np.float64)
+    R_cw = R_wc.T
+    C = np.asarray(T_world_cam[:3, 3], dtype=np.float64)
+    Cf = tuple(float(c) for c in C)
+    rx = ((np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]).astype(F32)
+    ry = ((np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]).astype(F32)
+    d = tuple(F32(R_wc[i, 0]) * rx[None, :] + (F32(R_wc[i, 1]) * ry + F32(R_wc[i, 2]))[:, None]
+              for i in range(3))
+    depth, fid = _stuff_layer(layout, Cf, d)
+    with np.errstate(divide="ignore"):
+        zinv = F32(1) / depth  # 0 where no stuff (sky)
+
+    placed = placed or place_scene(scene)
+    pa, present = placed.arrays, placed.present[epoch]
+    stuff = _stuff_faces(layout)
+    faces = _merge(stuff, pa, placed.instance[pa.plane_prim])
+    if len(pa.plane_prim):
+        _rasterize_prims(pa, K, R_cw, C, rx, ry, zinv, fid, len(stuff.tex), (W, H), present)
+
+    # deferred shading (full-image arrays; sky pixels are overwritten at the end)
+    sky = fid < 0
+    f = np.where(sky, 0, fid)
+    with np.errstate(divide="ignore"):
+        z = np.where(sky, F32(0), F32(1) / zinv)
+    P = tuple(F32(Cf[i]) + z * d[i] for i in range(3))
+    uvm = np.take(faces.uv.reshape(-1, 8), f, axis=0)  # (H, W, 8)
+    u = uvm[..., 0] * P[0] + uvm[..., 1] * P[1] + uvm[..., 2] * P[2] + uvm[..., 3]
+    v = uvm[..., 4] * P[0] + uvm[..., 5] * P[1] + uvm[..., 6] * P[2] + uvm[..., 7]
+    rep = np.take(faces.repeat, f)
+    u = np.where(rep, u - np.floor(u), np.clip(u, 0.0, 0.999))
+    v = np.where(rep, v - np.floor(v), np.clip(v, 0.0, 0.999))
+    texel = np.take(faces.tex * (TILE * TILE), f) + (v * TILE).astype(np.int32) * TILE + (u * TILE).astype(np.int32)
+    col = np.take(_bank_bgr_flat(), texel, axis=0)
+    paint = ((f == 0) & _road_markings(layout, P[0], P[1])).astype(np.uint8)
+    cv2.copyTo(np.full_like(col, 0.9), paint, col)
+    lam = np.clip(faces.normal @ light.sun_dir, 0.0, None).astype(F32)
+    shadow = _building_shadow(layout, light, P)
+    if light.shadows:
+        shadow |= (_object_shadows(pa, present, light, K, R_cw, C, (H, W)) > 0) & (f < N_GROUND)
+    shade = F32(light.ambient) + F32(light.sun) * np.take(lam, f) * ~shadow
+    fog = np.exp(z * F32(-1.0 / light.haze_m))
+    wb = (light.rgb[::-1] * light.gain).astype(F32)
+    face_col = faces.tint[:, ::-1] * wb  # BGR tint x white balance, per face
+    haze = (light.sky_horizon[::-1] * wb).astype(F32)
+    col *= np.take(face_col, f, axis=0) * (shade * fog)[..., None]
+    col += haze * (1 - fog)[..., None]
+    # sky: vertical gradient by ray elevation
+    e = np.clip(d[2] * F32(2.0) / np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 0, 1)[..., None]
+    top = (light.sky_top[::-1] * wb).astype(F32)
+    out = col
+    cv2.copyTo(haze + (top - haze) * e, sky.astype(np.uint8), out)
+    img = cv2.GaussianBlur(out, (3, 3), 0.6)
+    if noise > 0:
+        nb = _noise_bank()
+        oy, ox = int(rng.integers(0, nb.shape[0] - H + 1)), int(rng.integers(0, nb.shape[1] - W + 1)) \
+            if H <= nb.shape[0] and W <= nb.shape[1] else (0, 0)
+        if H <= nb.shape[0] and W <= nb.shape[1]:
+            img += (nb[oy:oy + H, ox:ox + W] * F32(noise))[..., None]
+        else:
+            img += rng.normal(0.0, noise, (H, W, 1)).astype(F32)
+    bgr = cv2.convertScaleAbs(img, alpha=255.0)
+    instances = np.where(sky, 0, np.take(faces.instance, f)).astype(np.int32)
+    return RenderResult(bgr, instances, z)
