@@ -18,11 +18,13 @@ from objcd_ros.geometry.synthetic import (intrinsics, pose, project, render, sam
                                           street_scene)
 
 W, H = 640, 480
-CONFIGS = [  # (label, feature, estimator)
-    ("baseline sift+opencv-8pt-ransac", "sift", "ransac8"),
-    ("sift+opencv-usac-magsac", "sift", "magsac"),
-    ("rootsift+poselib (default)", "rootsift", "poselib"),
-    ("orb+poselib", "orb", "poselib"),
+CONFIGS = [  # (label, feature, estimator, detection scale, max features)
+    ("baseline sift+opencv-8pt-ransac", "sift", "ransac8", 1.0, 2000),
+    ("sift+opencv-usac-magsac", "sift", "magsac", 1.0, 2000),
+    ("rootsift+poselib (default)", "rootsift", "poselib", 1.0, 2000),
+    ("rootsift+poselib half-res", "rootsift", "poselib", 0.5, 2000),
+    ("orb+poselib", "orb", "poselib", 1.0, 2000),
+    ("orb+poselib 1000 feats", "orb", "poselib", 1.0, 1000),
 ]
 
 
@@ -46,14 +48,14 @@ def make_pairs(n: int, seed: int):
     return pairs
 
 
-def run(pairs, feature: str, estimator: str, reuse: bool, repeat: int):
+def run(pairs, feature: str, estimator: str, scale: float, nfeat: int, reuse: bool, repeat: int):
     times, errors, fails = [], [], 0
     for img0, img1, x0, x1 in pairs:
-        f0 = extract_features(img0, feature) if reuse else None
+        f0 = extract_features(img0, feature, nfeat, scale) if reuse else None
         for _ in range(repeat):
             t = time.perf_counter()
-            res = estimate_fundamental(None if reuse else img0, img1, features0=f0,
-                                       feature=feature, estimator=estimator)
+            res = estimate_fundamental(None if reuse else img0, img1, features0=f0, feature=feature,
+                                       estimator=estimator, scale=scale, max_features=nfeat)
             times.append(time.perf_counter() - t)
         if res.ok:
             errors.append(float(np.median(symmetric_epipolar_distance(res.F, x0, x1))))
@@ -70,13 +72,13 @@ def main() -> None:
     args = ap.parse_args()
     pairs = make_pairs(args.pairs, args.seed)
     print(f"estimate_fundamental, {W}x{H}, {args.pairs} synthetic street pairs, yaw up to 20 deg")
-    base_t, base_e, _ = run(pairs, "sift", "ransac8", False, args.repeat)
+    base_t, base_e, _ = run(pairs, "sift", "ransac8", 1.0, 2000, False, args.repeat)
     print(f"{'configuration':36s} {'keyframe':>9s} {'ms':>7s} {'x base':>7s} {'err px':>7s} "
           f"{'x base':>7s} {'fails':>5s}")
-    for label, feature, estimator in CONFIGS:
+    for i, (label, feature, estimator, scale, nfeat) in enumerate(CONFIGS):
         for reuse in (False, True):
-            t, e, fails = (base_t, base_e, 0) if (estimator == "ransac8" and not reuse) else run(
-                pairs, feature, estimator, reuse, args.repeat)
+            t, e, fails = (base_t, base_e, 0) if (i == 0 and not reuse) else run(
+                pairs, feature, estimator, scale, nfeat, reuse, args.repeat)
             print(f"{label:36s} {'reused' if reuse else 'computed':>9s} {t:7.1f} {t / base_t:7.2f} "
                   f"{e:7.3f} {e / base_e:7.2f} {fails:5d}")
     print("goal: <= 30 ms median with reused keyframe features (2-core machine)")

@@ -229,3 +229,21 @@ def test_epipolar_edge_cases():
     # degenerate (zero-size) boxes do not divide by zero
     zero = np.array([[5, 5, 5, 5.0]])
     assert np.all(np.isfinite(normalized_epipolar_distance(np.eye(3)[[1, 2, 0]], zero, zero)))
+
+
+def test_half_resolution_features_keep_full_resolution_coordinates():
+    T = pose(yaw_deg=10, t=(0.6, 0, 0.3))
+    scene, K, img0, img1 = _two_views(6, T)
+    full = extract_features(img0, "rootsift")
+    half = extract_features(img0, "rootsift", scale=0.5)
+    assert half.image_size == full.image_size == (W, H)
+    assert half.keypoints[:, 0].max() > W * 0.8 and half.keypoints[:, 1].max() > H * 0.8
+    res = estimate_fundamental(img0, img1, scale=0.5)
+    assert res.ok, res.reason
+    X = sample_plane_points(scene, np.random.default_rng(2), 1000)
+    x0, z0 = project(K, np.eye(4), X)
+    x1, z1 = project(K, T, X)
+    keep = (z0 > 0) & (z1 > 0) & np.all((x0 >= 0) & (x0 < [W, H]) & (x1 >= 0) & (x1 < [W, H]), 1)
+    assert np.median(symmetric_epipolar_distance(res.F, x0[keep], x1[keep])) < 1.0
+    with pytest.raises(ValueError, match="scale"):
+        extract_features(img0, scale=1.5)

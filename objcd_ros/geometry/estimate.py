@@ -66,6 +66,7 @@ def estimate_fundamental(
     feature: str = "rootsift",
     estimator: str = "poselib",
     max_features: int = 2000,
+    scale: float = 1.0,
     ratio: float = 0.8,
     threshold: float = 1.0,
     min_inliers: int = 15,
@@ -77,16 +78,19 @@ def estimate_fundamental(
 
     Either image may be replaced by precomputed ``features0``/``features1`` (from
     ``extract_features``, same ``feature`` kind), so a keyframe's features are
-    computed once. ``threshold`` is the inlier epipolar error in pixels. The
+    computed once; ``scale`` < 1 detects features on downscaled images (faster).
+    ``threshold`` is the inlier epipolar error in pixels. The
     result fails (``ok=False``, ``reason`` set) when features, matches or inliers
     are too few, or when one homography explains at least ``max_homography_share``
     of the inliers (planar scene or no baseline: F is then not determined).
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {estimator!r}; choose one of {ESTIMATORS}")
+    if not 0 < scale <= 1:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
     try:
-        f0 = features0 if features0 is not None else _extract(img0, "img0", feature, max_features)
-        f1 = features1 if features1 is not None else _extract(img1, "img1", feature, max_features)
+        f0 = features0 if features0 is not None else _extract(img0, "img0", feature, max_features, scale)
+        f1 = features1 if features1 is not None else _extract(img1, "img1", feature, max_features, scale)
     except ValueError as exc:
         return _fail(f"bad input image: {exc}")
     kw = {"features0": f0, "features1": f1}
@@ -115,10 +119,11 @@ def estimate_fundamental(
     return FundamentalEstimate(ok=True, F=F / np.linalg.norm(F), **kw)
 
 
-def _extract(img: Optional[np.ndarray], name: str, feature: str, max_features: int) -> Features:
+def _extract(img: Optional[np.ndarray], name: str, feature: str, max_features: int,
+             scale: float) -> Features:
     if img is None:
         raise ValueError(f"{name} is None and no precomputed features were given")
-    return extract_features(img, kind=feature, max_features=max_features)
+    return extract_features(img, kind=feature, max_features=max_features, scale=scale)
 
 
 def _homography_share(pts0: np.ndarray, pts1: np.ndarray, threshold: float) -> float:

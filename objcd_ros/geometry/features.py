@@ -55,15 +55,27 @@ def _detector(kind: str, max_features: int) -> cv2.Feature2D:
     return _DETECTORS[key]
 
 
-def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: int = 2000) -> Features:
+def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: int = 2000,
+                     scale: float = 1.0) -> Features:
     """Detect keypoints and compute descriptors on a grey or colour image.
 
     RootSIFT is SIFT with L1-normalised, square-rooted descriptors (Arandjelovic &
     Zisserman 2012), matched with L2. An image without texture yields 0 features.
+    ``scale`` < 1 detects on a downscaled copy (about 1/scale^2 faster; keypoints
+    are returned in full-resolution pixels, a little less precise).
     """
+    if not 0 < scale <= 1:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
     gray = to_gray(image)
     h, w = gray.shape
     det = _detector(kind, max_features)
+    if scale < 1 and min(h, w) * scale >= 8:
+        small = cv2.resize(gray, (max(1, round(w * scale)), max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA)
+        f = extract_features(small, kind, max_features)
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        pts = (f.keypoints + 0.5) * np.float32([sx, sy]) - 0.5
+        return Features(kind, pts.astype(np.float32), f.descriptors, (w, h))
     if min(h, w) < 8:
         kps, desc = [], None
     else:
