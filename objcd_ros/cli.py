@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 
 COMMAND_MODULES = [
     "objcd_ros.geometry.commands",
+    "objcd_ros.data.commands",
 ]
 
 

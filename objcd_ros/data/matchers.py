@@ -1,0 +1,63 @@
+"""Two trivial matchers on ground-truth boxes, used to gauge benchmark difficulty.
+
+Both score all box pairs, keep mutual best pairs and accept those under a fixed
+threshold; everything else stays unmatched.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def mutual_best(cost: np.ndarray, max_cost: float) -> np.ndarray:
+    """(M, 2) index pairs that are each other's lowest cost and below ``max_cost``."""
+    if cost.size == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    j_of_i = cost.argmin(axis=1)
+    i_of_j = cost.argmin(axis=0)
+    i = np.arange(cost.shape[0])
+    keep = (i_of_j[j_of_i] == i) & (cost[i, j_of_i] < max_cost)
+    return np.stack([i[keep], j_of_i[keep]], axis=1).astype(np.int64)
+
+
+def centre_cost(boxes0: np.ndarray, boxes1: np.ndarray) -> np.ndarray:
+    """Centre distance normalised by the mean box size sqrt(w h) of the two boxes."""
+    c0 = (boxes0[:, :2] + boxes0[:, 2:]) / 2
+    c1 = (boxes1[:, :2] + boxes1[:, 2:]) / 2
+    s0 = np.sqrt(np.prod(boxes0[:, 2:] - boxes0[:, :2], axis=1))
+    s1 = np.sqrt(np.prod(boxes1[:, 2:] - boxes1[:, :2], axis=1))
+    d = np.linalg.norm(c0[:, None] - c1[None], axis=2)
+    return d / (0.5 * (s0[:, None] + s1[None]) + 1e-6)
+
+
+def match_nearest_centre(boxes0: np.ndarray, boxes1: np.ndarray, max_cost: float = 1.0) -> np.ndarray:
+    """Mutual nearest box centres closer than ``max_cost`` mean box sizes."""
+    return mutual_best(centre_cost(boxes0, boxes1), max_cost)
+
+
+def colour_histograms(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> list[np.ndarray]:
+    """Normalised BGR histograms (bins^3) of the box crops, after gray-world white balance."""
+    f = image.astype(np.float32)
+    f *= 128.0 / np.maximum(f.reshape(-1, 3).mean(axis=0), 1.0)
+    img = np.clip(f, 0, 255).astype(np.uint8)
+    out = []
+    for x1, y1, x2, y2 in np.round(boxes).astype(int):
+        crop = img[max(y1, 0):max(y2, y1 + 1), max(x1, 0):max(x2, x1 + 1)]
+        h = cv2.calcHist([crop], [0, 1, 2], None, [bins] * 3, [0, 256] * 3).astype(np.float32)
+        out.append(h / max(float(h.sum()), 1.0))
+    return out
+
+
+def histogram_cost(image0, boxes0, image1, boxes1) -> np.ndarray:
+    """Bhattacharyya distance between the box colour histograms (0 = identical)."""
+    h0, h1 = colour_histograms(image0, boxes0), colour_histograms(image1, boxes1)
+    cost = np.ones((len(h0), len(h1)))
+    for i, a in enumerate(h0):
+        for j, b in enumerate(h1):
+            cost[i, j] = cv2.compareHist(a, b, cv2.HISTCMP_BHATTACHARYYA)
+    return cost
+
+
+def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = 0.9) -> np.ndarray:
+    """Mutual nearest colour histograms with Bhattacharyya distance below ``max_cost``."""
+    return mutual_best(histogram_cost(image0, boxes0, image1, boxes1), max_cost)

@@ -1,0 +1,290 @@
+"""``objcd validate``: check a dataset folder and report every problem found.
+
+Each problem names the file (and index line) and the field. Checks: the
+metadata and index parse; required fields and types; files exist and are
+readable with the declared size; K, T_0to1 and F are well-formed (F agrees with
+K and T_0to1 when all are given); boxes lie inside the image; categories are
+known; matches are one-to-one and in range (and pair equal instance ids);
+instance maps agree with the boxes; change masks cover exactly the changed
+objects.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import cv2
+import numpy as np
+
+from .dataset import FORMAT_NAME, INDEX_FILE, META_FILE
+from .categories import CATEGORIES
+
+
+@dataclass(frozen=True)
+class Problem:
+    file: str
+    line: Optional[int]
+    field: str
+    message: str
+
+    def __str__(self) -> str:
+        where = f"{self.file}:{self.line}" if self.line is not None else self.file
+        return f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+
+
+def _is_matrix(x: Any, shape: tuple[int, int]) -> bool:
+    try:
+        a = np.array(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return a.shape == shape and bool(np.all(np.isfinite(a)))
+
+
+class _Checker:
+    def __init__(self, root: Path, check_pixels: bool, box_tol: float) -> None:
+        self.root = root
+        self.problems: list[Problem] = []
+        self.check_pixels = check_pixels
+        self.box_tol = box_tol
+        self.line: Optional[int] = None
+
+    def add(self, field: str, msg: str, file: str = INDEX_FILE) -> None:
+        self.problems.append(Problem(file, self.line if file == INDEX_FILE else None, field, msg))
+
+    def image(self, rel: Any, field: str, flags: int) -> Optional[np.ndarray]:
+        if not isinstance(rel, str) or not rel:
+            self.add(field, f"must be a relative file path, got {rel!r}")
+            return None
+        p = self.root / rel
+        if not p.is_file():
+            self.add(field, f"file {rel} does not exist")
+            return None
+        img = cv2.imread(str(p), flags)
+        if img is None:
+            self.add(field, f"file {rel} is not a readable image")
+        return img
+
+    def record(self, rec: Any, categories: set[str], seen: set[str]) -> None:
+        if not isinstance(rec, dict):
+            self.add("", "record is not a JSON object")
+            return
+        pid = rec.get("id")
+        if not isinstance(pid, (str, int)) or pid == "":
+            self.add("id", "missing or not a string")
+        elif str(pid) in seen:
+            self.add("id", f"duplicate pair id {pid!r}")
+        else:
+            seen.add(str(pid))
+        if "set" in rec and rec["set"] is not None and not isinstance(rec["set"], int):
+            self.add("set", f"must be an integer or null, got {rec['set']!r}")
+        views = rec.get("views")
+        if not isinstance(views, list) or len(views) != 2:
+            self.add("views", "must be a list of exactly 2 views (map keyframe, live)")
+            return
+        counts, ids, insts, changed = [], [], [], []
+        for v, view in enumerate(views):
+            n, vid, inst, ch = self.view(view, f"views[{v}]", categories)
+            counts.append(n)
+            ids.append(vid)
+            insts.append(inst)
+            changed.append(ch)
+        self.matches(rec.get("matches"), counts, ids)
+        self.geometry(rec, views)
+
+    def view(self, view: Any, f: str, categories: set[str]):
+        if not isinstance(view, dict):
+            self.add(f, "must be an object")
+            return 0, [], None, []
+        size = view.get("size")
+        W = H = None
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
+            self.add(f"{f}.size", f"must be [width, height] positive integers, got {size!r}")
+        else:
+            W, H = size
+        img = self.image(view.get("image"), f"{f}.image", cv2.IMREAD_COLOR)
+        if img is not None and W is not None and (img.shape[1], img.shape[0]) != (W, H):
+            self.add(f"{f}.image", f"image is {img.shape[1]}x{img.shape[0]}, size says {W}x{H}")
+        if not _is_matrix(view.get("K"), (3, 3)):
+            self.add(f"{f}.K", "must be a finite 3x3 matrix")
+        elif abs(np.linalg.det(np.array(view["K"], dtype=float))) < 1e-9:
+            self.add(f"{f}.K", "is singular")
+        objs = view.get("objects")
+        if not isinstance(objs, list):
+            self.add(f"{f}.objects", "must be a list")
+            objs = []
+        boxes, vids, ch = [], [], []
+        for i, o in enumerate(objs):
+            of = f"{f}.objects[{i}]"
+            if not isinstance(o, dict):
+                self.add(of, "must be an object")
+                boxes.append(None), vids.append(None), ch.append(False)
+                continue
+            if o.get("category") not in categories:
+                self.add(f"{of}.category", f"unknown category {o.get('category')!r}")
+            b = o.get("box")
+            ok = isinstance(b, list) and len(b) == 4 and all(isinstance(x, (int, float)) for x in b)
+            if not ok or not all(np.isfinite(b)):
+                self.add(f"{of}.box", f"must be [x1, y1, x2, y2] numbers, got {b!r}")
+                b = None
+            else:
+                if b[2] <= b[0] or b[3] <= b[1]:
+                    self.add(f"{of}.box", f"empty box {b} (needs x2 > x1 and y2 > y1)")
+                if W is not None and (b[0] < -self.box_tol or b[1] < -self.box_tol or
+                                      b[2] > W + self.box_tol or b[3] > H + self.box_tol):
+                    self.add(f"{of}.box", f"box {b} outside the {W}x{H} image")
+            if "changed" in o and not isinstance(o["changed"], bool):
+                self.add(f"{of}.changed", f"must be true or false, got {o['changed']!r}")
+            if "id" in o and not isinstance(o["id"], int):
+                self.add(f"{of}.id", f"must be an integer, got {o['id']!r}")
+            boxes.append(b)
+            vids.append(o.get("id"))
+            ch.append(o.get("changed") is True)
+        inst = None
+        if view.get("instances") is not None:
+            inst = self.image(view["instances"], f"{f}.instances", cv2.IMREAD_UNCHANGED)
+            if inst is not None:
+                if inst.ndim != 2 or inst.dtype not in (np.uint8, np.uint16):
+                    self.add(f"{f}.instances", "must be a single-channel 8- or 16-bit PNG")
+                    inst = None
+                elif W is not None and inst.shape != (H, W):
+                    self.add(f"{f}.instances", f"is {inst.shape[1]}x{inst.shape[0]}, size says {W}x{H}")
+                    inst = None
+        if inst is not None and self.check_pixels:
+            for i, (b, vid) in enumerate(zip(boxes, vids)):
+                if b is None or not isinstance(vid, int):
+                    continue
+                ys, xs = np.nonzero(inst == vid)
+                if len(xs) == 0:
+                    self.add(f"{f}.objects[{i}].id", f"instance {vid} has no pixels in {view['instances']}")
+                    continue
+                mb = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+                if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
+                    self.add(f"{f}.objects[{i}].box", f"box {b} differs from its instance mask's box {mb}")
+        if view.get("change_mask") is not None:
+            cm = self.image(view["change_mask"], f"{f}.change_mask", cv2.IMREAD_UNCHANGED)
+            if cm is not None:
+                if cm.ndim != 2:
+                    self.add(f"{f}.change_mask", "must be a single-channel PNG")
+                elif W is not None and cm.shape != (H, W):
+                    self.add(f"{f}.change_mask", f"is {cm.shape[1]}x{cm.shape[0]}, size says {W}x{H}")
+                elif inst is not None and self.check_pixels and all(isinstance(x, int) for x in vids):
+                    want = np.isin(inst, [x for x, c in zip(vids, ch) if c])
+                    bad = int(np.count_nonzero(want != (cm > 0)))
+                    if bad:
+                        self.add(f"{f}.change_mask", f"{bad} pixels disagree with the changed objects' instance masks")
+        if view.get("depth") is not None:
+            d = self.image(view["depth"], f"{f}.depth", cv2.IMREAD_UNCHANGED)
+            if d is not None and (d.dtype != np.uint16 or d.ndim != 2):
+                self.add(f"{f}.depth", "must be a single-channel 16-bit PNG (millimetres)")
+        return len(objs), vids, inst, ch
+
+    def matches(self, m: Any, counts: list[int], ids: list[list]) -> None:
+        if m is None:
+            self.add("matches", "missing (use [] when no object is matched)")
+            return
+        if not isinstance(m, list):
+            self.add("matches", "must be a list of [i, j] pairs")
+            return
+        used: tuple[set, set] = (set(), set())
+        for k, p in enumerate(m):
+            if not (isinstance(p, list) and len(p) == 2 and all(isinstance(x, int) for x in p)):
+                self.add(f"matches[{k}]", f"must be [i, j] integers, got {p!r}")
+                continue
+            for v in (0, 1):
+                if not 0 <= p[v] < counts[v]:
+                    self.add(f"matches[{k}]", f"index {p[v]} out of range for view {v} ({counts[v]} objects)")
+                elif p[v] in used[v]:
+                    self.add(f"matches[{k}]", f"object {p[v]} of view {v} matched twice")
+                used[v].add(p[v])
+            if all(0 <= p[v] < counts[v] for v in (0, 1)):
+                a, b = ids[0][p[0]], ids[1][p[1]]
+                if isinstance(a, int) and isinstance(b, int) and a != b:
+                    self.add(f"matches[{k}]", f"pairs instance {a} with instance {b}")
+
+    def geometry(self, rec: dict, views: list) -> None:
+        T, F = rec.get("T_0to1"), rec.get("F")
+        if T is not None:
+            if not _is_matrix(T, (4, 4)):
+                self.add("T_0to1", "must be a finite 4x4 matrix or null")
+                T = None
+            else:
+                Ta = np.array(T, dtype=float)
+                R = Ta[:3, :3]
+                if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+                    self.add("T_0to1", "rotation block is not a rotation matrix")
+                    T = None
+                elif not np.allclose(Ta[3], [0, 0, 0, 1]):
+                    self.add("T_0to1", "last row must be [0, 0, 0, 1]")
+        if F is not None:
+            if not _is_matrix(F, (3, 3)):
+                self.add("F", "must be a finite 3x3 matrix or null")
+                return
+            Ks = [v.get("K") for v in views if isinstance(v, dict)]
+            if T is not None and len(Ks) == 2 and all(_is_matrix(k, (3, 3)) for k in Ks):
+                from ..geometry import fundamental_from_poses
+
+                try:
+                    Fp = fundamental_from_poses(np.array(Ks[0], float), np.array(Ks[1], float), np.array(T, float))
+                except ValueError as exc:
+                    self.add("F", f"cannot recompute from K and T_0to1: {exc}")
+                    return
+                Fa = np.array(F, dtype=float)
+                n = np.linalg.norm(Fa)
+                if np.linalg.norm(Fp) == 0:
+                    if n > 1e-9:
+                        self.add("F", "must be all zero for a pure rotation / zero baseline T_0to1")
+                elif n == 0 or min(np.linalg.norm(Fa / n - Fp), np.linalg.norm(Fa / n + Fp)) > 1e-3:
+                    self.add("F", "disagrees with the F computed from K0, K1 and T_0to1")
+
+
+def validate_dataset(root: str | Path, check_pixels: bool = True, box_tol: float = 1.0,
+                     max_records: Optional[int] = None) -> list[Problem]:
+    """All problems of the dataset at ``root`` (an empty list means valid)."""
+    root = Path(root)
+    if not root.is_dir():
+        return [Problem(str(root), None, "", "is not a directory")]
+    c = _Checker(root, check_pixels, box_tol)
+    categories = set(CATEGORIES)
+    meta_path = root / META_FILE
+    if meta_path.exists():
+        try:
+            meta = json.loads(meta_path.read_text())
+            if not isinstance(meta, dict):
+                raise ValueError("not a JSON object")
+            if meta.get("format") not in (None, FORMAT_NAME):
+                c.add("format", f"expected {FORMAT_NAME!r}, got {meta.get('format')!r}", META_FILE)
+            cats = meta.get("categories", list(CATEGORIES))
+            if not (isinstance(cats, list) and cats and all(isinstance(x, str) for x in cats)):
+                c.add("categories", "must be a non-empty list of names", META_FILE)
+            elif len(set(cats)) != len(cats):
+                c.add("categories", "contains duplicates", META_FILE)
+            else:
+                categories = set(cats)
+        except ValueError as exc:
+            c.add("", f"invalid JSON: {exc}", META_FILE)
+    index = root / INDEX_FILE
+    if not index.is_file():
+        c.add("", "missing: the dataset index (one JSON object per line)", INDEX_FILE)
+        return c.problems
+    seen: set[str] = set()
+    n = 0
+    with open(index) as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            c.line = lineno
+            try:
+                rec = json.loads(line)
+            except ValueError as exc:
+                c.add("", f"invalid JSON: {exc}")
+                continue
+            c.record(rec, categories, seen)
+            n += 1
+            if max_records is not None and n >= max_records:
+                break
+    if n == 0:
+        c.line = None
+        c.add("", "contains no pairs")
+    return c.problems
