@@ -72,6 +72,9 @@ def place_scene(scene: Scene) -> PlacedScene:
     return PlacedScene(place(prims), np.array(inst, dtype=np.int32), present)
 
 
+_STUFF_CACHE: dict = {}  # one entry: the last pose's stuff layer (the layout is kept alive with it)
+
+
 @lru_cache(maxsize=1)
 def _noise_bank() -> np.ndarray:
     """A fixed 1024x1024 N(0, 1) field; views take random crops (cheap sensor noise)."""
@@ -116,41 +119,46 @@ def _merge(stuff: _Faces, pa: PlacedArrays, plane_instance: np.ndarray) -> _Face
 
 
 def _stuff_layer(layout: Layout, C: tuple[float, float, float], d: tuple[np.ndarray, ...]):
-    """Depth (inf where none) and face id (-1 = sky) of the street stuff per pixel."""
+    """Inverse depth (0 where none) and face id (-1 = sky) of the street stuff per pixel.
+
+    Every stuff surface is planar, so its inverse depth along a ray ``d`` (with
+    d_z = 1 in the camera frame) is linear in ``d``; the in-surface tests are
+    written multiplied through by it, which avoids most divisions.
+    """
     dx, dy, dz = d
-    inf = F32(np.inf)
-    r, h, yb = F32(layout.road_half), F32(layout.curb_h), F32(layout.facade_y)
-    cx, cy, cz = (F32(c) for c in C)
-    left, right = layout.buildings
+    r, h, yb = layout.road_half, layout.curb_h, layout.facade_y
+    cx, cy, cz = C
+    # road z = 0: w = -dz / cz; |y| <= r  <=>  |cy w + dy| <= r w
+    w_road = dz * F32(-1.0 / cz)
+    ok = (np.abs(dy - dz * F32(cy / cz)) <= w_road * F32(r)) & (w_road > 0)
+    w = np.where(ok, w_road, F32(0))
+    # sidewalks z = h (camera above them): |y| > r
+    w_walk = dz * F32(-1.0 / (cz - h))
+    yw = dy - dz * F32(cy / (cz - h))  # y * w
+    ok = (np.abs(yw) > w_walk * F32(r)) & (w_walk > w)
+    w = np.where(ok, w_walk, w)
+    fid = np.where(ok, np.where(yw > 0, 1, 2), 0).astype(np.int32)
+    is_left = dy >= 0
+    # curbs y = +-r, between z = 0 and h
+    w_curb = np.where(is_left, dy * F32(1.0 / (r - cy)), dy * F32(-1.0 / (r + cy)))
+    zc = dz + w_curb * F32(cz)  # z * w
+    ok = (zc >= 0) & (zc <= w_curb * F32(h)) & (w_curb > w)
+    w = np.where(ok, w_curb, w)
+    fid = np.where(ok, np.where(is_left, 3, 4), fid)
+    # facades y = +-yb, from z = h up to the building's height
+    w_fac = np.where(is_left, dy * F32(1.0 / (yb - cy)), dy * F32(-1.0 / (yb + cy)))
+    cand = w_fac > w
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_dz = F32(1) / dz
-        down = dz < 0
-        s_road = np.where(down, -cz * inv_dz, inf)
-        depth = np.where(np.abs(cy + s_road * dy) <= r, s_road, inf)
-        s_walk = np.where(down, (h - cz) * inv_dz, inf)
-        y_walk = cy + s_walk * dy
-        m = (np.abs(y_walk) > r) & (s_walk < depth)
-        depth = np.where(m, s_walk, depth)
-        fid = np.where(m, np.where(y_walk > 0, 1, 2), 0).astype(np.int32)
-        is_left = dy >= 0
-        side = np.where(is_left, F32(1), F32(-1))
-        inv_dy = F32(1) / dy
-        s_curb = (side * r - cy) * inv_dy
-        z_curb = cz + s_curb * dz
-        m = (s_curb > 0) & (z_curb >= 0) & (z_curb <= h) & (s_curb < depth)
-        depth = np.where(m, s_curb, depth)
-        fid = np.where(m, np.where(is_left, 3, 4), fid)
-        s_fac = (side * yb - cy) * inv_dy
-        z_fac = cz + s_fac * dz
-        x_fac = np.where(np.isfinite(s_fac), cx + s_fac * dx, F32(0))
-    il = left.index(x_fac)
-    ir = right.index(x_fac)
-    height = np.where(is_left, np.take(left.heights, il), np.take(right.heights, ir))
-    m = (s_fac > 0) & (z_fac >= h) & (z_fac < height) & (s_fac < depth)
-    depth = np.where(m, s_fac, depth)
-    fid = np.where(m, np.where(is_left, N_GROUND + il, N_GROUND + len(left.heights) + ir), fid)
-    fid = np.where(np.isfinite(depth), fid, -1).astype(np.int32)
-    return depth, fid
+        inv = np.where(cand, F32(1) / w_fac, F32(0))
+    x_fac = F32(cx) + dx * inv
+    z_fac = F32(cz) + dz * inv
+    face = layout.facade_faces(x_fac, is_left)  # N_GROUND-relative facade face ids
+    height = np.take(layout.facade_heights, face)
+    ok = cand & (z_fac >= h) & (z_fac < height)
+    w = np.where(ok, w_fac, w)
+    fid = np.where(ok, face + N_GROUND, fid)
+    fid[w <= 0] = -1
+    return w, fid
 
 
 def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
@@ -307,9 +315,10 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     ry = ((np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]).astype(F32)
     d = tuple(F32(R_wc[i, 0]) * rx[None, :] + (F32(R_wc[i, 1]) * ry + F32(R_wc[i, 2]))[:, None]
               for i in range(3))
-    depth, fid = _stuff_layer(layout, Cf, d)
-    with np.errstate(divide="ignore"):
-        zinv = F32(1) / depth  # 0 where no stuff (sky)
+    key = (id(layout), T_world_cam.tobytes(), K.tobytes(), size)
+    if _STUFF_CACHE.get("key") != key:  # the same pose renders the same stuff (set #1, both epochs)
+        _STUFF_CACHE.update(key=key, value=_stuff_layer(layout, Cf, d), layout=layout)
+    zinv, fid = (a.copy() for a in _STUFF_CACHE["value"])
 
     placed = placed or place_scene(scene)
     pa, present = placed.arrays, placed.present[epoch]
@@ -343,13 +352,18 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     wb = (light.rgb[::-1] * light.gain).astype(F32)
     face_col = faces.tint[:, ::-1] * wb  # BGR tint x white balance, per face
     haze = (light.sky_horizon[::-1] * wb).astype(F32)
-    col *= np.take(face_col, f, axis=0) * (shade * fog)[..., None]
-    col += haze * (1 - fog)[..., None]
-    # sky: vertical gradient by ray elevation
-    e = np.clip(d[2] * F32(2.0) / np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 0, 1)[..., None]
-    top = (light.sky_top[::-1] * wb).astype(F32)
+    g = shade * fog
+    col *= np.take(face_col, f, axis=0)
+    col *= cv2.merge((g, g, g))
+    col += cv2.merge([(1 - fog) * F32(c) for c in haze])
+    # sky: gradient by ray elevation (smooth: computed on a coarse grid and resized)
     out = col
-    cv2.copyTo(haze + (top - haze) * e, sky.astype(np.uint8), out)
+    if sky.any():
+        ds = [a[::8, ::8] for a in d]
+        e = np.clip(ds[2] * F32(2.0) / np.sqrt(ds[0] ** 2 + ds[1] ** 2 + ds[2] ** 2), 0, 1)[..., None]
+        top = (light.sky_top[::-1] * wb).astype(F32)
+        sky_img = cv2.resize(haze + (top - haze) * e, (W, H), interpolation=cv2.INTER_LINEAR)
+        cv2.copyTo(sky_img, sky.astype(np.uint8), out)
     img = cv2.GaussianBlur(out, (3, 3), 0.6)
     if noise > 0:
         nb = _noise_bank()

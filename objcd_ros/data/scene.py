@@ -103,14 +103,19 @@ class Buildings:
     materials: list[Material]
     _lut: np.ndarray | None = field(default=None, repr=False)
 
-    def index(self, x: np.ndarray) -> np.ndarray:
-        """Building index at world x (clamped to the first/last building)."""
+    def lut(self) -> np.ndarray:
+        """Building index per LUT_STEP_M cell from edges[0] (exact: edges lie on the grid)."""
         if self._lut is None:
             cells = np.arange(self.edges[0], self.edges[-1], LUT_STEP_M) + LUT_STEP_M / 2
             self._lut = np.clip(np.searchsorted(self.edges, cells) - 1, 0,
                                 len(self.heights) - 1).astype(np.int32)
-        k = ((x - self.edges[0]) * (1.0 / LUT_STEP_M)).astype(np.int32)
-        return self._lut[np.clip(k, 0, len(self._lut) - 1)]
+        return self._lut
+
+    def index(self, x: np.ndarray) -> np.ndarray:
+        """Building index at world x (clamped to the first/last building)."""
+        lut = self.lut()
+        k = ((x - np.float32(self.edges[0])) * np.float32(1.0 / LUT_STEP_M)).astype(np.int32)
+        return np.take(lut, np.clip(k, 0, len(lut) - 1))
 
 
 @dataclass
@@ -126,10 +131,30 @@ class Layout:
     sidewalk_mats: tuple[Material, Material]
     curb_mat: Material
     buildings: tuple[Buildings, Buildings]  # (left y>0, right y<0)
+    _facade_lut: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def facade_y(self) -> float:
         return self.road_half + self.sidewalk
+
+    @property
+    def facade_heights(self) -> np.ndarray:
+        """Heights of all facades, left side first (float32)."""
+        return np.concatenate([b.heights for b in self.buildings]).astype(np.float32)
+
+    def facade_faces(self, x: np.ndarray, is_left: np.ndarray) -> np.ndarray:
+        """Facade index (left buildings first, then right) at world x on each side."""
+        left, right = self.buildings
+        if self._facade_lut is None:
+            assert left.edges[0] == right.edges[0]
+            tabs = [b.lut() for b in (left, right)]
+            n = max(len(t) for t in tabs)
+            tabs = [np.pad(t, (0, n - len(t)), mode="edge") for t in tabs]
+            self._facade_lut = np.concatenate([tabs[0], tabs[1] + len(left.heights)]).astype(np.int32)
+        lut = self._facade_lut
+        n = len(lut) // 2
+        k = np.clip(((x - np.float32(left.edges[0])) * np.float32(1.0 / LUT_STEP_M)).astype(np.int32), 0, n - 1)
+        return np.take(lut, k + np.where(is_left, 0, n).astype(np.int32))
 
 
 @dataclass
