@@ -22,10 +22,13 @@ FORMAT_VERSION = 1
 META_FILE = "dataset.json"
 INDEX_FILE = "pairs.jsonl"
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# noisy photos barely compress: Huffman-only with the SUB filter is ~2x faster than zlib level 1
+_PNG_PHOTO = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img, _PNG):
+    if not cv2.imwrite(str(path), img, _PNG_PHOTO if img.ndim == 3 else _PNG):
         raise OSError(f"cannot write {path}")
 
 
@@ -52,6 +55,7 @@ class DatasetWriter:
         (self.root / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         self._index = open(self.root / INDEX_FILE, "w")
         self.count = 0
+        self._last_view0: Optional[tuple[PairSample, dict]] = None  # sets of a location share view 0
 
     def __enter__(self) -> "DatasetWriter":
         return self
@@ -67,6 +71,9 @@ class DatasetWriter:
         """Write one sample's files and its index line; returns the record."""
         views = []
         for v in (0, 1):
+            if v == 0 and self._shares_view0(s):
+                views.append(dict(self._last_view0[1]))
+                continue
             img = getattr(s, f"image{v}")
             stem = f"{s.pair_id}_{v}"
             rec: dict[str, Any] = {"image": f"images/{stem}.png", "size": [int(img.shape[1]), int(img.shape[0])],
@@ -102,6 +109,8 @@ class DatasetWriter:
                 objs.append(o)
             rec["objects"] = objs
             views.append(rec)
+            if v == 0:
+                self._last_view0 = (s, rec)
         record: dict[str, Any] = {"id": s.pair_id, "scene": s.scene_id, "set": s.set_id, "views": views,
                                   "matches": s.matches.astype(int).tolist(),
                                   "T_0to1": None if s.T_0to1 is None else _round(s.T_0to1, 9),
@@ -113,6 +122,17 @@ class DatasetWriter:
         self._index.flush()
         self.count += 1
         return record
+
+
+    def _shares_view0(self, s: PairSample) -> bool:
+        """True when s's view 0 is the previous sample's (same render): reuse its files."""
+        if self._last_view0 is None:
+            return False
+        p = self._last_view0[0]
+        return (p.image0 is s.image0 and p.instances0 is s.instances0 and p.depth0 is s.depth0
+                and np.array_equal(p.boxes0, s.boxes0) and np.array_equal(p.changed0, s.changed0)
+                and (p.change_mask0 is None) == (s.change_mask0 is None)
+                and (s.change_mask0 is None or np.array_equal(p.change_mask0, s.change_mask0)))
 
 
 def read_meta(root: str | Path) -> dict:
