@@ -19,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=int, default=0, help="first location index (for splits)")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth maps (mm)")
     p.add_argument("--min-area", type=int, default=40, help="visible pixels to annotate an object")
-    p.add_argument("--changes", default="0.55,0.15,0.15,0.15",
-                   help="shares unchanged,removed,added,replaced (default 0.55,0.15,0.15,0.15)")
+    p.add_argument("--changes", default="0.6,0.13,0.13,0.14",
+                   help="slot shares unchanged,removed,added,replaced (default 0.6,0.13,0.13,0.14)")
     p.add_argument("--density", type=float, default=1.0, help="object density factor")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")

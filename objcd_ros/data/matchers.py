@@ -35,15 +35,21 @@ def match_nearest_centre(boxes0: np.ndarray, boxes1: np.ndarray, max_cost: float
     return mutual_best(centre_cost(boxes0, boxes1), max_cost)
 
 
-def colour_histograms(image: np.ndarray, boxes: np.ndarray, bins: int = 8) -> list[np.ndarray]:
-    """Normalised BGR histograms (bins^3) of the box crops, after gray-world white balance."""
+def colour_histograms(image: np.ndarray, boxes: np.ndarray, bins: int = 12) -> list[np.ndarray]:
+    """Normalised rg-chromaticity histograms (bins x bins) of the box crops.
+
+    The image is gray-world white balanced first; chromaticity r = R / (R+G+B),
+    g = G / (R+G+B) ignores brightness, so shading and exposure changes between
+    epochs matter less than with raw colour histograms.
+    """
     f = image.astype(np.float32)
     f *= 128.0 / np.maximum(f.reshape(-1, 3).mean(axis=0), 1.0)
-    img = np.clip(f, 0, 255).astype(np.uint8)
+    s = f.sum(axis=2) + 1.0
+    rg = np.stack([f[..., 2] / s, f[..., 1] / s], axis=2).astype(np.float32)
     out = []
     for x1, y1, x2, y2 in np.round(boxes).astype(int):
-        crop = img[max(y1, 0):max(y2, y1 + 1), max(x1, 0):max(x2, x1 + 1)]
-        h = cv2.calcHist([crop], [0, 1, 2], None, [bins] * 3, [0, 256] * 3).astype(np.float32)
+        crop = rg[max(y1, 0):max(y2, y1 + 1), max(x1, 0):max(x2, x1 + 1)]
+        h = cv2.calcHist([crop], [0, 1], None, [bins, bins], [0, 1, 0, 1]).astype(np.float32)
         out.append(h / max(float(h.sum()), 1.0))
     return out
 
@@ -58,6 +64,6 @@ def histogram_cost(image0, boxes0, image1, boxes1) -> np.ndarray:
     return cost
 
 
-def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = 0.9) -> np.ndarray:
+def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = 0.5) -> np.ndarray:
     """Mutual nearest colour histograms with Bhattacharyya distance below ``max_cost``."""
     return mutual_best(histogram_cost(image0, boxes0, image1, boxes1), max_cost)
