@@ -222,3 +222,11 @@ def test_sinkhorn_dustbin_partial_assignment():
     good = dustbin_matching_loss(logP, torch.tensor([[0, 0], [1, 1]]))
     bad = dustbin_matching_loss(logP, torch.tensor([[0, 2]]))
     assert good < bad
+
+
+def test_workspace_and_autograd_paths_agree():
+    Mp, Me, e1, e2 = _random_problem(9, 11, 5)
+    fast = spectral_matching(Mp, Me, e1, e2, iterations=30, tol=0.0)
+    Me_g = Me.clone().requires_grad_(True)
+    slow = spectral_matching(Mp, Me_g, e1, e2, iterations=30, tol=0.0)
+    assert slow.requires_grad and torch.allclose(fast, slow.detach(), atol=1e-12)

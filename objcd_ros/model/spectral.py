@@ -16,18 +16,43 @@ from torch import Tensor
 
 def factorized_affinity_product(X: Tensor, Mp: Tensor, Me: Tensor, edges1: Tensor,
                                 edges2: Tensor) -> Tensor:
-    """``M vec(X)`` reshaped to (n, m), without building M.
+    """``M vec(X)`` reshaped to (n, m), without building M (differentiable).
 
     X, Mp: (n, m); Me: (p, q); edges1 (p, 2), edges2 (q, 2): directed (start, end).
     """
     out = Mp * X
     if edges1.shape[0] == 0 or edges2.shape[0] == 0:
         return out
-    s1, t1 = edges1[:, 0], edges1[:, 1]
-    s2, t2 = edges2[:, 0], edges2[:, 1]
-    Y = Me * X.index_select(0, t1).index_select(1, t2)  # (p, q): Me[e1,e2] x_{t1, t2}
-    Z = torch.zeros((X.shape[0], Y.shape[1]), dtype=X.dtype, device=X.device).index_add(0, s1, Y)
-    return out + torch.zeros_like(X).index_add(1, s2, Z)
+    n, m = X.shape
+    Y = Me * X.index_select(1, edges2[:, 1]).index_select(0, edges1[:, 1])  # (p, q): Me * x_{t1, t2}
+    Z = X.new_zeros((n, Y.shape[1])).index_add(0, edges1[:, 0], Y)  # (n, q)
+    # scatter the q columns onto G2's nodes; row-wise index_add is torch's fast path
+    return out + X.new_zeros((m, n)).index_add(0, edges2[:, 0], Z.t().contiguous()).t()
+
+
+class _Workspace:
+    """Preallocated buffers for gradient-free products: re-faulting a fresh (p, q)
+    array every iteration costs more than the arithmetic on it."""
+
+    def __init__(self, Mp: Tensor, Me: Tensor, edges1: Tensor, edges2: Tensor) -> None:
+        n, m = Mp.shape
+        self.Mp, self.Me = Mp, Me
+        self.s1, self.t1, self.s2, self.t2 = edges1[:, 0], edges1[:, 1], edges2[:, 0], edges2[:, 1]
+        self.has_edges = edges1.shape[0] > 0 and edges2.shape[0] > 0
+        if self.has_edges:
+            self.Y = Me.new_empty(Me.shape)
+            self.Z = Me.new_empty((n, Me.shape[1]))
+            self.E = Me.new_empty((m, n))
+
+    def product(self, X: Tensor) -> Tensor:
+        out = self.Mp * X
+        if not self.has_edges:
+            return out
+        torch.index_select(X.index_select(1, self.t2), 0, self.t1, out=self.Y)
+        self.Y.mul_(self.Me)
+        self.Z.zero_().index_add_(0, self.s1, self.Y)
+        self.E.zero_().index_add_(0, self.s2, self.Z.t().contiguous())
+        return out.add_(self.E.t())
 
 
 def dense_affinity(Mp: Tensor, Me: Tensor, edges1: Tensor, edges2: Tensor) -> Tensor:
@@ -57,8 +82,12 @@ def spectral_matching(Mp: Tensor, Me: Tensor, edges1: Tensor, edges2: Tensor,
     if n == 0 or m == 0:
         return Mp.new_zeros((n, m))
     v = Mp.new_full((n, m), 1.0 / float(n * m) ** 0.5)
+    if torch.is_grad_enabled() and (Mp.requires_grad or Me.requires_grad):
+        product = lambda x: factorized_affinity_product(x, Mp, Me, edges1, edges2)  # noqa: E731
+    else:
+        product = _Workspace(Mp.detach(), Me.detach(), edges1, edges2).product
     for _ in range(int(iterations)):
-        w = factorized_affinity_product(v, Mp, Me, edges1, edges2)
+        w = product(v)
         norm = torch.linalg.vector_norm(w)
         if float(norm.detach()) == 0.0:  # M == 0: keep the uniform vector
             break
