@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from objcd_ros.data.matchers import match_colour_histogram, match_nearest_centre, mutual_best
+from objcd_ros.data.matchers import greedy_nearest, match_colour_histogram, match_nearest_centre
 from objcd_ros.data.metrics import AccuracyMeter, matching_accuracy, matching_counts
 
 
@@ -43,18 +43,19 @@ def test_invalid_matches_are_rejected():
         matching_counts([(0, 5)], [], 2, 2)
 
 
-def test_mutual_best_and_threshold():
+def test_greedy_nearest_and_threshold():
     cost = np.array([[0.1, 0.5], [0.2, 0.9], [0.8, 0.3]])
-    np.testing.assert_array_equal(mutual_best(cost, 1.0), [[0, 0], [2, 1]])
-    np.testing.assert_array_equal(mutual_best(cost, 0.2), [[0, 0]])
-    assert mutual_best(np.zeros((0, 3)), 1.0).shape == (0, 2)
+    np.testing.assert_array_equal(greedy_nearest(cost), [[0, 0], [2, 1]])  # row 1 finds no free partner
+    np.testing.assert_array_equal(greedy_nearest(cost, 0.2), [[0, 0]])
+    np.testing.assert_array_equal(greedy_nearest(cost.T), [[0, 0], [1, 2]])
+    assert greedy_nearest(np.zeros((0, 3))).shape == (0, 2)
 
 
 def test_centre_matcher_follows_boxes():
     b0 = np.array([[0, 0, 10, 10], [50, 50, 60, 60]], dtype=np.float32)
     b1 = b0[::-1] + 2
-    np.testing.assert_array_equal(match_nearest_centre(b0, b1), [[0, 1], [1, 0]])
-    assert len(match_nearest_centre(b0, b1 + 100)) == 0
+    assert sorted(map(tuple, match_nearest_centre(b0, b1).tolist())) == [(0, 1), (1, 0)]
+    assert len(match_nearest_centre(b0, b1 + 100, max_cost=1.0)) == 0
 
 
 def test_histogram_matcher_finds_the_same_colours():
@@ -63,4 +64,4 @@ def test_histogram_matcher_finds_the_same_colours():
     img0[:, 40:] = (30, 200, 30)
     img1 = img0[:, ::-1].copy()
     boxes = np.array([[0, 0, 40, 40], [40, 0, 80, 40]], dtype=np.float32)
-    np.testing.assert_array_equal(match_colour_histogram(img0, boxes, img1, boxes), [[0, 1], [1, 0]])
+    assert sorted(map(tuple, match_colour_histogram(img0, boxes, img1, boxes).tolist())) == [(0, 1), (1, 0)]

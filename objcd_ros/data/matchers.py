@@ -1,7 +1,9 @@
 """Two trivial matchers on ground-truth boxes, used to gauge benchmark difficulty.
 
-Both score all box pairs, keep mutual best pairs and accept those under a fixed
-threshold; everything else stays unmatched.
+Both score all box pairs and assign each object its nearest still-free partner,
+lowest cost first (greedy one-to-one nearest neighbour); without a cost limit
+every object of the smaller view gets a partner, so objects seen in one view
+only are matched wrongly, as with the paper's NN baseline.
 """
 from __future__ import annotations
 
@@ -9,15 +11,19 @@ import cv2
 import numpy as np
 
 
-def mutual_best(cost: np.ndarray, max_cost: float) -> np.ndarray:
-    """(M, 2) index pairs that are each other's lowest cost and below ``max_cost``."""
-    if cost.size == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    j_of_i = cost.argmin(axis=1)
-    i_of_j = cost.argmin(axis=0)
-    i = np.arange(cost.shape[0])
-    keep = (i_of_j[j_of_i] == i) & (cost[i, j_of_i] < max_cost)
-    return np.stack([i[keep], j_of_i[keep]], axis=1).astype(np.int64)
+def greedy_nearest(cost: np.ndarray, max_cost: float = np.inf) -> np.ndarray:
+    """(M, 2) one-to-one pairs taken by ascending cost while cost < ``max_cost``."""
+    n, m = cost.shape
+    out: list[tuple[int, int]] = []
+    used0, used1 = np.zeros(n, bool), np.zeros(m, bool)
+    for k in np.argsort(cost, axis=None, kind="stable"):
+        i, j = divmod(int(k), m)
+        if not cost[i, j] < max_cost or len(out) == min(n, m):
+            break
+        if not (used0[i] or used1[j]):
+            used0[i] = used1[j] = True
+            out.append((i, j))
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
 
 
 def centre_cost(boxes0: np.ndarray, boxes1: np.ndarray) -> np.ndarray:
@@ -30,9 +36,9 @@ def centre_cost(boxes0: np.ndarray, boxes1: np.ndarray) -> np.ndarray:
     return d / (0.5 * (s0[:, None] + s1[None]) + 1e-6)
 
 
-def match_nearest_centre(boxes0: np.ndarray, boxes1: np.ndarray, max_cost: float = 1.0) -> np.ndarray:
-    """Mutual nearest box centres closer than ``max_cost`` mean box sizes."""
-    return mutual_best(centre_cost(boxes0, boxes1), max_cost)
+def match_nearest_centre(boxes0: np.ndarray, boxes1: np.ndarray, max_cost: float = np.inf) -> np.ndarray:
+    """Nearest box centres (in mean box sizes), greedy one-to-one."""
+    return greedy_nearest(centre_cost(boxes0, boxes1), max_cost)
 
 
 def colour_histograms(image: np.ndarray, boxes: np.ndarray, bins: int = 12) -> list[np.ndarray]:
@@ -64,6 +70,6 @@ def histogram_cost(image0, boxes0, image1, boxes1) -> np.ndarray:
     return cost
 
 
-def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = 0.5) -> np.ndarray:
-    """Mutual nearest colour histograms with Bhattacharyya distance below ``max_cost``."""
-    return mutual_best(histogram_cost(image0, boxes0, image1, boxes1), max_cost)
+def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = np.inf) -> np.ndarray:
+    """Nearest colour histograms (Bhattacharyya distance), greedy one-to-one."""
+    return greedy_nearest(histogram_cost(image0, boxes0, image1, boxes1), max_cost)
