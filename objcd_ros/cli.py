@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 COMMAND_MODULES = [
     "objcd_ros.geometry.commands",
     "objcd_ros.data.commands",
+    "objcd_ros.model.commands",
 ]
 
 

@@ -228,3 +228,45 @@ def test_segnet_variant_uses_the_mask_branch(pair):
     assert kv.alpha.shape == (3, 7, 7) and torch.allclose(kv.alpha.sum((1, 2)), torch.ones(3))
     r = model.infer(pair["live_np"], kv, pair["F"].numpy())
     assert r.keyframe_mask.shape == (H, W)
+
+
+def test_shipped_configs_load_and_bad_keys_are_named(tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "config"
+    cfg = ModelConfig.from_file(root / "model_default.yaml")
+    assert cfg == ModelConfig() and cfg.mu == 2.0 and cfg.method == "egmnet_dt"
+    assert ModelConfig.from_file(root / "model_paper.yaml").backbone == "resnet101"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("backbone: tiny\nmuu: 3\n")
+    with pytest.raises(ValueError, match="muu"):
+        ModelConfig.from_file(bad)
+    with pytest.raises(ValueError, match="mu"):
+        ModelConfig(mu="median")
+    assert ModelConfig(mu="std").mu == "std"
+
+
+def test_cli_detect_changes(tmp_path, pair, capsys):
+    import json
+
+    import cv2
+
+    from objcd_ros.cli import main
+
+    torch.manual_seed(0)
+    save(OBJCDNet(small_cfg()), tmp_path / "m.safetensors")
+    cv2.imwrite(str(tmp_path / "live.png"), pair["live_np"])
+    cv2.imwrite(str(tmp_path / "key.png"), pair["key_np"])
+    (tmp_path / "F.json").write_text(json.dumps({"F": pair["F"].tolist()}))
+    rc = main(["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"),
+               "--weights", str(tmp_path / "m.safetensors"), "--fundamental", str(tmp_path / "F.json"),
+               "--live-mask", str(tmp_path / "lm.png")])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["F_source"] == "file" and (tmp_path / "lm.png").is_file()
+    assert len(out["changes"]) >= out["live_objects"]
+    assert {c["status"] for c in out["changes"]} <= {s.name for s in ChangeStatus}
+    (tmp_path / "bad.safetensors").write_bytes(b"garbage")
+    (tmp_path / "bad.yaml").write_text((tmp_path / "m.yaml").read_text())
+    rc = main(["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"),
+               "--weights", str(tmp_path / "bad.safetensors"), "--fundamental", str(tmp_path / "F.json")])
+    assert rc == 1 and "not a readable safetensors" in capsys.readouterr().err

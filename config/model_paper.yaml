@@ -1,0 +1,24 @@
+# The paper's configuration (section 5.1): Faster R-CNN ResNet-101 FPN with EGMNet (DT).
+# Slow on CPU (see bench/model_bench.py); the other keys are as in model_default.yaml.
+classes: [object]            # category names; label i = classes[i] (replace with the dataset's list)
+backbone: resnet101
+segnet: false                # OBJ-CDSegNet: Mask R-CNN mask branch replaces the object attention
+min_size: 360                # detector input resize
+max_size: 640
+score_threshold: 0.5         # detections kept at inference
+detections_per_image: 50
+tiny_channels: [16, 32, 64, 96, 128]
+tiny_fpn_channels: 64
+method: egmnet_dt            # nn | enn | gmn | egmnet_fc | egmnet_dt
+mu: 2.0                      # epipolar weight spread: 2.0 (sec. 5.1, fixed) or "std" (std of D, sec. 3.4)
+power_iterations: 50
+tau: 50.0                    # softmax temperature of L_gm
+gamma: 0.5                   # matching confidence threshold
+confidence: softmax          # what gamma thresholds: softmax = min(row, col softmax of tau*S) | raw = S
+normalization: none          # none (paper: no bistochastic step) | sinkhorn_dustbin (our extension)
+sinkhorn_iterations: 20
+sinkhorn_threshold: 0.2      # replaces gamma with sinkhorn_dustbin
+change_hidden: 64
+change_threshold: 0.05       # changed when d > 0.05
+margin: 0.1                  # contrastive margin tau_m
+mask_threshold: 0.5          # of each object's max-normalised mask
