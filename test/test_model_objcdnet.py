@@ -228,6 +228,19 @@ def test_segnet_variant_uses_the_mask_branch(pair):
     assert kv.alpha.shape == (3, 7, 7) and torch.allclose(kv.alpha.sum((1, 2)), torch.ones(3))
     r = model.infer(pair["live_np"], kv, pair["F"].numpy())
     assert r.keyframe_mask.shape == (H, W)
+    model.train()
+    with pytest.raises(ValueError, match="masks"):
+        model([pair])
+    p = dict(pair)
+    for side in ("keyframe", "live"):
+        masks = torch.zeros(len(p[f"{side}_boxes"]), H, W, dtype=torch.uint8)
+        for k, b in enumerate(p[f"{side}_boxes"].long()):
+            masks[k, b[1]:b[3], b[0]:b[2]] = 1
+        p[f"{side}_masks"] = masks
+    losses = model([p])
+    assert "loss_mask" in losses and torch.isfinite(losses["loss"])
+    losses["loss"].backward()
+    assert model.detector.rcnn.roi_heads.mask_predictor.mask_fcn_logits.weight.grad.abs().sum() > 0
 
 
 def test_shipped_configs_load_and_bad_keys_are_named(tmp_path):

@@ -120,7 +120,8 @@ class OBJCDNet(nn.Module):
         Each pair: ``keyframe_image``, ``live_image`` (3xHxW float RGB [0, 1]);
         ``keyframe_boxes``/``live_boxes`` (N, 4) xyxy pixels; ``keyframe_labels``/
         ``live_labels`` (N,) 0-based class indices; ``F`` (3, 3); ``matches`` (K, 2)
-        ground-truth (keyframe index, live index); ``unchanged`` (K,) 1 = not changed.
+        ground-truth (keyframe index, live index); ``unchanged`` (K,) 1 = not changed;
+        with ``segnet`` also ``keyframe_masks``/``live_masks`` (N, H, W) instance masks.
         Graphs are built on the ground-truth boxes; the change loss uses the
         ground-truth matching (section 5.1). Returns every loss and their sum ``loss``.
         """
@@ -130,8 +131,13 @@ class OBJCDNet(nn.Module):
         for p in pairs:
             for side in ("keyframe", "live"):
                 images.append(image_to_tensor(p[f"{side}_image"]))
-                targets.append({"boxes": torch.as_tensor(p[f"{side}_boxes"], dtype=torch.float32).reshape(-1, 4),
-                                "labels": torch.as_tensor(p[f"{side}_labels"], dtype=torch.long).reshape(-1)})
+                t = {"boxes": torch.as_tensor(p[f"{side}_boxes"], dtype=torch.float32).reshape(-1, 4),
+                     "labels": torch.as_tensor(p[f"{side}_labels"], dtype=torch.long).reshape(-1)}
+                if self.cfg.segnet:
+                    if f"{side}_masks" not in p:
+                        raise ValueError(f"OBJ-CDSegNet training needs instance masks: pair has no {side}_masks")
+                    t["masks"] = torch.as_tensor(p[f"{side}_masks"], dtype=torch.uint8)
+                targets.append(t)
         dpass = self.detector(images, targets)
         losses = dict(dpass.losses)
         gm, cd = [], []
