@@ -365,14 +365,14 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
         sky_img = cv2.resize(haze + (top - haze) * e, (W, H), interpolation=cv2.INTER_LINEAR)
         cv2.copyTo(sky_img, sky.astype(np.uint8), out)
     img = cv2.GaussianBlur(out, (3, 3), 0.6)
-    if noise > 0:
+    if noise > 0:  # grey sensor noise: a random crop of a fixed field (cheaper than drawing it)
         nb = _noise_bank()
-        oy, ox = int(rng.integers(0, nb.shape[0] - H + 1)), int(rng.integers(0, nb.shape[1] - W + 1)) \
-            if H <= nb.shape[0] and W <= nb.shape[1] else (0, 0)
         if H <= nb.shape[0] and W <= nb.shape[1]:
-            img += (nb[oy:oy + H, ox:ox + W] * F32(noise))[..., None]
+            oy, ox = int(rng.integers(0, nb.shape[0] - H + 1)), int(rng.integers(0, nb.shape[1] - W + 1))
+            grain = nb[oy:oy + H, ox:ox + W]
         else:
-            img += rng.normal(0.0, noise, (H, W, 1)).astype(F32)
-    bgr = cv2.convertScaleAbs(img, alpha=255.0)
+            grain = rng.standard_normal((H, W)).astype(F32)
+        img += cv2.merge([grain * F32(noise)] * 3)
+    bgr = cv2.convertScaleAbs(cv2.max(img, 0.0), alpha=255.0)  # saturates at 255
     instances = np.where(sky, 0, np.take(faces.instance, f)).astype(np.int32)
     return RenderResult(bgr, instances, z)

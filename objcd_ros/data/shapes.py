@@ -108,32 +108,27 @@ def _axis_y(v: np.ndarray) -> np.ndarray:
 def templates() -> dict[str, Template]:
     """All unit templates by name (built once per process)."""
     box = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
-    tri = np.array([[0.0, 0.5], [-0.5, -0.5], [0.5, -0.5]]) * [1.0, 1.0]
-    tri = np.c_[tri[:, 0], tri[:, 1]]
+    tri = np.array([[0.0, 0.5], [-0.5, -0.5], [0.5, -0.5]])
+    square = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
     shapes = {
         "box": box,
         "cyl6": _prism_z(_ngon(6)),
         "cyl8": _prism_z(_ngon(8, math.pi / 8)),
         "cone": _prism_z(_ngon(8, math.pi / 8), top_scale=0.2),
         "wheel": _axis_y(_prism_z(_ngon(8, math.pi / 8))),
-        "cabin": np.vstack([_prism_z(np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]),
-                                     top_scale=1.0)]) * [1, 1, 1],
+        "cabin": _prism_z(square),
         "plate_circle": _plate_x(_ngon(12)),
         "plate_octagon": _plate_x(_ngon(8, math.pi / 8)),
         "plate_triangle": _plate_x(tri),
         "plate_triangle_down": _plate_x(tri * [1.0, -1.0]),
         "plate_diamond": _plate_x(_ngon(4)),
-        "plate_rect": _plate_x(np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])),
+        "plate_rect": _plate_x(square),
     }
     # the car cabin: a box whose top is narrower front-to-back (x)
     cab = shapes["cabin"].copy()
     cab[cab[:, 2] > 0, 0] *= 0.65
     shapes["cabin"] = cab
     return {name: _from_vertices(v) for name, v in shapes.items()}
-
-
-def template_face_normals(name: str) -> np.ndarray:
-    return templates()[name].planes[:, :3]
 
 
 def front_face(name: str, direction=(1.0, 0.0, 0.0)) -> int:
