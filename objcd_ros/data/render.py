@@ -342,7 +342,6 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     texel = np.take(faces.tex * (TILE * TILE), f) + (v * TILE).astype(np.int32) * TILE + (u * TILE).astype(np.int32)
     col = np.take(_bank_bgr_flat(), texel, axis=0)
     paint = ((f == 0) & _road_markings(layout, P[0], P[1])).astype(np.uint8)
-    cv2.copyTo(np.full_like(col, 0.9), paint, col)
     lam = np.clip(faces.normal @ light.sun_dir, 0.0, None).astype(F32)
     shadow = _building_shadow(layout, light, P)
     if light.shadows:
@@ -354,6 +353,8 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     haze = (light.sky_horizon[::-1] * wb).astype(F32)
     g = shade * fog
     col *= np.take(face_col, f, axis=0)
+    if paint.any():  # road paint: bright, lightly textured
+        cv2.copyTo(col * F32(0.4) + wb * F32(0.6), paint, col)
     col *= cv2.merge((g, g, g))
     col += cv2.merge([(1 - fog) * F32(c) for c in haze])
     # sky: gradient by ray elevation (smooth: computed on a coarse grid and resized)
