@@ -283,3 +283,29 @@ def test_cli_detect_changes(tmp_path, pair, capsys):
     rc = main(["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"),
                "--weights", str(tmp_path / "bad.safetensors"), "--fundamental", str(tmp_path / "F.json")])
     assert rc == 1 and "not a readable safetensors" in capsys.readouterr().err
+
+
+def test_training_pair_from_a_dataset_sample(pair):
+    from types import SimpleNamespace
+
+    from objcd_ros.model.batch import training_pair
+
+    T = np.eye(4)
+    T[:3, 3] = [-0.5, 0, 0]
+    inst0 = np.zeros((H, W), np.int32)
+    inst0[20:60, 10:40] = 7
+    s = SimpleNamespace(pair_id="p", image0=pair["key_np"], image1=pair["live_np"],
+                        boxes0=pair["keyframe_boxes"].numpy(), boxes1=pair["live_boxes"].numpy(),
+                        labels0=np.array([0, 1, 0]), labels1=np.array([0, 1, 1]),
+                        changed0=np.array([False, True, False]), changed1=np.array([False, True, False]),
+                        matches=np.array([[0, 0], [1, 1]]), K0=Kmat, K1=Kmat, T_0to1=T, F=None,
+                        ids0=np.array([7, 8, 9]), ids1=None, instances0=inst0, instances1=None)
+    p = training_pair(s)
+    assert torch.allclose(p["F"], pair["F"]) and p["unchanged"].tolist() == [1.0, 0.0]
+    assert p["keyframe_masks"].shape == (3, H, W) and int(p["keyframe_masks"][0].sum()) == 40 * 30
+    assert "live_masks" not in p
+    model = OBJCDNet(small_cfg()).train()
+    assert torch.isfinite(model([p])["loss"])
+    s.T_0to1 = None
+    with pytest.raises(ValueError, match="no F"):
+        training_pair(s)
