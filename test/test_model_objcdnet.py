@@ -309,3 +309,17 @@ def test_training_pair_from_a_dataset_sample(pair):
     s.T_0to1 = None
     with pytest.raises(ValueError, match="no F"):
         training_pair(s)
+
+
+def test_delaunay_uses_pixel_centres(pair):
+    from objcd_ros.model.graphs import build_graph
+
+    # a rhombus whose Delaunay diagonal flips if x and y were normalised separately
+    c = np.array([[50.0, 48], [80, 23], [110, 48], [80, 73]])
+    boxes = np.concatenate([c - 5, c + 5], 1).astype(np.float32)
+    model = OBJCDNet(small_cfg())
+    kv = model.encode(pair["key_np"], boxes=boxes)
+    pixel = build_graph(c)[1]
+    normalised = build_graph(c / [W, H])[1]
+    assert sorted(map(tuple, pixel.tolist())) != sorted(map(tuple, normalised.tolist()))
+    assert sorted(map(tuple, kv.graph.edges.tolist())) == sorted(map(tuple, pixel.tolist()))

@@ -89,9 +89,9 @@ class OBJCDNet(nn.Module):
             attended = torch.einsum("nhw,nchw->nc", alpha, O)
         else:
             alpha, attended = self.attention(O)
-        centres = (boxes[:, :2] + boxes[:, 2:]) * 0.5 / boxes.new_tensor([W, H])
-        node_feat = torch.cat([attended, centres], 1)
-        und, directed = build_graph(centres.detach().cpu().numpy(), self.cfg.graph_kind)
+        centres = (boxes[:, :2] + boxes[:, 2:]) * 0.5
+        node_feat = torch.cat([attended, centres / boxes.new_tensor([W, H])], 1)  # normalised coordinates
+        und, directed = build_graph(centres.detach().cpu().numpy(), self.cfg.graph_kind)  # pixel Delaunay
         und_t = torch.as_tensor(und, device=boxes.device)
         union = torch.cat([torch.minimum(boxes[und_t[:, 0], :2], boxes[und_t[:, 1], :2]),
                            torch.maximum(boxes[und_t[:, 0], 2:], boxes[und_t[:, 1], 2:])], 1)
