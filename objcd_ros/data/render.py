@@ -246,6 +246,47 @@ def _road_markings(layout: Layout, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return paint
 
 
+_SMALL = 12  # primitives whose screen box fits 12x12 px are rasterized together
+KMAX = 14  # most planes of any template
+
+
+def _rasterize_small(sel, xa_, ya_, pstart, nfront, nplanes, coef, face_of, rx, ry, zinv, fid,
+                     zinv_max) -> None:
+    """Batched version of the per-primitive loop for primitives with small screen boxes."""
+    H, W = zinv.shape
+    k = np.arange(KMAX)
+    p0, nf, npl = pstart[sel], nfront[sel], nplanes[sel]
+    pidx = p0[:, None] + np.minimum(k[None, :], npl[:, None] - 1)  # (n, KMAX), padded by repetition
+    is_front = k[None, :] < nf[:, None]
+    is_back = (k[None, :] >= nf[:, None]) & (k[None, :] < npl[:, None])
+    X = xa_[sel].astype(np.int64)[:, None] + np.arange(_SMALL)[None, :]
+    Y = ya_[sel].astype(np.int64)[:, None] + np.arange(_SMALL)[None, :]
+    inside = (X < W)[:, None, :] & (Y < H)[:, :, None]  # (n, S, S)
+    X, Y = np.minimum(X, W - 1), np.minimum(Y, H - 1)
+    cf = coef[pidx]  # (n, KMAX, 3)
+    w = cf[:, :, 0, None, None] * rx[X][:, None, None, :] + (cf[:, :, 1, None] * ry[Y][:, None, :]
+                                                            + cf[:, :, 2, None])[..., None]
+    wf = np.where(is_front[:, :, None, None], w, F32(np.inf))
+    arg = wf.argmin(axis=1)
+    w_in = np.take_along_axis(wf, arg[:, None], axis=1)[:, 0]
+    wb = np.where(is_back[:, :, None, None], w, F32(-np.inf)).max(axis=1)
+    cover = inside & (w_in >= wb) & (w_in < zinv_max) & (w_in > 0)
+    ii, yy, xx = np.nonzero(cover)
+    if len(ii) == 0:
+        return
+    pix = Y[ii, yy] * W + X[ii, xx]
+    wv = w_in[ii, yy, xx]
+    face = face_of[pidx[ii, arg[ii, yy, xx]]]
+    o = np.lexsort((-wv, pix))  # per pixel, nearest fragment first
+    pix, wv, face = pix[o], wv[o], face[o]
+    first = np.r_[True, pix[1:] != pix[:-1]]
+    pix, wv, face = pix[first], wv[first], face[first]
+    zf, ff = zinv.reshape(-1), fid.reshape(-1)
+    win = wv > zf[pix]
+    zf[pix[win]] = wv[win]
+    ff[pix[win]] = face[win]
+
+
 def _rasterize_prims(pa: PlacedArrays, K, R_cw, C, rx, ry, zinv, fid, n_stuff, size,
                      present: np.ndarray | None = None) -> None:
     """Z-buffer every (present) primitive into (zinv, fid), in place."""
@@ -265,36 +306,41 @@ def _rasterize_prims(pa: PlacedArrays, K, R_cw, C, rx, ry, zinv, fid, n_stuff, s
     xa_[clipped], ya_[clipped], xb_[clipped], yb_[clipped] = 0, 0, W, H
     n_c = pa.planes[:, :3] @ R_cw.T
     c_c = pa.planes[:, 3] - pa.planes[:, :3] @ C
-    with np.errstate(divide="ignore", invalid="ignore"):
-        coef = (n_c / c_c[:, None]).astype(F32)  # w = a x + b y + e
     front = c_c < 0
+    # per primitive, front-facing planes first: slices instead of masks in the loop
+    order = np.lexsort((~front, pa.plane_prim))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coef = (n_c[order] / c_c[order, None]).astype(F32)  # w = a x + b y + e
+    face_of = (order + n_stuff).astype(np.int32)
     pstart = pa.prim_plane_start
     nfront = np.add.reduceat(front.astype(np.int32), pstart[:-1])
     nplanes = np.diff(pstart)
     ok = (zmax >= NEAR) & (nfront > 0) & (xb_ > xa_) & (yb_ > ya_)  # nfront == 0: camera inside
     if present is not None:
         ok &= present
-    todo = np.flatnonzero(ok)
-    boxes = np.stack([np.nan_to_num(v[todo]) for v in (xa_, xb_, ya_, yb_)], 1).astype(int).tolist()
     zinv_max = F32(1.0 / NEAR)
-    for k, (xa, xb, ya, yb) in zip(todo.tolist(), boxes):
-        p0, p1 = int(pstart[k]), int(pstart[k + 1])
-        fr = front[p0:p1]
-        cf = coef[p0:p1][fr]
-        rxs, rys = rx[xa:xb], ry[ya:yb]
-        wf = cf[:, 0, None, None] * rxs + (cf[:, 1, None] * rys + cf[:, 2, None])[:, :, None]
-        w_in = wf.min(axis=0)
+    small = ok & (xb_ - xa_ <= _SMALL) & (yb_ - ya_ <= _SMALL)
+    if small.any():
+        _rasterize_small(np.flatnonzero(small), xa_, ya_, pstart, nfront, nplanes, coef, face_of,
+                         rx, ry, zinv, fid, zinv_max)
+    todo = np.flatnonzero(ok & ~small)
+    rows = np.stack([np.nan_to_num(v[todo]) for v in (xa_, xb_, ya_, yb_)] +
+                    [pstart[todo], nfront[todo], nplanes[todo]], 1).astype(int).tolist()
+    for xa, xb, ya, yb, p0, nf, npl in rows:
+        cf = coef[p0:p0 + npl]
+        w = cf[:, 0, None, None] * rx[xa:xb] + (cf[:, 1, None] * ry[ya:yb] + cf[:, 2, None])[:, :, None]
+        w_in = w[:nf].min(axis=0) if nf > 1 else w[0]
         zr = zinv[ya:yb, xa:xb]
         cover = (w_in > zr) & (w_in < zinv_max)
-        if nfront[k] < nplanes[k]:
-            cb = coef[p0:p1][~fr]
-            wb = cb[:, 0, None, None] * rxs + (cb[:, 1, None] * rys + cb[:, 2, None])[:, :, None]
-            cover &= w_in >= wb.max(axis=0)
+        if nf < npl:
+            cover &= w_in >= w[nf:].max(axis=0)
         if not cover.any():
             continue
-        face_ids = (n_stuff + p0 + np.flatnonzero(fr)).astype(np.int32)
         zr[cover] = w_in[cover]
-        fid[ya:yb, xa:xb][cover] = face_ids[wf[:, cover].argmin(axis=0)]
+        if nf > 1:
+            fid[ya:yb, xa:xb][cover] = face_of[p0 + w[:nf, cover].argmin(axis=0)]
+        else:
+            fid[ya:yb, xa:xb][cover] = face_of[p0]
 
 
 def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray,
@@ -341,7 +387,7 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     v = np.where(rep, v - np.floor(v), np.clip(v, 0.0, 0.999))
     texel = np.take(faces.tex * (TILE * TILE), f) + (v * TILE).astype(np.int32) * TILE + (u * TILE).astype(np.int32)
     col = np.take(_bank_bgr_flat(), texel, axis=0)
-    paint = ((f == 0) & _road_markings(layout, P[0], P[1])).astype(np.uint8)
+    paint = ((f == 0) & _road_markings(layout, P[0], P[1]))
     lam = np.clip(faces.normal @ light.sun_dir, 0.0, None).astype(F32)
     shadow = _building_shadow(layout, light, P)
     if light.shadows:
@@ -353,8 +399,9 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     haze = (light.sky_horizon[::-1] * wb).astype(F32)
     g = shade * fog
     col *= np.take(face_col, f, axis=0)
-    if paint.any():  # road paint: bright, lightly textured
-        cv2.copyTo(col * F32(0.4) + wb * F32(0.6), paint, col)
+    painted = paint
+    if painted.any():  # road paint: bright, lightly textured
+        col[painted] = col[painted] * F32(0.4) + wb * F32(0.6)
     col *= cv2.merge((g, g, g))
     col += cv2.merge([(1 - fog) * F32(c) for c in haze])
     # sky: gradient by ray elevation (smooth: computed on a coarse grid and resized)
