@@ -52,6 +52,8 @@ class PlacedScene:
     arrays: PlacedArrays
     instance: np.ndarray  # (N,) instance id per primitive
     present: np.ndarray  # (2, N) bool: primitive exists at epoch 0 / 1
+    faces: "_Faces | None" = None  # face table of stuff + primitives, built on first use
+    n_stuff: int = 0
 
 
 def place_scene(scene: Scene) -> PlacedScene:
@@ -368,10 +370,12 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
 
     placed = placed or place_scene(scene)
     pa, present = placed.arrays, placed.present[epoch]
-    stuff = _stuff_faces(layout)
-    faces = _merge(stuff, pa, placed.instance[pa.plane_prim])
+    if placed.faces is None:
+        stuff = _stuff_faces(layout)
+        placed.faces, placed.n_stuff = _merge(stuff, pa, placed.instance[pa.plane_prim]), len(stuff.tex)
+    faces = placed.faces
     if len(pa.plane_prim):
-        _rasterize_prims(pa, K, R_cw, C, rx, ry, zinv, fid, len(stuff.tex), (W, H), present)
+        _rasterize_prims(pa, K, R_cw, C, rx, ry, zinv, fid, placed.n_stuff, (W, H), present)
 
     # deferred shading (full-image arrays; sky pixels are overwritten at the end)
     sky = fid < 0

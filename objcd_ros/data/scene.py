@@ -252,10 +252,16 @@ def _facing(zone: str, category: str, side: int, rng: np.random.Generator) -> fl
     return rng.uniform(-math.pi, math.pi)
 
 
+def _draw(rng: np.random.Generator, weights) -> int:
+    """Index drawn with probability proportional to ``weights`` (cheaper than rng.choice)."""
+    c = np.cumsum(weights)
+    return min(int(np.searchsorted(c, rng.random() * c[-1], side="right")), len(c) - 1)
+
+
 def _pick_category(rng: np.random.Generator, zone: str, exclude: str | None = None) -> str:
     cats = [c for c in ZONES[zone] if c != exclude]
     w = np.array([ZONES[zone][c] for c in cats])
-    return cats[int(rng.choice(len(cats), p=w / w.sum()))]
+    return cats[_draw(rng, w)]
 
 
 def _arm_side(yaw: float, side: int) -> int:
@@ -289,7 +295,7 @@ def generate_scene(rng: np.random.Generator, x_range: tuple[float, float] = (1.0
                 yaw = _facing(zone, category, side, rng)
                 radius = 0.0
                 for k in range(count):
-                    status = statuses[int(rng.choice(4, p=probs))]
+                    status = statuses[_draw(rng, probs)]
                     if k and category not in RUNS:
                         yaw = _facing(zone, category, side, rng)
                     seed0, seed1 = (int(v) for v in rng.integers(2**62, size=2))
