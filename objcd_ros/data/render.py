@@ -386,9 +386,12 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     uvm = np.take(faces.uv.reshape(-1, 8), f, axis=0)  # (H, W, 8)
     u = uvm[..., 0] * P[0] + uvm[..., 1] * P[1] + uvm[..., 2] * P[2] + uvm[..., 3]
     v = uvm[..., 4] * P[0] + uvm[..., 5] * P[1] + uvm[..., 6] * P[2] + uvm[..., 7]
-    rep = np.take(faces.repeat, f)
-    u = np.where(rep, u - np.floor(u), np.clip(u, 0.0, 0.999))
-    v = np.where(rep, v - np.floor(v), np.clip(v, 0.0, 0.999))
+    fit = np.flatnonzero(~np.take(faces.repeat, f))  # decal pixels (few): clamp, others repeat
+    uf, vf = u.ravel()[fit], v.ravel()[fit]
+    u -= np.floor(u)
+    v -= np.floor(v)
+    u.ravel()[fit] = np.clip(uf, 0.0, 0.999)
+    v.ravel()[fit] = np.clip(vf, 0.0, 0.999)
     texel = np.take(faces.tex * (TILE * TILE), f) + (v * TILE).astype(np.int32) * TILE + (u * TILE).astype(np.int32)
     col = np.take(_bank_bgr_flat(), texel, axis=0)
     paint = ((f == 0) & _road_markings(layout, P[0], P[1]))
