@@ -248,37 +248,47 @@ def _road_markings(layout: Layout, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return paint
 
 
-_SMALL = 12  # primitives whose screen box fits 12x12 px are rasterized together
-KMAX = 14  # most planes of any template
+_SMALL = 16  # primitives whose screen box fits 16x16 px are rasterized together
 
 
-def _rasterize_small(sel, xa_, ya_, pstart, nfront, nplanes, coef, face_of, rx, ry, zinv, fid,
+def _rasterize_small(sel, xa_, ya_, bw, bh, pstart, nfront, nplanes, coef, face_of, rx, ry, zinv, fid,
                      zinv_max) -> None:
-    """Batched version of the per-primitive loop for primitives with small screen boxes."""
+    """Batched version of the per-primitive loop for primitives with small screen boxes.
+
+    Groups share a plane count and a padded box size, so nothing is padded much.
+    """
     H, W = zinv.shape
-    k = np.arange(KMAX)
-    p0, nf, npl = pstart[sel], nfront[sel], nplanes[sel]
-    pidx = p0[:, None] + np.minimum(k[None, :], npl[:, None] - 1)  # (n, KMAX), padded by repetition
-    is_front = k[None, :] < nf[:, None]
-    is_back = (k[None, :] >= nf[:, None]) & (k[None, :] < npl[:, None])
-    X = xa_[sel].astype(np.int64)[:, None] + np.arange(_SMALL)[None, :]
-    Y = ya_[sel].astype(np.int64)[:, None] + np.arange(_SMALL)[None, :]
-    inside = (X < W)[:, None, :] & (Y < H)[:, :, None]  # (n, S, S)
-    X, Y = np.minimum(X, W - 1), np.minimum(Y, H - 1)
-    cf = coef[pidx]  # (n, KMAX, 3)
-    w = cf[:, :, 0, None, None] * rx[X][:, None, None, :] + (cf[:, :, 1, None] * ry[Y][:, None, :]
-                                                            + cf[:, :, 2, None])[..., None]
-    wf = np.where(is_front[:, :, None, None], w, F32(np.inf))
-    arg = wf.argmin(axis=1)
-    w_in = np.take_along_axis(wf, arg[:, None], axis=1)[:, 0]
-    wb = np.where(is_back[:, :, None, None], w, F32(-np.inf)).max(axis=1)
-    cover = inside & (w_in >= wb) & (w_in < zinv_max) & (w_in > 0)
-    ii, yy, xx = np.nonzero(cover)
-    if len(ii) == 0:
+    size = np.maximum(bw[sel], bh[sel])
+    bucket = np.where(size <= 4, 4, np.where(size <= 8, 8, _SMALL))
+    pix_all, w_all, face_all = [], [], []
+    for key in np.unique(nplanes[sel] * 100 + bucket):
+        g = sel[(nplanes[sel] * 100 + bucket) == key]
+        npl, S = int(key // 100), int(key % 100)
+        k = np.arange(npl)
+        p0, nf = pstart[g], nfront[g]
+        pidx = p0[:, None] + k[None, :]  # (n, npl)
+        is_front = k[None, :] < nf[:, None]
+        X = xa_[g].astype(np.int64)[:, None] + np.arange(S)[None, :]
+        Y = ya_[g].astype(np.int64)[:, None] + np.arange(S)[None, :]
+        inside = (X < W)[:, None, :] & (Y < H)[:, :, None]  # (n, S, S)
+        X, Y = np.minimum(X, W - 1), np.minimum(Y, H - 1)
+        cf = coef[pidx]  # (n, npl, 3)
+        w = cf[:, :, 0, None, None] * rx[X][:, None, None, :] + (cf[:, :, 1, None] * ry[Y][:, None, :]
+                                                                + cf[:, :, 2, None])[..., None]
+        fm = is_front[:, :, None, None]
+        wf = np.where(fm, w, F32(np.inf))
+        arg = wf.argmin(axis=1)
+        w_in = np.take_along_axis(wf, arg[:, None], axis=1)[:, 0]
+        cover = inside & (w_in < zinv_max) & (w_in > 0)
+        if (nf < npl).any():
+            cover &= w_in >= np.where(fm, F32(-np.inf), w).max(axis=1)
+        ii, yy, xx = np.nonzero(cover)
+        pix_all.append(Y[ii, yy] * W + X[ii, xx])
+        w_all.append(w_in[ii, yy, xx])
+        face_all.append(face_of[pidx[ii, arg[ii, yy, xx]]])
+    pix, wv, face = np.concatenate(pix_all), np.concatenate(w_all), np.concatenate(face_all)
+    if len(pix) == 0:
         return
-    pix = Y[ii, yy] * W + X[ii, xx]
-    wv = w_in[ii, yy, xx]
-    face = face_of[pidx[ii, arg[ii, yy, xx]]]
     o = np.lexsort((-wv, pix))  # per pixel, nearest fragment first
     pix, wv, face = pix[o], wv[o], face[o]
     first = np.r_[True, pix[1:] != pix[:-1]]
@@ -321,9 +331,10 @@ def _rasterize_prims(pa: PlacedArrays, K, R_cw, C, rx, ry, zinv, fid, n_stuff, s
     if present is not None:
         ok &= present
     zinv_max = F32(1.0 / NEAR)
-    small = ok & (xb_ - xa_ <= _SMALL) & (yb_ - ya_ <= _SMALL)
+    bw, bh = xb_ - xa_, yb_ - ya_
+    small = ok & (bw <= _SMALL) & (bh <= _SMALL)
     if small.any():
-        _rasterize_small(np.flatnonzero(small), xa_, ya_, pstart, nfront, nplanes, coef, face_of,
+        _rasterize_small(np.flatnonzero(small), xa_, ya_, bw, bh, pstart, nfront, nplanes, coef, face_of,
                          rx, ry, zinv, fid, zinv_max)
     todo = np.flatnonzero(ok & ~small)
     rows = np.stack([np.nan_to_num(v[todo]) for v in (xa_, xb_, ya_, yb_)] +
