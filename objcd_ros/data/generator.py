@@ -80,9 +80,13 @@ def annotate_view(instances: np.ndarray, min_area: int, min_side: int) -> ViewAn
 
 def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.ndarray,
                  T0: np.ndarray, T1: np.ndarray, cfg: SynthConfig, pair_id: str, set_id: int,
-                 scene_id: str, offset: PoseOffset) -> PairSample:
-    """Annotate two rendered views of a scene (view 0 at t0, view 1 at t1)."""
-    ann = [annotate_view(v.instances, cfg.min_area, cfg.min_side) for v in views]
+                 scene_id: str, offset: PoseOffset, ann0: ViewAnnotation | None = None) -> PairSample:
+    """Annotate two rendered views of a scene (view 0 at t0, view 1 at t1).
+
+    ``ann0`` may pass view 0's annotation when several pairs share that view.
+    """
+    ann = [ann0 or annotate_view(views[0].instances, cfg.min_area, cfg.min_side),
+           annotate_view(views[1].instances, cfg.min_area, cfg.min_side)]
     changed_status = ({REMOVED, REPLACED}, {ADDED, REPLACED})
     labels, changed, kinds = [], [], []
     for epoch, a in enumerate(ann):
@@ -121,6 +125,7 @@ def generate_location(seed: int, location: int, sets: Sequence[int] = (1, 2, 3, 
     size = (cfg.width, cfg.height)
     placed: PlacedScene = place_scene(scene)
     ref = render_view(scene, 0, K, T0, size, _rng(seed, location, 0, 0), cfg.noise, placed)
+    ref_ann = annotate_view(ref.instances, cfg.min_area, cfg.min_side)
     out = []
     for s in sets:
         srng = _rng(seed, location, s)
@@ -128,7 +133,7 @@ def generate_location(seed: int, location: int, sets: Sequence[int] = (1, 2, 3, 
         T1 = offset.apply(T0)
         live = render_view(scene, 1, K, T1, size, _rng(seed, location, s, 1), cfg.noise, placed)
         pid = f"{location:06d}_s{s}"
-        out.append(build_sample(scene, (ref, live), K, T0, T1, cfg, pid, s, f"{location:06d}", offset))
+        out.append(build_sample(scene, (ref, live), K, T0, T1, cfg, pid, s, f"{location:06d}", offset, ref_ann))
     return out
 
 
