@@ -24,6 +24,7 @@ from .shapes import PlacedArrays, place
 from .textures import TILE, texture_bank
 
 NEAR = 0.2  # metres
+SHADOW_RANGE_M = 70.0  # objects farther away cast no (few-pixel) shadows
 N_GROUND = 5  # stuff faces 0..4: road, sidewalk L/R, curb L/R; facades follow
 F32 = np.float32
 
@@ -201,7 +202,7 @@ def _object_shadows(pa: PlacedArrays, present: np.ndarray, light: Lighting, K: n
     x0, x1 = np.minimum.reduceat(px, starts[:-1]), np.maximum.reduceat(px, starts[:-1])
     y0, y1 = np.minimum.reduceat(py, starts[:-1]), np.maximum.reduceat(py, starts[:-1])
     inside = (x1 >= 0) & (x0 < W) & (y1 >= 0) & (y0 < H)
-    todo = np.flatnonzero(present & (zmax >= NEAR) & (zmin < 150.0) & ((zmin < NEAR) | inside))
+    todo = np.flatnonzero(present & (zmax >= NEAR) & (zmin < SHADOW_RANGE_M) & ((zmin < NEAR) | inside))
     pts = np.stack([px, py], axis=1)
     for k in todo:
         a, b = starts[k], starts[k + 1]

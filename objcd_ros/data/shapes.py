@@ -173,19 +173,13 @@ def place(prims: list[Primitive]) -> PlacedArrays:
     planes = np.empty((P, 4))
     verts = np.empty((V, 3))
     uv = np.empty((P, 2, 4))
-    tex = np.empty(P, dtype=np.int64)
-    tint = np.empty((P, 3))
-    fit = np.empty(P, dtype=bool)
-    tile = np.empty(P)
-    for k, p in enumerate(prims):  # materials: cheap Python attribute reads
-        nf = nplanes[k]
-        mats = p.materials if len(p.materials) == nf else [p.materials[0]] * nf
-        a = ps[k]
-        for f, m in enumerate(mats):
-            tex[a + f] = m.tex
-            tint[a + f] = m.tint
-            fit[a + f] = m.fit
-            tile[a + f] = m.tile_m
+    mats: list[Material] = []
+    for p, nf in zip(prims, nplanes.tolist()):  # one material per face
+        mats.extend(p.materials if len(p.materials) == nf else p.materials[:1] * nf)
+    tex = np.array([m.tex for m in mats], dtype=np.int64)
+    tint = np.array([m.tint for m in mats], dtype=np.float64)
+    fit = np.array([m.fit for m in mats], dtype=bool)
+    tile = np.array([m.tile_m for m in mats], dtype=np.float64)
     by_tpl: dict[str, list[int]] = {}
     for k, p in enumerate(prims):
         by_tpl.setdefault(p.template, []).append(k)
