@@ -395,9 +395,9 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     with np.errstate(divide="ignore"):
         z = np.where(sky, F32(0), F32(1) / zinv)
     P = tuple(F32(Cf[i]) + z * d[i] for i in range(3))
-    uvm = np.take(faces.uv.reshape(-1, 8), f, axis=0)  # (H, W, 8)
-    u = uvm[..., 0] * P[0] + uvm[..., 1] * P[1] + uvm[..., 2] * P[2] + uvm[..., 3]
-    v = uvm[..., 4] * P[0] + uvm[..., 5] * P[1] + uvm[..., 6] * P[2] + uvm[..., 7]
+    uvt = faces.uv.reshape(-1, 8).T  # rows: u = a.P + b, v = c.P + d per face
+    u, v = (np.take(uvt[o], f) * P[0] + np.take(uvt[o + 1], f) * P[1] + np.take(uvt[o + 2], f) * P[2]
+            + np.take(uvt[o + 3], f) for o in (0, 4))
     fit = np.flatnonzero(~np.take(faces.repeat, f))  # decal pixels (few): clamp, others repeat
     uf, vf = u.ravel()[fit], v.ravel()[fit]
     u -= np.floor(u)
