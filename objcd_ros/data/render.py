@@ -201,7 +201,7 @@ def _object_shadows(pa: PlacedArrays, present: np.ndarray, light: Lighting, K: n
     zmax = np.maximum.reduceat(zc, starts[:-1])
     x0, x1 = np.minimum.reduceat(px, starts[:-1]), np.maximum.reduceat(px, starts[:-1])
     y0, y1 = np.minimum.reduceat(py, starts[:-1]), np.maximum.reduceat(py, starts[:-1])
-    inside = (x1 >= 0) & (x0 < W) & (y1 >= 0) & (y0 < H)
+    inside = (x1 >= 0) & (x0 < W) & (y1 >= 0) & (y0 < H) & ((x1 - x0) * (y1 - y0) >= 1.0)  # >= ~1 px
     todo = np.flatnonzero(present & (zmax >= NEAR) & (zmin < SHADOW_RANGE_M) & ((zmin < NEAR) | inside))
     pts = np.stack([px, py], axis=1)
     for k in todo:
