@@ -2,9 +2,11 @@
 
 Each builder returns primitives in the object's local frame (origin on the
 ground at the object's footprint centre, +x is the object's front, z up) and
-the footprint radius used for placement. Appearance (shape variant, size,
-colour, texture) is drawn from ``rng``; a second draw gives a different-looking
-object of the same category (a "replaced" change).
+the footprint radius used for placement. A builder is called as
+``builder(rng, side)`` where ``side`` (+1 / -1) is the local y direction that
+points to the road (arms of street and traffic lights reach over it).
+Appearance (shape variant, size, colour, texture) is drawn from ``rng``; another
+draw gives a different-looking object of the same category (a "replaced" change).
 """
 from __future__ import annotations
 
