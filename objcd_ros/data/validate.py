@@ -152,14 +152,17 @@ class _Checker:
                     self.add(f"{f}.instances", f"is {inst.shape[1]}x{inst.shape[0]}, size says {W}x{H}")
                     inst = None
         if inst is not None and self.check_pixels:
+            from scipy import ndimage
+
+            slices = ndimage.find_objects(inst.astype(np.int32))  # bounding slices of ids 1..max
             for i, (b, vid) in enumerate(zip(boxes, vids)):
                 if b is None or not isinstance(vid, int):
                     continue
-                ys, xs = np.nonzero(inst == vid)
-                if len(xs) == 0:
+                sl = slices[vid - 1] if 0 < vid <= len(slices) else None
+                if sl is None:
                     self.add(f"{f}.objects[{i}].id", f"instance {vid} has no pixels in {view['instances']}")
                     continue
-                mb = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+                mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
                 if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
                     self.add(f"{f}.objects[{i}].box", f"box {b} differs from its instance mask's box {mb}")
         if view.get("change_mask") is not None:
