@@ -11,6 +11,7 @@ tiny_channels: [16, 32, 64, 96, 128]
 tiny_fpn_channels: 64
 method: egmnet_dt            # nn | enn | gmn | egmnet_fc | egmnet_dt
 mu: 2.0                      # epipolar weight spread: 2.0 (sec. 5.1, fixed) or "std" (std of D, sec. 3.4)
+feature_norm: l2             # node/edge features to unit length before the affinities | none (literal X1 X2^T)
 power_iterations: 50
 tau: 50.0                    # softmax temperature of L_gm
 gamma: 0.5                   # matching confidence threshold

@@ -230,3 +230,18 @@ def test_workspace_and_autograd_paths_agree():
     Me_g = Me.clone().requires_grad_(True)
     slow = spectral_matching(Mp, Me_g, e1, e2, iterations=30, tol=0.0)
     assert slow.requires_grad and torch.allclose(fast, slow.detach(), atol=1e-12)
+
+
+def test_feature_norm_l2_makes_affinity_scale_free():
+    torch.manual_seed(0)
+    c1, c2 = np.random.default_rng(3).random((5, 2)) * 100, np.random.default_rng(4).random((6, 2)) * 100
+    e1, e2 = (torch.as_tensor(build_graph(c)[1]) for c in (c1, c2))
+    g1 = ObjectGraph(torch.rand(5, 4), torch.rand(5, 6), e1, torch.rand(len(e1), 4))
+    g2 = ObjectGraph(torch.rand(6, 4), torch.rand(6, 6), e2, torch.rand(len(e2), 4))
+    scale = torch.linspace(0.5, 20, 5)[:, None]  # per-object feature norms
+    g1s = ObjectGraph(g1.boxes, g1.node_feat * scale, e1, g1.edge_feat)
+    l2, raw = GraphMatcher(4, "gmn", feature_norm="l2"), GraphMatcher(4, "gmn", feature_norm="none")
+    assert torch.allclose(l2(g1, g2).S, l2(g1s, g2).S, atol=1e-5)
+    assert not torch.allclose(raw(g1, g2).S, raw(g1s, g2).S, atol=1e-3)
+    with pytest.raises(ValueError, match="feature_norm"):
+        GraphMatcher(4, feature_norm="l1")

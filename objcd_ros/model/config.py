@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Union
 
-from .matching import CONFIDENCES, METHODS, NORMALIZATIONS
+from .matching import CONFIDENCES, FEATURE_NORMS, METHODS, NORMALIZATIONS
 
 BACKBONES = ("tiny", "resnet18", "resnet50", "resnet101", "mobilenet_v3_large", "mobilenet_v2_imagenet")
 
@@ -27,6 +27,7 @@ class ModelConfig:
     tiny_fpn_channels: int = 64
     method: str = "egmnet_dt"  # nn | enn | gmn | egmnet_fc | egmnet_dt
     mu: Union[float, str] = 2.0  # epipolar weight spread: mu_D = 2 (sec. 5.1) or "std" (sec. 3.4)
+    feature_norm: str = "l2"  # node / edge features before the affinities: "l2" | "none" (literal)
     power_iterations: int = 50
     tau: float = 50.0  # softmax temperature of L_gm (sec. 5.1)
     gamma: float = 0.5  # matching confidence threshold
@@ -50,6 +51,8 @@ class ModelConfig:
             raise ValueError(f"method must be one of {sorted(METHODS)}, got {self.method!r}")
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
+        if self.feature_norm not in FEATURE_NORMS:
+            raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {self.feature_norm!r}")
         if self.confidence not in CONFIDENCES:
             raise ValueError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
         if isinstance(self.mu, str):

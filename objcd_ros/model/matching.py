@@ -26,6 +26,7 @@ METHODS = {
     "egmnet_dt": (True, True),
 }
 NORMALIZATIONS = ("none", "sinkhorn_dustbin")
+FEATURE_NORMS = ("l2", "none")
 
 
 def method_graph_kind(method: str) -> str:
@@ -77,13 +78,20 @@ class GraphMatcher(nn.Module):
     - gmn: spectral graph matching without the epipolar term (Delaunay graphs);
     - egmnet_fc / egmnet_dt: spectral matching with the epipolar-weighted Mp.
     ``normalization="sinkhorn_dustbin"`` (our extension) adds a dustbin Sinkhorn.
+    ``feature_norm="l2"`` scales node and edge features to unit length before the
+    affinities (cosine similarities, bounded): with raw inner products a few
+    high-norm objects dominate M and the leading eigenvector concentrates on them.
+    The paper does not say; "none" is the literal X1 X2^T.
     """
 
     def __init__(self, edge_channels: int, method: str = "egmnet_dt", mu: Union[float, str] = 2.0,
                  iterations: int = 50, normalization: str = "none", tau: float = 50.0,
-                 sinkhorn_iterations: int = 20) -> None:
+                 sinkhorn_iterations: int = 20, feature_norm: str = "l2") -> None:
         super().__init__()
         method_graph_kind(method)
+        if feature_norm not in FEATURE_NORMS:
+            raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {feature_norm!r}")
+        self.feature_norm = feature_norm
         if normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
         self.method, self.mu, self.iterations = method, mu, int(iterations)
@@ -106,11 +114,14 @@ class GraphMatcher(nn.Module):
         W = epipolar_weight(D, self.mu)
         return D.to(g1.node_feat.dtype), W.to(g1.node_feat.dtype)
 
+    def _norm(self, x: Tensor) -> Tensor:
+        return nn.functional.normalize(x, dim=1) if self.feature_norm == "l2" and x.shape[0] else x
+
     def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None) -> MatchOutput:
         D, W = self.epipolar(g1, g2, F)
-        Mp = node_affinity(g1.node_feat, g2.node_feat, W)
+        Mp = node_affinity(self._norm(g1.node_feat), self._norm(g2.node_feat), W)
         if METHODS[self.method][1]:
-            Me = self.edge_affinity(g1.edge_feat, g2.edge_feat)
+            Me = self.edge_affinity(self._norm(g1.edge_feat), self._norm(g2.edge_feat))
             v = spectral_matching(Mp, Me, g1.edges, g2.edges, self.iterations)
         else:
             v = Mp

@@ -75,7 +75,8 @@ class OBJCDNet(nn.Module):
         C = self.detector.out_channels
         self.attention = None if self.cfg.segnet else ObjectAttention(C)
         self.matcher = GraphMatcher(C, self.cfg.method, self.cfg.mu, self.cfg.power_iterations,
-                                    self.cfg.normalization, self.cfg.tau, self.cfg.sinkhorn_iterations)
+                                    self.cfg.normalization, self.cfg.tau, self.cfg.sinkhorn_iterations,
+                                    self.cfg.feature_norm)
         self.change_net = ChangeNet(C, self.cfg.change_hidden)
 
     # ------------------------------------------------------------------ shared
