@@ -7,16 +7,32 @@ Public API (no rclpy, no torch):
   DatasetWriter, load_dataset      write / read the format of docs/dataset.md
   validate_dataset                 every problem of a dataset folder
   matching_accuracy, matching_counts, AccuracyMeter   the paper's matching metric
-"""
-from .categories import CATEGORIES, CATEGORY_IDS, STATUSES, category_id
-from .dataset import Dataset, DatasetWriter, load_dataset
-from .generator import SynthConfig, generate_location, generate_pair, generate_pairs
-from .metrics import AccuracyMeter, matching_accuracy, matching_counts
-from .sample import PairSample
-from .validate import Problem, validate_dataset
 
-__all__ = [
-    "CATEGORIES", "CATEGORY_IDS", "STATUSES", "category_id", "Dataset", "DatasetWriter", "load_dataset",
-    "SynthConfig", "generate_location", "generate_pair", "generate_pairs", "AccuracyMeter",
-    "matching_accuracy", "matching_counts", "PairSample", "Problem", "validate_dataset",
-]
+Names are imported on first use, so ``objcd --help`` does not load OpenCV/SciPy.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "CATEGORIES": "categories", "CATEGORY_IDS": "categories", "STATUSES": "categories",
+    "category_id": "categories", "Dataset": "dataset", "DatasetWriter": "dataset",
+    "load_dataset": "dataset", "SynthConfig": "generator", "generate_location": "generator",
+    "generate_pair": "generator", "generate_pairs": "generator", "AccuracyMeter": "metrics",
+    "matching_accuracy": "metrics", "matching_counts": "metrics", "PairSample": "sample",
+    "Problem": "validate", "validate_dataset": "validate",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
