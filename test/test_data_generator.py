@@ -142,3 +142,12 @@ def test_scenes_show_many_objects_of_many_categories(samples):
     area = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
     assert (area < 200).any()
     assert ((boxes[:, 0] == 0) | (boxes[:, 2] == CFG.width) | (boxes[:, 1] == 0)).any()
+
+
+def test_images_carry_enough_texture_for_image_based_f():
+    from objcd_ros.geometry import estimate_fundamental
+
+    for loc in range(3):
+        s = generate_location(5, loc, (3,))[0]  # default 512x256
+        est = estimate_fundamental(s.image0, s.image1)
+        assert est.ok and est.num_inliers >= 15, (loc, est.reason, est.num_inliers)
