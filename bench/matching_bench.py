@@ -84,8 +84,8 @@ def _spawn(solver: str, n: int, threads: int, repeats: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (1: on this shared 2-core machine 2 threads were slower)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch threads (on a loaded 2-core machine 1 can be faster)")
     ap.add_argument("--sizes", type=int, nargs="*", default=[10, 50, 100])
     ap.add_argument("--large", type=int, nargs="*", default=[500])
     ap.add_argument("--repeats", type=int, default=5)
