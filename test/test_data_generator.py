@@ -151,3 +151,19 @@ def test_images_carry_enough_texture_for_image_based_f():
         s = generate_location(5, loc, (3,))[0]  # default 512x256
         est = estimate_fundamental(s.image0, s.image1)
         assert est.ok and est.num_inliers >= 15, (loc, est.reason, est.num_inliers)
+
+
+def test_towns_use_disjoint_textures():
+    from objcd_ros.data.scene import generate_scene
+
+    def tiles(town):
+        scene = generate_scene(np.random.default_rng(4), town=town)
+        used = {m.tex for s in scene.slots for ps in s.prims for p in ps for m in p.materials}
+        used |= {m.tex for b in scene.layout.buildings for m in b.materials}
+        return used
+
+    t1, t2 = tiles(1), tiles(2)
+    assert t1 and t2 and not (t1 & t2)
+    a = generate_pair(3, 0, 2, SynthConfig(width=128, height=64, town=1))
+    b = generate_pair(3, 0, 2, SynthConfig(width=128, height=64, town=2))
+    assert not np.array_equal(a.image0, b.image0)

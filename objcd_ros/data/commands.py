@@ -22,6 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--changes", default="0.6,0.13,0.13,0.14",
                    help="slot shares unchanged,removed,added,replaced (default 0.6,0.13,0.13,0.14)")
     p.add_argument("--density", type=float, default=1.0, help="object density factor")
+    p.add_argument("--town", type=int, choices=(0, 1, 2), default=0,
+                   help="texture set: 0 all (default); 1 and 2 disjoint halves, e.g. train on 1, test on 2")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_synth)
@@ -77,7 +79,7 @@ def _synth(args: argparse.Namespace) -> int:
     if args.pairs < 1:
         raise ValueError("--pairs must be >= 1")
     cfg = SynthConfig(width=w, height=h, min_area=args.min_area, shares=_shares(args.changes),
-                      density=args.density)
+                      density=args.density, town=args.town)
     gen = {"seed": args.seed, "sets": list(sets), "start": args.start, **cfg.as_dict()}
     t0 = time.perf_counter()
     try:

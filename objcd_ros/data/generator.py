@@ -35,6 +35,7 @@ class SynthConfig:
     density: float = 1.0
     noise: float = 0.02
     x_range: tuple[float, float] = (1.0, 75.0)
+    town: int = 0  # 0: all textures; 1 / 2: disjoint texture halves (train / test "maps")
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -119,7 +120,7 @@ def generate_location(seed: int, location: int, sets: Sequence[int] = (1, 2, 3, 
     """The pairs of one location for each requested set (scene and reference view shared)."""
     cfg = cfg or SynthConfig()
     rng = _rng(seed, location)
-    scene = generate_scene(rng, cfg.x_range, cfg.shares, cfg.density)
+    scene = generate_scene(rng, cfg.x_range, cfg.shares, cfg.density, cfg.town)
     T0 = reference_pose(scene, rng)
     K = intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
     size = (cfg.width, cfg.height)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import textures
 from .categories import CATEGORY_IDS
 from .shapes import Material, Primitive
 from .textures import pick
@@ -275,8 +276,18 @@ def _build(category: str, seed: int, side: int, yaw: float) -> tuple[list[Primit
 
 
 def generate_scene(rng: np.random.Generator, x_range: tuple[float, float] = (1.0, 75.0),
-                   shares: ChangeShares | None = None, density: float = 1.0) -> Scene:
-    """A random street with object slots over ``x_range`` (metres along the street)."""
+                   shares: ChangeShares | None = None, density: float = 1.0, town: int = 0) -> Scene:
+    """A random street with object slots over ``x_range`` (metres along the street).
+
+    ``town`` 1 or 2 restricts textures to that town's half of the bank (see
+    textures.town); 0 uses all.
+    """
+    with textures.town(town):
+        return _generate_scene(rng, x_range, shares, density)
+
+
+def _generate_scene(rng: np.random.Generator, x_range: tuple[float, float],
+                    shares: ChangeShares | None, density: float) -> Scene:
     shares = shares or ChangeShares()
     probs = shares.probabilities()
     layout = sample_layout(rng, x_range)

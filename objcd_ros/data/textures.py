@@ -8,7 +8,10 @@ fundamental-matrix estimation need structure to work with.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
+from contextvars import ContextVar
 from functools import lru_cache
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -212,7 +215,30 @@ def texture_bank() -> tuple[np.ndarray, dict[str, list[int]]]:
     return _build_bank()
 
 
+TOWNS = (0, 1, 2)  # 0: every tile; 1 / 2: disjoint halves of every texture group
+_TOWN: ContextVar[int] = ContextVar("objcd_town", default=0)
+
+
+@contextmanager
+def town(k: int) -> Iterator[None]:
+    """Within the block, ``pick`` draws from town ``k``'s tiles only.
+
+    Towns 1 and 2 look different (disjoint facade, sign, poster, ... tiles), like
+    the different CARLA maps the paper uses for training and testing.
+    """
+    if k not in TOWNS:
+        raise ValueError(f"town must be one of {TOWNS}, got {k}")
+    token = _TOWN.set(k)
+    try:
+        yield
+    finally:
+        _TOWN.reset(token)
+
+
 def pick(group: str, rng: np.random.Generator) -> int:
-    """A random tile index from a group."""
+    """A random tile index from a group (of the active town)."""
     ids = texture_bank()[1][group]
+    k = _TOWN.get()
+    if k:
+        ids = ids[k - 1::2]
     return int(ids[int(rng.integers(len(ids)))])
