@@ -140,16 +140,17 @@ def _stuff_layer(layout: Layout, C: tuple[float, float, float], d: tuple[np.ndar
     yw = dy - dz * F32(cy / (cz - h))  # y * w
     ok = (np.abs(yw) > w_walk * F32(r)) & (w_walk > w)
     w = np.where(ok, w_walk, w)
-    fid = np.where(ok, np.where(yw > 0, 1, 2), 0).astype(np.int32)
+    i32 = np.int32
+    fid = np.where(ok, np.where(yw > 0, i32(1), i32(2)), i32(0))
     is_left = dy >= 0
     # curbs y = +-r, between z = 0 and h
-    w_curb = np.where(is_left, dy * F32(1.0 / (r - cy)), dy * F32(-1.0 / (r + cy)))
+    w_curb = dy * np.where(is_left, F32(1.0 / (r - cy)), F32(-1.0 / (r + cy)))
     zc = dz + w_curb * F32(cz)  # z * w
     ok = (zc >= 0) & (zc <= w_curb * F32(h)) & (w_curb > w)
     w = np.where(ok, w_curb, w)
-    fid = np.where(ok, np.where(is_left, 3, 4), fid)
+    fid = np.where(ok, np.where(is_left, i32(3), i32(4)), fid)
     # facades y = +-yb, from z = h up to the building's height
-    w_fac = np.where(is_left, dy * F32(1.0 / (yb - cy)), dy * F32(-1.0 / (yb + cy)))
+    w_fac = dy * np.where(is_left, F32(1.0 / (yb - cy)), F32(-1.0 / (yb + cy)))
     cand = w_fac > w
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(cand, F32(1) / w_fac, F32(0))
@@ -159,7 +160,7 @@ def _stuff_layer(layout: Layout, C: tuple[float, float, float], d: tuple[np.ndar
     height = np.take(layout.facade_heights, face)
     ok = cand & (z_fac >= h) & (z_fac < height)
     w = np.where(ok, w_fac, w)
-    fid = np.where(ok, face + N_GROUND, fid)
+    fid = np.where(ok, face + i32(N_GROUND), fid)
     fid[w <= 0] = -1
     return w, fid
 

@@ -154,9 +154,11 @@ class Layout:
             self._facade_lut = np.concatenate([tabs[0], tabs[1] + len(left.heights)]).astype(np.int32)
         lut = self._facade_lut
         n = len(lut) // 2
-        xk = np.clip((x - np.float32(left.edges[0])) * np.float32(1.0 / LUT_STEP_M), 0, n - 1)
-        k = np.nan_to_num(xk, nan=0.0).astype(np.int32)
-        return np.take(lut, k + np.where(is_left, 0, n).astype(np.int32))
+        with np.errstate(invalid="ignore"):  # non-finite x (rays parallel to a facade) -> clamped
+            k = ((x - np.float32(left.edges[0])) * np.float32(1.0 / LUT_STEP_M)).astype(np.int32)
+        np.clip(k, 0, n - 1, out=k)
+        k += np.multiply(~is_left, np.int32(n), dtype=np.int32)
+        return np.take(lut, k)
 
 
 @dataclass
