@@ -390,7 +390,15 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     if len(pa.plane_prim):
         _rasterize_prims(pa, K, R_cw, C, rx, ry, zinv, fid, placed.n_stuff, (W, H), present)
 
-    # deferred shading (full-image arrays; sky pixels are overwritten at the end)
+    return _shade(layout, light, faces, pa, present, K, R_cw, C, d, zinv, fid, rng, noise)
+
+
+def _shade(layout: Layout, light: Lighting, faces: _Faces, pa: PlacedArrays, present: np.ndarray,
+           K: np.ndarray, R_cw: np.ndarray, C: np.ndarray, d: tuple[np.ndarray, ...], zinv: np.ndarray,
+           fid: np.ndarray, rng: np.random.Generator, noise: float) -> RenderResult:
+    """Deferred shading of the z-buffer (full-image arrays; sky pixels are overwritten at the end)."""
+    H, W = fid.shape
+    Cf = tuple(float(c) for c in C)
     sky = fid < 0
     f = np.where(sky, 0, fid)
     with np.errstate(divide="ignore"):
@@ -419,9 +427,8 @@ def render_view(scene: Scene, epoch: int, K: np.ndarray, T_world_cam: np.ndarray
     haze = (light.sky_horizon[::-1] * wb).astype(F32)
     g = shade * fog
     col *= np.take(face_col, f, axis=0)
-    painted = paint
-    if painted.any():  # road paint: bright, lightly textured
-        col[painted] = col[painted] * F32(0.4) + wb * F32(0.6)
+    if paint.any():  # road paint: bright, lightly textured
+        col[paint] = col[paint] * F32(0.4) + wb * F32(0.6)
     col *= cv2.merge((g, g, g))
     col += cv2.merge([(1 - fog) * F32(c) for c in haze])
     # sky: gradient by ray elevation (smooth: computed on a coarse grid and resized)
