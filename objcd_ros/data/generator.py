@@ -79,6 +79,13 @@ def annotate_view(instances: np.ndarray, min_area: int, min_side: int) -> ViewAn
                           np.array(out_areas, dtype=np.int64))
 
 
+def _id_mask(instances: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Bool mask of the pixels whose instance id is in ``ids`` (a lookup, faster than np.isin)."""
+    lut = np.zeros(int(max(instances.max(), ids.max(initial=0))) + 1, dtype=bool)
+    lut[ids] = True
+    return np.take(lut, instances)
+
+
 def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.ndarray,
                  T0: np.ndarray, T1: np.ndarray, cfg: SynthConfig, pair_id: str, set_id: int,
                  scene_id: str, offset: PoseOffset, ann0: ViewAnnotation | None = None) -> PairSample:
@@ -98,7 +105,7 @@ def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.n
     pos1 = {int(i): j for j, i in enumerate(ann[1].ids)}
     matches = np.array([(i, pos1[int(k)]) for i, k in enumerate(ann[0].ids) if int(k) in pos1],
                        dtype=np.int64).reshape(-1, 2)
-    masks = [np.isin(v.instances, a.ids[c]) for v, a, c in zip(views, ann, changed)]
+    masks = [_id_mask(v.instances, a.ids[c]) for v, a, c in zip(views, ann, changed)]
     T_0to1 = relative_pose(T0, T1)
     F = fundamental_from_poses(K, K, T_0to1)
     return PairSample(
