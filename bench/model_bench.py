@@ -5,6 +5,8 @@ each view keeps ``--objects`` detections, a street-scene object count. Two timin
 per backbone, both median of ``--repeats`` after two warm-ups:
   full:  infer(live, keyframe_image, F)   (detects and encodes both images)
   reuse: infer(live, encoded_keyframe, F) (keyframe encoded once, reused)
+  given: both views with given boxes (no RPN / box head; keyframe reused), which
+         does not depend on what a random-weight detector happens to find
 
     PYTHONPATH=. python bench/model_bench.py [--threads 2] [--backbones tiny resnet18 ...]
 """
@@ -30,6 +32,12 @@ def _pair(w: int, h: int, seed: int = 0):
     T = np.eye(4)
     T[:3, 3] = [-0.3, 0, 0.1]
     return img, live, K, T
+
+
+def _boxes(w: int, h: int, k: int, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xy = rng.random((k, 2)) * [w - 80, h - 80]
+    return np.concatenate([xy, xy + rng.uniform(20, 80, (k, 2))], 1).astype(np.float32)
 
 
 def _time(fn, repeats: int) -> float:
@@ -64,7 +72,9 @@ def main() -> int:
     F = fundamental_from_poses(K, K, T)
     print(f"{args.width}x{args.height}, threads={args.threads}, method={args.method}, "
           f"{args.objects} detections per view, median of {args.repeats}")
-    print(f"{'backbone':<22} {'params M':>8} {'full s':>8} {'reuse s':>8} {'ratio':>6} {'objects k/l':>11}")
+    print(f"{'backbone':<22} {'params M':>8} {'full s':>8} {'reuse s':>8} {'ratio':>6} {'objects k/l':>11} "
+          f"{'given s':>8}")
+    boxes = _boxes(args.width, args.height, args.objects)
     for name in args.backbones:
         cfg = ModelConfig(backbone=name, method=args.method, score_threshold=0.0,
                           detections_per_image=args.objects, min_size=args.height, max_size=args.width)
@@ -74,8 +84,10 @@ def main() -> int:
         kv = model.encode(key)
         reuse = _time(lambda: model.infer(live, kv, F), args.repeats)
         r = model.infer(live, kv, F)
+        kg = model.encode(key, boxes=boxes)
+        given = _time(lambda: model.infer(model.encode(live, boxes=boxes), kg, F), args.repeats)
         print(f"{name:<22} {params:>8.1f} {full:>8.3f} {reuse:>8.3f} {full / reuse:>5.2f}x "
-              f"{len(r.keyframe):>5}/{len(r.live):<5}")
+              f"{len(r.keyframe):>5}/{len(r.live):<5} {given:>8.3f}")
         del model
     return 0
 

@@ -8,6 +8,7 @@ min_size: 360                # detector input resize
 max_size: 640
 score_threshold: 0.5         # detections kept at inference
 detections_per_image: 50
+proposals: 300               # RPN proposals kept at inference (ResNet/MobileNet; tiny uses 100)
 tiny_channels: [16, 32, 64, 96, 128]
 tiny_fpn_channels: 64
 method: egmnet_dt            # nn | enn | gmn | egmnet_fc | egmnet_dt

@@ -23,6 +23,7 @@ class ModelConfig:
     max_size: int = 640
     score_threshold: float = 0.5  # detections kept at inference
     detections_per_image: int = 50
+    proposals: int = 300  # RPN proposals kept at inference (torchvision: 1000; the tiny model uses 100)
     tiny_channels: List[int] = field(default_factory=lambda: [16, 32, 64, 96, 128])
     tiny_fpn_channels: int = 64
     method: str = "egmnet_dt"  # nn | enn | gmn | egmnet_fc | egmnet_dt

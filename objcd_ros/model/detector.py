@@ -61,7 +61,7 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
                   rpn_pre_nms_top_n_test=300, rpn_post_nms_top_n_test=100, box_batch_size_per_image=128)
         kw["num_classes"] = None
     else:
-        kw["num_classes"] = num_classes
+        kw.update(num_classes=num_classes, rpn_post_nms_top_n_test=cfg.proposals)
     if cfg.segnet:
         kw["mask_roi_pool"] = MultiScaleRoIAlign(names, output_size=14, sampling_ratio=2)
         if cfg.backbone == "tiny":
