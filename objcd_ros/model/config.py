@@ -27,7 +27,9 @@ class ModelConfig:
     tiny_channels: List[int] = field(default_factory=lambda: [16, 32, 64, 96, 128])
     tiny_fpn_channels: int = 64
     method: str = "egmnet_dt"  # nn | enn | gmn | egmnet_fc | egmnet_dt
-    mu: Union[float, str] = 2.0  # epipolar weight spread: mu_D = 2 (sec. 5.1) or "std" (sec. 3.4)
+    # epipolar weight spread: mu_D = 2 (sec. 5.1) or "std" of D (sec. 3.4). Default 2: it is the
+    # value the experiments state, and "std" lets one far-off detection loosen the constraint for all.
+    mu: Union[float, str] = 2.0
     feature_norm: str = "l2"  # node / edge features before the affinities: "l2" | "none" (literal)
     power_iterations: int = 50
     tau: float = 50.0  # softmax temperature of L_gm (sec. 5.1)
