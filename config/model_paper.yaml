@@ -13,6 +13,7 @@ tiny_fpn_channels: 64
 method: egmnet_dt            # nn | enn | gmn | egmnet_fc | egmnet_dt
 mu: 2.0                      # epipolar weight spread: 2.0 (sec. 5.1, fixed) or "std" (std of D, sec. 3.4)
 feature_norm: l2             # node/edge features to unit length before the affinities | none (literal X1 X2^T)
+edge_balance: true           # scale Me by n m / (p q) so node and edge terms weigh alike (ours)
 power_iterations: 50
 tau: 50.0                    # softmax temperature of L_gm
 gamma: 0.5                   # matching confidence threshold

@@ -245,3 +245,17 @@ def test_feature_norm_l2_makes_affinity_scale_free():
     assert not torch.allclose(raw(g1, g2).S, raw(g1s, g2).S, atol=1e-3)
     with pytest.raises(ValueError, match="feature_norm"):
         GraphMatcher(4, feature_norm="l1")
+
+
+def test_edge_balance_scales_the_edge_term():
+    torch.manual_seed(0)
+    c1, c2 = np.random.default_rng(5).random((6, 2)) * 100, np.random.default_rng(6).random((5, 2)) * 100
+    e1, e2 = (torch.as_tensor(build_graph(c)[1]) for c in (c1, c2))
+    g1 = ObjectGraph(torch.rand(6, 4), torch.rand(6, 6), e1, torch.rand(len(e1), 4))
+    g2 = ObjectGraph(torch.rand(5, 4), torch.rand(5, 6), e2, torch.rand(len(e2), 4))
+    on, off = GraphMatcher(4, "gmn", edge_balance=True), GraphMatcher(4, "gmn", edge_balance=False)
+    Mp = node_affinity(on._norm(g1.node_feat), on._norm(g2.node_feat))
+    Me = on.edge_affinity(on._norm(g1.edge_feat), on._norm(g2.edge_feat)) * (6 * 5 / (len(e1) * len(e2)))
+    v = spectral_matching(Mp, Me, e1, e2, iterations=50)
+    assert torch.allclose(on(g1, g2).S, v / v.max(), atol=1e-6)
+    assert not torch.allclose(off(g1, g2).S, on(g1, g2).S, atol=1e-3)

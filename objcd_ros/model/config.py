@@ -31,6 +31,7 @@ class ModelConfig:
     # value the experiments state, and "std" lets one far-off detection loosen the constraint for all.
     mu: Union[float, str] = 2.0
     feature_norm: str = "l2"  # node / edge features before the affinities: "l2" | "none" (literal)
+    edge_balance: bool = True  # scale Me by n m / (p q) so node and edge terms weigh alike
     power_iterations: int = 50
     tau: float = 50.0  # softmax temperature of L_gm (sec. 5.1)
     gamma: float = 0.5  # matching confidence threshold

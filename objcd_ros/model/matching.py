@@ -81,13 +81,15 @@ class GraphMatcher(nn.Module):
     ``feature_norm="l2"`` scales node and edge features to unit length before the
     affinities (cosine similarities, bounded): with raw inner products a few
     high-norm objects dominate M and the leading eigenvector concentrates on them.
-    The paper does not say; "none" is the literal X1 X2^T.
+    The paper does not say; "none" is the literal X1 X2^T. ``edge_balance`` scales
+    Me by n m / (p q), the inverse of the mean number of edge pairs per node pair.
     """
 
     def __init__(self, edge_channels: int, method: str = "egmnet_dt", mu: Union[float, str] = 2.0,
                  iterations: int = 50, normalization: str = "none", tau: float = 50.0,
-                 sinkhorn_iterations: int = 20, feature_norm: str = "l2") -> None:
+                 sinkhorn_iterations: int = 20, feature_norm: str = "l2", edge_balance: bool = True) -> None:
         super().__init__()
+        self.edge_balance = bool(edge_balance)
         method_graph_kind(method)
         if feature_norm not in FEATURE_NORMS:
             raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {feature_norm!r}")
@@ -122,6 +124,10 @@ class GraphMatcher(nn.Module):
         Mp = node_affinity(self._norm(g1.node_feat), self._norm(g2.node_feat), W)
         if METHODS[self.method][1]:
             Me = self.edge_affinity(self._norm(g1.edge_feat), self._norm(g2.edge_feat))
+            if self.edge_balance and Me.numel():
+                # each node pair (i, a) collects deg(i) * deg(a) edge terms but one node term:
+                # divide by the mean count, n m / (p q), so neither term swamps the other
+                Me = Me * (g1.num_nodes * g2.num_nodes / float(Me.shape[0] * Me.shape[1]))
             v = spectral_matching(Mp, Me, g1.edges, g2.edges, self.iterations)
         else:
             v = Mp

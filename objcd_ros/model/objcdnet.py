@@ -76,7 +76,7 @@ class OBJCDNet(nn.Module):
         self.attention = None if self.cfg.segnet else ObjectAttention(C)
         self.matcher = GraphMatcher(C, self.cfg.method, self.cfg.mu, self.cfg.power_iterations,
                                     self.cfg.normalization, self.cfg.tau, self.cfg.sinkhorn_iterations,
-                                    self.cfg.feature_norm)
+                                    self.cfg.feature_norm, self.cfg.edge_balance)
         self.change_net = ChangeNet(C, self.cfg.change_hidden)
 
     # ------------------------------------------------------------------ shared
