@@ -14,6 +14,7 @@ from typing import Any, Iterator, Optional, Sequence
 import cv2
 import numpy as np
 
+from ..imageio import read_image
 from .categories import CATEGORIES
 from .sample import PairSample
 
@@ -143,19 +144,12 @@ def read_meta(root: str | Path) -> dict:
     return json.loads(p.read_text())
 
 
-def _read_image(path: Path, flags: int) -> np.ndarray:
-    img = cv2.imread(str(path), flags)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return img
-
-
 def record_to_sample(root: Path, rec: dict, categories: Sequence[str], load_depth: bool = True) -> PairSample:
     """Build a PairSample from one index record (files read from ``root``)."""
     cat_ids = {c: i for i, c in enumerate(categories)}
     fields: dict[str, Any] = {}
     for v, view in enumerate(rec["views"]):
-        img = _read_image(root / view["image"], cv2.IMREAD_COLOR)
+        img = read_image(root / view["image"], cv2.IMREAD_COLOR)
         objs = view.get("objects", [])
         fields[f"image{v}"] = img
         fields[f"boxes{v}"] = np.array([o["box"] for o in objs], dtype=np.float32).reshape(-1, 4)
@@ -164,11 +158,11 @@ def record_to_sample(root: Path, rec: dict, categories: Sequence[str], load_dept
         fields[f"ids{v}"] = np.array([int(o.get("id", -1)) for o in objs], dtype=np.int64)
         fields[f"K{v}"] = np.array(view["K"], dtype=np.float64)
         if view.get("instances"):
-            fields[f"instances{v}"] = _read_image(root / view["instances"], cv2.IMREAD_UNCHANGED).astype(np.int32)
+            fields[f"instances{v}"] = read_image(root / view["instances"], cv2.IMREAD_UNCHANGED).astype(np.int32)
         if view.get("change_mask"):
-            fields[f"change_mask{v}"] = _read_image(root / view["change_mask"], cv2.IMREAD_UNCHANGED) > 0
+            fields[f"change_mask{v}"] = read_image(root / view["change_mask"], cv2.IMREAD_UNCHANGED) > 0
         if load_depth and view.get("depth"):
-            fields[f"depth{v}"] = _read_image(root / view["depth"], cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+            fields[f"depth{v}"] = read_image(root / view["depth"], cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
     T = rec.get("T_0to1")
     F = rec.get("F")
     meta = {k: rec[k] for k in ("pose_offset", "lighting") if k in rec}

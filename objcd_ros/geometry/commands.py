@@ -4,8 +4,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
 from .estimate import ESTIMATORS, estimate_fundamental
 from .features import FEATURE_KINDS
 
@@ -24,17 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_fundamental)
 
 
-def _read(path: str) -> np.ndarray:
+def _fundamental(args: argparse.Namespace) -> int:
     import cv2
 
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path!r}")
-    return img
+    from ..imageio import read_image
 
-
-def _fundamental(args: argparse.Namespace) -> int:
-    res = estimate_fundamental(_read(args.image0), _read(args.image1), feature=args.feature,
+    res = estimate_fundamental(read_image(args.image0, cv2.IMREAD_UNCHANGED),
+                               read_image(args.image1, cv2.IMREAD_UNCHANGED), feature=args.feature,
                                estimator=args.estimator, threshold=args.threshold,
                                max_features=args.max_features)
     out = {"ok": res.ok, "reason": res.reason, "num_matches": res.num_matches,

@@ -24,15 +24,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_detect_changes)
 
 
-def _read(path: str) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path!r}")
-    return img
-
-
 def _fundamental(args: argparse.Namespace, live: np.ndarray, key: np.ndarray):
     if args.fundamental:
         with open(args.fundamental) as f:
@@ -50,9 +41,10 @@ def _fundamental(args: argparse.Namespace, live: np.ndarray, key: np.ndarray):
 def _detect_changes(args: argparse.Namespace) -> int:
     import cv2
 
+    from ..imageio import read_image
     from .weights import load
 
-    live, key = _read(args.live), _read(args.keyframe)
+    live, key = read_image(args.live), read_image(args.keyframe)
     model = load(args.weights, args.config)
     F, source = _fundamental(args, live, key)
     r = model.infer(live, key, F)
