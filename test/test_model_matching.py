@@ -164,6 +164,13 @@ def test_empty_graphs_give_empty_S():
                      torch.as_tensor(build_graph(np.array([[5.0, 5], [25, 5], [5, 25]]))[1]), torch.rand(6, 4))
     assert m(g0, g3, torch.eye(3)).S.shape == (0, 3)
     assert m(g3, g0, torch.eye(3)).S.shape == (3, 0)
+    dustbin = GraphMatcher(4, normalization="sinkhorn_dustbin")
+    for a, b, shape in ((g0, g3, (1, 4)), (g3, g0, (4, 1))):
+        out = dustbin(a, b, torch.eye(3))
+        assert out.log_assignment.shape == shape and torch.all(out.log_assignment == 0)
+        assert out.S.numel() == 0
+        loss = dustbin_matching_loss(out.log_assignment, torch.zeros(0, 2, dtype=torch.long))
+        assert torch.isfinite(loss)
 
 
 # ---------------------------------------------------------------- parts and losses
@@ -259,3 +266,17 @@ def test_edge_balance_scales_the_edge_term():
     v = spectral_matching(Mp, Me, e1, e2, iterations=50)
     assert torch.allclose(on(g1, g2).S, v / v.max(), atol=1e-6)
     assert not torch.allclose(off(g1, g2).S, on(g1, g2).S, atol=1e-3)
+
+
+def test_masks_of_boxes_cut_by_the_border_keep_their_geometry():
+    from objcd_ros.model.masks import paste_masks
+
+    m = torch.zeros(1, 7, 7)
+    m[0, :, 4:] = 1.0  # right 3/7 of the box
+    box = torch.tensor([[-50.0, 0.0, 50.0, 20.0]])  # left half outside the image
+    mask = paste_masks(m, box, (20, 100))
+    cols = np.nonzero(mask.any(0))[0]
+    # the lit part of the box is x in about [7, 50): nothing at the image border
+    assert 5 <= cols.min() <= 10 and cols.max() == 49
+    inside = paste_masks(m, torch.tensor([[0.0, 0.0, 70.0, 20.0]]), (20, 100))
+    assert np.nonzero(inside.any(0))[0].min() >= 35

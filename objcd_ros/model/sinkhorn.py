@@ -19,6 +19,8 @@ def log_sinkhorn_dustbin(scores: Tensor, bin_score: Tensor, iterations: int = 20
     is shifted so that every real row and column sums to about 1 in probability.
     """
     n, m = scores.shape
+    if n == 0 or m == 0:  # every object of the non-empty side goes to the dustbin
+        return scores.new_zeros((n + 1, m + 1)) + 0.0 * bin_score
     bins0 = bin_score.expand(n, 1)
     bins1 = bin_score.expand(1, m)
     alpha = bin_score.expand(1, 1)
