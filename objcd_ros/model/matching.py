@@ -166,12 +166,12 @@ def mutual_matches(S: Tensor, gamma: float = 0.5, confidence: Optional[Tensor] =
     """
     n, m = S.shape
     if n == 0 or m == 0:
-        return torch.zeros((0, 2), dtype=torch.long), S.new_zeros((0,))
+        return torch.zeros((0, 2), dtype=torch.long, device=S.device), S.new_zeros((0,))
     S = S.detach()
     C = S if confidence is None else confidence.detach()
     j_best = S.argmax(1)
     i_best = S.argmax(0)
-    i = torch.arange(n)
+    i = torch.arange(n, device=S.device)
     keep = (i_best[j_best] == i) & (C[i, j_best] > gamma)
     pairs = torch.stack([i[keep], j_best[keep]], 1)
     return pairs, C[pairs[:, 0], pairs[:, 1]]

@@ -31,8 +31,9 @@ class ObjectChange:
     """One row of an ObjectChangeArray: a live object, or an unmatched keyframe object.
 
     Indices are -1 (and box/class/score None) for the side that has no object.
-    ``confidence`` is S of the match (0.0 when unmatched); ``distance`` the change
-    distance d (NaN when unmatched).
+    ``confidence`` is the matching confidence that gamma was compared with (by
+    default min of the row and column softmax of tau*S, see ``match_confidence``;
+    0.0 when unmatched); ``distance`` the change distance d (NaN when unmatched).
     """
 
     status: ChangeStatus
