@@ -4,14 +4,18 @@ Parts, one file each: ``detector`` (+ ``backbones``), ``attention``, ``graphs``,
 ``affinity``, ``spectral`` (factorized power iteration), ``sinkhorn`` (dustbin
 extension), ``matching`` (EGMNet and baselines), ``change_net``, ``losses``,
 ``masks``; composed in ``objcdnet.OBJCDNet``; ``weights`` saves / loads.
+Names are imported on first use, so ``objcd --help`` does not load torchvision.
 """
-from .config import BACKBONES, ModelConfig
-from .matching import METHODS, GraphMatcher, ObjectGraph, mutual_matches
-from .objcdnet import OBJCDNet, EncodedView, image_to_tensor
-from .result import ChangeResult, Detections, ObjectChange
-from .status import ChangeStatus
-from .weights import WeightsError, load, save
+from __future__ import annotations
 
-__all__ = ["BACKBONES", "ChangeResult", "ChangeStatus", "Detections", "EncodedView", "GraphMatcher",
-           "METHODS", "ModelConfig", "OBJCDNet", "ObjectChange", "ObjectGraph", "WeightsError",
-           "image_to_tensor", "load", "mutual_matches", "save"]
+from .._lazy import lazy_exports
+
+_EXPORTS = {
+    "BACKBONES": "config", "ModelConfig": "config", "METHODS": "matching",
+    "GraphMatcher": "matching", "ObjectGraph": "matching", "mutual_matches": "matching",
+    "OBJCDNet": "objcdnet", "EncodedView": "objcdnet", "image_to_tensor": "objcdnet",
+    "ChangeResult": "result", "Detections": "result", "ObjectChange": "result",
+    "ChangeStatus": "status", "WeightsError": "weights", "load": "weights", "save": "weights",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
