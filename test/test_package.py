@@ -77,3 +77,11 @@ def test_core_imports_no_rclpy():
             "bad = [m for m in sys.modules if m.startswith('rclpy')]; print(bad); sys.exit(bool(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_cli_parser_does_not_load_torch():
+    code = ("import sys, objcd_ros.cli as c; c.build_parser(); "
+            "bad = [m for m in ('torch', 'torchvision', 'rclpy') if m in sys.modules]; "
+            "print(bad); sys.exit(bool(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
