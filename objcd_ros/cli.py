@@ -41,7 +41,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
+    except (OSError, ValueError) as exc:  # user errors: one clear line, no traceback
         print(f"objcd {args.command}: error: {exc}", file=sys.stderr)
         return 1
 

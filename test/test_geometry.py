@@ -247,3 +247,43 @@ def test_half_resolution_features_keep_full_resolution_coordinates():
     assert np.median(symmetric_epipolar_distance(res.F, x0[keep], x1[keep])) < 1.0
     with pytest.raises(ValueError, match="scale"):
         extract_features(img0, scale=1.5)
+
+
+def _dense_reference_matches(f0, f1, ratio=0.8):
+    """The former full-matrix matcher, kept here as the reference the blocked one must equal."""
+    d0, d1 = f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32)
+    dist = (d0 * d0).sum(1)[:, None] + (d1 * d1).sum(1)[None, :] - 2.0 * (d0 @ d1.T)
+    np.maximum(dist, 0.0, out=dist)
+    rows = np.arange(len(d0))
+    best, back = dist.argmin(1), dist.argmin(0)
+    first = np.sqrt(dist[rows, best])
+    dist[rows, best] = np.inf
+    keep = (first < ratio * np.sqrt(dist.min(1))) & (back[best] == rows)
+    return f0.keypoints[keep], f1.keypoints[best[keep]]
+
+
+@pytest.mark.parametrize("block", [1 << 22, 5000, 1])
+def test_blocked_matching_equals_the_full_distance_matrix(monkeypatch, block):
+    from objcd_ros.geometry import features as feats
+
+    _, _, img0, img1 = _two_views(3, pose(yaw_deg=8, t=(0.5, 0, 0.3)))
+    f0, f1 = extract_features(img0), extract_features(img1)
+    assert len(f0) > 500 and len(f1) > 500
+    ref0, ref1 = _dense_reference_matches(f0, f1)
+    # a small block forces many row blocks (1: one row at a time)
+    orig = feats._nearest_two
+    monkeypatch.setattr(feats, "_nearest_two", lambda a, b: orig(a, b, block_elements=block))
+    m0, m1 = feats.match_features(f0, f1)
+    assert len(ref0) > 100
+    np.testing.assert_array_equal(m0, ref0)
+    np.testing.assert_array_equal(m1, ref1)
+
+
+def test_estimator_refuses_nonpositive_threshold_and_feature_count():
+    _, _, img0, img1 = _two_views(3, pose(yaw_deg=8, t=(0.5, 0, 0.3)))
+    for kw in ({"threshold": 0.0}, {"threshold": -1.0}, {"threshold": float("nan")},
+               {"max_features": 0}, {"max_features": -5}):
+        with pytest.raises(ValueError, match="threshold|max_features"):
+            estimate_fundamental(img0, img1, **kw)
+    with pytest.raises(ValueError, match="max_features"):
+        extract_features(img0, max_features=0)

@@ -21,7 +21,7 @@ def test_objcd_fundamental_reports_unreadable_file_without_traceback(tmp_path):
     out = subprocess.run([str(BIN / "objcd"), "fundamental", str(tmp_path / "a.png"),
                           str(tmp_path / "b.png")], capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
-    assert "cannot read image" in out.stderr and "Traceback" not in out.stderr
+    assert "no such image file" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_objcd_fundamental_on_image_files(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth-bag", help="write a rosbag2 of a map run and a live run with changes",
                        description="Render a drive along a synthetic street: a map run (keyframes) "
                                    "and a later live run at 10 Hz, plus a ground-truth JSON sidecar.")
-    p.add_argument("--out", required=True, help="output bag folder (must not exist)")
+    p.add_argument("--out", required=True, help="output bag folder (must not exist; its parent must)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="384x192", help="image size WxH (default 384x192)")
@@ -100,6 +101,9 @@ def _synth_bag(args: argparse.Namespace) -> int:
     from .camera import parse_size
 
     w, h = parse_size(args.size)
+    for what, path in (("--out", args.out), ("--sidecar", args.sidecar)):
+        if path and not Path(path).resolve().parent.is_dir():
+            raise ValueError(f"{what} {path}: folder {Path(path).resolve().parent} does not exist")
     cfg = BagConfig(width=w, height=h, live_frames=args.live_frames, keyframe_spacing=args.keyframe_spacing,
                     speed=args.speed, seed=args.seed, storage=args.storage)
     try:

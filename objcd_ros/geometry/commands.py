@@ -3,9 +3,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 from .estimate import ESTIMATORS, estimate_fundamental
 from .features import FEATURE_KINDS
+
+MIN_FEATURES = 8  # F needs eight correspondences
+MAX_FEATURES = 100_000  # matching memory is bounded, but time grows with the square
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,9 +21,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("image1")
     p.add_argument("--feature", choices=FEATURE_KINDS, default="rootsift")
     p.add_argument("--estimator", choices=ESTIMATORS, default="poselib")
-    p.add_argument("--threshold", type=float, default=1.0, help="inlier epipolar error, px")
-    p.add_argument("--max-features", type=int, default=2000)
+    p.add_argument("--threshold", type=float, default=1.0, help="inlier epipolar error, px (> 0)")
+    p.add_argument("--max-features", type=int, default=2000,
+                   help=f"features per image, {MIN_FEATURES}..{MAX_FEATURES} (default 2000)")
     p.set_defaults(func=_fundamental)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if not (math.isfinite(args.threshold) and args.threshold > 0):
+        raise ValueError(f"--threshold must be a positive number of pixels, got {args.threshold:g}")
+    if not MIN_FEATURES <= args.max_features <= MAX_FEATURES:
+        raise ValueError(f"--max-features must be in {MIN_FEATURES}..{MAX_FEATURES}, got {args.max_features}")
 
 
 def _fundamental(args: argparse.Namespace) -> int:
@@ -27,6 +39,7 @@ def _fundamental(args: argparse.Namespace) -> int:
 
     from ..imageio import read_image
 
+    _check_args(args)
     res = estimate_fundamental(read_image(args.image0, cv2.IMREAD_UNCHANGED),
                                read_image(args.image1, cv2.IMREAD_UNCHANGED), feature=args.feature,
                                estimator=args.estimator, threshold=args.threshold,

@@ -6,6 +6,7 @@ image: every failure is an ``FundamentalEstimate`` with ``ok=False`` and a reaso
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -90,6 +91,10 @@ def estimate_fundamental(
         raise ValueError(f"unknown estimator {estimator!r}; choose one of {ESTIMATORS}")
     if not 0 < scale <= 1:
         raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if not (math.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold must be a positive number of pixels, got {threshold}")
+    if int(max_features) < 1:
+        raise ValueError(f"max_features must be >= 1, got {max_features}")
     try:
         f0 = features0 if features0 is not None else _extract(img0, "img0", feature, max_features, scale)
         f1 = features1 if features1 is not None else _extract(img1, "img1", feature, max_features, scale)

@@ -66,6 +66,8 @@ def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: in
     """
     if not 0 < scale <= 1:
         raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if int(max_features) < 1:
+        raise ValueError(f"max_features must be >= 1, got {max_features}")
     gray = to_gray(image)
     h, w = gray.shape
     det = _detector(kind, max_features)
@@ -90,11 +92,19 @@ def extract_features(image: np.ndarray, kind: str = "rootsift", max_features: in
     return Features(kind, pts, desc, (w, h))
 
 
-def _nearest_two(f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+MATCH_BLOCK_ELEMENTS = 1 << 22
+"""Distance-matrix entries computed at once in float matching (16 MB of float32):
+memory stays bounded however many features there are."""
+
+
+def _nearest_two(f0: Features, f1: Features,
+                 block_elements: int = MATCH_BLOCK_ELEMENTS) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For each descriptor of f0: best index in f1, best and second distance; and f1 -> f0 best.
 
-    Float descriptors: one BLAS distance matrix. ORB: OpenCV's popcount Hamming
-    matcher, which beats unpacking bits into a matrix product.
+    Float descriptors: BLAS distance products over blocks of f0's rows, at most
+    ``block_elements`` entries each (the full N0 x N1 matrix would grow with the
+    square of the feature count). ORB: OpenCV's popcount Hamming matcher, which
+    beats unpacking bits into a matrix product.
     """
     if f0.kind == "orb":
         bf = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -107,14 +117,30 @@ def _nearest_two(f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray, np
             back[m.queryIdx] = m.trainIdx
         return best, d1, d2, back
     d0, d1_ = f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32)
-    dist = (d0 * d0).sum(1)[:, None] + (d1_ * d1_).sum(1)[None, :] - 2.0 * (d0 @ d1_.T)
-    np.maximum(dist, 0.0, out=dist)
-    rows = np.arange(dist.shape[0])
-    best = dist.argmin(1)
-    back = dist.argmin(0)
-    first = np.sqrt(dist[rows, best])
-    dist[rows, best] = np.inf
-    return best, first, np.sqrt(dist.min(1)), back
+    n0, n1 = len(d0), len(d1_)
+    sq0, sq1 = (d0 * d0).sum(1), (d1_ * d1_).sum(1)
+    best = np.empty(n0, np.int64)
+    first = np.empty(n0, np.float32)
+    second = np.empty(n0, np.float32)
+    back = np.zeros(n1, np.int64)
+    back_d = np.full(n1, np.inf, np.float32)
+    step = max(1, block_elements // max(1, n1))
+    for s in range(0, n0, step):
+        e = min(n0, s + step)
+        dist = sq0[s:e, None] + sq1[None, :] - 2.0 * (d0[s:e] @ d1_.T)
+        np.maximum(dist, 0.0, out=dist)
+        rows = np.arange(e - s)
+        col_best = dist.argmin(0)
+        col_d = dist[col_best, np.arange(n1)]
+        better = col_d < back_d  # strict: the first (lowest) row index wins ties, as argmin does
+        back[better] = col_best[better] + s
+        back_d[better] = col_d[better]
+        b = dist.argmin(1)
+        best[s:e] = b
+        first[s:e] = dist[rows, b]
+        dist[rows, b] = np.inf
+        second[s:e] = dist.min(1)
+    return best, np.sqrt(first), np.sqrt(second), back
 
 
 def match_features(f0: Features, f1: Features, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:

@@ -24,29 +24,67 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_detect_changes)
 
 
-def _fundamental(args: argparse.Namespace, live: np.ndarray, key: np.ndarray):
-    if args.fundamental:
-        with open(args.fundamental) as f:
+def _read_fundamental(path: str) -> np.ndarray:
+    """F from a JSON file (a 3x3 list or {"F": 3x3}); every problem is a ValueError naming the file."""
+    try:
+        with open(path) as f:
             data = json.load(f)
-        F = np.asarray(data["F"] if isinstance(data, dict) else data, dtype=np.float64)
-        if F.shape != (3, 3):
-            raise ValueError(f"{args.fundamental}: F must be 3x3, got shape {F.shape}")
-        return F, "file"
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--fundamental file not found: {path}") from None
+    except OSError as exc:
+        raise ValueError(f"cannot read --fundamental file {path}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if isinstance(data, dict):
+        if "F" not in data:
+            raise ValueError(f"{path}: expected a 3x3 list or an object with key \"F\", "
+                             f"got keys {sorted(data)}")
+        data = data["F"]
+    try:
+        F = np.asarray(data, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: F must be a 3x3 list of numbers") from None
+    if F.shape != (3, 3):
+        raise ValueError(f"{path}: F must be 3x3, got shape {F.shape}")
+    if not np.all(np.isfinite(F)):
+        raise ValueError(f"{path}: F contains NaN or infinity")
+    if not np.any(F):
+        raise ValueError(f"{path}: F is all zeros")
+    return F
+
+
+def _estimated_fundamental(live: np.ndarray, key: np.ndarray):
     from ..geometry import estimate_fundamental
 
     est = estimate_fundamental(key, live)  # image 0 = keyframe, image 1 = live
     return (est.F, "estimated") if est.ok else (None, f"none ({est.reason})")
 
 
+def _check_paths(args: argparse.Namespace) -> None:
+    """Fail on missing inputs before the slow imports (torch)."""
+    from pathlib import Path
+
+    weights = Path(args.weights)
+    if not weights.is_file():
+        raise FileNotFoundError(f"weights file not found: {weights}")
+    config = Path(args.config) if args.config else weights.with_suffix(".yaml")
+    if not config.is_file():
+        raise FileNotFoundError(f"model config not found: {config}"
+                                + ("" if args.config else " (expected beside the weights; or pass --config)"))
+
+
 def _detect_changes(args: argparse.Namespace) -> int:
     import cv2
 
     from ..imageio import read_image
-    from .weights import load
 
+    _check_paths(args)
+    F_file = _read_fundamental(args.fundamental) if args.fundamental else None
     live, key = read_image(args.live), read_image(args.keyframe)
+    from .weights import load  # imports torch: after the cheap checks
+
     model = load(args.weights, args.config)
-    F, source = _fundamental(args, live, key)
+    F, source = (F_file, "file") if F_file is not None else _estimated_fundamental(live, key)
     r = model.infer(live, key, F)
     num = lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else x  # noqa: E731
     box = lambda b: None if b is None else [round(float(v), 1) for v in b]  # noqa: E731
