@@ -13,29 +13,31 @@
 
   <buildtool_depend>ament_python</buildtool_depend>
 
+  <!-- ROS packages the nodes use. No RMW is named: the middleware is the user's choice. -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>builtin_interfaces</exec_depend>
-  <exec_depend>rmw_fastrtps_cpp</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>vision_msgs</exec_depend>
   <exec_depend>objcd_msgs</exec_depend>
+
+  <!-- Python packages with rosdep keys. The others (torch, torchvision, poselib,
+       safetensors, rosbags; for tests mcap, mcap-ros2-support, pygmtools) have no
+       rosdep key and come from requirements.txt / requirements-test.txt with pip,
+       see README "Inside a ROS 2 Jazzy colcon workspace". -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- Not in rosdep's keys: installed with pip (see README). -->
-  <exec_depend>python3-torch</exec_depend>
-  <exec_depend>python3-torchvision</exec_depend>
-  <exec_depend>python3-poselib-pip</exec_depend>
-  <exec_depend>python3-safetensors-pip</exec_depend>
-  <exec_depend>python3-rosbags-pip</exec_depend>
-  <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-mcap-ros2-support-pip</test_depend>
+  <test_depend>ament_index_python</test_depend>
+  <!-- the DDS tests run over Fast DDS (Jazzy's default RMW) -->
+  <test_depend>rmw_fastrtps_cpp</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth-bag", help="write a rosbag2 of a map run and a live run with changes",
                        description="Render a drive along a synthetic street: a map run (keyframes) "
                                    "and a later live run at 10 Hz, plus a ground-truth JSON sidecar.")
-    p.add_argument("--out", required=True, help="output bag folder (must not exist; its parent must)")
+    p.add_argument("--out", required=True, help="output bag folder (must not exist)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="384x192", help="image size WxH (default 384x192)")
