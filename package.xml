@@ -21,11 +21,13 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>vision_msgs</exec_depend>
   <exec_depend>objcd_msgs</exec_depend>
 
   <!-- Python packages with rosdep keys. The others (torch, torchvision, poselib,
-       safetensors, rosbags; for tests mcap, mcap-ros2-support, pygmtools) have no
+       safetensors, rosbags, lz4 and zstandard for MCAP chunks; for tests mcap, mcap-ros2-support, pygmtools) have no
        rosdep key and come from requirements.txt / requirements-test.txt with pip,
        see README "Inside a ROS 2 Jazzy colcon workspace". -->
   <exec_depend>python3-numpy</exec_depend>
@@ -35,7 +37,6 @@
   <exec_depend>python3-tqdm</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>ament_index_python</test_depend>
   <!-- the DDS tests run over Fast DDS (Jazzy's default RMW) -->
   <test_depend>rmw_fastrtps_cpp</test_depend>
 

@@ -25,6 +25,8 @@ DATA_FILES = [
     (f"share/{PACKAGE}", files("package.xml") + files("LICENSE")),
     (f"share/{PACKAGE}/launch", files("launch/*.launch.py")),
     (f"share/{PACKAGE}/config", files("config/*.yaml")),
+    (f"share/{PACKAGE}/config/train", files("config/train/*.yaml")),
+    (f"share/{PACKAGE}/models", files(f"{PACKAGE}/models/*.safetensors") + files(f"{PACKAGE}/models/*.yaml")),
 ]
 
 # files inside the Python package (found with importlib.resources at run time)
