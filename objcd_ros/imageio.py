@@ -58,6 +58,18 @@ def _jpeg_size(data: bytes) -> Optional[tuple[int, int]]:
     return None
 
 
+_LOG_LEVEL_ERROR = 2  # cv::utils::logging::LOG_LEVEL_ERROR
+
+
+def _opencv_log_level():
+    """(get, set) of OpenCV's log level: cv2.utils.logging in 4.12+, cv2.* before; None if neither."""
+    logging = getattr(getattr(cv2, "utils", None), "logging", None)
+    for mod in (logging, cv2):
+        if mod is not None and hasattr(mod, "getLogLevel") and hasattr(mod, "setLogLevel"):
+            return mod.getLogLevel, mod.setLogLevel
+    return None
+
+
 def header_size(data: bytes) -> Optional[tuple[int, int]]:
     """(width, height) that a PNG, JPEG or BMP header claims; None for other formats."""
     return _png_size(data[:32]) or _bmp_size(data[:32]) or _jpeg_size(data)
@@ -90,15 +102,18 @@ def read_image(path: Union[str, Path], flags: int = cv2.IMREAD_COLOR,
         if w * h > max_pixels:
             raise ValueError(f"image {str(p)!r} claims {w}x{h} pixels, more than the "
                              f"{max_pixels} this reader decodes")
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # no "[ WARN] ..." lines: ours says it
+    quiet = _opencv_log_level()
+    level = quiet[0]() if quiet else None
+    if quiet:
+        quiet[1](_LOG_LEVEL_ERROR)  # no "[ WARN] ..." lines from the decoder: our message says it
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error as exc:
         detail = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
         raise ValueError(f"cannot decode image {str(p)!r}: {detail}") from None
     finally:
-        cv2.utils.logging.setLogLevel(level)
+        if quiet:
+            quiet[1](level)
     if img is None:
         raise ValueError(f"cannot decode image {str(p)!r}: not an image format OpenCV reads, "
                          "or the file is damaged")
