@@ -142,6 +142,15 @@ def test_detect_changes_checks_paths_before_importing_torch(tmp_path):
     _one_line_error(out, "w.yaml")
 
 
+@pytest.mark.parametrize("flag,name,needle", [("--live-mask", "no/such/dir/m.png", "does not exist"),
+                                              ("--keyframe-mask", "m.xyz", "cannot write")])
+def test_detect_changes_checks_mask_outputs_first(tmp_path, capsys, flag, name, needle):
+    a = _png(tmp_path)
+    rc = main(["detect-changes", str(a), str(a), "--weights", str(_fake_weights(tmp_path)), flag, str(tmp_path / name)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and needle in err[0] and flag in err[0], err
+
+
 def test_synth_bag_refuses_a_missing_parent_folder(tmp_path, capsys):
     out = tmp_path / "no" / "such" / "bag"
     assert main(["synth-bag", "--out", str(out), "--live-frames", "1"]) == 1

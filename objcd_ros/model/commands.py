@@ -61,7 +61,7 @@ def _estimated_fundamental(live: np.ndarray, key: np.ndarray):
 
 
 def _check_paths(args: argparse.Namespace) -> None:
-    """Fail on missing inputs before the slow imports (torch)."""
+    """Fail on missing inputs and unwritable outputs before the slow imports (torch)."""
     from pathlib import Path
 
     weights = Path(args.weights)
@@ -71,6 +71,13 @@ def _check_paths(args: argparse.Namespace) -> None:
     if not config.is_file():
         raise FileNotFoundError(f"model config not found: {config}"
                                 + ("" if args.config else " (expected beside the weights; or pass --config)"))
+    import cv2
+
+    for flag, out in (("--live-mask", args.live_mask), ("--keyframe-mask", args.keyframe_mask)):
+        if out and not Path(out).resolve().parent.is_dir():
+            raise ValueError(f"{flag} {out}: folder {Path(out).resolve().parent} does not exist")
+        if out and not cv2.haveImageWriter(out):
+            raise ValueError(f"{flag} {out}: OpenCV cannot write this file type (use .png)")
 
 
 def _detect_changes(args: argparse.Namespace) -> int:
