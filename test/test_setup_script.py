@@ -34,6 +34,9 @@ def _copy_root(dst: Path) -> Path:
         (dst / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, dst / rel)
     shutil.copytree(ROOT / "interfaces", dst / "interfaces")
+    for script in ("scripts/test", "scripts/demo", ".ci/run"):
+        (dst / script).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / script, dst / script)
     return dst
 
 
@@ -63,13 +66,14 @@ def test_missing_input_file_is_named(tmp_path):
     assert not venv.exists()
 
 
-def test_started_through_a_symlink_it_uses_the_real_checkout(tmp_path):
+@pytest.mark.parametrize("script", ["scripts/setup.sh", "scripts/test", "scripts/demo", ".ci/run"])
+def test_started_through_a_symlink_it_uses_the_real_checkout(tmp_path, script):
     root = _copy_root(tmp_path / "root")
-    (root / "requirements-test.txt").unlink()  # so it stops at the input check and says where it looked
+    (root / "requirements-test.txt").unlink()  # so set-up stops at the input check and says where it looked
     link_dir = tmp_path / "elsewhere" / "bin"
     link_dir.mkdir(parents=True)
-    (link_dir / "objcd-setup").symlink_to(root / "scripts" / "setup.sh")
-    out = subprocess.run([str(link_dir / "objcd-setup")], env=_env(tmp_path / "venv"),
+    (link_dir / "linked").symlink_to(root / script)
+    out = subprocess.run([str(link_dir / "linked")], env=_env(tmp_path / "venv"),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
     assert f"missing in {root}: requirements-test.txt" in out.stderr, out.stderr
