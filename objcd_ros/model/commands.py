@@ -64,11 +64,11 @@ def _check_paths(args: argparse.Namespace) -> None:
     """Fail on missing inputs and unwritable outputs before the slow imports (torch)."""
     from pathlib import Path
 
-    weights = Path(args.weights)
-    if not weights.is_file():
+    weights = Path(args.weights) if args.weights else None
+    if weights is not None and not weights.is_file():
         raise FileNotFoundError(f"weights file not found: {weights}")
-    config = Path(args.config) if args.config else weights.with_suffix(".yaml")
-    if not config.is_file():
+    config = Path(args.config) if args.config else (weights.with_suffix(".yaml") if weights else None)
+    if config is not None and not config.is_file():
         raise FileNotFoundError(f"model config not found: {config}"
                                 + ("" if args.config else " (expected beside the weights; or pass --config)"))
     import cv2
