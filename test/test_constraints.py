@@ -89,7 +89,7 @@ def _requires_dist(name: str, version: str, tmp: Path) -> list[str]:
 
 
 def test_jazzy_constraints_agree_with_every_pinned_package(tmp_path):
-    reqs = _reqs("requirements.txt")
+    reqs = _reqs("requirements.txt") + _reqs("requirements-test.txt")
     jazzy = _exact(_reqs("constraints-jazzy.txt"))
     assert jazzy["numpy"].startswith("1.26.")  # Ubuntu 24.04's python3-numpy (the ABI of apt ROS)
     pins = {**_exact(reqs), **jazzy}
@@ -114,7 +114,8 @@ def test_jazzy_constraints_agree_with_every_pinned_package(tmp_path):
 def test_jazzy_constraints_resolve_with_pip_for_python_3_12(tmp_path):
     cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", *_pip_target_args(),
            "--target", str(tmp_path / "t"), "--report", str(tmp_path / "r.json"),
-           "-r", str(ROOT / "requirements.txt"), "-c", str(ROOT / "constraints-jazzy.txt")]
+           "-r", str(ROOT / "requirements.txt"), "-r", str(ROOT / "requirements-test.txt"),
+           "-c", str(ROOT / "constraints-jazzy.txt")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stderr[-3000:]
     got = {canonicalize_name(i["metadata"]["name"]): i["metadata"]["version"]
