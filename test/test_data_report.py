@@ -29,7 +29,7 @@ def test_report_counts_match_the_samples(report_and_samples):
     assert allst.matched_pairs == sum(len(s.matches) for s in samples)
     assert sum(allst.categories.values()) == sum(allst.objects)
     text = format_report(stats, ds.categories)
-    assert text.count("\n| #") == 2 and "| car |" in text
+    assert text.count("\n| #") == 6 and "| car |" in text  # three per-set tables
 
 
 def test_trivial_matchers_fall_from_set1_to_set4(report_and_samples):

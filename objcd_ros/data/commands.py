@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--density", type=float, default=1.0, help="object density factor")
     p.add_argument("--town", type=int, choices=(0, 1, 2), default=0,
                    help="texture set: 0 all (default); 1 and 2 disjoint halves, e.g. train on 1, test on 2")
+    p.add_argument("--reuse", default="paper",
+                   help="share of objects that are catalogue models (look-alikes): low, paper (default), "
+                        "high or a number in [0, 1]; 0 makes every object unique (benchmark v1)")
+    p.add_argument("--no-clutter", action="store_true", help="no trees, hedges, pillars or awnings")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_synth)
@@ -78,8 +82,11 @@ def _synth(args: argparse.Namespace) -> int:
     w, h = parse_size(args.size)
     if args.pairs < 1:
         raise ValueError("--pairs must be >= 1")
+    from .catalogue import parse_reuse
+
+    reuse = parse_reuse(args.reuse)
     cfg = SynthConfig(width=w, height=h, min_area=args.min_area, shares=_shares(args.changes),
-                      density=args.density, town=args.town)
+                      density=args.density, town=args.town, reuse=reuse, clutter=not args.no_clutter)
     gen = {"seed": args.seed, "sets": list(sets), "start": args.start, **cfg.as_dict()}
     t0 = time.perf_counter()
     try:
@@ -112,9 +119,21 @@ def _synth_bag(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from .dataset import load_dataset
-    from .report import compute_report, format_report
+    from pathlib import Path
 
+    from .dataset import INDEX_FILE, load_dataset
+    from .report import compute_report, format_report
+    from .validate import validate_dataset
+
+    if not (Path(args.dir) / INDEX_FILE).is_file():
+        raise FileNotFoundError(f"{Path(args.dir) / INDEX_FILE} not found (is {args.dir} a dataset?)")
+    # malformed data: the validator's FILE:LINE: FIELD: message lines, never a traceback
+    problems = validate_dataset(args.dir, check_pixels=False, check_files=False)
+    if problems:
+        for p in problems[:50]:
+            print(p, file=sys.stderr)
+        print(f"{args.dir}: {len(problems)} problem(s); run `objcd validate {args.dir}`", file=sys.stderr)
+        return 1
     ds = load_dataset(args.dir)
     print(format_report(compute_report(ds, args.limit), ds.categories))
     return 0

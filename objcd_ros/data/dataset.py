@@ -19,7 +19,8 @@ from .categories import CATEGORIES
 from .sample import PairSample
 
 FORMAT_NAME = "objcd-pairs"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2 adds per-object "reason" and per-view "ignore"; version 1 is still read
+READ_VERSIONS = (1, 2)
 META_FILE = "dataset.json"
 INDEX_FILE = "pairs.jsonl"
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -73,7 +74,9 @@ class DatasetWriter:
         views = []
         for v in (0, 1):
             if v == 0 and self._shares_view0(s):
-                views.append(dict(self._last_view0[1]))
+                rec = dict(self._last_view0[1])  # same files; the reasons depend on view 1
+                rec["objects"] = self._objects(s, v)
+                views.append(rec)
                 continue
             img = getattr(s, f"image{v}")
             stem = f"{s.pair_id}_{v}"
@@ -93,22 +96,18 @@ class DatasetWriter:
                 rec["depth"] = f"depth/{stem}.png"
                 mm = np.round(depth * 1000.0)
                 _write_png(self.root / rec["depth"], np.where(mm <= 65535, mm, 0).astype(np.uint16))
-            ids = getattr(s, f"ids{v}")
-            areas = s.meta.get(f"areas{v}")
-            kinds = s.meta.get(f"change{v}")
-            objs = []
-            for i, (box, lab, ch) in enumerate(zip(getattr(s, f"boxes{v}"), getattr(s, f"labels{v}"),
-                                                   getattr(s, f"changed{v}"))):
-                o: dict[str, Any] = {"category": s.categories[int(lab)] if s.categories else CATEGORIES[int(lab)],
-                                     "box": _round(box, 2), "changed": bool(ch)}
-                if ids is not None:
-                    o["id"] = int(ids[i])
-                if areas is not None:
-                    o["area"] = int(areas[i])
-                if kinds is not None:
-                    o["change"] = kinds[i]
-                objs.append(o)
-            rec["objects"] = objs
+            rec["objects"] = self._objects(s, v)
+            ign = getattr(s, f"ignore{v}")
+            if ign is not None:
+                iids, iar = getattr(s, f"ignore_ids{v}"), s.meta.get(f"ignore_areas{v}")
+                rec["ignore"] = []
+                for i, box in enumerate(ign):
+                    g: dict[str, Any] = {"box": _round(box, 2)}
+                    if iids is not None:
+                        g["id"] = int(iids[i])
+                    if iar is not None:
+                        g["area"] = int(iar[i])
+                    rec["ignore"].append(g)
             views.append(rec)
             if v == 0:
                 self._last_view0 = (s, rec)
@@ -125,6 +124,28 @@ class DatasetWriter:
         return record
 
 
+    @staticmethod
+    def _objects(s: PairSample, v: int) -> list[dict]:
+        ids = getattr(s, f"ids{v}")
+        areas = s.meta.get(f"areas{v}")
+        kinds = s.meta.get(f"change{v}")
+        reasons = getattr(s, f"reasons{v}")
+        objs = []
+        for i, (box, lab, ch) in enumerate(zip(getattr(s, f"boxes{v}"), getattr(s, f"labels{v}"),
+                                               getattr(s, f"changed{v}"))):
+            o: dict[str, Any] = {"category": s.categories[int(lab)] if s.categories else CATEGORIES[int(lab)],
+                                 "box": _round(box, 2), "changed": bool(ch)}
+            if ids is not None:
+                o["id"] = int(ids[i])
+            if areas is not None:
+                o["area"] = int(areas[i])
+            if kinds is not None:
+                o["change"] = kinds[i]
+            if reasons is not None and reasons[i]:
+                o["reason"] = reasons[i]
+            objs.append(o)
+        return objs
+
     def _shares_view0(self, s: PairSample) -> bool:
         """True when s's view 0 is the previous sample's (same render): reuse its files."""
         if self._last_view0 is None:
@@ -140,14 +161,17 @@ def read_meta(root: str | Path) -> dict:
     """dataset.json of a dataset (defaults to the built-in categories if absent)."""
     p = Path(root) / META_FILE
     if not p.exists():
-        return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "categories": list(CATEGORIES)}
+        return {"format": FORMAT_NAME, "version": 1, "categories": list(CATEGORIES)}  # no reasons known
     return json.loads(p.read_text())
 
 
-def record_to_sample(root: Path, rec: dict, categories: Sequence[str], load_depth: bool = True) -> PairSample:
+def record_to_sample(root: Path, rec: dict, categories: Sequence[str], load_depth: bool = True,
+                     version: int = FORMAT_VERSION) -> PairSample:
     """Build a PairSample from one index record (files read from ``root``)."""
     cat_ids = {c: i for i, c in enumerate(categories)}
     fields: dict[str, Any] = {}
+    # reasons are known for version-2 data (an object without one is matched)
+    with_reasons = version >= 2 or any("reason" in o for view in rec["views"] for o in view.get("objects", []))
     for v, view in enumerate(rec["views"]):
         img = read_image(root / view["image"], cv2.IMREAD_COLOR)
         objs = view.get("objects", [])
@@ -163,6 +187,12 @@ def record_to_sample(root: Path, rec: dict, categories: Sequence[str], load_dept
             fields[f"change_mask{v}"] = read_image(root / view["change_mask"], cv2.IMREAD_UNCHANGED) > 0
         if load_depth and view.get("depth"):
             fields[f"depth{v}"] = read_image(root / view["depth"], cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+        if with_reasons:
+            fields[f"reasons{v}"] = tuple(str(o.get("reason", "")) for o in objs)
+        if "ignore" in view:
+            ign = view["ignore"] or []
+            fields[f"ignore{v}"] = np.array([g["box"] for g in ign], dtype=np.float32).reshape(-1, 4)
+            fields[f"ignore_ids{v}"] = np.array([int(g.get("id", -1)) for g in ign], dtype=np.int64)
     T = rec.get("T_0to1")
     F = rec.get("F")
     meta = {k: rec[k] for k in ("pose_offset", "lighting") if k in rec}
@@ -182,6 +212,7 @@ class Dataset:
         if not index.exists():
             raise FileNotFoundError(f"{index} not found (is {self.root} a dataset? run `objcd validate`)")
         self.meta = read_meta(self.root)
+        self.version = int(self.meta.get("version", 1)) if isinstance(self.meta.get("version", 1), int) else 1
         self.categories: tuple[str, ...] = tuple(self.meta.get("categories", CATEGORIES))
         self.records = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
         self.load_depth = load_depth
@@ -190,7 +221,7 @@ class Dataset:
         return len(self.records)
 
     def __getitem__(self, i: int) -> PairSample:
-        return record_to_sample(self.root, self.records[i], self.categories, self.load_depth)
+        return record_to_sample(self.root, self.records[i], self.categories, self.load_depth, self.version)
 
     def __iter__(self) -> Iterator[PairSample]:
         for i in range(len(self)):

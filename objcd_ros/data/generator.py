@@ -11,15 +11,22 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Iterator, Sequence
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
 from ..geometry import fundamental_from_poses, relative_pose
 from .camera import PoseOffset, camera_pose, intrinsics, sample_offset
 from .categories import CATEGORIES, CATEGORY_IDS
-from .render import PlacedScene, RenderResult, place_scene, render_view
+from .catalogue import DEFAULT_REUSE, parse_reuse
+from .render import NEAR, PlacedScene, RenderResult, place_scene, render_view
 from .sample import PairSample
 from .scene import ADDED, REMOVED, REPLACED, ChangeShares, Scene, generate_scene
+
+# why an annotated object has no partner in the other view
+OUT_OF_VIEW, OCCLUDED, TOO_SMALL, REASON_REMOVED, REASON_ADDED = (
+    "out_of_view", "occluded", "too_small", "removed", "added")
+REASONS = (OUT_OF_VIEW, OCCLUDED, TOO_SMALL, REASON_REMOVED, REASON_ADDED)
 
 
 @dataclass
@@ -36,10 +43,13 @@ class SynthConfig:
     noise: float = 0.02
     x_range: tuple[float, float] = (1.0, 75.0)
     town: int = 0  # 0: all textures; 1 / 2: disjoint texture halves (train / test "maps")
+    reuse: float | str = DEFAULT_REUSE  # catalogue reuse: low / paper / high or a number in [0, 1]
+    clutter: bool = True  # trees, hedges, shop-front pillars and awnings (not annotated)
 
     def as_dict(self) -> dict:
         d = asdict(self)
         d["x_range"] = list(self.x_range)
+        d["reuse_level"] = parse_reuse(self.reuse)
         return d
 
 
@@ -60,23 +70,95 @@ class ViewAnnotation:
     ids: np.ndarray
     boxes: np.ndarray
     areas: np.ndarray
+    # visible but below the annotation threshold: ignore regions
+    ignore_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    ignore_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
+    ignore_areas: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def annotate_view(instances: np.ndarray, min_area: int, min_side: int) -> ViewAnnotation:
-    """Visible objects of an instance map: ids, boxes from visible pixels, pixel areas."""
+    """Visible objects of an instance map: ids, boxes from visible pixels, pixel areas.
+
+    Objects with visible pixels below ``min_area`` or ``min_side`` go to the
+    ignore lists (same box convention).
+    """
     areas = np.bincount(instances.ravel())
-    ids, boxes, out_areas = [], [], []
+    out: tuple[list, ...] = ([], [], [], [], [], [])
     for i, sl in enumerate(ndimage.find_objects(instances), start=1):
-        if sl is None or i >= len(areas) or areas[i] < min_area:
+        if sl is None or i >= len(areas) or areas[i] == 0:
             continue
         ys, xs = sl
-        if xs.stop - xs.start < min_side or ys.stop - ys.start < min_side:
-            continue
-        ids.append(i)
-        boxes.append((xs.start, ys.start, xs.stop, ys.stop))
-        out_areas.append(int(areas[i]))
+        small = areas[i] < min_area or xs.stop - xs.start < min_side or ys.stop - ys.start < min_side
+        k = 3 if small else 0
+        out[k].append(i)
+        out[k + 1].append((xs.start, ys.start, xs.stop, ys.stop))
+        out[k + 2].append(int(areas[i]))
+    ids, boxes, ar, iids, iboxes, iar = out
     return ViewAnnotation(np.array(ids, dtype=np.int64), np.array(boxes, dtype=np.float32).reshape(-1, 4),
-                          np.array(out_areas, dtype=np.int64))
+                          np.array(ar, dtype=np.int64), np.array(iids, dtype=np.int64),
+                          np.array(iboxes, dtype=np.float32).reshape(-1, 4), np.array(iar, dtype=np.int64))
+
+
+def projected_area(placed: PlacedScene, instance_id: int, epoch: int, K: np.ndarray, T_world_cam: np.ndarray,
+                   size: tuple[int, int]) -> tuple[int, int, bool, float]:
+    """(pixels inside the image, pixels in total, in front of the camera, smaller side of
+    the in-image box) of an object's unoccluded silhouette (union of its primitives'
+    projected hulls) at ``epoch``."""
+    pa = placed.arrays
+    sel = np.flatnonzero((placed.instance == instance_id) & placed.present[epoch])
+    if len(sel) == 0:
+        return 0, 0, False, 0.0
+    W, H = size
+    R_cw = T_world_cam[:3, :3].T
+    C = T_world_cam[:3, 3]
+    hulls = []
+    for k in sel:
+        V = (pa.verts[pa.prim_vert_start[k]:pa.prim_vert_start[k + 1]] - C) @ R_cw.T
+        if V[:, 2].min() < NEAR:  # straddles or behind the camera plane: not in view
+            return 0, 0, False, 0.0
+        uv = V[:, :2] / V[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        hulls.append(cv2.convexHull(np.clip(uv, -4 * W, 5 * W).astype(np.float32)))
+    pts = np.concatenate(hulls)[:, 0]
+    lo = np.floor(pts.min(axis=0)).astype(int)
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 1
+    ext = hi - lo
+    scale = max(1.0, float(max(ext)) / 1024.0)  # huge silhouettes: count on a coarser grid
+    shape = (int(math.ceil(ext[1] / scale)) + 1, int(math.ceil(ext[0] / scale)) + 1)
+    mask = np.zeros(shape, np.uint8)
+    for h in hulls:
+        cv2.fillConvexPoly(mask, np.round((h[:, 0] - lo) / scale * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+    total = int(mask.sum() * scale * scale)
+    x0, y0 = (np.array([0, 0]) - lo) / scale
+    x1, y1 = (np.array([W, H]) - lo) / scale
+    inner = mask[max(int(y0), 0):max(int(y1), 0), max(int(x0), 0):max(int(x1), 0)]
+    side = 0.0
+    if inner.any():
+        rows, cols = np.flatnonzero(inner.any(axis=1)), np.flatnonzero(inner.any(axis=0))
+        side = (min(rows[-1] - rows[0], cols[-1] - cols[0]) + 1) * scale
+    return int(inner.sum() * scale * scale), total, True, float(side)
+
+
+def unmatched_reason(scene: Scene, placed: PlacedScene, instance_id: int, view: int, K: np.ndarray,
+                     T_other: np.ndarray, size: tuple[int, int], cfg: "SynthConfig") -> str:
+    """Why the object ``instance_id`` annotated in ``view`` is not annotated in the other view.
+
+    ``removed`` / ``added``: it does not exist at the other epoch; otherwise its
+    unoccluded silhouette in the other view decides: nothing of it inside the
+    image (or it straddles the camera plane), or cut by the border to below the
+    annotation threshold: ``out_of_view``; too few pixels even unoccluded:
+    ``too_small``; else ``occluded``.
+    """
+    other = 1 - view
+    if scene.slot(instance_id).categories[other] is None:
+        return REASON_REMOVED if view == 0 else REASON_ADDED
+    inside, total, front, side = projected_area(placed, instance_id, other, K, T_other, size)
+    if not front or inside == 0:
+        return OUT_OF_VIEW
+    if inside < cfg.min_area:
+        return OUT_OF_VIEW if total >= cfg.min_area else TOO_SMALL
+    if side < cfg.min_side:
+        return TOO_SMALL
+    return OCCLUDED
 
 
 def _id_mask(instances: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -88,10 +170,12 @@ def _id_mask(instances: np.ndarray, ids: np.ndarray) -> np.ndarray:
 
 def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.ndarray,
                  T0: np.ndarray, T1: np.ndarray, cfg: SynthConfig, pair_id: str, set_id: int,
-                 scene_id: str, offset: PoseOffset, ann0: ViewAnnotation | None = None) -> PairSample:
+                 scene_id: str, offset: PoseOffset, ann0: ViewAnnotation | None = None,
+                 placed: PlacedScene | None = None) -> PairSample:
     """Annotate two rendered views of a scene (view 0 at t0, view 1 at t1).
 
-    ``ann0`` may pass view 0's annotation when several pairs share that view.
+    ``ann0`` may pass view 0's annotation when several pairs share that view;
+    ``placed`` the scene's placed primitives (for the unmatched reasons).
     """
     ann = [ann0 or annotate_view(views[0].instances, cfg.min_area, cfg.min_side),
            annotate_view(views[1].instances, cfg.min_area, cfg.min_side)]
@@ -106,6 +190,13 @@ def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.n
     matches = np.array([(i, pos1[int(k)]) for i, k in enumerate(ann[0].ids) if int(k) in pos1],
                        dtype=np.int64).reshape(-1, 2)
     masks = [_id_mask(v.instances, a.ids[c]) for v, a, c in zip(views, ann, changed)]
+    placed = placed or place_scene(scene)
+    size = (cfg.width, cfg.height)
+    matched = [set(matches[:, 0].tolist()), set(matches[:, 1].tolist())]
+    poses = (T0, T1)
+    reasons = [tuple("" if i in matched[v] else
+                     unmatched_reason(scene, placed, int(k), v, K, poses[1 - v], size, cfg)
+                     for i, k in enumerate(a.ids)) for v, a in enumerate(ann)]
     T_0to1 = relative_pose(T0, T1)
     F = fundamental_from_poses(K, K, T_0to1)
     return PairSample(
@@ -116,8 +207,11 @@ def build_sample(scene: Scene, views: tuple[RenderResult, RenderResult], K: np.n
         instances0=views[0].instances, instances1=views[1].instances,
         change_mask0=masks[0], change_mask1=masks[1], depth0=views[0].depth, depth1=views[1].depth,
         set_id=set_id, scene_id=scene_id, categories=CATEGORIES,
+        reasons0=reasons[0], reasons1=reasons[1], ignore0=ann[0].ignore_boxes, ignore1=ann[1].ignore_boxes,
+        ignore_ids0=ann[0].ignore_ids, ignore_ids1=ann[1].ignore_ids,
         meta={"pose_offset": offset.as_dict(), "areas0": ann[0].areas, "areas1": ann[1].areas,
               "change0": kinds[0], "change1": kinds[1],
+              "ignore_areas0": ann[0].ignore_areas, "ignore_areas1": ann[1].ignore_areas,
               "lighting": [scene.lighting[0].as_dict(), scene.lighting[1].as_dict()],
               "T_world_cam0": T0, "T_world_cam1": T1})
 
@@ -127,7 +221,7 @@ def generate_location(seed: int, location: int, sets: Sequence[int] = (1, 2, 3, 
     """The pairs of one location for each requested set (scene and reference view shared)."""
     cfg = cfg or SynthConfig()
     rng = _rng(seed, location)
-    scene = generate_scene(rng, cfg.x_range, cfg.shares, cfg.density, cfg.town)
+    scene = generate_scene(rng, cfg.x_range, cfg.shares, cfg.density, cfg.town, cfg.reuse, seed, cfg.clutter)
     T0 = reference_pose(scene, rng)
     K = intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
     size = (cfg.width, cfg.height)
@@ -141,7 +235,8 @@ def generate_location(seed: int, location: int, sets: Sequence[int] = (1, 2, 3, 
         T1 = offset.apply(T0)
         live = render_view(scene, 1, K, T1, size, _rng(seed, location, s, 1), cfg.noise, placed)
         pid = f"{location:06d}_s{s}"
-        out.append(build_sample(scene, (ref, live), K, T0, T1, cfg, pid, s, f"{location:06d}", offset, ref_ann))
+        out.append(build_sample(scene, (ref, live), K, T0, T1, cfg, pid, s, f"{location:06d}", offset, ref_ann,
+                                placed))
     return out
 
 

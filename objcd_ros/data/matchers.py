@@ -61,15 +61,88 @@ def colour_histograms(image: np.ndarray, boxes: np.ndarray, bins: int = 12) -> l
 
 
 def histogram_cost(image0, boxes0, image1, boxes1) -> np.ndarray:
-    """Bhattacharyya distance between the box colour histograms (0 = identical)."""
+    """Bhattacharyya distance between the box colour histograms (0 = identical).
+
+    Equals OpenCV's HISTCMP_BHATTACHARYYA, sqrt(1 - sum sqrt(a b)), for the
+    normalised histograms, computed for all pairs at once.
+    """
     h0, h1 = colour_histograms(image0, boxes0), colour_histograms(image1, boxes1)
-    cost = np.ones((len(h0), len(h1)))
-    for i, a in enumerate(h0):
-        for j, b in enumerate(h1):
-            cost[i, j] = cv2.compareHist(a, b, cv2.HISTCMP_BHATTACHARYYA)
-    return cost
+    if not h0 or not h1:
+        return np.ones((len(h0), len(h1)))
+    a = np.sqrt(np.stack(h0).reshape(len(h0), -1).astype(np.float64))
+    b = np.sqrt(np.stack(h1).reshape(len(h1), -1).astype(np.float64))
+    return np.sqrt(np.clip(1.0 - a @ b.T, 0.0, 1.0))
 
 
 def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = np.inf) -> np.ndarray:
     """Nearest colour histograms (Bhattacharyya distance), greedy one-to-one."""
     return greedy_nearest(histogram_cost(image0, boxes0, image1, boxes1), max_cost)
+
+
+def category_gate(labels0: np.ndarray, labels1: np.ndarray) -> np.ndarray:
+    """(n, m) bool: same category."""
+    return np.asarray(labels0)[:, None] == np.asarray(labels1)[None, :]
+
+
+def match_gated_nn(appearance: np.ndarray, labels0, labels1) -> np.ndarray:
+    """Category-gated nearest neighbour on an appearance distance (the paper's NN, no threshold)."""
+    cost = np.where(category_gate(labels0, labels1), appearance, np.inf)
+    return greedy_nearest(cost)
+
+
+def enn_cost(appearance: np.ndarray, F, boxes0, boxes1, mu: float = 2.0) -> np.ndarray:
+    """The paper's ENN: appearance similarity (Bhattacharyya coefficient 1 - d^2) times the
+    epipolar weight exp(-D^2 / 2 mu^2); returned as a cost (negated score)."""
+    from ..geometry import epipolar_weight, normalized_epipolar_distance
+
+    sim = 1.0 - np.asarray(appearance) ** 2
+    if F is None or len(boxes0) == 0 or len(boxes1) == 0:
+        return -sim
+    w = epipolar_weight(normalized_epipolar_distance(F, boxes0, boxes1), mu)
+    return -(sim * w)
+
+
+def match_gated_enn(appearance: np.ndarray, F, boxes0, boxes1, labels0, labels1, mu: float = 2.0) -> np.ndarray:
+    """Category-gated ENN (appearance x epipolar weight), greedy one-to-one, no threshold."""
+    cost = np.where(category_gate(labels0, labels1), enn_cost(appearance, F, boxes0, boxes1, mu), np.inf)
+    return greedy_nearest(cost)
+
+
+def no_reject_ceiling(labels0, labels1, matches: np.ndarray) -> tuple[int, int]:
+    """(correct, total) pairs of the best category-gated matcher that never rejects.
+
+    Such a matcher pairs min(n_c, m_c) objects of every category c. The best one
+    keeps every true same-category match, spends its forced extra pairs on objects
+    whose true partner has another category (wrong anyway), and leaves truly
+    unmatched objects single where it can.
+    """
+    labels0, labels1 = np.asarray(labels0), np.asarray(labels1)
+    matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+    p0, p1 = np.full(len(labels0), -1), np.full(len(labels1), -1)
+    p0[matches[:, 0]], p1[matches[:, 1]] = matches[:, 1], matches[:, 0]
+    correct = total = 0
+    for c in set(labels0.tolist()) | set(labels1.tolist()):
+        i0, i1 = np.flatnonzero(labels0 == c), np.flatnonzero(labels1 == c)
+        same = int(np.sum([p0[i] >= 0 and labels1[p0[i]] == c for i in i0]))
+        x0 = int(np.sum([p0[i] >= 0 and labels1[p0[i]] != c for i in i0]))
+        x1 = int(np.sum([p1[j] >= 0 and labels0[p1[j]] != c for j in i1]))
+        u0, u1 = len(i0) - same - x0, len(i1) - same - x1
+        k = min(len(i0), len(i1))
+        extra = k - same
+        correct += same + u0 - max(0, extra - x0) + u1 - max(0, extra - x1)
+        total += len(i0) + len(i1) - k
+    return correct, total
+
+
+def ambiguity(appearance: np.ndarray, labels0, labels1, matches: np.ndarray) -> tuple[int, int]:
+    """(wrong, total): true same-category matches (counted from both views) whose nearest
+    same-category appearance candidate in the other view is not the partner."""
+    gate = category_gate(labels0, labels1)
+    cost = np.where(gate, appearance, np.inf)
+    wrong = total = 0
+    for i, j in np.asarray(matches, dtype=np.int64).reshape(-1, 2):
+        if not gate[i, j]:
+            continue
+        total += 2
+        wrong += int(np.argmin(cost[i]) != j) + int(np.argmin(cost[:, j]) != i)
+    return wrong, total

@@ -71,6 +71,10 @@ def place_scene(scene: Scene) -> PlacedScene:
                     inst.append(s.instance_id)
                     pres.append([False, False])
                 pres[k][epoch] = True
+    for p in scene.clutter:  # trees, hedges, facade parts: instance 0 (not annotated), both epochs
+        prims.append(p)
+        inst.append(0)
+        pres.append([True, True])
     present = np.array(pres, dtype=bool).reshape(-1, 2).T
     return PlacedScene(place(prims), np.array(inst, dtype=np.int32), present)
 
@@ -424,6 +428,8 @@ def _shade(layout: Layout, light: Lighting, faces: _Faces, pa: PlacedArrays, pre
     fog = np.exp(z * F32(-1.0 / light.haze_m))
     wb = (light.rgb[::-1] * light.gain).astype(F32)
     face_col = faces.tint[:, ::-1] * wb  # BGR tint x white balance, per face
+    if light.wet:  # wet road and paving: darker and a little bluish
+        face_col[:N_GROUND] *= np.array([0.62, 0.58, 0.55], F32)
     haze = (light.sky_horizon[::-1] * wb).astype(F32)
     g = shade * fog
     col *= np.take(face_col, f, axis=0)

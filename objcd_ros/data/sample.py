@@ -48,6 +48,16 @@ class PairSample:
     scene_id: Optional[str] = None
     categories: tuple[str, ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
+    # format version 2 (None when the data has none): per object why it is unmatched
+    # ("" for matched objects, else one of out_of_view / occluded / too_small / removed /
+    # added); ignore regions: (K, 4) float32 boxes of objects visible below the
+    # annotation threshold, and their instance ids (K,) int64
+    reasons0: Optional[tuple[str, ...]] = None
+    reasons1: Optional[tuple[str, ...]] = None
+    ignore0: Optional[np.ndarray] = None
+    ignore1: Optional[np.ndarray] = None
+    ignore_ids0: Optional[np.ndarray] = None
+    ignore_ids1: Optional[np.ndarray] = None
 
     @property
     def match_changed(self) -> np.ndarray:

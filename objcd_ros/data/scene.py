@@ -14,17 +14,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import textures
+from .catalogue import Model, StreetCatalogue, catalogue_for, parse_reuse, DEFAULT_REUSE
 from .categories import CATEGORY_IDS
 from .shapes import Material, Primitive
 from .textures import pick
-from .things import BUILDERS, place_object
+from .things import BUILDERS, awning, hedge, pilaster, place_object, tree
 
 # Slot statuses (generator side; see categories.STATUSES for the per-view names).
 UNCHANGED, REMOVED, ADDED, REPLACED = "unchanged", "removed", "added", "replaced"
 
 # Placement zones: where a category can stand, with relative frequencies.
 ZONES: dict[str, dict[str, float]] = {
-    "curb": {"traffic_sign": 5.0, "traffic_light": 1.5, "street_light": 1.0, "bollard": 1.2,
+    "curb": {"traffic_sign": 5.0, "traffic_light": 1.5, "street_light": 0.15, "bollard": 1.2,
              "trash_bin": 0.8, "traffic_cone": 0.4},
     "sidewalk": {"bench": 1.0, "trash_bin": 1.2, "pedestrian": 2.5, "billboard": 0.8, "bus_stop": 0.3},
     "road_edge": {"car": 2.0, "traffic_cone": 0.8, "pedestrian": 0.4},
@@ -32,6 +33,7 @@ ZONES: dict[str, dict[str, float]] = {
 }
 RUNS = {"bollard": (2, 5, 1.6), "traffic_cone": (2, 5, 1.2)}  # (min, max, spacing m)
 ZONE_GAP_M = {"curb": 6.0, "sidewalk": 7.0, "road_edge": 7.0}  # mean free gap between slots
+LIGHT_SPACING_M = (22.0, 30.0)  # street lights stand regularly along the curb
 
 
 @dataclass
@@ -63,13 +65,14 @@ class Lighting:
     sky_horizon: np.ndarray
     shadows: bool
     haze_m: float
+    wet: bool = False  # rain-wet ground: darker road and paving (overcast only)
 
     def as_dict(self) -> dict:
         return {"sun_azimuth_deg": round(math.degrees(math.atan2(self.sun_dir[1], self.sun_dir[0])), 2),
                 "sun_elevation_deg": round(math.degrees(math.asin(self.sun_dir[2])), 2),
                 "ambient": round(self.ambient, 3), "sun": round(self.sun, 3),
                 "rgb": [round(float(v), 3) for v in self.rgb], "gain": round(self.gain, 3),
-                "shadows": self.shadows}
+                "shadows": self.shadows, "wet": self.wet}
 
 
 def _kelvin_rgb(k: float) -> np.ndarray:
@@ -82,15 +85,19 @@ def sample_lighting(rng: np.random.Generator) -> Lighting:
     az = rng.uniform(0, 2 * math.pi)
     el = math.radians(rng.uniform(18, 65))
     sun_dir = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-    overcast = rng.random() < 0.15
+    overcast = rng.random() < 0.22
     ambient = rng.uniform(0.55, 0.8) if overcast else rng.uniform(0.3, 0.5)
     sun = rng.uniform(0.1, 0.25) if overcast else rng.uniform(0.5, 0.85)
     kelvin = rng.uniform(5000, 7500)
     sky = np.array([0.45, 0.65, 0.95]) if not overcast else np.array([0.7, 0.72, 0.75])
+    wet = overcast and rng.random() < 0.5
     return Lighting(sun_dir, ambient, sun, _kelvin_rgb(kelvin), rng.uniform(0.8, 1.2),
                     sky * rng.uniform(0.8, 1.1, 3), np.array([0.85, 0.88, 0.92]) * rng.uniform(0.85, 1.05, 3),
-                    not overcast, rng.uniform(90, 200))
+                    not overcast, rng.uniform(60, 120) if wet else rng.uniform(90, 200), wet)
 
+
+# natural paving colours: grey concrete, beige stone, dark granite, red brick
+PAVING = [(0.72, 0.72, 0.71), (0.78, 0.74, 0.66), (0.55, 0.55, 0.56), (0.66, 0.5, 0.44)]
 
 LUT_STEP_M = 0.25  # building edges lie on this grid, so a lookup table is exact
 
@@ -174,6 +181,7 @@ class Slot:
     yaw: float
     categories: tuple[str | None, str | None]  # (t0, t1); None where absent
     prims: tuple[list[Primitive], list[Primitive]]
+    models: tuple[Model | None, Model | None] = (None, None)  # catalogue model per epoch
 
 
 @dataclass
@@ -183,6 +191,7 @@ class Scene:
     lighting: tuple[Lighting, Lighting]
     x_range: tuple[float, float]
     meta: dict = field(default_factory=dict)
+    clutter: list[Primitive] = field(default_factory=list)  # trees, hedges, facade parts (instance 0)
 
     def epoch_primitives(self, epoch: int) -> tuple[list[Primitive], list[int]]:
         """All primitives present at ``epoch`` and their instance ids."""
@@ -212,7 +221,7 @@ def _buildings(rng: np.random.Generator, x0: float, x1: float) -> Buildings:
     mats = []
     for _ in range(n):
         group = "windows" if rng.random() < 0.7 else "bricks"
-        base = np.array([0.85, 0.8, 0.72]) * rng.uniform(0.5, 1.1, 3)
+        base = np.array([0.85, 0.8, 0.72]) * rng.uniform(0.55, 1.1) * rng.uniform(0.82, 1.1, 3)
         mats.append(Material(pick(group, rng), tuple(np.clip(base, 0.05, 1.0)), False,
                              rng.uniform(2.5, 3.5) if group == "windows" else rng.uniform(1.0, 2.0)))
     return Buildings(np.array(edges), heights, mats)
@@ -223,8 +232,8 @@ def sample_layout(rng: np.random.Generator, x_range: tuple[float, float]) -> Lay
     road_half = lanes * rng.uniform(3.0, 3.6) / 2
     grey = np.array([0.5, 0.5, 0.52]) * rng.uniform(0.7, 1.2)
     road = Material(pick("asphalt", rng), tuple(np.clip(grey, 0, 1)), False, rng.uniform(1.5, 3.0))
-    pav = np.array([0.75, 0.72, 0.68]) * rng.uniform(0.7, 1.15, 3)
-    sw = [Material(pick("paving", rng), tuple(np.clip(pav * rng.uniform(0.9, 1.1), 0, 1)), False,
+    pav = np.array(PAVING[_draw(rng, [4, 3, 2, 1])]) * rng.uniform(0.85, 1.1)  # one brightness, no hue shift
+    sw = [Material(pick("paving", rng), tuple(np.clip(pav * rng.uniform(0.95, 1.05), 0, 1)), False,
                    rng.uniform(0.6, 1.5)) for _ in range(2)]
     curb = Material(pick("smooth", rng), (0.7, 0.7, 0.7), False, 0.5)
     cross = [float(rng.uniform(*x_range))] if rng.random() < 0.4 else []
@@ -272,30 +281,77 @@ def _arm_side(yaw: float, side: int) -> int:
     return 1 if -side * math.cos(yaw) >= 0 else -1
 
 
-def _build(category: str, seed: int, side: int, yaw: float) -> tuple[list[Primitive], float]:
-    """Local primitives of one object (appearance drawn from ``seed``) and its footprint radius."""
-    return BUILDERS[category](np.random.default_rng(seed), _arm_side(yaw, side))
+def _build(category: str, model: Model, side: int, yaw: float) -> tuple[list[Primitive], float]:
+    """Local primitives of one object (appearance from its model) and its footprint radius."""
+    return BUILDERS[category](np.random.default_rng(model.seed), _arm_side(yaw, side), **model.variant())
 
 
 def generate_scene(rng: np.random.Generator, x_range: tuple[float, float] = (1.0, 75.0),
-                   shares: ChangeShares | None = None, density: float = 1.0, town: int = 0) -> Scene:
+                   shares: ChangeShares | None = None, density: float = 1.0, town: int = 0,
+                   reuse: "float | str" = DEFAULT_REUSE, catalogue_seed: int = 0,
+                   clutter: bool = True) -> Scene:
     """A random street with object slots over ``x_range`` (metres along the street).
 
     ``town`` 1 or 2 restricts textures to that town's half of the bank (see
-    textures.town); 0 uses all.
+    textures.town); 0 uses all. Objects are models of the town's catalogue of
+    ``catalogue_seed`` with probability ``reuse`` (see catalogue.py).
     """
     with textures.town(town):
-        return _generate_scene(rng, x_range, shares, density)
+        cat = catalogue_for(catalogue_seed, town, rng, parse_reuse(reuse))
+        return _generate_scene(rng, x_range, shares, density, cat, clutter)
 
 
-def _generate_scene(rng: np.random.Generator, x_range: tuple[float, float],
-                    shares: ChangeShares | None, density: float) -> Scene:
+def _regular_positions(rng: np.random.Generator, x_range: tuple[float, float]) -> list[float]:
+    spacing = rng.uniform(*LIGHT_SPACING_M)
+    x = x_range[0] + rng.uniform(0, spacing)
+    out = []
+    while x < x_range[1]:
+        out.append(float(x))
+        x += spacing
+    return out
+
+
+def _generate_scene(rng: np.random.Generator, x_range: tuple[float, float], shares: ChangeShares | None,
+                    density: float, cat: StreetCatalogue, with_clutter: bool) -> Scene:
     shares = shares or ChangeShares()
     probs = shares.probabilities()
     layout = sample_layout(rng, x_range)
     slots: list[Slot] = []
     statuses = (UNCHANGED, REMOVED, ADDED, REPLACED)
+
+    def add_slot(category: str, model: Model, zone: str, side: int, x: float, y: float, z: float,
+                 yaw: float, local0: list[Primitive], radius: float) -> None:
+        status = statuses[_draw(rng, probs)]
+        cat0: str | None = category
+        cat1: str | None = category
+        yaw1, local1, model1 = yaw, local0, model
+        if status == ADDED:
+            cat0 = None
+        elif status == REMOVED:
+            cat1 = None
+        elif status == REPLACED:  # another category, or another model of the same category
+            if rng.random() < 0.5:
+                cat1 = _pick_category(rng, zone, category)
+                yaw1 = _facing(zone, cat1, side, rng)
+            model1 = cat.draw(cat1, rng, exclude=model)
+            local1, r1 = _build(cat1, model1, side, yaw1)
+            if r1 > radius + 0.6:  # keep it within the slot's footprint
+                cat1, yaw1 = category, yaw
+                model1 = cat.draw(cat1, rng, exclude=model)
+                local1, _ = _build(cat1, model1, side, yaw1)
+        p0 = place_object(local0, x, y, z, yaw) if cat0 else []
+        p1 = p0 if status == UNCHANGED else (place_object(local1, x, y, z, yaw1) if cat1 else [])
+        slots.append(Slot(len(slots) + 1, status, zone, side, x, y, yaw, (cat0, cat1), (p0, p1),
+                          (model if cat0 else None, model1 if cat1 else None)))
+
     for side in (-1, 1):
+        lights = _regular_positions(rng, x_range)
+        light_model = cat.draw("street_light", rng)
+        light_yaw = _facing("curb", "street_light", side, rng)
+        light_y = side * (layout.road_half + 0.45)
+        for lx in lights:  # the same model at the same offset, every LIGHT_SPACING_M
+            local, radius = _build("street_light", light_model, side, light_yaw)
+            add_slot("street_light", light_model, "curb", side, lx, light_y, layout.curb_h, light_yaw, local, radius)
         for zone in ZONES:
             x = x_range[0] + rng.uniform(0, ZONE_GAP_M[zone])
             while x < x_range[1]:
@@ -306,40 +362,56 @@ def _generate_scene(rng: np.random.Generator, x_range: tuple[float, float],
                     count = int(rng.integers(lo, hi + 1))
                 y, z = _zone_y(layout, zone, side, rng)
                 yaw = _facing(zone, category, side, rng)
-                radius = 0.0
+                model = cat.draw(category, rng)
+                local, radius = _build(category, model, side, yaw)
+                span = (x, x + 2 * radius + spacing * (count - 1))
+                if zone == "curb":  # keep clear of the street lights
+                    hit = [lx for lx in lights if span[0] - 1.0 < lx < span[1] + 1.0]
+                    if hit:
+                        x = max(hit) + 1.2
+                        continue
+                x += radius
                 for k in range(count):
-                    status = statuses[_draw(rng, probs)]
                     if k and category not in RUNS:
                         yaw = _facing(zone, category, side, rng)
-                    seed0, seed1 = (int(v) for v in rng.integers(2**62, size=2))
-                    local0, r0 = _build(category, seed0, side, yaw)
-                    if k == 0:
-                        radius = r0
-                        x += radius
-                    cat0: str | None = category
-                    cat1: str | None = category
-                    yaw1, local1 = yaw, local0
-                    if status == ADDED:
-                        cat0 = None
-                    elif status == REMOVED:
-                        cat1 = None
-                    elif status == REPLACED:
-                        if rng.random() < 0.5:
-                            cat1 = _pick_category(rng, zone, category)
-                            yaw1 = _facing(zone, cat1, side, rng)
-                        local1, r1 = _build(cat1, seed1, side, yaw1)
-                        if r1 > radius + 0.6:  # keep it within the slot's footprint
-                            cat1, yaw1 = category, yaw
-                            local1, _ = _build(cat1, seed1, side, yaw1)
-                    p0 = place_object(local0, x, y, z, yaw) if cat0 else []
-                    if status == UNCHANGED:
-                        p1 = p0
-                    else:
-                        p1 = place_object(local1, x, y, z, yaw1) if cat1 else []
-                    slots.append(Slot(len(slots) + 1, status, zone, side, x, y, yaw, (cat0, cat1), (p0, p1)))
+                    if k and cat.reuse <= 0.0:  # no reuse (the v1 benchmark): runs mix designs
+                        model = cat.draw(category, rng)
+                        local, _ = _build(category, model, side, yaw)
+                    add_slot(category, model, zone, side, x, y, z, yaw, local, radius)
                     x += spacing
                 x += radius + rng.exponential(ZONE_GAP_M[zone] / density)
-    return Scene(layout, slots, (sample_lighting(rng), sample_lighting(rng)), x_range)
+    clutter = _clutter(layout, rng, x_range) if with_clutter else []
+    return Scene(layout, slots, (sample_lighting(rng), sample_lighting(rng)), x_range, clutter=clutter)
+
+
+def _clutter(layout: Layout, rng: np.random.Generator, x_range: tuple[float, float]) -> list[Primitive]:
+    """Non-annotated things: street trees or hedges, pilasters and awnings on shop fronts."""
+    out: list[Primitive] = []
+    x0, x1 = x_range[0] - 5.0, x_range[1] + 10.0
+    for side, b in zip((1, -1), layout.buildings):
+        yf = side * layout.facade_y
+        face_yaw = -side * math.pi / 2  # local +x away from the facade, towards the road
+        kind = _draw(rng, [0.45, 0.25, 0.3])  # trees, hedges, none
+        if kind == 0 and layout.sidewalk > 3.2:
+            x = x0 + rng.uniform(0, 10)
+            while x < x1:
+                out += place_object(tree(rng), x, yf - side * rng.uniform(0.9, 1.2), layout.curb_h, 0.0)
+                x += rng.uniform(9, 16)
+        for k in range(len(b.heights)):
+            ea, eb = float(b.edges[k]), float(b.edges[k + 1])
+            if eb < x0 or ea > x1 or b.heights[k] <= 0:
+                continue
+            if kind == 1 and rng.random() < 0.5 and eb - ea > 4:
+                L = (eb - ea) * rng.uniform(0.4, 0.8)
+                out += place_object(hedge(rng, L), (ea + eb) / 2, yf - side * 0.45, layout.curb_h, face_yaw)
+            if rng.random() < 0.55:  # shop front: pillars at both ends, maybe an awning
+                h = min(float(b.heights[k]), rng.uniform(3.2, 4.2))
+                tint = b.materials[k].tint
+                for xe in (ea + 0.35, eb - 0.35):
+                    out += place_object(pilaster(rng, h, tint), xe, yf - side * 0.17, layout.curb_h, face_yaw)
+                if rng.random() < 0.4 and eb - ea > 3:
+                    out += place_object(awning(rng, eb - ea - 1.2), (ea + eb) / 2, yf, layout.curb_h, face_yaw)
+    return out
 
 
 def category_ids(categories: list[str]) -> np.ndarray:

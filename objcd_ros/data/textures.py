@@ -171,6 +171,13 @@ def _car_side(rng):
     return t
 
 
+def _foliage(rng):
+    """Leaves: blotchy high-contrast noise with dark gaps."""
+    g = _periodic_noise(rng, 0.8)
+    g = np.where(g < 0.35, 0.25 * g, 0.55 + 0.45 * g)
+    return _rgb(g) * (1.0 + rng.normal(0, 0.05, 3))
+
+
 def _build_bank() -> tuple[np.ndarray, dict[str, list[int]]]:
     rng = np.random.default_rng(_SEED)
     tiles: list[np.ndarray] = []
@@ -206,6 +213,8 @@ def _build_bank() -> tuple[np.ndarray, dict[str, list[int]]]:
         add("lamp", _lamp_housing(rng))
     for _ in range(3):
         add("car_side", _car_side(rng))
+    for _ in range(4):  # appended last: earlier groups keep their tile indices
+        add("foliage", _foliage(rng))
     return np.stack(tiles), groups
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from .shapes import Material, Primitive, front_face
 from .textures import pick
 
-Builder = Callable[[np.random.Generator, int], tuple[list[Primitive], float]]
+Builder = Callable[..., tuple[list[Primitive], float]]  # (rng, side, **variant)
 
 METALS = [(0.55, 0.57, 0.6), (0.25, 0.27, 0.28), (0.15, 0.3, 0.2), (0.7, 0.7, 0.68), (0.12, 0.12, 0.13)]
 PAINTS = [(0.8, 0.1, 0.1), (0.1, 0.2, 0.6), (0.9, 0.9, 0.9), (0.1, 0.1, 0.1), (0.5, 0.5, 0.52),
@@ -154,9 +154,9 @@ def trash_bin(rng, side):
     return prims, 0.45
 
 
-def car(rng, side):
+def car(rng, side, paint=None):
     L, Wd = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
-    paint = _choice(rng, PAINTS)
+    paint = _choice(rng, PAINTS) if paint is None else paint
     body = _mat(rng, "smooth", paint, 1.0)
     cabin_side = Material(pick("car_side", rng), _jitter(rng, paint), True)
     glass = _mat(rng, "smooth", (0.15, 0.17, 0.2), 1.0)
@@ -233,6 +233,36 @@ BUILDERS: dict[str, Builder] = {
     "billboard": billboard, "bus_stop": bus_stop, "trash_bin": trash_bin, "car": car,
     "bench": bench, "bollard": bollard, "traffic_cone": traffic_cone, "pedestrian": pedestrian,
 }
+
+
+# --- non-annotated clutter: trees, hedges, facade depth (pilasters, awnings) ---------------
+
+
+def tree(rng) -> list[Primitive]:
+    """A street tree: trunk and a leafy crown (local frame, origin at the trunk foot)."""
+    h = rng.uniform(2.0, 3.2)
+    bark = _mat(rng, "rough", (0.35, 0.25, 0.18), 0.5)
+    leaves = _mat(rng, "foliage", _choice(rng, [(0.3, 0.5, 0.2), (0.25, 0.42, 0.18), (0.4, 0.55, 0.25)]), 0.8)
+    r, ch = rng.uniform(1.0, 1.6), rng.uniform(1.8, 3.0)
+    return [_prim("cyl6", (0.28, 0.28, h + 0.3), (0, 0, (h + 0.3) / 2), bark),
+            _prim("cyl8", (2 * r, 2 * r, ch), (0, 0, h + ch / 2), leaves, yaw=rng.uniform(0, 1))]
+
+
+def hedge(rng, length: float) -> list[Primitive]:
+    h = rng.uniform(0.7, 1.2)
+    leaves = _mat(rng, "foliage", _choice(rng, [(0.25, 0.45, 0.18), (0.2, 0.36, 0.15)]), 0.6)
+    return [_prim("box", (rng.uniform(0.6, 0.9), length, h), (0, 0, h / 2), leaves)]
+
+
+def pilaster(rng, height: float, tint) -> list[Primitive]:
+    """A shop-front pillar standing proud of the facade (local +x points away from it)."""
+    return [_prim("box", (0.35, rng.uniform(0.4, 0.7), height), (0, 0, height / 2), _mat(rng, "smooth", tint, 1.0))]
+
+
+def awning(rng, width: float) -> list[Primitive]:
+    cloth = _mat(rng, "vstripes", _choice(rng, PAINTS), 0.8)
+    d, z = rng.uniform(0.9, 1.4), rng.uniform(2.5, 3.0)
+    return [_prim("box", (d, width, 0.12), (d / 2, 0, z), cloth)]
 
 
 def place_object(prims: list[Primitive], x: float, y: float, z: float, yaw: float) -> list[Primitive]:

@@ -6,7 +6,9 @@ readable with the declared size; K, T_0to1 and F are well-formed (F agrees with
 K and T_0to1 when all are given); boxes lie inside the image; categories are
 known; matches are one-to-one and in range (and pair equal instance ids);
 instance maps agree with the boxes; change masks cover exactly the changed
-objects.
+objects; (version 2) unmatched reasons are known names on unmatched objects
+only, and ignore regions are well-formed boxes of unannotated instances.
+Booleans are never accepted where numbers are expected.
 """
 from __future__ import annotations
 
@@ -18,8 +20,23 @@ from typing import Any, Optional
 import cv2
 import numpy as np
 
-from .dataset import FORMAT_NAME, INDEX_FILE, META_FILE
 from .categories import CATEGORIES
+from .dataset import FORMAT_NAME, INDEX_FILE, META_FILE, READ_VERSIONS
+
+REASONS = ("out_of_view", "occluded", "too_small", "removed", "added")
+
+
+def _num(x: Any) -> bool:
+    """A JSON number (bool is an int subclass in Python, but not a number here)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _box(b: Any) -> bool:
+    return isinstance(b, list) and len(b) == 4 and all(_num(x) for x in b) and bool(np.all(np.isfinite(b)))
 
 
 @dataclass(frozen=True)
@@ -35,6 +52,8 @@ class Problem:
 
 
 def _is_matrix(x: Any, shape: tuple[int, int]) -> bool:
+    if not isinstance(x, list) or any(not isinstance(r, list) or not all(_num(v) for v in r) for r in x):
+        return False
     try:
         a = np.array(x, dtype=np.float64)
     except (TypeError, ValueError):
@@ -43,8 +62,9 @@ def _is_matrix(x: Any, shape: tuple[int, int]) -> bool:
 
 
 class _Checker:
-    def __init__(self, root: Path, check_pixels: bool, box_tol: float) -> None:
+    def __init__(self, root: Path, check_pixels: bool, box_tol: float, check_files: bool = True) -> None:
         self.root = root
+        self.check_files = check_files
         self.problems: list[Problem] = []
         self.check_pixels = check_pixels
         self.box_tol = box_tol
@@ -60,6 +80,8 @@ class _Checker:
         p = self.root / rel
         if not p.is_file():
             self.add(field, f"file {rel} does not exist")
+            return None
+        if not self.check_files:
             return None
         img = cv2.imread(str(p), flags)
         if img is None:
@@ -77,7 +99,7 @@ class _Checker:
             self.add("id", f"duplicate pair id {pid!r}")
         else:
             seen.add(str(pid))
-        if "set" in rec and rec["set"] is not None and not isinstance(rec["set"], int):
+        if "set" in rec and rec["set"] is not None and not _int(rec["set"]):
             self.add("set", f"must be an integer or null, got {rec['set']!r}")
         views = rec.get("views")
         if not isinstance(views, list) or len(views) != 2:
@@ -90,8 +112,31 @@ class _Checker:
             ids.append(vid)
             insts.append(inst)
             changed.append(ch)
-        self.matches(rec.get("matches"), counts, ids)
+        matched = self.matches(rec.get("matches"), counts, ids)
+        if matched is not None:
+            self.reasons(views, matched, insts)
         self.geometry(rec, views)
+
+    def reasons(self, views: list, matched: tuple[set, set], insts: list) -> None:
+        """Unmatched reasons: known names, on unmatched objects only, removed/added in the right view."""
+        for v, view in enumerate(views):
+            if not isinstance(view, dict) or not isinstance(view.get("objects"), list):
+                continue
+            for i, o in enumerate(view["objects"]):
+                if not isinstance(o, dict) or "reason" not in o:
+                    continue
+                r, f = o["reason"], f"views[{v}].objects[{i}].reason"
+                if not isinstance(r, str) or r not in REASONS:
+                    self.add(f, f"must be one of {', '.join(REASONS)}, got {r!r}")
+                elif i in matched[v]:
+                    self.add(f, f"{r!r} on a matched object")
+                elif (r == "removed" and v == 1) or (r == "added" and v == 0):
+                    self.add(f, f"{r!r} is impossible in view {v}")
+                elif r in ("removed", "added") and o.get("changed") is False:
+                    self.add(f, f"{r!r} object must have changed: true")
+                elif (r in ("removed", "added") and self.check_pixels and _int(o.get("id"))
+                      and insts[1 - v] is not None and bool(np.any(insts[1 - v] == o["id"]))):
+                    self.add(f, f"{r!r} but instance {o['id']} has pixels in view {1 - v}'s instance map")
 
     def view(self, view: Any, f: str, categories: set[str]):
         if not isinstance(view, dict):
@@ -99,7 +144,7 @@ class _Checker:
             return 0, [], None, []
         size = view.get("size")
         W = H = None
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
+        if not (isinstance(size, list) and len(size) == 2 and all(_int(s) and s > 0 for s in size)):
             self.add(f"{f}.size", f"must be [width, height] positive integers, got {size!r}")
         else:
             W, H = size
@@ -121,11 +166,13 @@ class _Checker:
                 self.add(of, "must be an object")
                 boxes.append(None), vids.append(None), ch.append(False)
                 continue
-            if o.get("category") not in categories:
-                self.add(f"{of}.category", f"unknown category {o.get('category')!r}")
+            cat = o.get("category")
+            if not isinstance(cat, str):
+                self.add(f"{of}.category", f"must be a category name (string), got {cat!r}")
+            elif cat not in categories:
+                self.add(f"{of}.category", f"unknown category {cat!r}")
             b = o.get("box")
-            ok = isinstance(b, list) and len(b) == 4 and all(isinstance(x, (int, float)) for x in b)
-            if not ok or not all(np.isfinite(b)):
+            if not _box(b):
                 self.add(f"{of}.box", f"must be [x1, y1, x2, y2] numbers, got {b!r}")
                 b = None
             else:
@@ -136,10 +183,12 @@ class _Checker:
                     self.add(f"{of}.box", f"box {b} outside the {W}x{H} image")
             if "changed" in o and not isinstance(o["changed"], bool):
                 self.add(f"{of}.changed", f"must be true or false, got {o['changed']!r}")
-            if "id" in o and not isinstance(o["id"], int):
+            if "id" in o and not _int(o["id"]):
                 self.add(f"{of}.id", f"must be an integer, got {o['id']!r}")
+            if "area" in o and not _int(o["area"]):
+                self.add(f"{of}.area", f"must be an integer, got {o['area']!r}")
             boxes.append(b)
-            vids.append(o.get("id"))
+            vids.append(o.get("id") if _int(o.get("id")) else None)
             ch.append(o.get("changed") is True)
         inst = None
         if view.get("instances") is not None:
@@ -165,6 +214,19 @@ class _Checker:
                 mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
                 if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
                     self.add(f"{f}.objects[{i}].box", f"box {b} differs from its instance mask's box {mb}")
+        ign_ids = self.ignore(view.get("ignore"), f, W, H, set(x for x in vids if x is not None))
+        if inst is not None and self.check_pixels and ign_ids:
+            from scipy import ndimage
+
+            slices = ndimage.find_objects(inst.astype(np.int32))
+            for k, (b, vid) in ign_ids.items():
+                sl = slices[vid - 1] if 0 < vid <= len(slices) else None
+                if sl is None:
+                    self.add(f"{f}.ignore[{k}].id", f"instance {vid} has no pixels in {view['instances']}")
+                    continue
+                mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
+                if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
+                    self.add(f"{f}.ignore[{k}].box", f"box {b} differs from its instance mask's box {mb}")
         if view.get("change_mask") is not None:
             cm = self.image(view["change_mask"], f"{f}.change_mask", cv2.IMREAD_UNCHANGED)
             if cm is not None:
@@ -183,16 +245,48 @@ class _Checker:
                 self.add(f"{f}.depth", "must be a single-channel 16-bit PNG (millimetres)")
         return len(objs), vids, inst, ch
 
-    def matches(self, m: Any, counts: list[int], ids: list[list]) -> None:
+    def ignore(self, ign: Any, f: str, W: Optional[int], H: Optional[int], annotated: set) -> dict:
+        """Check a view's ignore regions; returns {index: (box, id)} of those with an id."""
+        out: dict = {}
+        if ign is None:
+            return out
+        if not isinstance(ign, list):
+            self.add(f"{f}.ignore", "must be a list of {box, id?, area?} objects")
+            return out
+        for k, g in enumerate(ign):
+            gf = f"{f}.ignore[{k}]"
+            if not isinstance(g, dict):
+                self.add(gf, "must be an object with a box")
+                continue
+            b = g.get("box")
+            if not _box(b):
+                self.add(f"{gf}.box", f"must be [x1, y1, x2, y2] numbers, got {b!r}")
+                continue
+            if b[2] <= b[0] or b[3] <= b[1]:
+                self.add(f"{gf}.box", f"empty box {b} (needs x2 > x1 and y2 > y1)")
+            elif W is not None and (b[0] < -self.box_tol or b[1] < -self.box_tol or
+                                    b[2] > W + self.box_tol or b[3] > H + self.box_tol):
+                self.add(f"{gf}.box", f"box {b} outside the {W}x{H} image")
+            for key in ("id", "area"):
+                if key in g and not _int(g[key]):
+                    self.add(f"{gf}.{key}", f"must be an integer, got {g[key]!r}")
+            if _int(g.get("id")):
+                if g["id"] in annotated:
+                    self.add(f"{gf}.id", f"instance {g['id']} is also an annotated object")
+                else:
+                    out[k] = (b, g["id"])
+        return out
+
+    def matches(self, m: Any, counts: list[int], ids: list[list]) -> Optional[tuple[set, set]]:
         if m is None:
             self.add("matches", "missing (use [] when no object is matched)")
-            return
+            return None
         if not isinstance(m, list):
             self.add("matches", "must be a list of [i, j] pairs")
-            return
+            return None
         used: tuple[set, set] = (set(), set())
         for k, p in enumerate(m):
-            if not (isinstance(p, list) and len(p) == 2 and all(isinstance(x, int) for x in p)):
+            if not (isinstance(p, list) and len(p) == 2 and all(_int(x) for x in p)):
                 self.add(f"matches[{k}]", f"must be [i, j] integers, got {p!r}")
                 continue
             for v in (0, 1):
@@ -205,6 +299,7 @@ class _Checker:
                 a, b = ids[0][p[0]], ids[1][p[1]]
                 if isinstance(a, int) and isinstance(b, int) and a != b:
                     self.add(f"matches[{k}]", f"pairs instance {a} with instance {b}")
+        return used
 
     def geometry(self, rec: dict, views: list) -> None:
         T, F = rec.get("T_0to1"), rec.get("F")
@@ -243,12 +338,16 @@ class _Checker:
 
 
 def validate_dataset(root: str | Path, check_pixels: bool = True, box_tol: float = 1.0,
-                     max_records: Optional[int] = None) -> list[Problem]:
-    """All problems of the dataset at ``root`` (an empty list means valid)."""
+                     max_records: Optional[int] = None, check_files: bool = True) -> list[Problem]:
+    """All problems of the dataset at ``root`` (an empty list means valid).
+
+    ``check_files=False`` only checks that the named files exist (no decoding,
+    so no pixel checks either): the quick structural check ``synth-report`` runs.
+    """
     root = Path(root)
     if not root.is_dir():
         return [Problem(str(root), None, "", "is not a directory")]
-    c = _Checker(root, check_pixels, box_tol)
+    c = _Checker(root, check_pixels and check_files, box_tol, check_files)
     categories = set(CATEGORIES)
     meta_path = root / META_FILE
     if meta_path.exists():
@@ -258,6 +357,9 @@ def validate_dataset(root: str | Path, check_pixels: bool = True, box_tol: float
                 raise ValueError("not a JSON object")
             if meta.get("format") not in (None, FORMAT_NAME):
                 c.add("format", f"expected {FORMAT_NAME!r}, got {meta.get('format')!r}", META_FILE)
+            ver = meta.get("version", 1)
+            if not _int(ver) or ver not in READ_VERSIONS:
+                c.add("version", f"must be one of {', '.join(map(str, READ_VERSIONS))}, got {ver!r}", META_FILE)
             cats = meta.get("categories", list(CATEGORIES))
             if not (isinstance(cats, list) and cats and all(isinstance(x, str) for x in cats)):
                 c.add("categories", "must be a non-empty list of names", META_FILE)
