@@ -2,7 +2,9 @@
 
 Prints wall-clock and CPU-time rates (the machine may be shared; CPU time is
 what one core spends) for the in-memory generator and for generation plus
-writing the dataset files. Run:
+writing the dataset files, with the default (v2) settings, and the ratio to a
+baseline measured in the same run: the v1-like generator (no catalogue reuse,
+no clutter). Run:
     PYTHONPATH=. python bench/synth_bench.py [--pairs 64] [--size 512x256] [--sets 1,2,3,4]
 """
 from __future__ import annotations
@@ -30,13 +32,19 @@ def main() -> None:
     a = ap.parse_args()
     w, h = parse_size(a.size)
     cfg = SynthConfig(width=w, height=h)
+    base = SynthConfig(width=w, height=h, reuse=0.0, clutter=False)
     sets = parse_sets(a.sets)
     list(generate_pairs(a.seed + 1, len(sets), sets, cfg))  # warm-up (texture bank, templates)
 
-    t, c = time.perf_counter(), time.process_time()
-    n = sum(1 for _ in generate_pairs(a.seed, a.pairs, sets, cfg))
-    wall, cpu = time.perf_counter() - t, time.process_time() - c
-    print(f"generate  {w}x{h} sets {a.sets}: {n} pairs, {n / wall:6.1f} pairs/s wall, {n / cpu:6.1f} pairs/s CPU")
+    rates = {}
+    for name, c_ in (("v1-like baseline", base), ("default", cfg)):
+        t, c = time.perf_counter(), time.process_time()
+        n = sum(1 for _ in generate_pairs(a.seed, a.pairs, sets, c_))
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        rates[name] = n / cpu
+        print(f"generate  {w}x{h} sets {a.sets} {name:16s}: {n} pairs, {n / wall:6.1f} pairs/s wall, "
+              f"{n / cpu:6.1f} pairs/s CPU")
+    print(f"default / baseline (CPU rate): {rates['default'] / rates['v1-like baseline']:.2f}")
 
     with tempfile.TemporaryDirectory() as tmp:
         t, c = time.perf_counter(), time.process_time()

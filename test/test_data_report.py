@@ -36,7 +36,10 @@ def test_trivial_matchers_fall_from_set1_to_set4(report_and_samples):
     stats = report_and_samples[0]
     s1, s4 = stats["#1"], stats["#4"]
     assert s1.centre.value > 0.6 and s4.centre.value < 0.3
-    assert s1.histogram.value - s4.histogram.value > 0.1
+    assert s1.histogram.value - s4.histogram.value > 0.05
+    # the look-alike benchmark: appearance NN falls, the epipolar term wins some of it back
+    assert s1.nn.value - s4.nn.value > 0.03 and s4.enn.value > s4.nn.value
+    assert s4.ambiguity > s1.ambiguity
     # more objects are seen in one view only at large viewpoint changes
     frac = lambda st: st.unmatched / (st.unmatched + st.matched_pairs)  # noqa: E731
     assert frac(s4) > frac(s1)

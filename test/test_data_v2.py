@@ -101,7 +101,7 @@ def test_unmatched_reasons_agree_with_instance_maps(samples):
                     else:
                         assert scene.slot(k).categories[1 - v] is not None
                         ys, xs = np.nonzero(other == k)
-                        small = pix < CFG.min_area or (xs.ptp() + 1 < CFG.min_side or ys.ptp() + 1 < CFG.min_side)
+                        small = pix < CFG.min_area or (np.ptp(xs) + 1 < CFG.min_side or np.ptp(ys) + 1 < CFG.min_side)
                         assert small, (r, pix)
                 if s.set_id == 1:  # same pose: nothing leaves the field of view
                     assert "out_of_view" not in [reasons[i] for i in um[v]
@@ -120,7 +120,7 @@ def test_ignore_regions_are_the_unannotated_visible_objects(samples):
                 for box, k in zip(getattr(s, f"ignore{v}"), ign):
                     ys, xs = np.nonzero(inst == k)
                     np.testing.assert_array_equal(box, [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
-                    assert len(xs) < CFG.min_area or min(xs.ptp(), ys.ptp()) + 1 < CFG.min_side
+                    assert len(xs) < CFG.min_area or min(np.ptp(xs), np.ptp(ys)) + 1 < CFG.min_side
 
 
 @pytest.fixture(scope="module")
@@ -260,3 +260,33 @@ def test_difficulty_matchers():
     assert no_reject_ceiling([6, 6], [6, 7], [[0, 0]]) == (3, 3)
     # two unmatched cars must be paired by a no-reject matcher: 0 of 1 pair correct
     assert no_reject_ceiling([6], [6], []) == (0, 1)
+
+
+def test_appearance_cost_ignores_brightness_and_tells_patterns_apart():
+    from objcd_ros.data.matchers import appearance_cost
+
+    rng = np.random.default_rng(0)
+    img0 = rng.integers(0, 255, (64, 128, 3)).astype(np.uint8)
+    img1 = np.clip(img0.astype(np.float32) * 0.7 + 20, 0, 255).astype(np.uint8)  # darker epoch
+    boxes = np.array([[0, 0, 32, 32], [64, 16, 96, 48]], np.float32)
+    c = appearance_cost(img0, boxes, img1, boxes)
+    assert c.shape == (2, 2) and c[0, 0] < 0.02 and c[1, 1] < 0.02 and min(c[0, 1], c[1, 0]) > 0.3
+    assert appearance_cost(img0, boxes[:0], img1, boxes).shape == (0, 2)
+
+
+def test_report_difficulty_columns(samples, tmp_path):
+    from objcd_ros.data.report import compute_report
+
+    root = tmp_path / "r"
+    with DatasetWriter(root) as w:
+        for pairs in samples.values():
+            for s in pairs:
+                w.write(s)
+    stats = compute_report(load_dataset(root))
+    s1, s4 = stats["#1"], stats["#4"]
+    assert s1.nn.correct == s1.enn.correct and s1.nn.total == s1.enn.total  # F = 0 at set #1: ENN is NN
+    for st in (s1, s4):
+        assert max(st.nn.value, st.enn.value) <= st.ceiling.value + 1e-9
+        assert 0 <= st.ambiguity <= 1
+        assert sum(st.reasons.values()) == st.unmatched and set(st.reasons) <= set(REASONS)
+        assert st.ignore and min(st.ignore) >= 0

@@ -19,7 +19,7 @@ import numpy as np
 # reuse presets of ``objcd synth --reuse``; "paper" is the default, tuned so that
 # appearance-only and epipolar-weighted nearest-neighbour matchers sit near the
 # paper's NN / ENN baselines (docs/dataset.md)
-REUSE_LEVELS: dict[str, float] = {"low": 0.1, "paper": 0.3, "high": 0.8}
+REUSE_LEVELS: dict[str, float] = {"low": 0.2, "paper": 0.6, "high": 1.0}
 DEFAULT_REUSE = "paper"
 
 # models per category in a town, and (min, max) of them a street uses

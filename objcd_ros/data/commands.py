@@ -19,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=int, default=0, help="first location index (for splits)")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth maps (mm)")
     p.add_argument("--min-area", type=int, default=40, help="visible pixels to annotate an object")
-    p.add_argument("--changes", default="0.6,0.13,0.13,0.14",
-                   help="slot shares unchanged,removed,added,replaced (default 0.6,0.13,0.13,0.14)")
+    p.add_argument("--changes", default="0.7,0.09,0.09,0.12",
+                   help="slot shares unchanged,removed,added,replaced (default 0.7,0.09,0.09,0.12)")
     p.add_argument("--density", type=float, default=1.0, help="object density factor")
     p.add_argument("--town", type=int, choices=(0, 1, 2), default=0,
                    help="texture set: 0 all (default); 1 and 2 disjoint halves, e.g. train on 1, test on 2")

@@ -79,6 +79,31 @@ def match_colour_histogram(image0, boxes0, image1, boxes1, max_cost: float = np.
     return greedy_nearest(histogram_cost(image0, boxes0, image1, boxes1), max_cost)
 
 
+def thumbnail_descriptors(image: np.ndarray, boxes: np.ndarray, size: int = 16) -> np.ndarray:
+    """(N, size*size*3) unit descriptors: the gray-world balanced box crop resized to
+    ``size`` x ``size`` (area averaging), mean-centred and L2-normalised."""
+    f = image.astype(np.float32)
+    f *= 128.0 / np.maximum(f.reshape(-1, 3).mean(axis=0), 1.0)
+    H, W = image.shape[:2]
+    out = np.zeros((len(boxes), size * size * 3), np.float32)
+    for k, (x1, y1, x2, y2) in enumerate(np.round(boxes).astype(int)):
+        x1, y1 = min(max(x1, 0), W - 1), min(max(y1, 0), H - 1)
+        crop = f[y1:max(min(y2, H), y1 + 1), x1:max(min(x2, W), x1 + 1)]
+        t = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA).ravel()
+        t -= t.mean()
+        out[k] = t / (np.linalg.norm(t) + 1e-6)
+    return out
+
+
+def appearance_cost(image0, boxes0, image1, boxes1) -> np.ndarray:
+    """Appearance distance in [0, 1] of the NN / ENN baselines: (1 - NCC) / 2 of the
+    16 x 16 colour thumbnails of the box crops (0 = identical up to brightness)."""
+    if len(boxes0) == 0 or len(boxes1) == 0:
+        return np.ones((len(boxes0), len(boxes1)))
+    d0, d1 = thumbnail_descriptors(image0, boxes0), thumbnail_descriptors(image1, boxes1)
+    return np.clip((1.0 - d0.astype(np.float64) @ d1.T.astype(np.float64)) / 2.0, 0.0, 1.0)
+
+
 def category_gate(labels0: np.ndarray, labels1: np.ndarray) -> np.ndarray:
     """(n, m) bool: same category."""
     return np.asarray(labels0)[:, None] == np.asarray(labels1)[None, :]
@@ -91,8 +116,8 @@ def match_gated_nn(appearance: np.ndarray, labels0, labels1) -> np.ndarray:
 
 
 def enn_cost(appearance: np.ndarray, F, boxes0, boxes1, mu: float = 2.0) -> np.ndarray:
-    """The paper's ENN: appearance similarity (Bhattacharyya coefficient 1 - d^2) times the
-    epipolar weight exp(-D^2 / 2 mu^2); returned as a cost (negated score)."""
+    """The paper's ENN: appearance similarity 1 - d^2 (d an appearance distance in [0, 1])
+    times the epipolar weight exp(-D^2 / 2 mu^2); returned as a cost (negated score)."""
     from ..geometry import epipolar_weight, normalized_epipolar_distance
 
     sim = 1.0 - np.asarray(appearance) ** 2

@@ -2,7 +2,8 @@
 
 Difficulty is measured with matchers on ground-truth boxes that never reject
 (like the paper's NN baseline): nearest box centre, nearest colour histogram,
-the category-gated appearance nearest neighbour (NN), the same weighted by the
+the category-gated appearance nearest neighbour (NN; appearance = normalised
+cross-correlation of 16 x 16 colour thumbnails of the box crops), the same weighted by the
 paper's epipolar term with mu = 2 and the ground-truth F (ENN), the ceiling of
 any category-gated matcher that never rejects, and the same-category ambiguity
 rate (true matches whose nearest same-category appearance candidate is wrong).
@@ -16,8 +17,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .dataset import Dataset
-from .matchers import (ambiguity, greedy_nearest, histogram_cost, match_gated_enn, match_gated_nn,
-                       match_nearest_centre, no_reject_ceiling)
+from .matchers import (ambiguity, appearance_cost, greedy_nearest, histogram_cost, match_gated_enn,
+                       match_gated_nn, match_nearest_centre, no_reject_ceiling)
 from .metrics import AccuracyMeter
 
 REASON_ORDER = ("out_of_view", "occluded", "too_small", "removed", "added")
@@ -56,8 +57,9 @@ def compute_report(ds: Dataset, limit: Optional[int] = None) -> dict[str, SetSta
     for k in range(n):
         s = ds[k]
         n0, n1 = len(s.boxes0), len(s.boxes1)
-        app = histogram_cost(s.image0, s.boxes0, s.image1, s.boxes1)
-        preds = {"centre": match_nearest_centre(s.boxes0, s.boxes1), "histogram": greedy_nearest(app),
+        app = appearance_cost(s.image0, s.boxes0, s.image1, s.boxes1)
+        hist = histogram_cost(s.image0, s.boxes0, s.image1, s.boxes1)
+        preds = {"centre": match_nearest_centre(s.boxes0, s.boxes1), "histogram": greedy_nearest(hist),
                  "nn": match_gated_nn(app, s.labels0, s.labels1),
                  "enn": match_gated_enn(app, s.F, s.boxes0, s.boxes1, s.labels0, s.labels1)}
         ceil = no_reject_ceiling(s.labels0, s.labels1, s.matches)
@@ -124,7 +126,8 @@ def format_report(stats: dict[str, SetStats], categories: Sequence[str]) -> str:
     lines += ["", "changed share: changed objects / all annotated objects (both views); "
               "unmatched share: (i, phi) and (phi, j) pairs / all ground-truth pairs; "
               "accuracy: the paper's matching accuracy with unmatched pairs included, on ground-truth boxes; "
-              "NN / ENN: category-gated, colour-histogram appearance, greedy one-to-one without a threshold, "
+              "NN / ENN: category-gated, appearance = NCC of 16x16 colour thumbnails of the box crops, "
+              "greedy one-to-one without a threshold, "
               "ENN weighted by exp(-D^2 / 2 mu^2) with the ground-truth F; ceiling: best category-gated "
               "matcher that never rejects; ambiguity: share of true same-category matches (both views) whose "
               "nearest same-category appearance candidate is wrong; reasons: share of unmatched objects."]

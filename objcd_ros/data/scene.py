@@ -25,13 +25,13 @@ UNCHANGED, REMOVED, ADDED, REPLACED = "unchanged", "removed", "added", "replaced
 
 # Placement zones: where a category can stand, with relative frequencies.
 ZONES: dict[str, dict[str, float]] = {
-    "curb": {"traffic_sign": 5.0, "traffic_light": 1.5, "street_light": 0.15, "bollard": 1.2,
+    "curb": {"traffic_sign": 5.0, "traffic_light": 1.5, "street_light": 0.15, "bollard": 2.0,
              "trash_bin": 0.8, "traffic_cone": 0.4},
     "sidewalk": {"bench": 1.0, "trash_bin": 1.2, "pedestrian": 2.5, "billboard": 0.8, "bus_stop": 0.3},
     "road_edge": {"car": 2.0, "traffic_cone": 0.8, "pedestrian": 0.4},
 
 }
-RUNS = {"bollard": (2, 5, 1.6), "traffic_cone": (2, 5, 1.2)}  # (min, max, spacing m)
+RUNS = {"bollard": (3, 6, 1.6), "traffic_cone": (2, 5, 1.2)}  # (min, max, spacing m)
 ZONE_GAP_M = {"curb": 6.0, "sidewalk": 7.0, "road_edge": 7.0}  # mean free gap between slots
 LIGHT_SPACING_M = (22.0, 30.0)  # street lights stand regularly along the curb
 
@@ -40,10 +40,10 @@ LIGHT_SPACING_M = (22.0, 30.0)  # street lights stand regularly along the curb
 class ChangeShares:
     """Share of slots of each status (normalised on use)."""
 
-    unchanged: float = 0.6
-    removed: float = 0.13
-    added: float = 0.13
-    replaced: float = 0.14
+    unchanged: float = 0.7
+    removed: float = 0.09
+    added: float = 0.09
+    replaced: float = 0.12
 
     def probabilities(self) -> np.ndarray:
         p = np.array([self.unchanged, self.removed, self.added, self.replaced], dtype=float)
