@@ -11,7 +11,7 @@ CFG = SynthConfig(width=256, height=128, min_area=20)
 @pytest.fixture(scope="module")
 def report_and_samples(tmp_path_factory):
     root = tmp_path_factory.mktemp("rep")
-    samples = [s for loc in range(4) for s in generate_location(0, loc, (1, 4), CFG)]
+    samples = [s for loc in range(10) for s in generate_location(0, loc, (1, 4), CFG)]
     with DatasetWriter(root) as w:
         for s in samples:
             w.write(s)
@@ -36,9 +36,9 @@ def test_trivial_matchers_fall_from_set1_to_set4(report_and_samples):
     stats = report_and_samples[0]
     s1, s4 = stats["#1"], stats["#4"]
     assert s1.centre.value > 0.6 and s4.centre.value < 0.3
-    assert s1.histogram.value - s4.histogram.value > 0.05
+    assert s1.histogram.value - s4.histogram.value > 0.1
     # the look-alike benchmark: appearance NN falls, the epipolar term wins some of it back
-    assert s1.nn.value - s4.nn.value > 0.03 and s4.enn.value > s4.nn.value
+    assert s1.nn.value - s4.nn.value > 0.1 and s4.enn.value > s4.nn.value
     assert s4.ambiguity > s1.ambiguity
     # more objects are seen in one view only at large viewpoint changes
     frac = lambda st: st.unmatched / (st.unmatched + st.matched_pairs)  # noqa: E731
