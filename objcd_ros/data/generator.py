@@ -21,7 +21,7 @@ from .categories import CATEGORIES, CATEGORY_IDS
 from .catalogue import DEFAULT_REUSE, parse_reuse
 from .render import NEAR, PlacedScene, RenderResult, place_scene, render_view
 from .sample import PairSample
-from .scene import ADDED, REMOVED, REPLACED, ChangeShares, Scene, generate_scene
+from .scene import ADDED, REMOVED, REPLACED, ChangeShares, Scene, benchmark_shares, generate_scene
 
 # why an annotated object has no partner in the other view
 OUT_OF_VIEW, OCCLUDED, TOO_SMALL, REASON_REMOVED, REASON_ADDED = (
@@ -38,7 +38,7 @@ class SynthConfig:
     hfov_deg: float = 90.0
     min_area: int = 40  # visible pixels for an object to be annotated
     min_side: int = 3  # pixels, both box sides
-    shares: ChangeShares = field(default_factory=ChangeShares)
+    shares: ChangeShares = field(default_factory=benchmark_shares)
     density: float = 1.0
     noise: float = 0.02
     x_range: tuple[float, float] = (1.0, 75.0)

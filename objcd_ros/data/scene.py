@@ -38,18 +38,27 @@ LIGHT_SPACING_M = (22.0, 30.0)  # street lights stand regularly along the curb
 
 @dataclass
 class ChangeShares:
-    """Share of slots of each status (normalised on use)."""
+    """Share of slots of each status (normalised on use).
 
-    unchanged: float = 0.7
-    removed: float = 0.09
-    added: float = 0.09
-    replaced: float = 0.12
+    These defaults (v1's) serve the demo bag; the benchmark's calibrated
+    defaults are ``BENCHMARK_SHARES`` (SynthConfig, ``objcd synth``).
+    """
+
+    unchanged: float = 0.6
+    removed: float = 0.13
+    added: float = 0.13
+    replaced: float = 0.14
 
     def probabilities(self) -> np.ndarray:
         p = np.array([self.unchanged, self.removed, self.added, self.replaced], dtype=float)
         if np.any(p < 0) or p.sum() <= 0:
             raise ValueError(f"change shares must be >= 0 and not all 0, got {p.tolist()}")
         return p / p.sum()
+
+
+def benchmark_shares() -> "ChangeShares":
+    """The calibrated change shares of the synthetic benchmark (docs/dataset.md)."""
+    return ChangeShares(0.7, 0.09, 0.09, 0.12)
 
 
 @dataclass
