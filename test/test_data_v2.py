@@ -290,3 +290,11 @@ def test_report_difficulty_columns(samples, tmp_path):
         assert 0 <= st.ambiguity <= 1
         assert sum(st.reasons.values()) == st.unmatched and set(st.reasons) <= set(REASONS)
         assert st.ignore and min(st.ignore) >= 0
+
+
+def test_synth_report_on_an_undecodable_image_names_the_line(broken, capsys):
+    root, _ = broken
+    (root / "images/000001_s1_0.png").write_bytes(b"not a png")
+    assert main(["synth-report", str(root)]) == 1
+    err = capsys.readouterr().err
+    assert "pairs.jsonl:3: cannot read image" in err and "Traceback" not in err

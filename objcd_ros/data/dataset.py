@@ -214,7 +214,9 @@ class Dataset:
         self.meta = read_meta(self.root)
         self.version = int(self.meta.get("version", 1)) if isinstance(self.meta.get("version", 1), int) else 1
         self.categories: tuple[str, ...] = tuple(self.meta.get("categories", CATEGORIES))
-        self.records = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
+        numbered = [(k, line) for k, line in enumerate(index.read_text().splitlines(), start=1) if line.strip()]
+        self.records = [json.loads(line) for _, line in numbered]
+        self.lines = [k for k, _ in numbered]  # index line of each record (for messages)
         self.load_depth = load_depth
 
     def __len__(self) -> int:

@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .dataset import Dataset
+from .dataset import INDEX_FILE, Dataset
 from .matchers import (ambiguity, appearance_cost, greedy_nearest, histogram_cost, match_gated_enn,
                        match_gated_nn, match_nearest_centre, no_reject_ceiling)
 from .metrics import AccuracyMeter
@@ -55,7 +55,10 @@ def compute_report(ds: Dataset, limit: Optional[int] = None) -> dict[str, SetSta
     stats: dict[str, SetStats] = defaultdict(SetStats)
     n = len(ds) if limit is None else min(limit, len(ds))
     for k in range(n):
-        s = ds[k]
+        try:
+            s = ds[k]
+        except (OSError, ValueError, KeyError, TypeError) as exc:  # e.g. an undecodable PNG
+            raise ValueError(f"{INDEX_FILE}:{ds.lines[k]}: {exc}") from None
         n0, n1 = len(s.boxes0), len(s.boxes1)
         app = appearance_cost(s.image0, s.boxes0, s.image1, s.boxes1)
         hist = histogram_cost(s.image0, s.boxes0, s.image1, s.boxes1)
