@@ -2,7 +2,8 @@
 
 Real streets repeat things: one street-light model every 25 m, the same stop
 sign, identical bollards and cones, a handful of car models in a few paints.
-A *model* is a builder seed (plus, for cars, a paint from the town palette): two
+A *model* is a builder seed (plus, for cars, a paint from the town palette, and
+for traffic signs one of the standard signs, the same in every town): two
 objects built from the same model look identical (same shape, size, textures,
 tints). Each town has a small catalogue per category, drawn from the town's
 textures; each street (location) uses a subset of it. ``reuse`` in [0, 1] is the
@@ -15,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .textures import STANDARD_SIGNS
 
 # reuse presets of ``objcd synth --reuse``; "paper" is the default, tuned so that
 # appearance-only and epipolar-weighted nearest-neighbour matchers sit near the
@@ -57,13 +60,19 @@ def parse_reuse(value: "str | float") -> float:
 
 @dataclass(frozen=True)
 class Model:
-    """One reusable object design: builder seed and optional variant (car paint)."""
+    """One reusable object design: builder seed and optional variant (car paint, standard sign)."""
 
     seed: int
     paint: tuple[float, float, float] | None = None
+    sign: str | None = None
 
     def variant(self) -> dict:
-        return {} if self.paint is None else {"paint": self.paint}
+        v: dict = {}
+        if self.paint is not None:
+            v["paint"] = self.paint
+        if self.sign is not None:
+            v["sign"] = self.sign
+        return v
 
 
 def town_catalogue(seed: int, town: int) -> dict[str, list[Model]]:
@@ -76,6 +85,10 @@ def town_catalogue(seed: int, town: int) -> dict[str, list[Model]]:
         seeds = [int(s) for s in rng.integers(2**62, size=n)]
         if cat == "car":
             out[cat] = [Model(s, paints[int(rng.choice(len(paints), p=w / w.sum()))]) for s in seeds]
+        elif cat == "traffic_sign":  # the town's sign set: standard signs, one model (pole, size) each
+            kinds = list(STANDARD_SIGNS)
+            out[cat] = [Model(s, sign=kinds[int(k)]) for s, k in
+                        zip(seeds, rng.permutation(len(kinds))[:n])]
         else:
             out[cat] = [Model(s) for s in seeds]
     return out

@@ -178,6 +178,54 @@ def _foliage(rng):
     return _rgb(g) * (1.0 + rng.normal(0, 0.05, 3))
 
 
+# standard traffic signs: (plate template, face drawing); the same in every town
+STANDARD_SIGNS: dict[str, str] = {
+    "stop": "plate_octagon", "yield": "plate_triangle_down", "speed_30": "plate_circle",
+    "speed_50": "plate_circle", "no_entry": "plate_circle", "warning": "plate_triangle",
+    "crossing": "plate_rect", "parking": "plate_rect", "priority": "plate_diamond",
+}
+_RED, _WHITE, _BLUE, _BLACK, _YELLOW = (0.8, 0.08, 0.08), (0.95, 0.95, 0.95), (0.1, 0.3, 0.75), (0.05, 0.05, 0.05), \
+    (0.95, 0.78, 0.1)
+
+
+def _std_sign(kind: str) -> np.ndarray:
+    """The face of a standard sign, drawn to fit its plate's face box (RGB)."""
+    img = np.ascontiguousarray(np.empty((TILE, TILE, 3)))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    if kind == "stop":
+        img[:] = _RED
+        cv2.putText(img, "STOP", (5, 40), font, 0.62, _WHITE, 2)
+    elif kind in ("yield", "warning"):
+        img[:] = _WHITE
+        tri = np.array([[32, 63], [0, 0], [63, 0]] if kind == "yield" else [[32, 0], [0, 63], [63, 63]], np.int32)
+        cv2.polylines(img, [tri], True, _RED, 9)
+        if kind == "warning":
+            cv2.rectangle(img, (29, 26), (35, 46), _BLACK, -1)
+            cv2.rectangle(img, (29, 50), (35, 55), _BLACK, -1)
+    elif kind in ("speed_30", "speed_50", "no_entry"):
+        img[:] = _WHITE
+        if kind == "no_entry":
+            cv2.circle(img, (32, 32), 31, _RED, -1)
+            cv2.rectangle(img, (10, 26), (54, 38), _WHITE, -1)
+        else:
+            cv2.circle(img, (32, 32), 27, _RED, 8)
+            cv2.putText(img, kind[-2:], (15, 43), font, 0.9, _BLACK, 3)
+    elif kind in ("crossing", "parking"):
+        img[:] = _BLUE
+        cv2.rectangle(img, (3, 3), (60, 60), _WHITE, 2)
+        if kind == "parking":
+            cv2.putText(img, "P", (16, 52), font, 1.7, _WHITE, 5)
+        else:
+            cv2.fillConvexPoly(img, np.array([[32, 8], [8, 54], [56, 54]], np.int32), _WHITE)
+            cv2.rectangle(img, (29, 24), (35, 48), _BLACK, -1)
+    elif kind == "priority":
+        img[:] = _WHITE
+        cv2.fillConvexPoly(img, np.array([[32, 10], [54, 32], [32, 54], [10, 32]], np.int32), _YELLOW)
+    else:
+        raise ValueError(f"unknown standard sign {kind!r}")
+    return img
+
+
 def _build_bank() -> tuple[np.ndarray, dict[str, list[int]]]:
     rng = np.random.default_rng(_SEED)
     tiles: list[np.ndarray] = []
@@ -215,6 +263,8 @@ def _build_bank() -> tuple[np.ndarray, dict[str, list[int]]]:
         add("car_side", _car_side(rng))
     for _ in range(4):  # appended last: earlier groups keep their tile indices
         add("foliage", _foliage(rng))
+    for kind in STANDARD_SIGNS:  # one tile each, shared by all towns (see standard_sign)
+        add("std_sign", _std_sign(kind))
     return np.stack(tiles), groups
 
 
@@ -242,6 +292,11 @@ def town(k: int) -> Iterator[None]:
         yield
     finally:
         _TOWN.reset(token)
+
+
+def standard_sign(kind: str) -> int:
+    """Tile index of a standard sign face (every town uses the same signs)."""
+    return int(texture_bank()[1]["std_sign"][list(STANDARD_SIGNS).index(kind)])
 
 
 def pick(group: str, rng: np.random.Generator) -> int:

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from .shapes import Material, Primitive, front_face
-from .textures import pick
+from .textures import STANDARD_SIGNS, pick, standard_sign
 
 Builder = Callable[..., tuple[list[Primitive], float]]  # (rng, side, **variant)
 
@@ -58,15 +58,18 @@ def _with_front(template: str, base: Material, front: Material, back: Material |
     return mats
 
 
-def traffic_sign(rng, side):
+def traffic_sign(rng, side, sign=None):
+    """A sign on a pole: a standard sign (``sign``, see textures.STANDARD_SIGNS) or a random local one."""
     h = rng.uniform(2.0, 2.8)
     metal = _mat(rng, "smooth", _choice(rng, METALS[:3]), 0.3)
     prims = [_prim("cyl8", (0.07, 0.07, h), (0, 0, h / 2), metal)]
     shape = _choice(rng, ["plate_circle", "plate_octagon", "plate_triangle", "plate_triangle_down",
                           "plate_diamond", "plate_rect"])
+    if sign is not None:
+        shape = STANDARD_SIGNS[sign]
     a = rng.uniform(0.55, 0.95) * (1.15 if "triangle" in shape else 1.0)
-    w = a * (rng.uniform(1.0, 1.6) if shape == "plate_rect" else 1.0)
-    face = Material(pick("sign", rng), _jitter(rng, (1, 1, 1), 0.05), True)
+    w = a * (rng.uniform(1.0, 1.6) if shape == "plate_rect" and sign is None else 1.0)
+    face = Material(pick("sign", rng) if sign is None else standard_sign(sign), _jitter(rng, (1, 1, 1), 0.05), True)
     prims.append(_prim(shape, (0.03, w, a), (0.05, 0, h - a / 2 + 0.05),
                        _with_front(shape, metal, face)))
     if rng.random() < 0.35:  # supplementary plate below
