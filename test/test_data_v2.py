@@ -217,6 +217,8 @@ def test_validator_checks_reasons_and_ignore_regions(broken):
         objs[matched]["reason"] = "occluded"
         rec["views"][1]["ignore"][0]["box"] = [1, 2, 3]
         rec["views"][1]["ignore"].append({"box": [0, 0, 4, 4], "id": rec["views"][1]["objects"][0]["id"]})
+        i, j = rec["matches"].pop(1)  # an unmatched object whose instance the other view annotates
+        objs[i]["reason"] = "occluded"
 
     edit(1, corrupt)
     text = "\n".join(str(p) for p in validate_dataset(root))
@@ -224,6 +226,7 @@ def test_validator_checks_reasons_and_ignore_regions(broken):
     assert f"pairs.jsonl:1: views[0].objects[{matched}].reason: 'occluded' on a matched object" in text
     assert "pairs.jsonl:1: views[1].ignore[0].box: must be [x1, y1, x2, y2] numbers" in text
     assert "is also an annotated object" in text
+    assert "is annotated in view 1 (it should be matched)" in text
 
 
 def test_synth_report_on_malformed_data_names_file_line_field(broken, capsys):

@@ -9,7 +9,7 @@ tints). Each town has a small catalogue per category, drawn from the town's
 textures; each street (location) uses a subset of it. ``reuse`` in [0, 1] is the
 probability that an object (or a run of bollards / cones) is a catalogue model
 instead of a one-off design, so ``reuse = 0`` gives the v1 benchmark's "every
-object is unique".
+object is unique" (apart from the regularly spaced street lights of a side).
 """
 from __future__ import annotations
 

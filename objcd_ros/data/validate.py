@@ -114,11 +114,12 @@ class _Checker:
             changed.append(ch)
         matched = self.matches(rec.get("matches"), counts, ids)
         if matched is not None:
-            self.reasons(views, matched, insts)
+            self.reasons(views, matched, insts, ids)
         self.geometry(rec, views)
 
-    def reasons(self, views: list, matched: tuple[set, set], insts: list) -> None:
-        """Unmatched reasons: known names, on unmatched objects only, removed/added in the right view."""
+    def reasons(self, views: list, matched: tuple[set, set], insts: list, ids: list) -> None:
+        """Unmatched reasons: known names, on unmatched objects only, removed/added in the right view,
+        never on an instance the other view annotates too."""
         for v, view in enumerate(views):
             if not isinstance(view, dict) or not isinstance(view.get("objects"), list):
                 continue
@@ -130,6 +131,8 @@ class _Checker:
                     self.add(f, f"must be one of {', '.join(REASONS)}, got {r!r}")
                 elif i in matched[v]:
                     self.add(f, f"{r!r} on a matched object")
+                elif _int(o.get("id")) and o["id"] in [x for x in ids[1 - v] if x is not None]:
+                    self.add(f, f"{r!r} but instance {o['id']} is annotated in view {1 - v} (it should be matched)")
                 elif (r == "removed" and v == 1) or (r == "added" and v == 0):
                     self.add(f, f"{r!r} is impossible in view {v}")
                 elif r in ("removed", "added") and o.get("changed") is False:
