@@ -41,8 +41,9 @@ def talk() -> None:
     det.detections = [_detection("traffic_sign", 0.9, 100.5, 200.25), _detection("bench", 0.6, 5, 6)]
     ch = ObjectChangeArray()
     ch.header = det.header
-    ch.keyframe_id = "kf-42"
-    ch.keyframe_stamp.sec = 1690000000
+    ch.keyframe_header.frame_id = "map_camera_optical_frame"
+    ch.keyframe_header.stamp.sec = 1690000000
+    ch.map_keyframe_id = "kf-42"
     ch.fundamental_source = ObjectChangeArray.SOURCE_ESTIMATED
     ch.fundamental_matrix = [float(i) for i in range(9)]
     ch.inlier_count = 321
@@ -50,7 +51,7 @@ def talk() -> None:
     c.status = ObjectChange.APPEARED
     c.live = det.detections[0]
     c.live_index, c.keyframe_index = 0, -1
-    c.match_confidence, c.change_distance = 0.0, float("nan")
+    c.match_confidence, c.change_distance = 0.0, ObjectChange.NO_DISTANCE
     ch.changes = [c]
     end = time.monotonic() + 60
     while rclpy.ok() and time.monotonic() < end:
@@ -71,7 +72,9 @@ def listen() -> None:
         got["frame_id"] = msg.header.frame_id
 
     def on_change(msg: ObjectChangeArray) -> None:
-        got["changes"] = {"keyframe_id": msg.keyframe_id, "source": msg.fundamental_source,
+        got["changes"] = {"keyframe_id": msg.map_keyframe_id, "keyframe_sec": msg.keyframe_header.stamp.sec,
+                          "keyframe_frame": msg.keyframe_header.frame_id, "source": msg.fundamental_source,
+                          "distance": msg.changes[0].change_distance,
                           "F": list(msg.fundamental_matrix), "inliers": msg.inlier_count,
                           "status": [c.status for c in msg.changes],
                           "live_class": msg.changes[0].live.results[0].hypothesis.class_id,

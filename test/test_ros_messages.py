@@ -44,8 +44,13 @@ def test_type_hash_independently_with_rosbags():
 def test_object_change_constants_and_fields():
     from objcd_msgs.msg import ObjectChange, ObjectChangeArray
 
-    assert (ObjectChange.UNCHANGED, ObjectChange.CHANGED, ObjectChange.APPEARED,
-            ObjectChange.DISAPPEARED) == (0, 1, 2, 3)
+    from objcd_ros.model.status import ChangeStatus
+
+    assert (ObjectChange.UNKNOWN, ObjectChange.UNCHANGED, ObjectChange.CHANGED, ObjectChange.APPEARED,
+            ObjectChange.DISAPPEARED, ObjectChange.OUT_OF_VIEW) == (0, 1, 2, 3, 4, 5)
+    assert {s.name: int(s) for s in ChangeStatus} == {n: getattr(ObjectChange, n) for n in ChangeStatus.__members__}
+    assert ObjectChange().status == ObjectChange.UNKNOWN  # default-constructed says nothing
+    assert ObjectChange.NO_DISTANCE == -1.0
     assert (ObjectChangeArray.SOURCE_NONE, ObjectChangeArray.SOURCE_POSES,
             ObjectChangeArray.SOURCE_ESTIMATED) == (0, 1, 2)
     from rclpy.serialization import deserialize_message, serialize_message
@@ -79,7 +84,9 @@ def test_two_processes_exchange_messages_over_fast_dds():
     assert len(got["detections"]) == 2
     ch = got["changes"]
     assert ch["keyframe_id"] == "kf-42" and ch["source"] == 2 and ch["inliers"] == 321
+    assert ch["keyframe_sec"] == 1690000000 and ch["keyframe_frame"] == "map_camera_optical_frame"
+    assert ch["distance"] == -1.0
     assert ch["F"] == [float(i) for i in range(9)]
-    assert ch["status"] == [2] and ch["live_class"] == "traffic_sign" and ch["keyframe_index"] == -1
+    assert ch["status"] == [3] and ch["live_class"] == "traffic_sign" and ch["keyframe_index"] == -1
     # the hash the publisher announced over DDS is the upstream one
     assert any(UPSTREAM_DETECTION2DARRAY_HASH in h for h in got["type_hashes"]["detections"])

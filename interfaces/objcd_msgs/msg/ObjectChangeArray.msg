@@ -1,13 +1,15 @@
 # All object changes found between one live frame and the map keyframe it was
-# associated with.
+# associated with. No field is ever NaN.
 
-# Header copied from the live image (stamp and frame_id of the live camera).
+# Header copied from the live image (stamp and frame_id of the live camera). The
+# node's detections, keyframe_detections, change_mask, keyframe_change_mask and
+# debug_image of this frame carry the same header.
 std_msgs/Header header
 
-# Identifier of the map keyframe (its frame_id, or a map-provided id) and the
-# stamp of the keyframe image.
-string keyframe_id
-builtin_interfaces/Time keyframe_stamp
+# Header of the map keyframe image (its stamp and camera frame_id) and its stable
+# id in the map store (default "<frame_id>@<sec>.<nanosec>" of that stamp).
+std_msgs/Header keyframe_header
+string map_keyframe_id
 
 # Where the fundamental matrix came from.
 uint8 SOURCE_NONE=0       # no geometry: matching ran without the epipolar term
@@ -24,5 +26,6 @@ float64[9] fundamental_matrix
 # Number of feature correspondences consistent with F (SOURCE_ESTIMATED only; 0 otherwise).
 uint32 inlier_count
 
-# One entry per live object and per unmatched keyframe object.
+# One entry per live object (in the order of the live detections), then one per
+# unmatched keyframe object.
 ObjectChange[] changes

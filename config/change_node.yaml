@@ -1,0 +1,43 @@
+# Parameters of change_node (objcd_ros). Every parameter, its range and whether it
+# can change at run time: README "change_node" table, or objcd_ros/pipeline/params.py.
+#   ros2 run objcd_ros change_node --ros-args --params-file config/change_node.yaml
+change_node:
+  ros__parameters:
+    autostart: true
+    model_path: ""              # "" = the shipped default model (untrained seeded stand-in until one ships)
+    model_config: ""
+    device: cpu
+    method: ""                  # "" = the model's own; nn | enn | gmn | egmnet_fc | egmnet_dt
+    gamma: 0.5
+    change_threshold: 0.05
+    epipolar_mu: 2.0            # 0 = std of D
+    score_threshold: 0.5
+    max_objects: 50
+    detection_source: model     # model | external
+    map_bag: ""
+    map_image_topic: /map/camera/image_raw
+    map_camera_info_topic: /map/camera/camera_info
+    map_pose_topic: /map/camera/pose
+    map_detections_topic: ""
+    keyframe_capacity: 200
+    keyframe_max_distance_m: 10.0
+    keyframe_max_angle_deg: 45.0
+    f_estimation: true
+    f_feature: rootsift
+    f_scale: 0.5
+    f_max_features: 2000
+    visibility: true
+    visibility_near_m: 1.0
+    visibility_far_m: 80.0
+    input_transport: raw        # raw | compressed
+    use_camera_info: true
+    use_pose: true
+    sync_tolerance_s: 0.02
+    sync_timeout_s: 0.5
+    input_reliability: best_effort
+    input_depth: 5
+    output_reliability: reliable
+    output_depth: 5
+    queue_size: 1
+    publish_debug_image: true
+    diagnostics_period_s: 1.0

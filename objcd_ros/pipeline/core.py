@@ -1,0 +1,313 @@
+"""``ChangePipeline``: a live Frame in, a ``PipelineResult`` or a ``Skip`` out.
+
+Steps of ``process(frame)`` (timed, milliseconds, in ``timings_ms``):
+``associate`` (keyframe store), ``fundamental`` (poses + K, else estimated from
+the images with the keyframe's cached features, running concurrently with the
+live ``encode``), ``encode`` (the live detector, or the external boxes),
+``match`` (EGMNet + change net against the keyframe's cached encoding),
+``visibility`` (DISAPPEARED -> OUT_OF_VIEW with poses), ``total``.
+Thread-safe: one ``process`` / ``add_keyframe`` / ``set_thresholds`` at a time.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+import numpy as np
+
+from .fundamental import EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features
+from .frame import ExternalDetections, Frame
+from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
+from .skip import Skip, SkipReason
+from .visibility import ray_visible
+
+DETECTION_SOURCES = ("model", "external")
+
+
+@dataclass
+class PipelineConfig:
+    """Settings of the pipeline that are not model settings (see ``ChangePipeline.set_thresholds``)."""
+
+    detection_source: str = "model"  # model | external (boxes from Frame.detections)
+    keyframe_capacity: int = 50
+    assoc_max_distance_m: float = 10.0
+    assoc_max_angle_deg: float = 45.0
+    visibility: bool = True
+    near_m: float = 1.0
+    far_m: float = 80.0
+    estimation: EstimationSettings = field(default_factory=EstimationSettings)
+    concurrent_estimation: bool = True
+
+    def __post_init__(self) -> None:
+        if self.detection_source not in DETECTION_SOURCES:
+            raise ValueError(f"detection_source must be one of {DETECTION_SOURCES}, got {self.detection_source!r}")
+        if not 0 < self.near_m < self.far_m:
+            raise ValueError(f"visibility limits need 0 < near < far, got {self.near_m}, {self.far_m}")
+
+
+@dataclass
+class KeyframeInfo:
+    keyframe_id: str
+    stamp_ns: int
+    frame_id: str
+    image_size: Tuple[int, int]  # (height, width)
+
+
+@dataclass
+class PipelineResult:
+    """One compared pair. ``change`` is the model's ``ChangeResult`` with statuses
+    final (OUT_OF_VIEW applied) and class names of the external detector when
+    used; ``map_object_ids[i]`` is the id of keyframe detection i. F is None for NONE."""
+
+    stamp_ns: int
+    frame_id: str
+    image_size: Tuple[int, int]
+    keyframe: KeyframeInfo
+    change: Any
+    map_object_ids: List[str]
+    F: Optional[np.ndarray]
+    f_source: FSource
+    inliers: int
+    f_reason: str
+    association: str
+    timings_ms: Dict[str, float]
+    ok: bool = True
+
+
+PipelineOutput = Union[PipelineResult, Skip]
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+
+class ChangePipeline:
+    """The rclpy-free core shared by the node and offline replay.
+
+    ``model`` is an ``OBJCDNet`` (inference only). ``add_keyframe(frame)`` encodes
+    and stores a map keyframe; ``process(frame)`` compares a live frame with its
+    associated keyframe.
+    """
+
+    def __init__(self, model: Any, config: Optional[PipelineConfig] = None) -> None:
+        self.model = model
+        self.config = config or PipelineConfig()
+        c = self.config
+        self.store = KeyframeStore(c.keyframe_capacity, c.assoc_max_distance_m, c.assoc_max_angle_deg)
+        self._lock = threading.RLock()
+        self._version = 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        self.store.clear()
+
+    # ------------------------------------------------------------------ settings
+    def set_thresholds(self, *, gamma: Optional[float] = None, change_threshold: Optional[float] = None,
+                       mu: Optional[Union[float, str]] = None, score_threshold: Optional[float] = None,
+                       max_objects: Optional[int] = None, assoc_max_distance_m: Optional[float] = None,
+                       assoc_max_angle_deg: Optional[float] = None, near_m: Optional[float] = None,
+                       far_m: Optional[float] = None) -> None:
+        """Run-time changes. Detection settings (score threshold, max objects) make the
+        keyframes be re-encoded on their next use."""
+        with self._lock:
+            m = self.model
+            if gamma is not None:
+                m.cfg.gamma = float(gamma)
+            if change_threshold is not None:
+                m.cfg.change_threshold = float(change_threshold)
+            if mu is not None:
+                m.cfg.mu = mu
+                m.matcher.mu = mu
+            rh = m.detector.rcnn.roi_heads
+            if score_threshold is not None and float(score_threshold) != m.cfg.score_threshold:
+                m.cfg.score_threshold = rh.score_thresh = float(score_threshold)
+                self._version += 1
+            if max_objects is not None and int(max_objects) != m.cfg.detections_per_image:
+                m.cfg.detections_per_image = rh.detections_per_img = int(max_objects)
+                self._version += 1
+            if assoc_max_distance_m is not None:
+                self.config.assoc_max_distance_m = self.store.max_distance_m = float(assoc_max_distance_m)
+            if assoc_max_angle_deg is not None:
+                self.config.assoc_max_angle_deg = self.store.max_angle_deg = float(assoc_max_angle_deg)
+            near = self.config.near_m if near_m is None else float(near_m)
+            far = self.config.far_m if far_m is None else float(far_m)
+            if not 0 < near < far:
+                raise ValueError(f"visibility limits need 0 < near < far, got {near}, {far}")
+            self.config.near_m, self.config.far_m = near, far
+
+    # ------------------------------------------------------------------ encoding
+    def _encode(self, frame: Frame) -> Tuple[Any, Optional[List[str]]]:
+        """EncodedView of a frame and, with external detections, their class names."""
+        if self.config.detection_source == "external":
+            dets = frame.detections
+            if dets is None:
+                raise LookupError("detection source is 'external' but the frame has no detections")
+            dets = dets.top(self.model.cfg.detections_per_image)
+            classes = self.model.cfg.classes
+            labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)
+            return self.model.encode(frame.image, dets.boxes, labels, dets.scores), list(dets.class_names)
+        return self.model.encode(frame.image), None
+
+    def add_keyframe(self, frame: Frame, keyframe_id: Optional[str] = None) -> Union[Keyframe, Skip]:
+        """Encode and store a map keyframe (replacing one with the same id)."""
+        with self._lock:
+            kid = keyframe_id or keyframe_id_for(frame)
+            kf = Keyframe(kid, frame)
+            skip = self._ensure_encoded(kf)
+            if skip is not None:
+                return skip
+            self.store.add(kf)
+            return kf
+
+    def _ensure_encoded(self, kf: Keyframe) -> Optional[Skip]:
+        if kf.encoded is not None and kf.encoded_version == self._version:
+            return None
+        try:
+            kf.encoded, kf.class_names = self._encode(kf.frame)
+        except LookupError as exc:
+            return Skip(kf.frame.stamp_ns, kf.frame.frame_id, SkipReason.MISSING_DETECTIONS, str(exc))
+        except (ValueError, RuntimeError) as exc:
+            return Skip(kf.frame.stamp_ns, kf.frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
+        kf.encoded_version = self._version
+        kf.object_ids = [f"{kf.keyframe_id}/{i}" for i in range(int(kf.encoded.boxes.shape[0]))]
+        return None
+
+    def _estimate(self, kf: Keyframe, frame: Frame) -> FundamentalChoice:
+        s = self.config.estimation
+        if not s.enabled:
+            return estimated(kf.frame.image, None, frame.image, s)
+        if kf.features is None or getattr(kf, "_features_key", None) != (s.feature, s.max_features, s.scale):
+            kf.features = keyframe_features(kf.frame.image, s)
+            kf._features_key = (s.feature, s.max_features, s.scale)  # type: ignore[attr-defined]
+        return estimated(kf.frame.image, kf.features, frame.image, s)
+
+    # ------------------------------------------------------------------ processing
+    def process(self, frame: Frame) -> PipelineOutput:
+        """Compare one live frame with its keyframe; a ``Skip`` says why not."""
+        with self._lock:
+            return self._process(frame)
+
+    def _process(self, frame: Frame) -> PipelineOutput:
+        t_all = time.perf_counter()
+        timings: Dict[str, float] = {}
+        t0 = time.perf_counter()
+        kf, how = self.store.associate(frame)
+        timings["associate"] = _ms(t0)
+        if kf is None:
+            reason = SkipReason.NO_KEYFRAME if len(self.store) == 0 else SkipReason.NO_KEYFRAME_NEAR
+            return Skip(frame.stamp_ns, frame.frame_id, reason, how)
+        if self.config.detection_source == "external" and frame.detections is None:
+            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MISSING_DETECTIONS,
+                        "detection source is 'external' but the frame has no detections")
+        skip = self._ensure_encoded(kf)
+        if skip is not None:
+            return Skip(frame.stamp_ns, frame.frame_id, skip.reason, f"keyframe {kf.keyframe_id}: {skip.detail}")
+        # F: poses first; estimation runs beside the live encoder
+        t0 = time.perf_counter()
+        fchoice = from_poses(kf.frame, frame)
+        future = None
+        if fchoice is None:
+            if self.config.concurrent_estimation:
+                future = self._pool.submit(self._estimate, kf, frame)
+            else:
+                fchoice = self._estimate(kf, frame)
+        timings["fundamental"] = _ms(t0)
+        t0 = time.perf_counter()
+        try:
+            live_view, live_names = self._encode(frame)
+        except LookupError as exc:
+            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MISSING_DETECTIONS, str(exc))
+        except (ValueError, RuntimeError) as exc:
+            if future is not None:
+                future.result()
+            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
+        timings["encode"] = _ms(t0)
+        if future is not None:
+            t1 = time.perf_counter()
+            fchoice = future.result()
+            timings["fundamental_wait"] = _ms(t1)
+        assert fchoice is not None
+        t0 = time.perf_counter()
+        try:
+            result = self.model.infer(live_view, kf.encoded, fchoice.F)
+        except (ValueError, RuntimeError) as exc:
+            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
+        timings["match"] = _ms(t0)
+        if live_names is not None or kf.class_names is not None:
+            _rename(result, live_names, kf.class_names)
+        t0 = time.perf_counter()
+        self._apply_visibility(result, kf, frame)
+        timings["visibility"] = _ms(t0)
+        timings["total"] = _ms(t_all)
+        kfr = kf.frame
+        return PipelineResult(
+            stamp_ns=frame.stamp_ns, frame_id=frame.frame_id, image_size=frame.size,
+            keyframe=KeyframeInfo(kf.keyframe_id, kfr.stamp_ns, kfr.frame_id, kfr.size), change=result,
+            map_object_ids=list(kf.object_ids), F=fchoice.F, f_source=fchoice.source, inliers=fchoice.inliers,
+            f_reason=fchoice.reason, association=how, timings_ms=timings)
+
+    def _apply_visibility(self, result: Any, kf: Keyframe, frame: Frame) -> None:
+        """DISAPPEARED keyframe objects the live camera could not see become OUT_OF_VIEW
+        (and leave the keyframe change mask)."""
+        from ..model.status import ChangeStatus
+
+        c = self.config
+        kfr = kf.frame
+        if not c.visibility or kfr.pose is None or frame.pose is None or kfr.K is None or frame.K is None:
+            return
+        oov = []
+        for ch in result.changes:
+            if ch.status == ChangeStatus.DISAPPEARED and not ray_visible(
+                    np.asarray(ch.keyframe_box, np.float64), kfr.K, kfr.pose, frame.K, frame.pose, frame.size,
+                    c.near_m, c.far_m):
+                ch.status = ChangeStatus.OUT_OF_VIEW
+                oov.append(ch.keyframe_index)
+        if oov:
+            _remove_from_mask(result, kf, oov, self.model.cfg.mask_threshold)
+
+
+def _rename(result: Any, live_names: Optional[List[str]], key_names: Optional[List[str]]) -> None:
+    """Use the external detector's class names in the result (detections and changes)."""
+    from ..model.result import Detections
+
+    def renamed(d: Any, names: List[str]) -> Any:
+        uniq = sorted(set(names))
+        labels = np.array([uniq.index(n) for n in names], np.int64)
+        return Detections(d.boxes, labels, d.scores, uniq or ["object"])
+
+    if live_names is not None:
+        result.live = renamed(result.live, live_names)
+    if key_names is not None:
+        result.keyframe = renamed(result.keyframe, key_names)
+    for ch in result.changes:
+        if ch.live_index >= 0 and live_names is not None:
+            ch.live_class = live_names[ch.live_index]
+        if ch.keyframe_index >= 0 and key_names is not None:
+            ch.keyframe_class = key_names[ch.keyframe_index]
+
+
+def _remove_from_mask(result: Any, kf: Keyframe, indices: List[int], thr: float) -> None:
+    """Clear the OUT_OF_VIEW objects' own mask pixels, keeping pixels another unmatched
+    keyframe object also covers."""
+    import torch
+
+    from ..model.masks import paste_masks
+    from ..model.status import ChangeStatus
+
+    ev = kf.encoded
+    idx = torch.as_tensor(indices, dtype=torch.long)
+    gone = paste_masks(ev.alpha[idx], ev.boxes[idx], ev.image_size, thr) > 0
+    keep_idx = [c.keyframe_index for c in result.changes
+                if c.status in (ChangeStatus.DISAPPEARED, ChangeStatus.CHANGED) and c.keyframe_index >= 0]
+    if keep_idx:
+        k = torch.as_tensor(keep_idx, dtype=torch.long)
+        gone &= ~(paste_masks(ev.alpha[k], ev.boxes[k], ev.image_size, thr) > 0)
+    result.keyframe_mask[gone] = 0
+
+
+__all__ = ["ChangePipeline", "DETECTION_SOURCES", "ExternalDetections", "Frame", "KeyframeInfo",
+           "PipelineConfig", "PipelineOutput", "PipelineResult"]

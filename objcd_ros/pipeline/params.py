@@ -1,0 +1,184 @@
+"""The change node's parameters as data (rclpy-free), so the node and replay read
+``config/change_node.yaml`` the same way and validate it with the same messages.
+
+``PARAMS``: name -> ``Param`` (type, default, description, range or choices,
+whether it can change at run time). ``validate(name, value)`` -> error text or
+None; ``load_yaml(path)`` reads a ROS 2 parameter file (``<node>: ros__parameters:``
+or a flat mapping) and validates every entry; ``pipeline_config(values)`` and
+``threshold_kwargs(values)`` turn values into what ``ChangePipeline`` takes.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+
+from .core import PipelineConfig
+from .fundamental import EstimationSettings
+
+METHODS = ("nn", "enn", "gmn", "egmnet_fc", "egmnet_dt")
+Number = Union[int, float]
+
+
+@dataclass(frozen=True)
+class Param:
+    type: type  # bool, int, float or str
+    default: Any
+    description: str
+    range: Optional[Tuple[Number, Number]] = None  # inclusive
+    choices: Optional[Sequence[str]] = None
+    runtime: bool = False  # may change while the node runs (set_parameters)
+    pattern: Optional[str] = None  # str values must match (re.fullmatch)
+
+
+def _p(*a: Any, **k: Any) -> Param:
+    return Param(*a, **k)
+
+
+PARAMS: Dict[str, Param] = {
+    # node life
+    "autostart": _p(bool, True, "configure and activate on start (false: wait for a lifecycle manager)"),
+    # model
+    "model_path": _p(str, "", "OBJ-CDNet weights (.safetensors, config .yaml beside it); empty = the shipped "
+                              "default model"),
+    "model_config": _p(str, "", "model config YAML overriding the one beside the weights; empty = none"),
+    "device": _p(str, "cpu", "torch device: cpu, cuda or cuda:N", pattern=r"cpu|cuda(:\d+)?"),
+    "method": _p(str, "", "matching method nn | enn | gmn | egmnet_fc | egmnet_dt (hyphens accepted); "
+                          "empty = the model's own", choices=("",) + METHODS),
+    "gamma": _p(float, 0.5, "matching confidence threshold (matched when confidence > gamma)", (0.0, 1.0),
+                runtime=True),
+    "change_threshold": _p(float, 0.05, "change distance above which a matched pair is CHANGED", (0.0, 100.0),
+                           runtime=True),
+    "epipolar_mu": _p(float, 2.0, "epipolar weight spread mu_D in box sizes; 0 = the std of D", (0.0, 1000.0),
+                      runtime=True),
+    "score_threshold": _p(float, 0.5, "detector score threshold (model detections)", (0.0, 1.0), runtime=True),
+    "max_objects": _p(int, 50, "objects per image kept (highest scores)", (1, 500), runtime=True),
+    "detection_source": _p(str, "model", "model = our detector; external = boxes from external_detections",
+                           choices=("model", "external")),
+    # keyframes
+    "map_bag": _p(str, "", "rosbag2 folder (MCAP or sqlite3) with map keyframes loaded at configure; empty = none"),
+    "map_image_topic": _p(str, "/map/camera/image_raw", "map bag: keyframe image topic (Image or CompressedImage)"),
+    "map_camera_info_topic": _p(str, "/map/camera/camera_info", "map bag: keyframe CameraInfo topic"),
+    "map_pose_topic": _p(str, "/map/camera/pose", "map bag: keyframe PoseStamped topic (T_map_cam)"),
+    "map_detections_topic": _p(str, "", "map bag: keyframe Detection2DArray topic (external detections)"),
+    "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first)", (1, 100000)),
+    "keyframe_max_distance_m": _p(float, 10.0, "association: max camera distance to a keyframe, m",
+                                  (0.0, 100000.0), runtime=True),
+    "keyframe_max_angle_deg": _p(float, 45.0, "association: max angle between optical axes, deg", (0.0, 180.0),
+                                 runtime=True),
+    # geometry and visibility
+    "f_estimation": _p(bool, True, "estimate F from the images when poses are missing", runtime=True),
+    "f_feature": _p(str, "rootsift", "features for F estimation", choices=("rootsift", "sift", "orb")),
+    "f_scale": _p(float, 0.5, "image scale for F-estimation features", (0.1, 1.0)),
+    "f_max_features": _p(int, 2000, "features per image for F estimation", (50, 20000)),
+    "visibility": _p(bool, True, "report OUT_OF_VIEW instead of DISAPPEARED when poses show the live camera "
+                                 "could not see the object", runtime=True),
+    "visibility_near_m": _p(float, 1.0, "nearest distance of a keyframe object along its viewing ray, m",
+                            (0.01, 10000.0), runtime=True),
+    "visibility_far_m": _p(float, 80.0, "farthest distance of a keyframe object along its viewing ray, m",
+                           (0.02, 100000.0), runtime=True),
+    # inputs
+    "input_transport": _p(str, "raw", "raw = subscribe `image`; compressed = `image/compressed`",
+                          choices=("raw", "compressed")),
+    "use_camera_info": _p(bool, True, "pair images with `camera_info` (waited for once it has been seen)"),
+    "use_pose": _p(bool, True, "pair images with `pose` (waited for once it has been seen)"),
+    "sync_tolerance_s": _p(float, 0.02, "stamp pairing: 0 = exact stamps, else nearest within this, s",
+                           (0.0, 10.0)),
+    "sync_timeout_s": _p(float, 0.5, "how long an image waits for its companions, s", (0.0, 60.0)),
+    "input_reliability": _p(str, "best_effort", "QoS of live inputs (sensor data, REP-2003: best_effort)",
+                            choices=("best_effort", "reliable")),
+    "input_depth": _p(int, 5, "QoS depth of live inputs", (1, 1000)),
+    "output_reliability": _p(str, "reliable", "QoS of outputs", choices=("best_effort", "reliable")),
+    "output_depth": _p(int, 5, "QoS depth of outputs", (1, 1000)),
+    "queue_size": _p(int, 1, "frames waiting for the worker; older ones are dropped (latest frame wins)",
+                     (1, 100)),
+    "publish_debug_image": _p(bool, True, "publish `debug_image` (rgb8, both views side by side)", runtime=True),
+    "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0)),
+}
+
+
+def normalize(name: str, value: Any) -> Any:
+    """Value in its canonical form (method hyphens -> underscores)."""
+    if name == "method" and isinstance(value, str):
+        return value.replace("-", "_").lower()
+    return value
+
+
+def validate(name: str, value: Any) -> Optional[str]:
+    """None when ``value`` is acceptable for ``name``, else one clear sentence."""
+    p = PARAMS.get(name)
+    if p is None:
+        return f"unknown parameter {name!r}"
+    value = normalize(name, value)
+    if p.type is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, p.type) or (p.type is not bool and isinstance(value, bool)):
+        return f"{name} must be a {p.type.__name__}, got {value!r}"
+    if p.range is not None:
+        lo, hi = p.range
+        if not (lo <= value <= hi):  # also refuses NaN
+            return f"{name} must be in [{lo}, {hi}], got {value!r}"
+    if p.choices is not None and value not in p.choices:
+        return f"{name} must be one of {[c for c in p.choices if c] or list(p.choices)}, got {value!r}"
+    if p.pattern is not None and not re.fullmatch(p.pattern, value):
+        return f"{name} {value!r} is not valid ({p.description})"
+    return None
+
+
+def check_all(values: Mapping[str, Any]) -> Optional[str]:
+    """Cross-parameter checks (after each one is valid on its own)."""
+    if values["visibility_near_m"] >= values["visibility_far_m"]:
+        return (f"visibility_near_m ({values['visibility_near_m']}) must be below visibility_far_m "
+                f"({values['visibility_far_m']})")
+    return None
+
+
+def defaults() -> Dict[str, Any]:
+    return {k: p.default for k, p in PARAMS.items()}
+
+
+def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[str, Any]:
+    """Defaults updated from a ROS 2 parameter YAML file; raises ValueError naming the bad entry."""
+    import yaml
+
+    path = Path(path)
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: not a mapping")
+    for key in (node_name, f"/{node_name}", "/**"):
+        if isinstance(data.get(key), dict) and "ros__parameters" in data[key]:
+            data = data[key]["ros__parameters"]
+            break
+    values = defaults()
+    for name, value in data.items():
+        err = validate(name, value)
+        if err:
+            raise ValueError(f"{path}: {err}")
+        values[name] = float(value) if PARAMS[name].type is float else normalize(name, value)
+    err = check_all(values)
+    if err:
+        raise ValueError(f"{path}: {err}")
+    return values
+
+
+def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
+    return PipelineConfig(
+        detection_source=values["detection_source"], keyframe_capacity=int(values["keyframe_capacity"]),
+        assoc_max_distance_m=float(values["keyframe_max_distance_m"]),
+        assoc_max_angle_deg=float(values["keyframe_max_angle_deg"]), visibility=bool(values["visibility"]),
+        near_m=float(values["visibility_near_m"]), far_m=float(values["visibility_far_m"]),
+        estimation=EstimationSettings(enabled=bool(values["f_estimation"]), feature=values["f_feature"],
+                                      max_features=int(values["f_max_features"]), scale=float(values["f_scale"])))
+
+
+def threshold_kwargs(values: Mapping[str, Any]) -> Dict[str, Any]:
+    """``ChangePipeline.set_thresholds`` keywords of the run-time parameters present in ``values``."""
+    names = {"gamma": "gamma", "change_threshold": "change_threshold", "score_threshold": "score_threshold",
+             "max_objects": "max_objects", "keyframe_max_distance_m": "assoc_max_distance_m",
+             "keyframe_max_angle_deg": "assoc_max_angle_deg", "visibility_near_m": "near_m",
+             "visibility_far_m": "far_m"}
+    out = {names[k]: v for k, v in values.items() if k in names}
+    if "epipolar_mu" in values:
+        out["mu"] = "std" if float(values["epipolar_mu"]) == 0.0 else float(values["epipolar_mu"])
+    return out

@@ -1,0 +1,258 @@
+"""The rclpy-free pipeline: keyframe store, association, F, visibility, ChangePipeline."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from objcd_ros.data.camera import camera_pose
+from objcd_ros.geometry import fundamental_from_poses, relative_pose
+from objcd_ros.geometry.synthetic import intrinsics, render, street_scene
+from objcd_ros.model.status import ChangeStatus
+from objcd_ros.pipeline import (ChangePipeline, ExternalDetections, FSource, Frame, Keyframe, KeyframeStore,
+                                PipelineConfig, SkipReason, ray_visible)
+
+W, H = 320, 180
+K = intrinsics(W, H, 70.0)
+BOXES = np.array([[20, 40, 80, 150], [110, 30, 160, 120], [200, 60, 260, 170], [270, 20, 310, 90]], np.float32)
+NAMES = ["sign", "pole", "bin", "sign"]
+
+
+def _frame(stamp: int, image: np.ndarray, pose=None, boxes=None, names=None, k=K) -> Frame:
+    dets = None
+    if boxes is not None:
+        dets = ExternalDetections(boxes, names, np.linspace(0.9, 0.6, len(boxes)))
+    return Frame(stamp, "cam", image, k, pose, dets)
+
+
+@pytest.fixture(scope="module")
+def images():
+    scene = street_scene(np.random.default_rng(3))
+    T0 = np.eye(4)
+    # synthetic.render takes camera-from-scene transforms; the scene frame is camera 0
+    img0 = render(scene, K, T0, (W, H))
+    return scene, img0
+
+
+@pytest.fixture(scope="module")
+def model():
+    import torch
+
+    from objcd_ros.model import ModelConfig, OBJCDNet
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = ModelConfig.from_file("config/model_default.yaml")
+    cfg.classes = ["bin", "pole", "sign"]
+    cfg.method = "nn"
+    return OBJCDNet(cfg, load_pretrained=False).eval()
+
+
+def _pipeline(model, **kw) -> ChangePipeline:
+    p = ChangePipeline(model, PipelineConfig(detection_source="external", **kw))
+    p.set_thresholds(gamma=0.0)  # mutual argmax alone decides (see test docstrings)
+    return p
+
+
+# ------------------------------------------------------------------ keyframe store
+def _kf(kid: str, pose) -> Keyframe:
+    return Keyframe(kid, Frame(0, "map", np.zeros((4, 4, 3), np.uint8), K, pose))
+
+
+def test_store_associates_nearest_in_position_and_direction_within_thresholds():
+    s = KeyframeStore(capacity=10, max_distance_m=5.0, max_angle_deg=30.0)
+    s.add(_kf("a", camera_pose(0, 0, 1.5)))
+    s.add(_kf("b", camera_pose(4, 0, 1.5)))
+    s.add(_kf("c", camera_pose(6, 0, 1.5, yaw=np.radians(90))))  # nearest to x=6 but looks sideways
+    s.add(_kf("nopose", None))
+    kf, how = s.associate(Frame(1, "cam", np.zeros((4, 4, 3), np.uint8), K, camera_pose(5.5, 0.2, 1.5)))
+    assert (kf.keyframe_id, how) == ("b", "pose")
+    kf, how = s.associate(Frame(1, "cam", np.zeros((4, 4, 3), np.uint8), K, camera_pose(30, 0, 1.5)))
+    assert kf is None and "nearest" in how
+    # no pose on the live frame: the most recently added keyframe
+    kf, how = s.associate(Frame(1, "cam", np.zeros((4, 4, 3), np.uint8), K, None))
+    assert (kf.keyframe_id, how) == ("nopose", "latest")
+
+
+def test_store_is_bounded_and_replaces_by_id():
+    s = KeyframeStore(capacity=2)
+    for k in ("a", "b", "a", "c"):
+        s.add(_kf(k, None))
+    assert [k.keyframe_id for k in s.keyframes()] == ["a", "c"] and s.evicted == 1
+    assert s.associate(Frame(1, "cam", np.zeros((4, 4, 3), np.uint8)))[0].keyframe_id == "c"
+
+
+# ------------------------------------------------------------------ visibility
+def test_ray_visibility():
+    T = camera_pose(0, 0, 1.5)
+    box = np.array([150, 80, 170, 100.0])  # near the image centre
+    assert ray_visible(box, K, T, K, T, (H, W), 1.0, 80.0)
+    behind = camera_pose(0, 0, 1.5, yaw=np.radians(180))
+    assert not ray_visible(box, K, T, K, behind, (H, W), 1.0, 80.0)
+    # a camera 10 m ahead looking back sees the ray's near part ...
+    ahead_back = camera_pose(10, 0, 1.5, yaw=np.radians(180))
+    assert ray_visible(box, K, T, K, ahead_back, (H, W), 1.0, 80.0)
+    # ... but not when the object must lie beyond it (near limit 20 m)
+    assert not ray_visible(box, K, T, K, ahead_back, (H, W), 20.0, 80.0)
+    # a sideways camera at the same place cannot see a forward ray
+    side = camera_pose(0, 0, 1.5, yaw=np.radians(90))
+    assert not ray_visible(box, K, T, K, side, (H, W), 1.0, 80.0)
+
+
+# ------------------------------------------------------------------ pipeline
+def test_identical_views_with_given_boxes_are_unchanged(model, images):
+    """Same image and boxes on both sides: node features are identical, so with the nn
+    method each object's best partner both ways is itself (cosine 1 on the diagonal)
+    and its change distance is 0 -> UNCHANGED, whatever the (untrained) weights."""
+    _, img = images
+    p = _pipeline(model)
+    kf = p.add_keyframe(_frame(1, img, boxes=BOXES, names=NAMES))
+    assert isinstance(kf, Keyframe) and len(kf.object_ids) == 4
+    out = p.process(_frame(2, img, boxes=BOXES, names=NAMES))
+    assert out.ok, out
+    assert [c.status for c in out.change.changes] == [ChangeStatus.UNCHANGED] * 4
+    assert [(c.live_index, c.keyframe_index) for c in out.change.changes] == [(i, i) for i in range(4)]
+    assert [c.live_class for c in out.change.changes] == NAMES  # the external detector's names
+    assert out.change.live.name(2) == "bin" and out.keyframe.keyframe_id == kf.keyframe_id
+    # no poses; identical images have no baseline, which the estimator detects
+    assert out.f_source == FSource.NONE and "degenerate" in out.f_reason, out.f_reason
+    assert out.change.live_mask.shape == (H, W) and not out.change.live_mask.any()
+    assert {"associate", "encode", "match", "total"} <= set(out.timings_ms)
+
+
+def test_removed_and_added_objects(model, images):
+    """Live boxes: 0, 1, 3 of the keyframe plus a new one -> keyframe box 2 DISAPPEARED
+    (poses say the live camera could see it), the new box APPEARED."""
+    _, img = images
+    T = camera_pose(0, 0, 1.5)
+    p = _pipeline(model)
+    p.add_keyframe(_frame(1, img, T, BOXES, NAMES))
+    live_boxes = np.vstack([BOXES[[0, 1, 3]], [[170, 130, 195, 175]]])
+    out = p.process(_frame(2, img, T, live_boxes, ["sign", "pole", "sign", "bollard"]))
+    assert out.ok and out.f_source == FSource.NONE and "baseline" in out.f_reason  # same camera centre
+    st = {(c.live_index, c.keyframe_index): c.status for c in out.change.changes}
+    assert st == {(0, 0): ChangeStatus.UNCHANGED, (1, 1): ChangeStatus.UNCHANGED, (2, 3): ChangeStatus.UNCHANGED,
+                  (3, -1): ChangeStatus.APPEARED, (-1, 2): ChangeStatus.DISAPPEARED}
+    assert out.change.keyframe_mask.any()  # the disappeared object is in the keyframe change mask
+
+
+def test_keyframe_objects_behind_the_live_camera_are_out_of_view(model, images):
+    _, img = images
+    T = camera_pose(0, 0, 1.5)
+    back = camera_pose(0.5, 0, 1.5, yaw=np.radians(180))
+    p = _pipeline(model, assoc_max_angle_deg=180.0)
+    p.add_keyframe(_frame(1, img, T, BOXES, NAMES))
+    out = p.process(_frame(2, img, back, BOXES[:0], []))
+    assert out.ok and out.f_source == FSource.POSES
+    assert [c.status for c in out.change.changes] == [ChangeStatus.OUT_OF_VIEW] * 4
+    assert not out.change.keyframe_mask.any()  # not a change, so not in the change mask
+    # the default association thresholds do not pair a camera looking the other way
+    p2 = _pipeline(model)
+    p2.add_keyframe(_frame(1, img, T, BOXES, NAMES))
+    skip = p2.process(_frame(2, img, back, BOXES[:0], []))
+    assert not skip.ok and skip.reason == SkipReason.NO_KEYFRAME_NEAR
+
+
+def test_fundamental_sources(model, images):
+    scene, img0 = images
+    from objcd_ros.geometry.synthetic import pose
+
+    T01 = pose(yaw_deg=6, t=(0.6, 0, 0.4))
+    img1 = render(scene, K, T01, (W, H))
+    T_map_kf = np.eye(4)
+    T_map_live = np.linalg.inv(T01)
+    p = _pipeline(model)
+    p.add_keyframe(_frame(1, img0, T_map_kf, BOXES, NAMES))
+    out = p.process(_frame(2, img1, T_map_live, BOXES, NAMES))
+    assert out.f_source == FSource.POSES and out.inliers == 0
+    F = fundamental_from_poses(K, K, relative_pose(T_map_kf, T_map_live))
+    assert np.allclose(out.F, F)
+    est = p.process(_frame(3, img1, None, BOXES, NAMES))
+    assert est.f_source == FSource.ESTIMATED and est.inliers >= 15
+    x0 = np.array([100.0, 90.0, 1.0])
+    line = est.F @ x0  # same epipolar geometry up to scale and sign
+    line_true = F @ x0
+    assert abs(abs(np.dot(line[:2], line_true[:2]) / np.linalg.norm(line[:2]) / np.linalg.norm(line_true[:2])) - 1) < 1e-2
+    blank = p.process(_frame(4, np.full((H, W, 3), 90, np.uint8), None, BOXES, NAMES))
+    assert blank.ok and blank.f_source == FSource.NONE and blank.F is None and "estimation failed" in blank.f_reason
+
+
+def test_skips_and_runtime_thresholds(model, images):
+    _, img = images
+    p = _pipeline(model)
+    s = p.process(_frame(1, img, None, BOXES, NAMES))
+    assert not s.ok and s.reason == SkipReason.NO_KEYFRAME
+    kf = p.add_keyframe(_frame(1, img, None, BOXES, NAMES))
+    s = p.process(_frame(2, img))  # no external detections
+    assert s.reason == SkipReason.MISSING_DETECTIONS and "external" in s.detail
+    bad = p.add_keyframe(_frame(3, img))
+    assert not bad.ok and bad.reason == SkipReason.MISSING_DETECTIONS
+    before = kf.encoded
+    p.set_thresholds(max_objects=2, change_threshold=0.2)
+    assert model.cfg.change_threshold == 0.2
+    out = p.process(_frame(4, img, None, BOXES, NAMES))
+    assert kf.encoded is not before and len(out.change.keyframe) == 2 and len(out.change.live) == 2
+    p.set_thresholds(max_objects=50, change_threshold=0.05)
+    with pytest.raises(ValueError):
+        p.set_thresholds(near_m=90.0)
+
+
+def test_model_detector_source_and_debug_view(model, images):
+    """The model's own detector (untrained: any number of boxes) - structure only."""
+    from objcd_ros.pipeline.debug import render_debug
+
+    _, img = images
+    p = ChangePipeline(model, PipelineConfig())
+    p.add_keyframe(_frame(1, img))
+    out = p.process(_frame(2, img))
+    assert out.ok and len(out.change.changes) >= len(out.change.live)
+    rgb = render_debug(out.change, img, img, "NONE")
+    assert rgb.shape[1] == 2 * W and rgb.shape[0] > H and rgb.dtype == np.uint8
+
+
+def test_pipeline_imports_no_rclpy():
+    import subprocess
+
+    code = ("import sys, objcd_ros.pipeline as p, objcd_ros.pipeline.core, objcd_ros.pipeline.debug; "
+            "bad = [m for m in sys.modules if m.startswith('rclpy')]; print(bad); sys.exit(bool(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_parameter_file_and_validation(tmp_path):
+    from objcd_ros.pipeline import params
+
+    values = params.load_yaml("config/change_node.yaml")
+    assert values == params.defaults()  # the shipped file states every default
+    assert set(values) == set(params.PARAMS)
+    cfg = params.pipeline_config(values)
+    assert cfg.far_m == 80.0 and cfg.estimation.scale == 0.5
+    assert params.threshold_kwargs({"epipolar_mu": 0.0, "gamma": 0.3}) == {"mu": "std", "gamma": 0.3}
+    assert params.validate("gamma", 1.5) == "gamma must be in [0.0, 1.0], got 1.5"
+    assert "must be one of" in params.validate("method", "hungarian")
+    assert params.validate("method", "egmnet-fc") is None
+    assert "must be a int" in params.validate("max_objects", 2.5)
+    assert params.validate("gamma", float("nan")) is not None
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("change_node:\n  ros__parameters:\n    visibility_near_m: 90.0\n")
+    with pytest.raises(ValueError, match="visibility_near_m .* must be below"):
+        params.load_yaml(bad)
+    bad.write_text("change_node:\n  ros__parameters:\n    qamma: 0.4\n")
+    with pytest.raises(ValueError, match="unknown parameter 'qamma'"):
+        params.load_yaml(bad)
+
+
+def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
+    from objcd_ros.pipeline import load_model
+
+    said = []
+    a = load_model("", warn=said.append, method="enn")
+    b = load_model("", warn=said.append)
+    import objcd_ros.model as M
+
+    if getattr(M, "load_default", None) is None:
+        assert not a.trained and "UNTRAINED" in said[0] and "seed" in a.source
+        sa, sb = a.model.state_dict(), b.model.state_dict()
+        assert all(np.array_equal(sa[k].numpy(), sb[k].numpy()) for k in sa)  # seeded: reproducible
+    assert a.model.cfg.method == "enn" and a.model.matcher.method == "enn"
