@@ -6,6 +6,7 @@ change_node:
     autostart: true
     model_path: ""              # "" = the shipped default model (untrained seeded stand-in until one ships)
     model_config: ""
+    threads: 0                  # torch CPU threads, 0 = torch default
     device: cpu
     method: ""                  # "" = the model's own; nn | enn | gmn | egmnet_fc | egmnet_dt
     gamma: 0.5

@@ -31,6 +31,8 @@ def test_colcon_build_installs_ros2_run_scripts(tmp_path):
     assert (install / "objcd_ros" / "share" / "ament_index" / "resource_index" / "packages"
             / "objcd_ros").exists()
     assert (install / "objcd_msgs" / "share" / "objcd_msgs" / "msg" / "ObjectChangeArray.msg").exists()
-    # the installed script runs (and, until the node lands, says it is not implemented)
-    run = subprocess.run([str(node)], env=env, capture_output=True, text=True, timeout=120)
-    assert "not implemented" in run.stderr
+    assert (install / "objcd_ros" / "share" / "objcd_ros" / "launch" / "change_node.launch.py").exists()
+    # the installed script runs the node: a refused parameter exits 2 with one clear line
+    run = subprocess.run([str(node), "--ros-args", "-p", "max_objects:=0"], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 2 and "max_objects" in run.stderr, run.stderr

@@ -43,10 +43,13 @@ def test_objcd_fundamental_on_image_files(tmp_path):
     assert res["ok"] and len(res["F"]) == 3 and res["num_inliers"] > 50
 
 
-def test_change_node_says_not_implemented_and_fails():
-    out = subprocess.run([str(BIN / "change_node")], capture_output=True, text=True, timeout=60)
-    assert out.returncode != 0
-    assert "not implemented" in out.stderr
+def test_change_node_entry_point_refuses_a_bad_parameter_in_one_line():
+    """The entry point runs the node (full behaviour: test_change_node.py); a refused
+    parameter exits 2 before any model is loaded."""
+    out = subprocess.run([str(BIN / "change_node"), "--ros-args", "-p", "gamma:=0.5", "-p", "method:=hungarian"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "change_node: method must be one of" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_package_xml_names_dependencies():

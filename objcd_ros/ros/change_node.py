@@ -1,18 +1,455 @@
-"""Entry point of ``change_node``.
+"""``change_node``: the ROS 2 lifecycle node over the rclpy-free ``ChangePipeline``.
 
-The node (subscriptions to live images and map keyframes, OBJ-CDNet, publishers)
-is not implemented yet; until it is, this entry point says so and exits with 1
-rather than pretending to run.
+Lifecycle: configure loads the model and the map bag and creates the publishers;
+activate subscribes (live and keyframe topics), enables the publishers and latches
+``label_info``; deactivate unsubscribes; cleanup frees the model and the keyframes.
+With ``autostart`` (default) the node configures and activates itself, so
+``ros2 run objcd_ros change_node`` alone is a working node; a lifecycle manager can
+drive it instead through the standard ``~/change_state`` / ``~/get_state`` services.
+
+Callbacks only pair messages (``StampSynchronizer``) and hand the bundle to a
+latest-frame-wins queue; one worker thread converts, runs the pipeline and
+publishes. Bad input is a counted, logged skip (``SkipReason``); the node keeps
+running. Topics and parameters: README "change_node".
 """
 from __future__ import annotations
 
 import sys
+import threading
+import time
+from typing import Any, Dict, List, Optional
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from vision_msgs.msg import Detection2DArray, LabelInfo
+
+from objcd_msgs.msg import ObjectChangeArray
+
+from ..pipeline import params as P
+from ..pipeline.skip import InputError, SkipReason
+from . import convert
+from .stats import NodeStats
+from .sync import Emission, LatestQueue, StampSynchronizer, Stream
+
+NODE_NAME = "change_node"
+OUTPUT_TYPES = {"detections": Detection2DArray, "keyframe_detections": Detection2DArray,
+                "changes": ObjectChangeArray, "change_mask": Image, "keyframe_change_mask": Image,
+                "debug_image": Image}
+KEYFRAME_WAIT_NS = 2_000_000_000  # keyframe companions (latched) are waited for this long at least
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Report that the node is not implemented yet; exit code 1."""
-    print("change_node: not implemented yet (see README 'Status'); exiting.", file=sys.stderr)
-    return 1
+class ParameterError(ValueError):
+    """A parameter value refused at start (the message says which and why)."""
+
+
+def _qos(reliability: str, depth: int, latched: bool = False) -> QoSProfile:
+    return QoSProfile(
+        history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+        reliability=QoSReliabilityPolicy.RELIABLE if reliability == "reliable" else QoSReliabilityPolicy.BEST_EFFORT,
+        durability=QoSDurabilityPolicy.TRANSIENT_LOCAL if latched else QoSDurabilityPolicy.VOLATILE)
+
+
+def _descriptor(name: str, p: P.Param) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=name, description=p.description, read_only=not p.runtime)
+    if p.range is not None and p.type is float:
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]), to_value=float(p.range[1]),
+                                                     step=0.0)]
+    elif p.range is not None and p.type is int:
+        d.integer_range = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
+    if p.choices is not None:
+        d.additional_constraints = "one of: " + ", ".join(repr(c) for c in p.choices)
+    if not p.runtime:
+        d.additional_constraints = (d.additional_constraints + "; " if d.additional_constraints else "") + \
+            "read at configure (reconfigure: cleanup + configure)"
+    return d
+
+
+class ChangeNode(LifecycleNode):
+    """OBJ-CDNet change detection between live frames and stored map keyframes."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self.values = self._declare_parameters()
+        self.stats = NodeStats()
+        self.state_name = "unconfigured"
+        self.loaded = None
+        self.pipeline = None
+        self.keyframes_rejected = 0
+        self.queue = LatestQueue(self.values["queue_size"])
+        self._stop = threading.Event()
+        self._worker: Optional[threading.Thread] = None
+        self._subs: List[Any] = []
+        self._pubs: Dict[str, Any] = {}
+        self._label_pub = None
+        self._sync_timer = None
+        self._live_sync: Optional[StampSynchronizer] = None
+        self._kf_sync: Optional[StampSynchronizer] = None
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_timer = self.create_timer(self.values["diagnostics_period_s"], self._publish_diagnostics)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    # ------------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> Dict[str, Any]:
+        values = {}
+        for name, p in P.PARAMS.items():
+            try:
+                value = self.declare_parameter(name, p.default, _descriptor(name, p)).value
+            except Exception as exc:  # wrong type or out of range in an override (YAML, --ros-args -p)
+                raise ParameterError(f"parameter {name}: {exc}") from None
+            err = P.validate(name, value)
+            if err:
+                raise ParameterError(err)
+            values[name] = P.normalize(name, value)
+        err = P.check_all(values)
+        if err:
+            raise ParameterError(err)
+        return values
+
+    def _on_set_parameters(self, parameters: List[Any]) -> SetParametersResult:
+        new = dict(self.values)
+        for prm in parameters:
+            if prm.name not in P.PARAMS:
+                continue
+            err = P.validate(prm.name, prm.value)
+            if err:
+                self.get_logger().warn(f"refused: {err}")
+                return SetParametersResult(successful=False, reason=err)
+            new[prm.name] = P.normalize(prm.name, prm.value)
+        err = P.check_all(new)
+        if err:
+            self.get_logger().warn(f"refused: {err}")
+            return SetParametersResult(successful=False, reason=err)
+        changed = {k: v for k, v in new.items() if v != self.values.get(k)}
+        pipe = self.pipeline
+        if pipe is not None and changed:
+            try:
+                pipe.set_thresholds(**P.threshold_kwargs(changed))
+                if "f_estimation" in changed:
+                    pipe.config.estimation.enabled = bool(changed["f_estimation"])
+                if "visibility" in changed:
+                    pipe.config.visibility = bool(changed["visibility"])
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        self.values = new
+        if changed:
+            self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v!r}" for k, v in changed.items()))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        v = self.values
+        log = self.get_logger()
+        try:
+            import torch
+
+            from ..pipeline import ChangePipeline, load_model
+
+            if v["threads"] > 0:
+                torch.set_num_threads(v["threads"])
+            self.loaded = load_model(v["model_path"], v["model_config"], v["device"], v["method"],
+                                     warn=lambda m: log.warn(m))
+            log.info(f"model: {self.loaded.source}, method {self.loaded.model.cfg.method}")
+            self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
+            self.pipeline.set_thresholds(**P.threshold_kwargs(v))
+            if v["map_bag"]:
+                self._load_map_bag(v["map_bag"])
+        except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
+            log.error(f"configure failed: {exc}")
+            self._free()
+            return TransitionCallbackReturn.FAILURE
+        out_qos = _qos(v["output_reliability"], v["output_depth"])
+        self._pubs = {name: self.create_lifecycle_publisher(t, name, out_qos) for name, t in OUTPUT_TYPES.items()}
+        self._label_pub = self.create_lifecycle_publisher(LabelInfo, "label_info", _qos("reliable", 1, True))
+        self._stop.clear()
+        self._worker = threading.Thread(target=self._work, name="objcd-worker", daemon=True)
+        self._worker.start()
+        self.state_name = "inactive"
+        return super().on_configure(state)
+
+    def _load_map_bag(self, path: str) -> None:
+        from .map_bag import read_keyframes
+
+        v = self.values
+        n = 0
+        for frame, err in read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
+                                         else "", v["map_pose_topic"] if v["use_pose"] else "",
+                                         v["map_detections_topic"], int(v["sync_tolerance_s"] * 1e9)):
+            if err is not None:
+                self.keyframes_rejected += 1
+                self.get_logger().warn(f"map bag keyframe skipped: {err.reason.value}: {err}")
+                continue
+            res = self.pipeline.add_keyframe(frame)
+            if res.ok:
+                n += 1
+            else:
+                self.keyframes_rejected += 1
+                self.get_logger().warn(f"map bag keyframe skipped: {res}")
+        self.get_logger().info(f"map bag {path}: {n} keyframes loaded ({len(self.pipeline.store)} held)")
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        v = self.values
+        in_qos = _qos(v["input_reliability"], v["input_depth"])
+        kf_qos = _qos("reliable", min(1000, v["keyframe_capacity"]), latched=True)
+        tol, timeout = int(v["sync_tolerance_s"] * 1e9), int(v["sync_timeout_s"] * 1e9)
+        external = v["detection_source"] == "external"
+        live = {}
+        kf = {}
+        if v["use_camera_info"]:
+            live["camera_info"], kf["camera_info"] = Stream(), Stream(wait_if_unseen=True)
+        if v["use_pose"]:
+            live["pose"], kf["pose"] = Stream(), Stream(wait_if_unseen=True)
+        if external:
+            live["detections"], kf["detections"] = Stream(required=True), Stream(required=True)
+        self._live_sync = StampSynchronizer(live, tol, timeout, max_pending=max(4, 4 * v["queue_size"]))
+        self._kf_sync = StampSynchronizer(kf, tol, max(timeout, KEYFRAME_WAIT_NS), max_pending=1000)
+        compressed = v["input_transport"] == "compressed"
+        img_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        sub = self.create_subscription
+        self._subs = [
+            sub(img_type, "image" + suffix, self._on_live_image, in_qos),
+            sub(img_type, "keyframe/image" + suffix, self._on_kf_image, kf_qos),
+        ]
+        for name, typ, topic in (("camera_info", CameraInfo, "camera_info"), ("pose", PoseStamped, "pose"),
+                                 ("detections", Detection2DArray, "external_detections")):
+            if name in live:
+                self._subs.append(sub(typ, topic, self._companion(self._live_sync, name), in_qos))
+                self._subs.append(sub(typ, "keyframe/" + topic, self._companion(self._kf_sync, name), kf_qos))
+        self._sync_timer = self.create_timer(0.05, self._poll_sync)
+        ret = super().on_activate(state)
+        self.state_name = "active"
+        names = self.loaded.model.cfg.classes if self.loaded else []
+        self._label_pub.publish(convert.label_info_msg(
+            names, convert.header_msg(self.get_clock().now().nanoseconds, ""), float(v["score_threshold"])))
+        return ret
+
+    def _drop_subscriptions(self) -> None:
+        for s in self._subs:
+            self.destroy_subscription(s)
+        self._subs = []
+        if self._sync_timer is not None:
+            self.destroy_timer(self._sync_timer)
+            self._sync_timer = None
+        for _ in self.queue.clear():
+            self._skip(SkipReason.INACTIVE, "deactivated before it was processed", log=False)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._drop_subscriptions()
+        self.state_name = "inactive"
+        return super().on_deactivate(state)
+
+    def _free(self) -> None:
+        self._stop.set()
+        self.queue.close()
+        if self._worker is not None:
+            self._worker.join(timeout=10)
+            self._worker = None
+        self.queue = LatestQueue(self.values["queue_size"])
+        for pub in list(self._pubs.values()) + ([self._label_pub] if self._label_pub else []):
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs, self._label_pub = {}, None
+        if self.pipeline is not None:
+            self.pipeline.close()
+        self.pipeline, self.loaded = None, None
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._free()
+        self.state_name = "unconfigured"
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._drop_subscriptions()
+        self._free()
+        self.state_name = "finalized"
+        return super().on_shutdown(state)
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_live_image(self, msg: Any) -> None:
+        self.stats.inputs.tick()
+        sync = self._live_sync
+        if sync is not None:
+            self._enqueue(sync.add_master(convert.stamp_ns(msg.header), msg, time.monotonic_ns()))
+
+    def _on_kf_image(self, msg: Any) -> None:
+        sync = self._kf_sync
+        if sync is not None:
+            self._enqueue_keyframes(sync.add_master(convert.stamp_ns(msg.header), msg, time.monotonic_ns()))
+
+    def _companion(self, sync: StampSynchronizer, name: str):
+        live = sync is self._live_sync
+
+        def cb(msg: Any) -> None:
+            em = sync.add(name, convert.stamp_ns(msg.header), msg, time.monotonic_ns())
+            self._enqueue(em) if live else self._enqueue_keyframes(em)
+        return cb
+
+    def _poll_sync(self) -> None:
+        now = time.monotonic_ns()
+        if self._live_sync is not None:
+            self._enqueue(self._live_sync.poll(now))
+        if self._kf_sync is not None:
+            self._enqueue_keyframes(self._kf_sync.poll(now))
+
+    def _enqueue(self, emissions: List[Emission]) -> None:
+        for em in emissions:
+            for _ in self.queue.put(("live", em)):
+                self._skip(SkipReason.QUEUE_DROPPED, "a newer frame arrived first", log=False)
+
+    def _enqueue_keyframes(self, emissions: List[Emission]) -> None:
+        for em in emissions:
+            self.queue.put_priority(("keyframe", em))
+
+    # ------------------------------------------------------------------ worker
+    def _skip(self, reason: SkipReason, detail: str, stamp: Optional[int] = None, log: bool = True) -> None:
+        with self.stats.lock:
+            self.stats.skipped[reason.value] += 1
+            self.stats.last_skip = f"{reason.value}: {detail}"
+        if log:
+            when = "" if stamp is None else f" {stamp // 10**9}.{stamp % 10**9:09d}"
+            self.get_logger().warn(f"frame{when} skipped: {reason.value}: {detail}", throttle_duration_sec=2.0)
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            job = self.queue.get(timeout=0.2)
+            if job is None:
+                continue
+            kind, em = job
+            try:
+                self._keyframe(em) if kind == "keyframe" else self._live(em)
+            except Exception as exc:  # never let one frame stop the worker
+                self._skip(SkipReason.MODEL_ERROR, f"{type(exc).__name__}: {exc}", em.stamp_ns)
+
+    def _frame(self, em: Emission):
+        c = em.companions
+        return convert.frame_from_msgs(em.master, c.get("camera_info"), c.get("pose"), c.get("detections"))
+
+    def _keyframe(self, em: Emission) -> None:
+        pipe = self.pipeline
+        if pipe is None:
+            return
+        if not em.complete:
+            self.keyframes_rejected += 1
+            self.get_logger().warn(f"keyframe skipped: {SkipReason.UNPAIRED.value}: no {', '.join(em.missing_required)}")
+            return
+        try:
+            frame = self._frame(em)
+        except InputError as exc:
+            self.keyframes_rejected += 1
+            self.get_logger().warn(f"keyframe skipped: {exc.reason.value}: {exc}")
+            return
+        res = pipe.add_keyframe(frame)
+        if not res.ok:
+            self.keyframes_rejected += 1
+            self.get_logger().warn(f"keyframe skipped: {res}")
+        else:
+            self.get_logger().info(f"keyframe {res.keyframe_id}: {len(res.object_ids)} objects "
+                                   f"({len(pipe.store)} held)")
+
+    def _live(self, em: Emission) -> None:
+        pipe = self.pipeline
+        if pipe is None or self.state_name != "active":
+            self._skip(SkipReason.INACTIVE, f"node is {self.state_name}", em.stamp_ns, log=False)
+            return
+        if not em.complete:
+            self._skip(SkipReason.UNPAIRED, f"no {', '.join(em.missing_required)} with this stamp", em.stamp_ns)
+            return
+        with self.stats.lock:
+            for name in em.missing:
+                self.stats.missing_companions[name] += 1
+        try:
+            frame = self._frame(em)
+        except InputError as exc:
+            self._skip(exc.reason, str(exc), em.stamp_ns)
+            return
+        out = pipe.process(frame)
+        if not out.ok:
+            self._skip(out.reason, out.detail, em.stamp_ns)
+            return
+        kf = pipe.store.get(out.keyframe.keyframe_id)
+        want_debug = (self.values["publish_debug_image"] and kf is not None
+                      and self._pubs["debug_image"].get_subscription_count() > 0)
+        msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=want_debug)
+        for name, msg in msgs.items():
+            self._pubs[name].publish(msg)
+        latency = (time.monotonic_ns() - em.received_ns) / 1e6
+        with self.stats.lock:
+            self.stats.outputs.tick()
+            self.stats.latencies_ms.append(latency)
+            self.stats.last_f_source = out.f_source.name
+            self.stats.last_inliers = out.inliers
+
+    # ------------------------------------------------------------------ diagnostics
+    def _publish_diagnostics(self) -> None:
+        s = self.stats
+        lat = s.latency_percentiles()
+        pipe = self.pipeline
+        with s.lock:
+            skipped = dict(s.skipped)
+            missing = dict(s.missing_companions)
+            kv = {"state": self.state_name,
+                  "model": self.loaded.source if self.loaded else "(none)",
+                  "model_trained": str(bool(self.loaded and self.loaded.trained)).lower(),
+                  "input_rate_hz": f"{s.inputs.rate():.2f}", "output_rate_hz": f"{s.outputs.rate():.2f}",
+                  "frames_in": str(s.inputs.total), "frames_out": str(s.outputs.total),
+                  "latency_p50_ms": f"{lat['p50']:.1f}", "latency_p95_ms": f"{lat['p95']:.1f}",
+                  "queue_drops": str(skipped.get(SkipReason.QUEUE_DROPPED.value, 0)),
+                  "keyframes_held": str(len(pipe.store) if pipe else 0),
+                  "keyframes_rejected": str(self.keyframes_rejected),
+                  "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
+                  "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
+        for r in SkipReason:
+            kv[f"skipped_{r.value}"] = str(skipped.get(r.value, 0))
+        for name, n in missing.items():
+            kv[f"missing_{name}"] = str(n)
+        st = DiagnosticStatus(name=f"{self.get_name()}: change detection", hardware_id=self.get_fully_qualified_name())
+        if self.state_name == "active" and self.loaded is not None and self.loaded.trained and not skipped:
+            st.level, st.message = DiagnosticStatus.OK, "running"
+        elif self.state_name != "active":
+            st.level, st.message = DiagnosticStatus.WARN, f"not active ({self.state_name})"
+        elif self.loaded is not None and not self.loaded.trained:
+            st.level, st.message = DiagnosticStatus.WARN, "running an UNTRAINED model (wiring only)"
+        else:
+            st.level, st.message = DiagnosticStatus.WARN, f"frames skipped: {sum(skipped.values())}"
+        st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self._diag_pub.publish(arr)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``ros2 run objcd_ros change_node`` (exit 2 on refused parameters)."""
+    rclpy.init(args=argv)
+    try:
+        try:
+            node = ChangeNode()
+        except ParameterError as exc:
+            print(f"change_node: {exc}", file=sys.stderr)
+            return 2
+        if node.values["autostart"]:
+            if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+                node.trigger_activate()
+            else:
+                node.get_logger().error("autostart: configure failed; the node stays unconfigured "
+                                        "(fix the parameters, then configure through ~/change_state)")
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            node._drop_subscriptions()
+            node._free()
+            node.destroy_node()
+        return 0
+    finally:
+        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

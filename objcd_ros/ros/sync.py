@@ -1,0 +1,170 @@
+"""Pairing messages by header stamp, and the latest-frame-wins queue (no rclpy).
+
+``StampSynchronizer``: one master stream (the image) and named companion streams
+(camera_info, pose, detections). A master is emitted as soon as every stream it
+waits for has a message with the same stamp (``tolerance_ns`` 0) or the nearest
+one within ``tolerance_ns``. A companion stream is waited for when it is
+``required``, or ``wait_if_unseen``, or has delivered at least one message
+(so an unused optional pose topic does not hold images back). A master still
+waiting after ``timeout_ns`` (receive time) is emitted with what it has and the
+names of the missing streams; the caller decides (missing required -> unpaired).
+"""
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Deque, Dict, List, Optional, Tuple
+
+
+@dataclass
+class Stream:
+    required: bool = False
+    wait_if_unseen: bool = False
+    seen: bool = False
+    buffer: Deque[Tuple[int, Any]] = field(default_factory=lambda: deque(maxlen=100))
+
+
+@dataclass
+class Emission:
+    stamp_ns: int
+    master: Any
+    companions: Dict[str, Any]  # name -> message (absent when missing)
+    missing: List[str]  # streams waited for that had no message in time
+    missing_required: List[str]
+    received_ns: int  # when the master arrived
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing_required
+
+
+class StampSynchronizer:
+    def __init__(self, streams: Dict[str, Stream], tolerance_ns: int = 0, timeout_ns: int = 500_000_000,
+                 max_pending: int = 20) -> None:
+        self.streams = streams
+        self.tolerance_ns = int(tolerance_ns)
+        self.timeout_ns = int(timeout_ns)
+        self.max_pending = int(max_pending)
+        self._pending: Deque[Tuple[int, Any, int]] = deque()  # (stamp, master, received)
+        self._lock = threading.Lock()
+        self.overflow = 0  # masters pushed out of the pending list (emitted as missing)
+
+    def _waited(self) -> List[str]:
+        return [n for n, s in self.streams.items() if s.required or s.wait_if_unseen or s.seen]
+
+    def _find(self, name: str, stamp: int) -> Optional[Any]:
+        best, best_dt = None, None
+        for t, msg in self.streams[name].buffer:
+            dt = abs(t - stamp)
+            if dt <= self.tolerance_ns and (best_dt is None or dt < best_dt):
+                best, best_dt = msg, dt
+        return best
+
+    def _try(self, stamp: int, master: Any, received: int, now: int, force: bool) -> Optional[Emission]:
+        found, missing = {}, []
+        for name in self._waited():
+            m = self._find(name, stamp)
+            if m is None:
+                missing.append(name)
+            else:
+                found[name] = m
+        for name in self.streams:  # streams not waited for still contribute when they match
+            if name not in found and name not in missing:
+                m = self._find(name, stamp)
+                if m is not None:
+                    found[name] = m
+        if missing and not force and now - received < self.timeout_ns:
+            return None
+        req = [n for n in missing if self.streams[n].required]
+        return Emission(stamp, master, found, missing, req, received)
+
+    def _drain(self, now: int) -> List[Emission]:
+        out, keep = [], deque()
+        while self._pending:
+            stamp, master, received = self._pending.popleft()
+            e = self._try(stamp, master, received, now, force=False)
+            if e is None:
+                keep.append((stamp, master, received))
+            else:
+                out.append(e)
+        while len(keep) > self.max_pending:
+            stamp, master, received = keep.popleft()
+            self.overflow += 1
+            out.append(self._try(stamp, master, received, now, force=True))
+        self._pending = keep
+        return out
+
+    def add_master(self, stamp_ns: int, msg: Any, now_ns: int) -> List[Emission]:
+        with self._lock:
+            self._pending.append((int(stamp_ns), msg, int(now_ns)))
+            return self._drain(now_ns)
+
+    def add(self, name: str, stamp_ns: int, msg: Any, now_ns: int) -> List[Emission]:
+        with self._lock:
+            s = self.streams[name]
+            s.seen = True
+            s.buffer.append((int(stamp_ns), msg))
+            return self._drain(now_ns)
+
+    def poll(self, now_ns: int) -> List[Emission]:
+        """Emit the masters whose wait timed out."""
+        with self._lock:
+            return self._drain(now_ns)
+
+    def pending(self) -> int:
+        return len(self._pending)
+
+
+class LatestQueue:
+    """Bounded queue where a put beyond ``maxsize`` drops the oldest item (latest wins).
+
+    ``put`` returns the dropped items so the caller can count and report them.
+    ``put_priority`` items (e.g. keyframes) are never dropped and are served first."""
+
+    def __init__(self, maxsize: int = 1) -> None:
+        self.maxsize = max(1, int(maxsize))
+        self._items: Deque[Any] = deque()
+        self._priority: Deque[Any] = deque()
+        self._cv = threading.Condition()
+        self.dropped = 0
+        self._closed = False
+
+    def put(self, item: Any) -> List[Any]:
+        with self._cv:
+            self._items.append(item)
+            dropped = []
+            while len(self._items) > self.maxsize:
+                dropped.append(self._items.popleft())
+            self.dropped += len(dropped)
+            self._cv.notify()
+            return dropped
+
+    def put_priority(self, item: Any) -> None:
+        with self._cv:
+            self._priority.append(item)
+            self._cv.notify()
+
+    def get(self, timeout: Optional[float] = None) -> Optional[Any]:
+        """A priority item, else the oldest waiting item; None after ``timeout`` s / when closed."""
+        with self._cv:
+            if not self._items and not self._priority and not self._closed:
+                self._cv.wait(timeout)
+            if self._priority:
+                return self._priority.popleft()
+            return self._items.popleft() if self._items else None
+
+    def clear(self) -> List[Any]:
+        """Remove and return the droppable items (priority items stay)."""
+        with self._cv:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._items)
