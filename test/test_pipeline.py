@@ -256,3 +256,31 @@ def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
         sa, sb = a.model.state_dict(), b.model.state_dict()
         assert all(np.array_equal(sa[k].numpy(), sb[k].numpy()) for k in sa)  # seeded: reproducible
     assert a.model.cfg.method == "enn" and a.model.matcher.method == "enn"
+
+
+def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
+    """rays_visible against brute force: sample 2000 points along each ray and project them."""
+    from objcd_ros.pipeline import rays_visible
+
+    rng = np.random.default_rng(1)
+    T_kf = camera_pose(0, 0, 1.5)
+    boxes = np.c_[rng.uniform(0, W - 20, (60, 2)) * [1, H / W], np.zeros((60, 2))]
+    boxes[:, 2:] = boxes[:, :2] + 10
+    extra, visible_total = 0, 0
+    for yaw in (0, 40, 75, 100, 180, 260):
+        T_live = camera_pose(rng.uniform(-3, 6), rng.uniform(-2, 2), 1.5, yaw=np.radians(yaw))
+        got = rays_visible(boxes, K, T_kf, K, T_live, (H, W), 1.0, 80.0)
+        T = np.linalg.inv(T_live) @ T_kf
+        for b, g in zip(boxes, got):
+            ray = np.linalg.solve(K, [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, 1.0])
+            X = np.linspace(1.0, 80.0, 2000)[:, None] * ray
+            Xl = X @ T[:3, :3].T + T[:3, 3]
+            front = Xl[:, 2] > 0.01
+            uv = (Xl[front] @ K.T)
+            uv = uv[:, :2] / uv[:, 2:]
+            inside = bool(np.any((uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)))
+            if inside:
+                assert g, (yaw, b)
+            extra += int(g and not inside)  # the exact test may find a crossing between samples
+            visible_total += int(inside)
+    assert extra <= 2 and 0 < visible_total < 6 * 60  # both outcomes occur

@@ -29,7 +29,7 @@ _EXPORTS = {
     "Frame": "frame", "ExternalDetections": "frame",
     "Keyframe": "keyframes", "KeyframeStore": "keyframes", "keyframe_id_for": "keyframes",
     "FSource": "fundamental", "FundamentalChoice": "fundamental", "EstimationSettings": "fundamental",
-    "ray_visible": "visibility",
+    "ray_visible": "visibility", "rays_visible": "visibility",
     "SkipReason": "skip", "Skip": "skip", "InputError": "skip",
     "ChangePipeline": "core", "PipelineConfig": "core", "PipelineResult": "core", "KeyframeInfo": "core",
     "DETECTION_SOURCES": "core", "load_model": "model_loading", "LoadedModel": "model_loading",

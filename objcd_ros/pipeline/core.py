@@ -22,7 +22,7 @@ from .fundamental import EstimationSettings, FSource, FundamentalChoice, estimat
 from .frame import ExternalDetections, Frame
 from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
 from .skip import Skip, SkipReason
-from .visibility import ray_visible
+from .visibility import rays_visible
 
 DETECTION_SOURCES = ("model", "external")
 
@@ -259,11 +259,12 @@ class ChangePipeline:
         kfr = kf.frame
         if not c.visibility or kfr.pose is None or frame.pose is None or kfr.K is None or frame.K is None:
             return
+        gone = [ch for ch in result.changes if ch.status == ChangeStatus.DISAPPEARED]
+        boxes = np.array([ch.keyframe_box for ch in gone], np.float64).reshape(-1, 4)
+        seen = rays_visible(boxes, kfr.K, kfr.pose, frame.K, frame.pose, frame.size, c.near_m, c.far_m)
         oov = []
-        for ch in result.changes:
-            if ch.status == ChangeStatus.DISAPPEARED and not ray_visible(
-                    np.asarray(ch.keyframe_box, np.float64), kfr.K, kfr.pose, frame.K, frame.pose, frame.size,
-                    c.near_m, c.far_m):
+        for ch, vis in zip(gone, seen):
+            if not vis:
                 ch.status = ChangeStatus.OUT_OF_VIEW
                 oov.append(ch.keyframe_index)
         if oov:

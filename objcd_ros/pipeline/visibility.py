@@ -15,39 +15,50 @@ import numpy as np
 _MIN_Z = 0.01
 
 
-def _clip_segment_to_rect(p0: np.ndarray, p1: np.ndarray, w: float, h: float) -> bool:
-    """Liang-Barsky: does the 2D segment p0-p1 touch [0, w] x [0, h]?"""
-    t0, t1 = 0.0, 1.0
+def rays_visible(boxes: np.ndarray, K_kf: np.ndarray, T_map_kf: np.ndarray, K_live: np.ndarray,
+                 T_map_live: np.ndarray, live_size: Tuple[int, int], near: float, far: float) -> np.ndarray:
+    """(N,) bool: some point of box i's centre ray between near and far projects into the live image."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    n = len(boxes)
+    if n == 0:
+        return np.zeros(0, bool)
+    h, w = live_size
+    uv1 = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2, np.ones(n)], 1)
+    rays = np.linalg.solve(K_kf, uv1.T).T  # (N, 3) with z = 1
+    T = np.linalg.inv(T_map_live) @ T_map_kf  # keyframe camera -> live camera
+    R, t = T[:3, :3], T[:3, 3]
+    a = (rays * near) @ R.T + t
+    b = (rays * far) @ R.T + t
+    front = (a[:, 2] >= _MIN_Z) | (b[:, 2] >= _MIN_Z)
+    # clip the segment to z >= MIN_Z
+    dz = b[:, 2] - a[:, 2]
+    s = np.divide(_MIN_Z - a[:, 2], dz, out=np.zeros(n), where=dz != 0)[:, None]
+    c = a + s * (b - a)
+    a = np.where((a[:, 2] < _MIN_Z)[:, None], c, a)
+    b = np.where((b[:, 2] < _MIN_Z)[:, None], c, b)
+    pa, pb = a @ K_live.T, b @ K_live.T
+    za = np.where(front, pa[:, 2], 1.0)
+    zb = np.where(front, pb[:, 2], 1.0)
+    p0, p1 = pa[:, :2] / za[:, None], pb[:, :2] / zb[:, None]
+    return front & _segments_touch_rect(p0, p1, float(w), float(h))
+
+
+def _segments_touch_rect(p0: np.ndarray, p1: np.ndarray, w: float, h: float) -> np.ndarray:
+    """Liang-Barsky, vectorized: does segment p0[i]-p1[i] touch [0, w] x [0, h]?"""
     d = p1 - p0
-    for p, q in ((-d[0], p0[0]), (d[0], w - p0[0]), (-d[1], p0[1]), (d[1], h - p0[1])):
-        if p == 0:
-            if q < 0:
-                return False
-            continue
-        t = q / p
-        if p < 0:
-            t0 = max(t0, t)
-        else:
-            t1 = min(t1, t)
-        if t0 > t1:
-            return False
-    return True
+    t0 = np.zeros(len(p0))
+    t1 = np.ones(len(p0))
+    ok = np.ones(len(p0), bool)
+    for p, q in ((-d[:, 0], p0[:, 0]), (d[:, 0], w - p0[:, 0]), (-d[:, 1], p0[:, 1]), (d[:, 1], h - p0[:, 1])):
+        zero = p == 0
+        ok &= ~(zero & (q < 0))
+        t = np.divide(q, p, out=np.zeros_like(q), where=~zero)
+        t0 = np.where(~zero & (p < 0), np.maximum(t0, t), t0)
+        t1 = np.where(~zero & (p > 0), np.minimum(t1, t), t1)
+    return ok & (t0 <= t1)
 
 
 def ray_visible(box: np.ndarray, K_kf: np.ndarray, T_map_kf: np.ndarray, K_live: np.ndarray,
                 T_map_live: np.ndarray, live_size: Tuple[int, int], near: float, far: float) -> bool:
-    """True when some point of the box-centre ray between near and far projects into the live image."""
-    h, w = live_size
-    u, v = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
-    ray = np.linalg.solve(K_kf, np.array([u, v, 1.0]))  # z = 1
-    T = np.linalg.inv(T_map_live) @ T_map_kf  # keyframe camera -> live camera
-    a = T[:3, :3] @ (ray * near) + T[:3, 3]
-    b = T[:3, :3] @ (ray * far) + T[:3, 3]
-    if a[2] < _MIN_Z and b[2] < _MIN_Z:
-        return False
-    if a[2] < _MIN_Z or b[2] < _MIN_Z:  # clip to the front of the live camera
-        s = (_MIN_Z - a[2]) / (b[2] - a[2])
-        c = a + s * (b - a)
-        a, b = (c, b) if a[2] < _MIN_Z else (a, c)
-    pa, pb = K_live @ a, K_live @ b
-    return _clip_segment_to_rect(pa[:2] / pa[2], pb[:2] / pb[2], float(w), float(h))
+    """``rays_visible`` for one box."""
+    return bool(rays_visible(np.asarray(box)[None], K_kf, T_map_kf, K_live, T_map_live, live_size, near, far)[0])
