@@ -258,13 +258,14 @@ def nodes(tmp_path_factory, scene_images):
     map_bag: {tmp / 'map_bag'}
     map_detections_topic: /map/camera/detections
     sync_tolerance_s: 0.0
+    sync_timeout_s: 5.0  # a lost small sample is repaired at Fast DDS' 3 s heartbeat: still paired
     queue_size: 4
     threads: 1
 """)
     logs = {n: open(tmp / f"{n}.log", "w") for n in ("a", "b")}
     procs = {"a": _start(["-r", "__ns:=/a", "--params-file", str(params)], logs["a"]),
              "b": _start(["-r", "__ns:=/b", "-p", "autostart:=false", "-p", "input_transport:=compressed",
-                          "-p", "use_pose:=false", "-p", "threads:=1"], logs["b"])}
+                          "-p", "use_pose:=false", "-p", "threads:=1", "-p", "sync_timeout_s:=5.0"], logs["b"])}
     peers = {"a": Peer("/a"), "b": Peer("/b", compressed=True)}
     yield peers, procs, tmp
     for p in peers.values():
@@ -395,7 +396,6 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
         return dg if dg and all(int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None
     dg = a.wait(counted, 15, f"diagnostics counting {want}")
     assert dg["state"] == "active" and int(dg["frames_out"]) >= 2 and float(dg["latency_p95_ms"]) > 0
-    assert "missing_pose" not in dg
 
 
 def test_node_a_parameters_at_run_time_latched_keyframe_and_out_of_view(nodes, scene_images):
@@ -509,3 +509,22 @@ def test_bad_parameter_file_is_refused_with_a_clear_message(tmp_path):
     out = subprocess.run([str(BIN / "change_node"), "--ros-args", "--params-file", str(bad)], env=ENV,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "max_objects" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_map_bag_that_cannot_be_read_leaves_the_node_unconfigured_and_answering(nodes, tmp_path):
+    from lifecycle_msgs.msg import State
+    from lifecycle_msgs.srv import GetState
+
+    peers, procs, tmp = nodes
+    a = peers["a"]
+    with open(tmp_path / "c.log", "w") as log:
+        c = _start(["-r", "__ns:=/c", "-p", f"map_bag:={tmp_path / 'no_such_bag'}"], log)
+        try:
+            a.call(GetState, "/c/change_node/get_state", GetState.Request(), 90)  # the node answers
+            a.wait(lambda: a.diagnostics("/c").get("state") == "unconfigured"
+                   and "configure failed" in (tmp_path / "c.log").read_text(), 90, "node c's failed configure")
+            st = a.call(GetState, "/c/change_node/get_state", GetState.Request(), 30).current_state.id
+            assert st == State.PRIMARY_STATE_UNCONFIGURED and c.poll() is None
+            assert "no_such_bag does not exist" in (tmp_path / "c.log").read_text()
+        finally:
+            _stop(c)

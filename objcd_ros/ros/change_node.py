@@ -81,6 +81,7 @@ class ChangeNode(LifecycleNode):
         self.loaded = None
         self.pipeline = None
         self.keyframes_rejected = 0
+        self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
         self.queue = LatestQueue(self.values["queue_size"])
         self._stop = threading.Event()
         self._worker: Optional[threading.Thread] = None
@@ -324,9 +325,17 @@ class ChangeNode(LifecycleNode):
             except Exception as exc:  # never let one frame stop the worker
                 self._skip(SkipReason.MODEL_ERROR, f"{type(exc).__name__}: {exc}", em.stamp_ns)
 
-    def _frame(self, em: Emission):
+    def _frame(self, em: Emission, live: bool = False):
         c = em.companions
-        return convert.frame_from_msgs(em.master, c.get("camera_info"), c.get("pose"), c.get("detections"))
+        info = c.get("camera_info")
+        if live:
+            if info is not None:
+                self._last_info = info
+            elif "camera_info" in em.missing and getattr(self, "_last_info", None) is not None:
+                info = self._last_info  # K rarely changes: the latest one rather than none
+                with self.stats.lock:
+                    self.stats.missing_companions["camera_info_reused"] += 1
+        return convert.frame_from_msgs(em.master, info, c.get("pose"), c.get("detections"))
 
     def _keyframe(self, em: Emission) -> None:
         pipe = self.pipeline
@@ -351,6 +360,7 @@ class ChangeNode(LifecycleNode):
                                    f"({len(pipe.store)} held)")
 
     def _live(self, em: Emission) -> None:
+        t_pick = time.monotonic_ns()
         pipe = self.pipeline
         if pipe is None or self.state_name != "active":
             self._skip(SkipReason.INACTIVE, f"node is {self.state_name}", em.stamp_ns, log=False)
@@ -362,7 +372,7 @@ class ChangeNode(LifecycleNode):
             for name in em.missing:
                 self.stats.missing_companions[name] += 1
         try:
-            frame = self._frame(em)
+            frame = self._frame(em, live=True)
         except InputError as exc:
             self._skip(exc.reason, str(exc), em.stamp_ns)
             return
@@ -376,10 +386,14 @@ class ChangeNode(LifecycleNode):
         msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=want_debug)
         for name, msg in msgs.items():
             self._pubs[name].publish(msg)
-        latency = (time.monotonic_ns() - em.received_ns) / 1e6
+        t_done = time.monotonic_ns()
+        latency = (t_done - em.received_ns) / 1e6
         with self.stats.lock:
             self.stats.outputs.tick()
             self.stats.latencies_ms.append(latency)
+            self.stats.parts_ms["sync"].append((em.emitted_ns - em.received_ns) / 1e6)
+            self.stats.parts_ms["queue"].append((t_pick - em.emitted_ns) / 1e6)
+            self.stats.parts_ms["work"].append((t_done - t_pick) / 1e6)
             self.stats.last_f_source = out.f_source.name
             self.stats.last_inliers = out.inliers
 
@@ -387,6 +401,7 @@ class ChangeNode(LifecycleNode):
     def _publish_diagnostics(self) -> None:
         s = self.stats
         lat = s.latency_percentiles()
+        parts = {k: s.latency_percentiles(k)["p50"] for k in ("sync", "queue", "work")}
         pipe = self.pipeline
         with s.lock:
             skipped = dict(s.skipped)
@@ -397,6 +412,8 @@ class ChangeNode(LifecycleNode):
                   "input_rate_hz": f"{s.inputs.rate():.2f}", "output_rate_hz": f"{s.outputs.rate():.2f}",
                   "frames_in": str(s.inputs.total), "frames_out": str(s.outputs.total),
                   "latency_p50_ms": f"{lat['p50']:.1f}", "latency_p95_ms": f"{lat['p95']:.1f}",
+                  "latency_sync_p50_ms": f"{parts['sync']:.1f}", "latency_queue_p50_ms": f"{parts['queue']:.1f}",
+                  "latency_work_p50_ms": f"{parts['work']:.1f}",
                   "queue_drops": str(skipped.get(SkipReason.QUEUE_DROPPED.value, 0)),
                   "keyframes_held": str(len(pipe.store) if pipe else 0),
                   "keyframes_rejected": str(self.keyframes_rejected),

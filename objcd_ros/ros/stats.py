@@ -34,15 +34,17 @@ class NodeStats:
         self.inputs = RateMeter()
         self.outputs = RateMeter()
         self.latencies_ms: Deque[float] = deque(maxlen=latency_window)
+        # where the latency goes: waiting for companions, in the queue, processing + publishing
+        self.parts_ms: Dict[str, Deque[float]] = {k: deque(maxlen=latency_window) for k in ("sync", "queue", "work")}
         self.skipped: Counter = Counter()
         self.missing_companions: Counter = Counter()
         self.last_f_source = "NONE"
         self.last_inliers = 0
         self.last_skip = ""
 
-    def latency_percentiles(self) -> Dict[str, float]:
+    def latency_percentiles(self, part: Optional[str] = None) -> Dict[str, float]:
         with self.lock:
-            xs = sorted(self.latencies_ms)
+            xs = sorted(self.latencies_ms if part is None else self.parts_ms[part])
         if not xs:
             return {"p50": 0.0, "p95": 0.0}
         pick = lambda q: xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]  # noqa: E731

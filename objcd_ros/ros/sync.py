@@ -33,6 +33,7 @@ class Emission:
     missing: List[str]  # streams waited for that had no message in time
     missing_required: List[str]
     received_ns: int  # when the master arrived
+    emitted_ns: int = 0  # when it left the synchroniser
 
     @property
     def complete(self) -> bool:
@@ -77,7 +78,7 @@ class StampSynchronizer:
         if missing and not force and now - received < self.timeout_ns:
             return None
         req = [n for n in missing if self.streams[n].required]
-        return Emission(stamp, master, found, missing, req, received)
+        return Emission(stamp, master, found, missing, req, received, now)
 
     def _drain(self, now: int) -> List[Emission]:
         out, keep = [], deque()
