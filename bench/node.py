@@ -8,9 +8,8 @@ weights detect arbitrary boxes, so the score threshold is 0 and ``--objects``
   in-process: ``ChangePipeline.process(frame)`` on numpy frames (the baseline);
               also the whole path: message -> Frame -> process -> output messages
   node:       change_node in its own process (entry point, Fast DDS, localhost, reliable
-              input QoS, FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA unless --transport default:
-              with the default transports, best-effort 691 kB images and small samples
-              sent next to them were lost here); the
+              input QoS; --dds tuned (default): LARGE_DATA transports + a 50 ms writer
+              heartbeat, see README "Large images over Fast DDS"); the
               bench publishes camera_info (+ pose) + image and waits for `changes` of
               that stamp: latency = receive time - publish time, closed loop (one frame
               in flight), throughput = frames / elapsed. debug_image is not subscribed.
@@ -160,10 +159,12 @@ def node(args, K, kf_img, T_kf, lives, mode):
 
     domain = random.randint(120, 200)
     dds = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}
-    if args.transport != "default":
-        dds["FASTDDS_BUILTIN_TRANSPORTS"] = args.transport.upper()
+    if args.dds == "tuned":
+        dds["FASTDDS_BUILTIN_TRANSPORTS"] = "LARGE_DATA"
+        dds["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_images.xml")
     else:
-        os.environ.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+        for k in ("FASTDDS_BUILTIN_TRANSPORTS", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+            os.environ.pop(k, None)
     os.environ.update(dds)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), OMP_NUM_THREADS=str(args.threads))
     exe = Path(sys.executable).parent / "change_node"
@@ -261,17 +262,18 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--objects", type=int, default=20)
-    ap.add_argument("--transport", choices=("large_data", "default"), default="large_data",
-                    help="Fast DDS builtin transports for the node and the bench peer (FASTDDS_BUILTIN_TRANSPORTS). "
-                         "With the default UDP + SHM, small camera_info / pose samples published next to "
-                         "691 kB images were lost on loopback here and repaired only at the 3 s heartbeat")
+    ap.add_argument("--dds", choices=("tuned", "default"), default="tuned",
+                    help="Fast DDS settings of the node and the bench peer: tuned = FASTDDS_BUILTIN_TRANSPORTS="
+                         "LARGE_DATA + config/fastdds_large_images.xml (50 ms heartbeat); default = Fast DDS' own. "
+                         "With the defaults, small camera_info / pose samples sent next to 691 kB images were "
+                         "lost here and repaired only at the 3 s heartbeat")
     args = ap.parse_args()
     K, kf_img, T_kf, lives = _scene()
     ip = in_process(args, K, kf_img, T_kf, lives)
     nd = {m: node(args, K, kf_img, T_kf, lives, m) for m in ("poses", "estimated")}
     print(f"model: {ip['model']}; {W}x{H}; torch threads {args.threads}; score threshold 0, <= {args.objects} "
-          f"objects per view; {args.frames} frames after {args.warmup} warm-ups; Fast DDS transports "
-          f"{args.transport}; load average "
+          f"objects per view; {args.frames} frames after {args.warmup} warm-ups; Fast DDS settings "
+          f"{args.dds}; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     goals = {"poses": 150.0, "estimated": 200.0}
     for mode in ("poses", "estimated"):

@@ -99,8 +99,8 @@ def dets_msg(ns, boxes, names, frame="cam"):
     return arr
 
 
-def write_map_bag(path: Path, image: np.ndarray) -> None:
-    """One keyframe (image, camera_info, pose, detections) in an MCAP bag, written with rosbags."""
+def write_map_bag(path: Path, image: np.ndarray, storage: str = "mcap") -> None:
+    """One keyframe (image, camera_info, pose, detections) in a bag, written with rosbags."""
     from ament_index_python.packages import get_package_share_directory
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -116,7 +116,8 @@ def write_map_bag(path: Path, image: np.ndarray) -> None:
              ("/map/camera/camera_info", "sensor_msgs/msg/CameraInfo", info_msg(KF1_NS, frame="map_cam")),
              ("/map/camera/pose", "geometry_msgs/msg/PoseStamped", pose_msg(KF1_NS, T_KF1)),
              ("/map/camera/detections", "vision_msgs/msg/Detection2DArray", dets_msg(KF1_NS, BOXES, NAMES, "map_cam"))]
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as w:
         for topic, typ, msg in items:
             conn = w.add_connection(topic, typ, typestore=store)
             w.write(conn, KF1_NS, serialize_message(msg))
@@ -279,6 +280,21 @@ def nodes(tmp_path_factory, scene_images):
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_map_bag_keyframes_are_read_with_rosbags(tmp_path, scene_images, storage):
+    """The node's map-bag reader alone (no node): both storages, companions paired by stamp."""
+    from objcd_ros.ros.map_bag import read_keyframes
+
+    write_map_bag(tmp_path / "bag", scene_images, storage)
+    (frame, err), = list(read_keyframes(str(tmp_path / "bag"), "/map/camera/image_raw", "/map/camera/camera_info",
+                                        "/map/camera/pose", "/map/camera/detections"))
+    assert err is None and frame.stamp_ns == KF1_NS and frame.frame_id == "map_cam"
+    assert np.array_equal(frame.image, scene_images) and np.allclose(frame.K, K)
+    assert np.allclose(frame.pose, T_KF1, atol=1e-9) and frame.detections.class_names == NAMES
+    with pytest.raises(ValueError, match="has no topic '/nope'"):
+        list(read_keyframes(str(tmp_path / "bag"), "/nope"))
 
 
 def _log(tmp, name):

@@ -1,1 +1,5 @@
-"""ROS 2 layer (rclpy): the change node, message conversions, keyframe store."""
+"""ROS 2 layer: change_node (rclpy), message conversion, stamp synchroniser, map-bag reader.
+
+Only ``change_node`` imports rclpy; ``convert`` (input side), ``sync``, ``stats`` and
+``map_bag`` work without it (offline replay uses them).
+"""
