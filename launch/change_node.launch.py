@@ -1,6 +1,9 @@
-"""Launch change_node with config/change_node.yaml (ROS 2 installs that have `launch`).
+"""Launch change_node with a parameter file (ROS 2 installs that have `launch`).
 
-    ros2 launch objcd_ros change_node.launch.py [params_file:=...] [namespace:=...] [map_bag:=...]
+    ros2 launch objcd_ros change_node.launch.py [params_file:=my.yaml] [namespace:=cam0]
+
+The node configures and activates itself (`autostart: true` in the file); set it
+to false to let a lifecycle manager drive the transitions.
 """
 import os
 
@@ -17,10 +20,9 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="ROS 2 parameter file of change_node"),
         DeclareLaunchArgument("namespace", default_value="", description="namespace of the node"),
-        DeclareLaunchArgument("map_bag", default_value="", description="rosbag2 with map keyframes"),
         LifecycleNode(
             package="objcd_ros", executable="change_node", name="change_node",
             namespace=LaunchConfiguration("namespace"), output="screen",
-            parameters=[LaunchConfiguration("params_file"), {"map_bag": LaunchConfiguration("map_bag")}],
+            parameters=[LaunchConfiguration("params_file")],
         ),
     ])

@@ -185,7 +185,7 @@ class Peer:
             if r:
                 return r
             time.sleep(0.05)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        raise AssertionError(f"timed out after {timeout} s waiting for {what() if callable(what) else what}")
 
     def outputs(self, ns: int, names=("detections", "keyframe_detections", "changes", "change_mask",
                                       "keyframe_change_mask"), timeout: float = 30.0) -> dict:
@@ -262,6 +262,8 @@ def nodes(tmp_path_factory, scene_images):
     sync_timeout_s: 5.0  # a lost small sample is repaired at Fast DDS' 3 s heartbeat: still paired
     queue_size: 4
     threads: 1
+    input_reliability: reliable  # a burst under best effort is mostly lost in DDS before the node's queue
+    input_depth: 20              # ... and KEEP_LAST 5 would drop it in the reader (node b keeps the defaults)
 """)
     logs = {n: open(tmp / f"{n}.log", "w") for n in ("a", "b")}
     procs = {"a": _start(["-r", "__ns:=/a", "--params-file", str(params)], logs["a"]),
@@ -409,7 +411,8 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
 
     def counted():
         dg = a.diagnostics("/a")
-        return dg if dg and all(int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None
+        return dg if dg and int(dg["frames_out"]) >= 2 and all(
+            int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None
     dg = a.wait(counted, 15, f"diagnostics counting {want}")
     assert dg["state"] == "active" and int(dg["frames_out"]) >= 2 and float(dg["latency_p95_ms"]) > 0
 
@@ -463,6 +466,38 @@ def test_node_a_parameters_at_run_time_latched_keyframe_and_out_of_view(nodes, s
     ch = a.outputs(ns)["changes"]
     assert ch.map_keyframe_id == "map_cam@1000.000000000"
     assert [c.status for c in ch.changes] == [OUT_OF_VIEW] * 4
+
+
+def test_node_a_burst_latest_frame_wins_and_every_frame_is_accounted_for(nodes, scene_images):
+    peers, procs, tmp = nodes
+    a = peers["a"]
+    a.wait(lambda: a.got.get("label_info"), 90, "node a active")
+    base = 6_000 * 10**9
+    for k in range(12):  # companions first, then the 12 images back to back (queue_size 4)
+        ns = base + k
+        a.pub["camera_info"].publish(info_msg(ns))
+        a.pub["pose"].publish(pose_msg(ns, T_KF1))
+        a.pub["detections"].publish(dets_msg(ns, BOXES, NAMES))
+    time.sleep(0.2)
+    images = [image_msg(base + k, scene_images) for k in range(12)]
+    for m in images:
+        a.pub["image"].publish(m)
+    last = base + 11
+    a.outputs(last)  # the newest frame is always processed
+
+    seen = {}
+
+    def settled():
+        dg = seen["dg"] = a.diagnostics("/a")
+        if not dg:
+            return None
+        done = int(dg["frames_out"]) + int(dg["skipped_total"])
+        return dg if done == int(dg["frames_in"]) and int(dg["skipped_queue_dropped"]) >= 1 else None
+    dg = a.wait(settled, 20, lambda: "frames_in == frames_out + skipped_total with queue drops: " + str(
+        {k: v for k, v in seen.get("dg", {}).items() if k.startswith(("frames", "skipped", "missing")) and v != "0"}))
+    assert dg["queue_drops"] == dg["skipped_queue_dropped"]
+    got = [k for k in range(12) if a.by_stamp("changes", base + k)]
+    assert got[-1] == 11 and len(got) < 12
 
 
 def test_node_b_lifecycle_services_compressed_input_and_latched_keyframe(nodes, scene_images):

@@ -213,7 +213,7 @@ class ChangeNode(LifecycleNode):
         img_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
         sub = self.create_subscription
         self._subs = [
-            sub(img_type, "image" + suffix, self._on_live_image, in_qos),
+            sub(img_type, "image" + suffix, self._on_live_image, in_qos, event_callbacks=self._lost_events()),
             sub(img_type, "keyframe/image" + suffix, self._on_kf_image, kf_qos),
         ]
         for name, typ, topic in (("camera_info", CameraInfo, "camera_info"), ("pose", PoseStamped, "pose"),
@@ -228,6 +228,15 @@ class ChangeNode(LifecycleNode):
         self._label_pub.publish(convert.label_info_msg(
             names, convert.header_msg(self.get_clock().now().nanoseconds, ""), float(v["score_threshold"])))
         return ret
+
+    def _lost_events(self) -> Any:
+        """Count images the middleware reports lost on the way (they never reach a callback)."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        def lost(info: Any) -> None:
+            with self.stats.lock:
+                self.stats.missing_companions["image_lost_in_transport"] += int(info.total_count_change)
+        return SubscriptionEventCallbacks(message_lost=lost, use_default_callbacks=False)
 
     def _drop_subscriptions(self) -> None:
         for s in self._subs:
