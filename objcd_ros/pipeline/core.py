@@ -180,9 +180,10 @@ class ChangePipeline:
         s = self.config.estimation
         if not s.enabled:
             return estimated(kf.frame.image, None, frame.image, s)
-        if kf.features is None or getattr(kf, "_features_key", None) != (s.feature, s.max_features, s.scale):
+        key = (s.feature, s.max_features, s.scale)
+        if kf.features is None or kf.features_key != key:
             kf.features = keyframe_features(kf.frame.image, s)
-            kf._features_key = (s.feature, s.max_features, s.scale)  # type: ignore[attr-defined]
+            kf.features_key = key
         return estimated(kf.frame.image, kf.features, frame.image, s)
 
     # ------------------------------------------------------------------ processing
@@ -219,12 +220,11 @@ class ChangePipeline:
         t0 = time.perf_counter()
         try:
             live_view, live_names = self._encode(frame)
-        except LookupError as exc:
-            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MISSING_DETECTIONS, str(exc))
-        except (ValueError, RuntimeError) as exc:
+        except (LookupError, ValueError, RuntimeError) as exc:
             if future is not None:
-                future.result()
-            return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
+                future.result()  # never leave the estimation running past this call
+            reason = SkipReason.MISSING_DETECTIONS if isinstance(exc, LookupError) else SkipReason.MODEL_ERROR
+            return Skip(frame.stamp_ns, frame.frame_id, reason, str(exc))
         timings["encode"] = _ms(t0)
         if future is not None:
             t1 = time.perf_counter()

@@ -32,6 +32,7 @@ class Keyframe:
     encoded: Any = None
     encoded_version: int = -1
     features: Any = None
+    features_key: Any = None  # the estimation settings the cached features were made with
     class_names: Optional[List[str]] = None  # per detection (external detections) or None
     object_ids: List[str] = field(default_factory=list)
     ok: bool = True  # like PipelineResult, so add_keyframe's outputs are told apart by .ok

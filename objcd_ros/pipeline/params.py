@@ -44,7 +44,8 @@ PARAMS: Dict[str, Param] = {
                               "default model"),
     "model_config": _p(str, "", "model config YAML overriding the one beside the weights; empty = none"),
     "threads": _p(int, 0, "torch CPU threads; 0 = torch's default", (0, 256)),
-    "device": _p(str, "cpu", "torch device: cpu, cuda or cuda:N", pattern=r"cpu|cuda(:\d+)?"),
+    "device": _p(str, "cpu", "torch device: cpu, cuda or cuda:N (cuda untested: no GPU here)",
+                 pattern=r"cpu|cuda(:\d+)?"),
     "method": _p(str, "", "matching method nn | enn | gmn | egmnet_fc | egmnet_dt (hyphens accepted); "
                           "empty = the model's own", choices=("",) + METHODS),
     "gamma": _p(float, 0.5, "matching confidence threshold (matched when confidence > gamma)", (0.0, 1.0),
