@@ -26,6 +26,7 @@
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>vision_msgs</exec_depend>
   <exec_depend>objcd_msgs</exec_depend>
+  <exec_depend>launch_ros</exec_depend>  <!-- launch/change_node.launch.py only -->
 
   <!-- Python packages with rosdep keys. The others (torch, torchvision, poselib,
        safetensors, rosbags, lz4 and zstandard for MCAP chunks; for tests mcap, mcap-ros2-support, pygmtools) have no

@@ -24,7 +24,7 @@ DATA_FILES = [
     ("share/ament_index/resource_index/packages", files(f"resource/{PACKAGE}")),
     (f"share/{PACKAGE}", files("package.xml") + files("LICENSE")),
     (f"share/{PACKAGE}/launch", files("launch/*.launch.py")),
-    (f"share/{PACKAGE}/config", files("config/*.yaml")),
+    (f"share/{PACKAGE}/config", files("config/*.yaml") + files("config/*.xml")),
     (f"share/{PACKAGE}/config/train", files("config/train/*.yaml")),
     (f"share/{PACKAGE}/models", files(f"{PACKAGE}/models/*.safetensors") + files(f"{PACKAGE}/models/*.yaml")),
 ]
