@@ -107,12 +107,61 @@ def test_independent_mcap_reader(tmp_path_factory):
     assert seen["/camera/image_raw"] == info["live_frames"] and seen["/map/camera/pose"] == info["keyframes"]
 
 
+def test_split_bags_with_bad_frames(tmp_path):
+    """DIR/map holds only keyframes, DIR/drive only live frames (no day-long gap), bad frames listed apart."""
+    from objcd_ros.data.bag import BAD_KINDS, write_demo_bags
+
+    info = write_demo_bags(tmp_path / "d", BagConfig(storage="mcap", bad_frames=True, **CFG))
+    gt = json.loads(open(info["sidecar"]).read())
+    assert info["sidecar"] == str(tmp_path / "d" / "ground_truth.json")
+    maps = _read_rosbags_any(tmp_path / "d" / "map")
+    drive = _read_rosbags_any(tmp_path / "d" / "drive")
+    assert {t for t, _, _ in maps} == {k for k in TOPICS if k.startswith("/map/")}
+    assert {t for t, _, _ in drive} == {k for k in TOPICS if not k.startswith("/map/")}
+    assert len(maps) == 3 * info["keyframes"] and len(drive) == 3 * (info["live_frames"] + len(BAD_KINDS))
+    times = [t for _, t, _ in drive]
+    assert times == sorted(times) and max(times) - min(times) < 10**9  # a 0.3 s drive, no gap
+    assert sorted(b["kind"] for b in gt["bad_frames"]) == sorted(BAD_KINDS)
+    good = {f["stamp_ns"] for f in gt["frames"]}
+    imgs = {_stamp_ns(m): m for t, _, m in drive if t == "/camera/image_raw"}
+    assert set(imgs) == good | {b["stamp_ns"] for b in gt["bad_frames"]} and not good & {b["stamp_ns"] for b in gt["bad_frames"]}
+    for b in gt["bad_frames"]:
+        m = imgs[b["stamp_ns"]]
+        if b["kind"] == "unknown_encoding":
+            assert m.encoding == "yuv422_yuy2" and len(m.data) == m.step * m.height
+        elif b["kind"] == "truncated_data":
+            assert m.encoding == "bgr8" and len(m.data) < m.step * m.height
+    # every keyframe lists its own objects with boxes, keyed by the same instance ids as the frames
+    ids = {o["id"] for k in gt["keyframes"] for o in k["objects"]}
+    assert ids and ids >= {o["id"] for f in gt["frames"] for o in f["objects"] if o["box_keyframe"] is not None}
+
+
+def _read_rosbags_any(path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+
+
+def test_typestore_has_our_messages():
+    from objcd_ros.data.bag import typestore
+
+    ts = typestore()
+    assert {"objcd_msgs/msg/ObjectChangeArray", "vision_msgs/msg/Detection2DArray"} <= set(ts.types)
+
+
 def test_cli_synth_bag(tmp_path, capsys):
     out = tmp_path / "b"
     assert main(["synth-bag", "--out", str(out), "--size", "96x48", "--live-frames", "2",
-                 "--storage", "sqlite3"]) == 0
+                 "--storage", "sqlite3", "--single"]) == 0
     assert "live frames" in capsys.readouterr().out
     assert list(out.glob("*.db3")) and (tmp_path / "b.gt.json").exists()
-    assert main(["synth-bag", "--out", str(out)]) == 1
+    assert main(["synth-bag", "--out", str(out), "--single"]) == 1
     err = capsys.readouterr().err
     assert "exists already" in err and "Traceback" not in err
+    assert main(["synth-bag", "--out", str(tmp_path / "s"), "--size", "96x48", "--live-frames", "2"]) == 0
+    assert list((tmp_path / "s" / "map").glob("*.mcap")) and list((tmp_path / "s" / "drive").glob("*.mcap"))
+    assert (tmp_path / "s" / "ground_truth.json").exists()
+    assert main(["synth-bag", "--out", str(tmp_path / "s")]) == 1
+    assert "exists already" in capsys.readouterr().err

@@ -1,19 +1,26 @@
-"""``objcd synth-bag``: a rosbag2 of a map run and a later live run over one street.
+"""``objcd synth-bag``: rosbag2 bags of a map run and a later drive over one street.
 
 Map run (day 0): keyframes every ``keyframe_spacing`` metres on
-``/map/camera/{image_raw,camera_info,pose}``. Live run (one day later): 10 Hz on
+``/map/camera/{image_raw,camera_info,pose}``. Drive (one day later): 10 Hz on
 ``/camera/{image_raw,camera_info,pose}`` with viewpoint offsets from the map
 run (lateral shift, yaw/pitch/roll wobble). Poses are ``T_map_cam`` of the
 optical frame (geometry_msgs/PoseStamped, frame_id "map"); messages of a frame
-share one header stamp. The ground-truth sidecar JSON lists, per live frame,
-the associated (nearest) keyframe and every object visible in either image with
-its status (UNCHANGED / CHANGED / APPEARED / DISAPPEARED) and boxes.
-Written with rosbags only (pure Python, no rclpy).
+share one header stamp, which is also the bag time.
+
+``write_demo_bags(DIR)`` writes ``DIR/map`` and ``DIR/drive`` as two bags (each
+short: no day-long gap to play through) and ``DIR/ground_truth.json``;
+``write_demo_bag(BAG)`` writes both runs into one bag. The ground truth lists
+every keyframe's objects and, per drive frame, the associated (nearest)
+keyframe and every object visible in either image with its status (UNCHANGED /
+CHANGED / APPEARED / DISAPPEARED) and boxes; ``bad_frames`` adds drive frames
+the node must skip (unknown encoding, truncated data, no keyframe nearby),
+listed separately. Written with rosbags only (pure Python, no rclpy).
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -33,7 +40,10 @@ LIVE_FRAME_ID = "camera_optical_frame"
 MAP_START_NS = 1_700_000_000 * 10**9  # day 0
 LIVE_START_NS = MAP_START_NS + 86_400 * 10**9 + 3_600 * 10**9  # one day and an hour later
 LIVE_PERIOD_NS = 100_000_000  # 10 Hz
+GROUND_TRUTH = "ground_truth.json"
+BAD_KINDS = ("unknown_encoding", "truncated_data", "no_keyframe")
 _STATUS = {ADDED: APPEARED, REMOVED: DISAPPEARED, REPLACED: CHANGED, "unchanged": UNCHANGED}
+_OUR_PACKAGES = ("vision_msgs", "objcd_msgs")
 
 
 @dataclass
@@ -47,6 +57,41 @@ class BagConfig:
     seed: int = 0
     storage: str = "mcap"
     min_area: int = 30
+    bad_frames: bool = False  # add one drive frame of every BAD_KINDS (between good frames)
+
+    def check(self) -> None:
+        if self.storage not in ("mcap", "sqlite3"):
+            raise ValueError(f"storage must be mcap or sqlite3, got {self.storage!r}")
+        if self.live_frames < 1 or self.keyframe_spacing <= 0 or self.speed <= 0:
+            raise ValueError("live frames, keyframe spacing and speed must be positive")
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"image size must be at least 16x16, got {self.width}x{self.height}")
+
+
+def _msg_dirs(package: str) -> list[Path]:
+    """Where ``package``'s .msg files are: installed share dirs first (what rclpy uses), then the source tree."""
+    dirs = [Path(p) / "share" / package / "msg" for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    import sys
+
+    dirs.append(Path(sys.prefix) / "share" / package / "msg")
+    dirs.append(Path(__file__).resolve().parents[2] / "interfaces" / package / "msg")
+    return [d for d in dirs if d.is_dir() and any(d.glob("*.msg"))]
+
+
+def typestore():
+    """A rosbags Jazzy typestore with vision_msgs and objcd_msgs registered from their .msg files."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    add: dict = {}
+    for pkg in _OUR_PACKAGES:
+        dirs = _msg_dirs(pkg)
+        if not dirs:
+            continue
+        for f in sorted(dirs[0].glob("*.msg")):
+            add.update(get_types_from_msg(f.read_text(), f"{pkg}/msg/{f.stem}"))
+    ts.register(add)
+    return ts
 
 
 def _quat(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -77,10 +122,12 @@ class _Msgs:
     def header(self, ns: int, frame: str):
         return self.Header(stamp=self.Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
 
-    def image(self, ns: int, frame: str, bgr: np.ndarray) -> bytes:
+    def image(self, ns: int, frame: str, bgr: np.ndarray, encoding: str = "bgr8", step: int = 0,
+              data: Optional[np.ndarray] = None) -> bytes:
         h, w = bgr.shape[:2]
-        msg = self.Image(header=self.header(ns, frame), height=h, width=w, encoding="bgr8", is_bigendian=0,
-                         step=3 * w, data=np.ascontiguousarray(bgr).reshape(-1))
+        data = np.ascontiguousarray(bgr).reshape(-1) if data is None else data
+        msg = self.Image(header=self.header(ns, frame), height=h, width=w, encoding=encoding, is_bigendian=0,
+                         step=step or 3 * w, data=data)
         return self.ts.serialize_cdr(msg, self.Image.__msgtype__)
 
     def info(self, ns: int, frame: str, K: np.ndarray, w: int, h: int) -> bytes:
@@ -100,6 +147,10 @@ class _Msgs:
         return self.ts.serialize_cdr(msg, self.PoseStamped.__msgtype__)
 
 
+def _box(b) -> list[float]:
+    return [round(float(v), 1) for v in b]
+
+
 def _objects(scene, key_ann, live_ann) -> list[dict[str, Any]]:
     """Ground truth of one (keyframe, live) pair: every object visible in either image."""
     kb = {int(i): b for i, b in zip(key_ann.ids, key_ann.boxes)}
@@ -109,25 +160,25 @@ def _objects(scene, key_ann, live_ann) -> list[dict[str, Any]]:
         slot = scene.slot(iid)
         out.append({"id": iid, "status": _STATUS[slot.status],
                     "category_keyframe": slot.categories[0], "category_live": slot.categories[1],
-                    "box_keyframe": None if iid not in kb else [round(float(v), 1) for v in kb[iid]],
-                    "box_live": None if iid not in lb else [round(float(v), 1) for v in lb[iid]],
+                    "box_keyframe": None if iid not in kb else _box(kb[iid]),
+                    "box_live": None if iid not in lb else _box(lb[iid]),
                     "matched": iid in kb and iid in lb})
     return out
 
 
-def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
-                   sidecar: Optional[str | Path] = None) -> dict[str, Any]:
-    """Render the drive and write the bag and its ground-truth sidecar; returns a summary."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+@dataclass
+class _Drive:
+    cfg: BagConfig
+    K: np.ndarray
+    scene: Any
+    keys: list
+    lives: list
+    bad: list
 
-    cfg = cfg or BagConfig()
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(f"{out} exists already; rosbag2 output must be a new folder")
-    if cfg.storage not in ("mcap", "sqlite3"):
-        raise ValueError(f"storage must be mcap or sqlite3, got {cfg.storage!r}")
-    if cfg.live_frames < 1 or cfg.keyframe_spacing <= 0 or cfg.speed <= 0:
-        raise ValueError("live frames, keyframe spacing and speed must be positive")
+
+def _render(cfg: BagConfig) -> _Drive:
+    """Render the map run, the drive and (optionally) the bad frames."""
+    cfg.check()
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7]))
     drive = (cfg.live_frames - 1) * cfg.speed * LIVE_PERIOD_NS / 1e9
     scene = generate_scene(rng, (-2.0, drive + 75.0))
@@ -144,7 +195,7 @@ def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
         ns = MAP_START_NS + int(k * cfg.keyframe_spacing / 8.0 * 1e9)  # map car drove at 8 m/s
         view = render_view(scene, 0, K, T, size, rng, placed=placed)
         keys.append({"ns": ns, "T": T, "view": view, "ann": annotate_view(view.instances, cfg.min_area, 3)})
-    # live run: another lane position, yaw/pitch/roll wobble
+    # drive: another lane position, yaw/pitch/roll wobble
     phase = rng.uniform(0, 2 * math.pi)
     lives = []
     for i in range(cfg.live_frames):
@@ -158,39 +209,111 @@ def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
         key = min(keys, key=lambda kf: abs(kf["T"][0, 3] - x))
         lives.append({"ns": LIVE_START_NS + i * LIVE_PERIOD_NS, "T": T, "view": view, "key": key,
                       "ann": annotate_view(view.instances, cfg.min_area, 3)})
+    bad = []
+    if cfg.bad_frames:  # half-way between good frames, spread over the drive
+        n = len(lives)
+        for j, kind in enumerate(BAD_KINDS):
+            src = lives[min(n - 1, (j + 1) * n // (len(BAD_KINDS) + 1))]
+            T = src["T"].copy()
+            if kind == "no_keyframe":
+                T[0, 3] += 500.0  # far beyond the map's last keyframe
+            bad.append({"ns": src["ns"] + LIVE_PERIOD_NS // 2, "T": T, "view": src["view"], "kind": kind})
+    return _Drive(cfg, K, scene, keys, lives, bad)
 
-    msgs = _Msgs()
-    plugin = StoragePlugin.MCAP if cfg.storage == "mcap" else StoragePlugin.SQLITE3
+
+def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d: _Drive) -> int:
+    """Write frames (info, image, pose per stamp) on one topic triple; returns the message count."""
+    w, h = d.cfg.width, d.cfg.height
+    c = {"info": writer.add_connection(topics["info"], msgs.Info.__msgtype__, typestore=msgs.ts),
+         "image": writer.add_connection(topics["image"], msgs.Image.__msgtype__, typestore=msgs.ts),
+         "pose": writer.add_connection(topics["pose"], msgs.PoseStamped.__msgtype__, typestore=msgs.ts)}
     count = 0
-    with Writer(out, version=9, storage_plugin=plugin) as writer:
-        conns = {}
-        for prefix, topics in (("map", MAP_TOPICS), ("live", LIVE_TOPICS)):
-            conns[prefix] = {
-                "info": writer.add_connection(topics["info"], msgs.Info.__msgtype__, typestore=msgs.ts),
-                "image": writer.add_connection(topics["image"], msgs.Image.__msgtype__, typestore=msgs.ts),
-                "pose": writer.add_connection(topics["pose"], msgs.PoseStamped.__msgtype__, typestore=msgs.ts)}
-        for prefix, frames, frame_id in (("map", keys, MAP_FRAME_ID), ("live", lives, LIVE_FRAME_ID)):
-            c = conns[prefix]
-            for fr in frames:
-                ns = fr["ns"]
-                writer.write(c["info"], ns, msgs.info(ns, frame_id, K, cfg.width, cfg.height))
-                writer.write(c["image"], ns, msgs.image(ns, frame_id, fr["view"].image))
-                writer.write(c["pose"], ns, msgs.pose(ns, fr["T"]))
-                count += 3
-    gt = {
-        "bag": out.name, "storage": cfg.storage, "config": asdict(cfg),
+    for fr in sorted(frames, key=lambda f: f["ns"]):
+        ns, img, kind = fr["ns"], fr["view"].image, fr.get("kind")
+        writer.write(c["info"], ns, msgs.info(ns, frame_id, d.K, w, h))
+        if kind == "unknown_encoding":  # YUYV: a real camera encoding the node does not take
+            raw = msgs.image(ns, frame_id, img, "yuv422_yuy2", 2 * w, np.zeros(2 * w * h, np.uint8))
+        elif kind == "truncated_data":
+            raw = msgs.image(ns, frame_id, img, data=np.ascontiguousarray(img).reshape(-1)[: 3 * w * h // 2])
+        else:
+            raw = msgs.image(ns, frame_id, img)
+        writer.write(c["image"], ns, raw)
+        writer.write(c["pose"], ns, msgs.pose(ns, fr["T"]))
+        count += 3
+    return count
+
+
+def _ground_truth(d: _Drive, **extra) -> dict[str, Any]:
+    scene = d.scene
+    return {
+        **extra, "config": asdict(d.cfg),
         "topics": {"map": MAP_TOPICS, "live": LIVE_TOPICS},
         "frame_ids": {"map": MAP_FRAME_ID, "live": LIVE_FRAME_ID, "pose": "map"},
         "statuses": [UNCHANGED, CHANGED, APPEARED, DISAPPEARED],
-        "K": K.tolist(),
-        "keyframes": [{"stamp": _stamp(k["ns"]), "stamp_ns": k["ns"], "T_map_cam": np.round(k["T"], 9).tolist()}
-                      for k in keys],
+        "K": d.K.tolist(),
+        "keyframes": [{"stamp": _stamp(k["ns"]), "stamp_ns": k["ns"], "T_map_cam": np.round(k["T"], 9).tolist(),
+                       "objects": [{"id": int(i), "category": scene.slot(int(i)).categories[0], "box": _box(b)}
+                                   for i, b in zip(k["ann"].ids, k["ann"].boxes)]}
+                      for k in d.keys],
         "frames": [{"stamp": _stamp(f["ns"]), "stamp_ns": f["ns"], "keyframe_stamp_ns": f["key"]["ns"],
                     "T_map_cam": np.round(f["T"], 9).tolist(),
-                    "objects": _objects(scene, f["key"]["ann"], f["ann"])} for f in lives],
+                    "objects": _objects(scene, f["key"]["ann"], f["ann"])} for f in d.lives],
+        "bad_frames": [{"stamp_ns": b["ns"], "kind": b["kind"]} for b in d.bad],
     }
+
+
+def _plugin(storage: str):
+    from rosbags.rosbag2 import StoragePlugin
+
+    return StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+
+
+def _nbytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
+                   sidecar: Optional[str | Path] = None) -> dict[str, Any]:
+    """Both runs in one bag (map run a day before the drive) + the sidecar; returns a summary."""
+    from rosbags.rosbag2 import Writer
+
+    cfg = cfg or BagConfig()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} exists already; rosbag2 output must be a new folder")
+    d = _render(cfg)
+    msgs = _Msgs()
+    with Writer(out, version=9, storage_plugin=_plugin(cfg.storage)) as writer:
+        count = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d)
+        count += _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d)
     side = Path(sidecar) if sidecar else out.with_name(out.name + ".gt.json")
-    side.write_text(json.dumps(gt, indent=1) + "\n")
-    nbytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    return {"messages": count, "keyframes": len(keys), "live_frames": len(lives), "bytes": nbytes,
-            "sidecar": str(side)}
+    side.write_text(json.dumps(_ground_truth(d, bag=out.name, storage=cfg.storage), indent=1) + "\n")
+    return {"messages": count, "keyframes": len(d.keys), "live_frames": len(d.lives), "bad_frames": len(d.bad),
+            "bytes": _nbytes(out), "sidecar": str(side)}
+
+
+def write_demo_bags(out_dir: str | Path, cfg: Optional[BagConfig] = None,
+                    sidecar: Optional[str | Path] = None) -> dict[str, Any]:
+    """``out_dir/map`` (keyframes), ``out_dir/drive`` (live frames) and the ground truth; returns a summary."""
+    from rosbags.rosbag2 import Writer
+
+    cfg = cfg or BagConfig()
+    out = Path(out_dir)
+    paths = {"map": out / "map", "drive": out / "drive"}
+    for p in paths.values():
+        if p.exists():
+            raise FileExistsError(f"{p} exists already; rosbag2 output must be a new folder")
+    d = _render(cfg)
+    msgs = _Msgs()
+    out.mkdir(parents=True, exist_ok=True)
+    with Writer(paths["map"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
+        n_map = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d)
+    with Writer(paths["drive"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
+        n_drive = _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d)
+    side = Path(sidecar) if sidecar else out / GROUND_TRUTH
+    side.write_text(json.dumps(_ground_truth(d, bags={"map": "map", "drive": "drive"}, storage=cfg.storage),
+                               indent=1) + "\n")
+    return {"messages": n_map + n_drive, "map_messages": n_map, "drive_messages": n_drive,
+            "keyframes": len(d.keys), "live_frames": len(d.lives), "bad_frames": len(d.bad),
+            "bytes": _nbytes(paths["map"]) + _nbytes(paths["drive"]), "sidecar": str(side),
+            "map": str(paths["map"]), "drive": str(paths["drive"])}

@@ -28,17 +28,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_synth)
 
-    p = sub.add_parser("synth-bag", help="write a rosbag2 of a map run and a live run with changes",
-                       description="Render a drive along a synthetic street: a map run (keyframes) "
-                                   "and a later live run at 10 Hz, plus a ground-truth JSON sidecar.")
-    p.add_argument("--out", required=True, help="output bag folder (must not exist)")
+    p = sub.add_parser("synth-bag", help="write rosbag2 bags of a map run and a later drive with changes",
+                       description="Render a drive along a synthetic street: a map run (keyframes) in "
+                                   "DIR/map and a drive a day later at 10 Hz in DIR/drive, plus the ground "
+                                   "truth DIR/ground_truth.json. --single writes both runs into one bag DIR.")
+    p.add_argument("--out", required=True, help="output folder (its map/ and drive/ must not exist)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="384x192", help="image size WxH (default 384x192)")
-    p.add_argument("--live-frames", type=int, default=20, help="live frames at 10 Hz (default 20)")
+    p.add_argument("--live-frames", type=int, default=20, help="drive frames at 10 Hz (default 20)")
     p.add_argument("--keyframe-spacing", type=float, default=3.0, help="map keyframe spacing, m")
-    p.add_argument("--speed", type=float, default=6.0, help="live run speed, m/s")
-    p.add_argument("--sidecar", default=None, help="ground-truth JSON path (default BAG.gt.json next to the bag)")
+    p.add_argument("--speed", type=float, default=6.0, help="drive speed, m/s")
+    p.add_argument("--bad-frames", action="store_true",
+                   help="mix in drive frames to be skipped: unknown encoding, truncated data, no keyframe nearby")
+    p.add_argument("--single", action="store_true",
+                   help="one bag OUT with both runs (the map run a day earlier) instead of OUT/map + OUT/drive")
+    p.add_argument("--sidecar", default=None,
+                   help="ground-truth JSON path (default OUT/ground_truth.json, with --single OUT.gt.json)")
     p.set_defaults(func=_synth_bag)
 
     p = sub.add_parser("synth-report", help="benchmark statistics and trivial-matcher accuracy per set")
@@ -96,18 +102,20 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _synth_bag(args: argparse.Namespace) -> int:
-    from .bag import BagConfig, write_demo_bag
+    from .bag import BagConfig, write_demo_bag, write_demo_bags
     from .camera import parse_size
 
     w, h = parse_size(args.size)
     cfg = BagConfig(width=w, height=h, live_frames=args.live_frames, keyframe_spacing=args.keyframe_spacing,
-                    speed=args.speed, seed=args.seed, storage=args.storage)
+                    speed=args.speed, seed=args.seed, storage=args.storage, bad_frames=args.bad_frames)
     try:
-        info = write_demo_bag(args.out, cfg, args.sidecar)
+        info = (write_demo_bag if args.single else write_demo_bags)(args.out, cfg, args.sidecar)
     except FileExistsError as exc:
         raise ValueError(str(exc)) from None
-    print(f"wrote {info['messages']} messages ({info['keyframes']} keyframes, {info['live_frames']} live frames) "
-          f"to {args.out} ({info['bytes'] / 1e6:.1f} MB, {args.storage}); ground truth: {info['sidecar']}")
+    where = args.out if args.single else f"{info['map']} and {info['drive']}"
+    bad = f", {info['bad_frames']} bad frames" if info["bad_frames"] else ""
+    print(f"wrote {info['messages']} messages ({info['keyframes']} keyframes, {info['live_frames']} live frames"
+          f"{bad}) to {where} ({info['bytes'] / 1e6:.1f} MB, {args.storage}); ground truth: {info['sidecar']}")
     return 0
 
 
