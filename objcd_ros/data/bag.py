@@ -252,7 +252,8 @@ def _ground_truth(d: _Drive, **extra) -> dict[str, Any]:
         "statuses": [UNCHANGED, CHANGED, APPEARED, DISAPPEARED],
         "K": d.K.tolist(),
         "keyframes": [{"stamp": _stamp(k["ns"]), "stamp_ns": k["ns"], "T_map_cam": np.round(k["T"], 9).tolist(),
-                       "objects": [{"id": int(i), "category": scene.slot(int(i)).categories[0], "box": _box(b)}
+                       "objects": [{"id": int(i), "category": scene.slot(int(i)).categories[0], "box": _box(b),
+                                    "status": _STATUS[scene.slot(int(i)).status]}
                                    for i, b in zip(k["ann"].ids, k["ann"].boxes)]}
                       for k in d.keys],
         "frames": [{"stamp": _stamp(f["ns"]), "stamp_ns": f["ns"], "keyframe_stamp_ns": f["key"]["ns"],

@@ -35,6 +35,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ready-file", default=None, help="write this file once subscribed (for scripts)")
     p.set_defaults(func=_record)
 
+    _register_report(sub)
+
+
+def _register_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="summarise a change report; PNG contact sheets of confirmed changes",
+                       description="Print a change report (JSON Lines from objcd replay) for people, "
+                                   "write contact sheets (keyframe crop, keyframe mask, live crop, live mask) "
+                                   "of its confirmed changes, and score it against a synth-bag ground truth.")
+    p.add_argument("report", help="report file (JSON Lines)")
+    p.add_argument("--sheets", default=None, help="contact sheet folder (default REPORT_sheets next to it)")
+    p.add_argument("--no-sheets", action="store_true", help="summary only")
+    p.add_argument("--ground-truth", default=None,
+                   help="synth-bag ground_truth.json (default: the one named in the report, if any)")
+    p.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .report import evaluate, read_report
+    from .sheets import format_summary, write_contact_sheets
+
+    header, records = read_report(args.report)
+    gt_path = args.ground_truth or header.get("ground_truth")
+    ev = None
+    if gt_path:
+        if not Path(gt_path).is_file():
+            raise FileNotFoundError(f"{gt_path}: no such ground-truth file")
+        ev = evaluate(records, json.loads(Path(gt_path).read_text()))
+    print(format_summary(header, records, ev))
+    if not args.no_sheets:
+        out = Path(args.sheets) if args.sheets else Path(args.report).with_name(Path(args.report).stem + "_sheets")
+        files = write_contact_sheets(header, records, out)
+        print(f"contact sheets: {files[0]} and {len(files) - 1} per-change PNGs in {out}" if files
+              else "contact sheets: none (no confirmed changes)")
+    return 0
+
 
 def _ros_node(name: str):
     import rclpy
