@@ -92,7 +92,7 @@ class BagReader:
         """Topics of a damaged MCAP from its channel records (stops at the damage)."""
         for kind, rec in self._stream():
             if kind == "channel":
-                topic, msgtype, msgdef = rec
+                topic, msgtype, msgdef = rec[1:]
                 if self.wanted is None or topic in self.wanted:
                     self.topics.setdefault(topic, TopicInfo(msgtype, msgdef, -1))
 
@@ -135,36 +135,26 @@ class BagReader:
 
     def _fallback_messages(self, f: Optional[Path] = None) -> Iterator[BagMessage]:
         for kind, rec in self._stream(messages=True, path=f):
-            if kind == "message" and rec[0] in self.topics:
+            if kind == "message" and rec.topic in self.topics:
                 self.read_count += 1
-                yield BagMessage(*rec)
+                yield rec
 
     def _stream(self, messages: bool = False, path: Optional[Path] = None) -> Iterator[tuple[str, Any]]:
         """(kind, record) pairs of an MCAP read sequentially; damage ends it with a note."""
-        from mcap.records import Channel, Message, Schema
-        from mcap.stream_reader import StreamReader
-
         f = path or self._fallback or self._file()
-        schemas: dict[int, tuple[str, str]] = {}
-        chans: dict[int, tuple[str, str]] = {}
         n = 0
-        with open(f, "rb") as fh:
-            try:
-                for rec in StreamReader(fh, skip_magic=False, validate_crcs=True).records:
-                    if isinstance(rec, Schema):
-                        schemas[rec.id] = (rec.name, rec.data.decode("utf-8", "replace"))
-                    elif isinstance(rec, Channel):
-                        name, text = schemas.get(rec.schema_id, ("", ""))
-                        chans[rec.id] = (rec.topic, name)
-                        yield "channel", (rec.topic, name, text)
-                    elif messages and isinstance(rec, Message) and rec.channel_id in chans:
-                        topic, name = chans[rec.channel_id]
+        try:
+            for kind, rec in scan_mcap(f):
+                if kind == "message":
+                    if messages:
                         n += 1
-                        yield "message", (topic, name, rec.log_time, bytes(rec.data))
-            except Exception as exc:  # noqa: BLE001 - truncated record, bad CRC, garbage
-                if messages:
-                    self._note(f"read {n} messages before the damage ({_why(exc)}), the rest is lost")
-                return
+                        yield kind, rec
+                else:
+                    yield kind, rec
+        except _Damage as exc:
+            if messages:
+                self._note(f"read {n} messages before the damage ({exc}), the rest is lost")
+            return
         if messages and self._fallback is not None:
             self._note(f"read all {n} messages (only the index was missing)")
 
@@ -215,3 +205,109 @@ class BagReader:
 def _why(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+# ---------------------------------------------------------------------------- MCAP record scanner
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class _Damage(Exception):
+    """Where and why a sequential MCAP scan had to stop."""
+
+
+class _Buf:
+    """Little-endian reads from bytes; running out raises _Damage."""
+
+    def __init__(self, data: bytes | memoryview, what: str) -> None:
+        self.d, self.i, self.what = memoryview(data), 0, what
+
+    def take(self, n: int) -> memoryview:
+        if self.i + n > len(self.d):
+            raise _Damage(f"{self.what} cut off")
+        out = self.d[self.i:self.i + n]
+        self.i += n
+        return out
+
+    def u(self, n: int) -> int:
+        return int.from_bytes(self.take(n), "little")
+
+    def s(self) -> str:
+        return bytes(self.take(self.u(4))).decode("utf-8", "replace")
+
+    def left(self) -> int:
+        return len(self.d) - self.i
+
+
+def _records(buf: _Buf, schemas: dict, channels: dict, partial_ok: bool) -> Iterator[tuple[str, Any]]:
+    """Schema / channel / message records of ``buf`` (a file body or a chunk); a chunk cut off ends quietly."""
+    while buf.left() > 0:
+        start = buf.i
+        try:
+            op = buf.u(1)
+            length = buf.u(8)
+        except _Damage:
+            if partial_ok:
+                return
+            raise
+        cut = length > buf.left()
+        if cut and (partial_ok or op != 0x06):
+            if partial_ok:
+                return
+            raise _Damage(f"record 0x{op:02x} at byte {start} cut off")
+        body = _Buf(buf.take(min(length, buf.left())), f"record 0x{op:02x} at byte {start}")
+        if op == 0x03:  # schema
+            sid = body.u(2)
+            name, _enc = body.s(), body.s()
+            schemas[sid] = (name, bytes(body.take(body.u(4))).decode("utf-8", "replace"))
+        elif op == 0x04:  # channel
+            cid, sid = body.u(2), body.u(2)
+            topic, _enc = body.s(), body.s()
+            name, text = schemas.get(sid, ("", ""))
+            channels[cid] = (topic, name)
+            yield "channel", (cid, topic, name, text)
+        elif op == 0x05:  # message
+            cid, _seq, log_time, _pub = body.u(2), body.u(4), body.u(8), body.u(8)
+            if cid in channels:
+                topic, name = channels[cid]
+                yield "message", BagMessage(topic, name, log_time, bytes(body.take(body.left())))
+        elif op == 0x06:  # chunk
+            body.take(16)
+            size, _crc = body.u(8), body.u(4)
+            comp = body.s()
+            clen = body.u(8)
+            avail = min(clen, body.left())
+            data = body.take(avail)
+            if comp:
+                if avail < clen:
+                    raise _Damage(f"compressed chunk at byte {start} cut off")
+                data = _decompress(comp, bytes(data), size, start)
+            yield from _records(_Buf(data, f"chunk at byte {start}"), schemas, channels, partial_ok=True)
+            if avail < clen:
+                raise _Damage(f"chunk at byte {start} cut off after {avail} of {clen} bytes")
+        elif op in (0x0F, 0x02):  # data end / footer: the data section is complete
+            return
+        # everything else (indexes, statistics, attachments, metadata) is not needed
+
+
+def _decompress(comp: str, data: bytes, size: int, where: int) -> bytes:
+    try:
+        if comp == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        if comp == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(data)
+    except Exception as exc:  # noqa: BLE001
+        raise _Damage(f"chunk at byte {where} does not decompress ({type(exc).__name__})") from None
+    raise _Damage(f"chunk at byte {where} uses unsupported compression {comp!r}")
+
+
+def scan_mcap(path: Path) -> Iterator[tuple[str, Any]]:
+    """("channel", (id, topic, type, msgdef)) and ("message", BagMessage) records of an MCAP file in file
+    order, recovering the readable part of a cut-off chunk; raises _Damage where reading had to stop."""
+    data = Path(path).read_bytes()
+    if not data.startswith(MCAP_MAGIC):
+        raise _Damage("no MCAP magic at the start")
+    yield from _records(_Buf(data[len(MCAP_MAGIC):], "file"), {}, {}, partial_ok=False)
