@@ -61,9 +61,18 @@ class PlayStats:
 def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: Optional[list[str]] = None,
          remap: Optional[dict[str, str]] = None, latch: Iterable[str] = (), wait_s: float = 0.0,
          hold_s: float = 0.5, should_stop: Callable[[], bool] = lambda: False,
-         progress: Optional[Callable[[int], None]] = None) -> PlayStats:
-    """Publish ``bag`` through ``node``; returns what was published."""
+         progress: Optional[Callable[[int], None]] = None,
+         spin: Optional[Callable[..., None]] = None) -> PlayStats:
+    """Publish ``bag`` through ``node``; returns what was published.
+
+    ``spin(timeout_sec=...)`` runs the node's callbacks while waiting (default
+    ``rclpy.spin_once(node, ...)``; pass an executor's ``spin_once`` for other contexts).
+    """
     import rclpy
+
+    if spin is None:
+        def spin(timeout_sec: float) -> None:
+            rclpy.spin_once(node, timeout_sec=timeout_sec)
 
     if not rate > 0:
         raise ValueError(f"--rate must be > 0, got {rate}")
@@ -91,7 +100,7 @@ def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: 
         while time.monotonic() < end and not should_stop():
             if all(p.get_subscription_count() > 0 for p in pubs.values()):
                 break
-            rclpy.spin_once(node, timeout_sec=0.05)
+            spin(timeout_sec=0.05)
 
     def tick(ns: int) -> None:
         if clock_pub is not None:
@@ -113,7 +122,7 @@ def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: 
                 break
             if clock_pub is not None:  # /clock at about 100 Hz while waiting
                 tick(t_bag0 + int((now - t_wall0) * rate * 1e9))
-            rclpy.spin_once(node, timeout_sec=min(0.01, due - now))
+            spin(timeout_sec=min(0.01, due - now))
         tick(m.timestamp)
         pubs[m.topic].publish(m.raw)
         stats.published += 1
@@ -123,7 +132,7 @@ def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: 
     stats.duration_s = time.monotonic() - t_wall0
     end = time.monotonic() + hold_s  # let reliable / latched messages reach their subscribers
     while time.monotonic() < end and not should_stop():
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin(timeout_sec=0.05)
     stats.problem = reader.problem
     reader.close()
     return stats
