@@ -14,7 +14,10 @@ every keyframe's objects and, per drive frame, the associated (nearest)
 keyframe and every object visible in either image with its status (UNCHANGED /
 CHANGED / APPEARED / DISAPPEARED) and boxes; ``bad_frames`` adds drive frames
 the node must skip (unknown encoding, truncated data, no keyframe nearby),
-listed separately. Written with rosbags only (pure Python, no rclpy).
+listed separately; ``detections`` adds the ground-truth boxes as
+vision_msgs/Detection2DArray on ``/camera/detections`` and ``/map/camera/detections``
+(for change_node's external-detections input). Written with rosbags only (pure
+Python, no rclpy).
 """
 from __future__ import annotations
 
@@ -33,8 +36,10 @@ from .generator import annotate_view
 from .render import place_scene, render_view
 from .scene import ADDED, REMOVED, REPLACED, generate_scene
 
-MAP_TOPICS = {"image": "/map/camera/image_raw", "info": "/map/camera/camera_info", "pose": "/map/camera/pose"}
-LIVE_TOPICS = {"image": "/camera/image_raw", "info": "/camera/camera_info", "pose": "/camera/pose"}
+MAP_TOPICS = {"image": "/map/camera/image_raw", "info": "/map/camera/camera_info", "pose": "/map/camera/pose",
+              "detections": "/map/camera/detections"}
+LIVE_TOPICS = {"image": "/camera/image_raw", "info": "/camera/camera_info", "pose": "/camera/pose",
+               "detections": "/camera/detections"}
 MAP_FRAME_ID = "map_camera_optical_frame"
 LIVE_FRAME_ID = "camera_optical_frame"
 MAP_START_NS = 1_700_000_000 * 10**9  # day 0
@@ -58,6 +63,7 @@ class BagConfig:
     storage: str = "mcap"
     min_area: int = 30
     bad_frames: bool = False  # add one drive frame of every BAD_KINDS (between good frames)
+    detections: bool = False  # also write the ground-truth boxes as vision_msgs/Detection2DArray
 
     def check(self) -> None:
         if self.storage not in ("mcap", "sqlite3"):
@@ -109,9 +115,7 @@ class _Msgs:
     """Builds and serializes the three message types with the Jazzy typestore."""
 
     def __init__(self) -> None:
-        from rosbags.typesys import Stores, get_typestore
-
-        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        self.ts = typestore()
         t = self.ts.types
         self.Time, self.Header = t["builtin_interfaces/msg/Time"], t["std_msgs/msg/Header"]
         self.Image, self.Info = t["sensor_msgs/msg/Image"], t["sensor_msgs/msg/CameraInfo"]
@@ -138,6 +142,27 @@ class _Msgs:
                         p=P.reshape(-1), binning_x=0, binning_y=0,
                         roi=self.Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
         return self.ts.serialize_cdr(msg, self.Info.__msgtype__)
+
+    def detections(self, ns: int, frame: str, ann, scene, epoch: int) -> bytes:
+        """Ground-truth boxes of one view as a Detection2DArray (class = category, score 1, id = instance)."""
+        t = self.ts.types
+        hdr = self.header(ns, frame)
+        dets = []
+        for iid, b in zip(ann.ids, ann.boxes):
+            x0, y0, x1, y1 = (float(v) for v in b)
+            hyp = t["vision_msgs/msg/ObjectHypothesisWithPose"](
+                hypothesis=t["vision_msgs/msg/ObjectHypothesis"](
+                    class_id=str(scene.slot(int(iid)).categories[epoch]), score=1.0),
+                pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=self.Pose(position=self.Point(x=0.0, y=0.0, z=0.0),
+                                   orientation=self.Quat(x=0.0, y=0.0, z=0.0, w=1.0)),
+                    covariance=np.zeros(36)))
+            box = t["vision_msgs/msg/BoundingBox2D"](
+                center=t["vision_msgs/msg/Pose2D"](position=t["vision_msgs/msg/Point2D"](
+                    x=(x0 + x1) / 2, y=(y0 + y1) / 2), theta=0.0), size_x=x1 - x0, size_y=y1 - y0)
+            dets.append(t["vision_msgs/msg/Detection2D"](header=hdr, results=[hyp], bbox=box, id=str(int(iid))))
+        msg = t["vision_msgs/msg/Detection2DArray"](header=hdr, detections=dets)
+        return self.ts.serialize_cdr(msg, "vision_msgs/msg/Detection2DArray")
 
     def pose(self, ns: int, T: np.ndarray) -> bytes:
         x, y, z, w = _quat(T[:3, :3])
@@ -217,16 +242,20 @@ def _render(cfg: BagConfig) -> _Drive:
             T = src["T"].copy()
             if kind == "no_keyframe":
                 T[0, 3] += 500.0  # far beyond the map's last keyframe
-            bad.append({"ns": src["ns"] + LIVE_PERIOD_NS // 2, "T": T, "view": src["view"], "kind": kind})
+            bad.append({"ns": src["ns"] + LIVE_PERIOD_NS // 2, "T": T, "view": src["view"], "kind": kind,
+                        "ann": src["ann"]})
     return _Drive(cfg, K, scene, keys, lives, bad)
 
 
-def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d: _Drive) -> int:
-    """Write frames (info, image, pose per stamp) on one topic triple; returns the message count."""
+def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d: _Drive, epoch: int) -> int:
+    """Write frames (info, image, pose [, detections] per stamp) on one camera's topics; returns the count."""
     w, h = d.cfg.width, d.cfg.height
     c = {"info": writer.add_connection(topics["info"], msgs.Info.__msgtype__, typestore=msgs.ts),
          "image": writer.add_connection(topics["image"], msgs.Image.__msgtype__, typestore=msgs.ts),
          "pose": writer.add_connection(topics["pose"], msgs.PoseStamped.__msgtype__, typestore=msgs.ts)}
+    if d.cfg.detections:
+        c["detections"] = writer.add_connection(topics["detections"], "vision_msgs/msg/Detection2DArray",
+                                                typestore=msgs.ts)
     count = 0
     for fr in sorted(frames, key=lambda f: f["ns"]):
         ns, img, kind = fr["ns"], fr["view"].image, fr.get("kind")
@@ -240,6 +269,9 @@ def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d
         writer.write(c["image"], ns, raw)
         writer.write(c["pose"], ns, msgs.pose(ns, fr["T"]))
         count += 3
+        if "detections" in c:
+            writer.write(c["detections"], ns, msgs.detections(ns, frame_id, fr["ann"], d.scene, epoch))
+            count += 1
     return count
 
 
@@ -247,7 +279,8 @@ def _ground_truth(d: _Drive, **extra) -> dict[str, Any]:
     scene = d.scene
     return {
         **extra, "config": asdict(d.cfg),
-        "topics": {"map": MAP_TOPICS, "live": LIVE_TOPICS},
+        "topics": {k: {n: t for n, t in v.items() if n != "detections" or d.cfg.detections}
+                   for k, v in (("map", MAP_TOPICS), ("live", LIVE_TOPICS))},
         "frame_ids": {"map": MAP_FRAME_ID, "live": LIVE_FRAME_ID, "pose": "map"},
         "statuses": [UNCHANGED, CHANGED, APPEARED, DISAPPEARED],
         "K": d.K.tolist(),
@@ -285,8 +318,8 @@ def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
     d = _render(cfg)
     msgs = _Msgs()
     with Writer(out, version=9, storage_plugin=_plugin(cfg.storage)) as writer:
-        count = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d)
-        count += _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d)
+        count = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d, 0)
+        count += _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d, 1)
     side = Path(sidecar) if sidecar else out.with_name(out.name + ".gt.json")
     side.write_text(json.dumps(_ground_truth(d, bag=out.name, storage=cfg.storage), indent=1) + "\n")
     return {"messages": count, "keyframes": len(d.keys), "live_frames": len(d.lives), "bad_frames": len(d.bad),
@@ -308,9 +341,9 @@ def write_demo_bags(out_dir: str | Path, cfg: Optional[BagConfig] = None,
     msgs = _Msgs()
     out.mkdir(parents=True, exist_ok=True)
     with Writer(paths["map"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
-        n_map = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d)
+        n_map = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d, 0)
     with Writer(paths["drive"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
-        n_drive = _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d)
+        n_drive = _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d, 1)
     side = Path(sidecar) if sidecar else out / GROUND_TRUTH
     side.write_text(json.dumps(_ground_truth(d, bags={"map": "map", "drive": "drive"}, storage=cfg.storage),
                                indent=1) + "\n")

@@ -41,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=6.0, help="drive speed, m/s")
     p.add_argument("--bad-frames", action="store_true",
                    help="mix in drive frames to be skipped: unknown encoding, truncated data, no keyframe nearby")
+    p.add_argument("--detections", action="store_true",
+                   help="also write the ground-truth boxes as vision_msgs/Detection2DArray (external detections)")
     p.add_argument("--single", action="store_true",
                    help="one bag OUT with both runs (the map run a day earlier) instead of OUT/map + OUT/drive")
     p.add_argument("--sidecar", default=None,
@@ -107,7 +109,8 @@ def _synth_bag(args: argparse.Namespace) -> int:
 
     w, h = parse_size(args.size)
     cfg = BagConfig(width=w, height=h, live_frames=args.live_frames, keyframe_spacing=args.keyframe_spacing,
-                    speed=args.speed, seed=args.seed, storage=args.storage, bad_frames=args.bad_frames)
+                    speed=args.speed, seed=args.seed, storage=args.storage, bad_frames=args.bad_frames,
+                    detections=args.detections)
     try:
         info = (write_demo_bag if args.single else write_demo_bags)(args.out, cfg, args.sidecar)
     except FileExistsError as exc:

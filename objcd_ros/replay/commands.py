@@ -37,6 +37,30 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     _register_report(sub)
 
+    p = sub.add_parser("replay", help="run a recorded drive through the change pipeline into an output bag",
+                       description="Offline replay: keyframes from --map (or the drive bag), live frames from "
+                                   "the drive bag, the same ChangePipeline and message converters as "
+                                   "change_node; the node's output topics (with the input stamps) go into "
+                                   "OUT_BAG, plus a change report OUT_BAG.report.jsonl.")
+    p.add_argument("drive", metavar="DRIVE_BAG", help="drive bag folder, .mcap or .db3")
+    p.add_argument("--map", default=None, metavar="MAP_BAG", help="map bag (default: keyframes from DRIVE_BAG)")
+    p.add_argument("-o", "--out", required=True, metavar="OUT_BAG", help="output bag folder (must not exist)")
+    p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
+    p.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
+                   help="parameter overrides, e.g. detection_source=external gamma=0.3")
+    p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
+                   help="live topics: IMAGE [CAMERA_INFO [POSE]] ('' or none to go without one; "
+                        "default /camera/image_raw /camera/camera_info /camera/pose)")
+    p.add_argument("--detections-topic", default="", help="live external detections (detection_source external)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("--report", default=None, help="report path (default OUT_BAG.report.jsonl)")
+    p.add_argument("--ground-truth", default=None, help="synth-bag ground truth to name in the report header")
+    p.add_argument("--vote", default="3/5", metavar="K/N",
+                   help="a change is confirmed when K of the last N observations agree (default 3/5)")
+    p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_replay)
+
 
 def _register_report(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="summarise a change report; PNG contact sheets of confirmed changes",
@@ -71,6 +95,56 @@ def _report(args: argparse.Namespace) -> int:
         files = write_contact_sheets(header, records, out)
         print(f"contact sheets: {files[0]} and {len(files) - 1} per-change PNGs in {out}" if files
               else "contact sheets: none (no confirmed changes)")
+    return 0
+
+
+def _parse_value(text: str):
+    import yaml
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import json
+    import os
+
+    from .offline import LIVE_DEFAULTS, ReplayOptions, replay
+
+    try:
+        k, n = (int(v) for v in args.vote.split("/"))
+    except ValueError:
+        raise ValueError(f"--vote must look like K/N, e.g. 3/5; got {args.vote!r}") from None
+    overrides = {}
+    for item in args.set:
+        if "=" not in item:
+            raise ValueError(f"--set takes NAME=VALUE, got {item!r}")
+        name, value = item.split("=", 1)
+        overrides[name] = _parse_value(value)
+    topics = list(args.topics or LIVE_DEFAULTS)
+    if len(topics) > 3:
+        raise ValueError("--topics takes IMAGE [CAMERA_INFO [POSE]]")
+    topics = [("" if t.lower() in ("", "none") else t) for t in topics] + ["", ""][: 3 - len(topics)]
+    if not topics[0]:
+        raise ValueError("--topics: the image topic cannot be empty")
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "0")) or torch.get_num_threads())
+    opts = ReplayOptions(drive=args.drive, out=args.out, map=args.map, params=args.params, image_topic=topics[0],
+                         camera_info_topic=topics[1], pose_topic=topics[2], detections_topic=args.detections_topic,
+                         storage=args.storage, report=args.report, ground_truth=args.ground_truth, vote_k=k,
+                         vote_n=n, overrides=overrides)
+    summ = replay(opts, progress=not args.no_progress)
+    print(summ.format())
+    if args.summary_json:
+        with open(args.summary_json, "w") as fh:
+            json.dump(summ.as_dict(), fh, indent=1)
+    if summ.problems:
+        print(f"objcd replay: error: {summ.problems[0]}" + (f" (and {len(summ.problems) - 1} more problems)"
+                                                           if len(summ.problems) > 1 else ""), file=sys.stderr)
+        return 1
     return 0
 
 

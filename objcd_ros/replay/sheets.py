@@ -141,32 +141,34 @@ def write_contact_sheets(header: dict[str, Any], records: list[dict[str, Any]], 
 
 
 def format_summary(header: dict[str, Any], records: list[dict[str, Any]],
-                   evaluation: Optional[dict[str, Any]] = None) -> str:
+                   evaluation: Optional[dict[str, Any]] = None, max_lines: int = 25) -> str:
     """The human-readable summary of a report (and of its ground-truth evaluation)."""
     kinds = Counter(r["record"] for r in records)
     conf = Counter(r["status"] for r in records if r["confirmed"])
+    t0 = min((r["first_stamp_ns"] for r in records), default=0)
     lines = [f"change report: {header.get('frames', '?')} frames, {kinds.get('map_object', 0)} map objects, "
-             f"{kinds.get('new_object', 0)} new objects; voting: >= {header.get('k')} of the last "
+             f"{kinds.get('new_object', 0)} new objects; a status is confirmed by >= {header.get('k')} of the last "
              f"{header.get('n')} observations (OUT_OF_VIEW does not vote)",
              "confirmed: " + (", ".join(f"{s} {n}" for s, n in sorted(conf.items())) or "none")
              + f"; unconfirmed: {sum(1 for r in records if not r['confirmed'])}"]
     changes = [r for r in records if r.get("change")]
     if changes:
-        lines.append("confirmed changes:")
-        for r in changes:
+        lines.append(f"confirmed changes ({len(changes)}; t in s from the first observation):")
+        for r in changes[:max_lines]:
             box = r["keyframe_box"] if r["record"] == "map_object" else next(
                 (f["live_box"] for f in reversed(r["frames"]) if f.get("live_box")), None)
-            where = f"keyframe {r['map_keyframe_id'] or r['keyframe_stamp_ns']} box {box}" \
-                if r["record"] == "map_object" else f"live box {box}"
-            lines.append(f"  {r['status']:<11} {r['category']:<14} {r['id']:<24} {r['agreements']}/"
-                         f"{r['observations']} votes, {r['first_stamp_ns'] / 1e9:.2f}-{r['last_stamp_ns'] / 1e9:.2f} s"
-                         f", {where}")
+            where = "keyframe box" if r["record"] == "map_object" else "live box"
+            lines.append(f"  {r['status']:<11} {r['category']:<13} {r['agreements']}/{r['observations']} votes "
+                         f"t {(r['first_stamp_ns'] - t0) / 1e9:.1f}-{(r['last_stamp_ns'] - t0) / 1e9:.1f}  "
+                         f"{where} {[int(v) for v in box] if box else None}  {r['id']}")
+        if len(changes) > max_lines:
+            lines.append(f"  ... and {len(changes) - max_lines} more (all of them in the report file)")
     if evaluation:
         def pct(v):
             return "n/a" if v is None else f"{100 * v:.0f} %"
         e = evaluation
         lines.append(f"against the ground truth: precision {pct(e['precision'])}, recall {pct(e['recall'])} "
-                     f"({e['predicted_changes']} confirmed changes, {e['true_changes']} true changed objects "
+                     f"({e['predicted_changes']} confirmed changes, {e['true_changes']} truly changed objects "
                      f"{dict(sorted(e['truth_by_status'].items()))}); with the exact status: precision "
                      f"{pct(e['status_precision'])}, recall {pct(e['status_recall'])}")
     return "\n".join(lines)
