@@ -259,7 +259,14 @@ def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d
     count = 0
     for fr in sorted(frames, key=lambda f: f["ns"]):
         ns, img, kind = fr["ns"], fr["view"].image, fr.get("kind")
+        # companions first, the image last (as a camera driver publishes them): a live
+        # subscriber pairing by stamp then has the pose and camera_info when the image comes
         writer.write(c["info"], ns, msgs.info(ns, frame_id, d.K, w, h))
+        writer.write(c["pose"], ns, msgs.pose(ns, fr["T"]))
+        count += 2
+        if "detections" in c:
+            writer.write(c["detections"], ns, msgs.detections(ns, frame_id, fr["ann"], d.scene, epoch))
+            count += 1
         if kind == "unknown_encoding":  # YUYV: a real camera encoding the node does not take
             raw = msgs.image(ns, frame_id, img, "yuv422_yuy2", 2 * w, np.zeros(2 * w * h, np.uint8))
         elif kind == "truncated_data":
@@ -267,11 +274,7 @@ def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d
         else:
             raw = msgs.image(ns, frame_id, img)
         writer.write(c["image"], ns, raw)
-        writer.write(c["pose"], ns, msgs.pose(ns, fr["T"]))
-        count += 3
-        if "detections" in c:
-            writer.write(c["detections"], ns, msgs.detections(ns, frame_id, fr["ann"], d.scene, epoch))
-            count += 1
+        count += 1
     return count
 
 

@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--duration", type=float, default=0.0, help="stop after SEC (default: no limit)")
     p.add_argument("--idle", type=float, default=0.0, help="stop SEC after the last message (default: never)")
+    p.add_argument("--idle-topics", nargs="+", default=None,
+                   help="only messages on these topics count for --idle (e.g. /changes, not /diagnostics)")
     p.add_argument("--ready-file", default=None, help="write this file once subscribed (for scripts)")
     p.set_defaults(func=_record)
 
@@ -187,7 +189,7 @@ def _record(args: argparse.Namespace) -> int:
     node = _ros_node("objcd_record")
     try:
         counts = record(node, args.out, args.topics, args.storage, args.duration, args.idle, stop,
-                        args.ready_file)
+                        args.ready_file, args.idle_topics)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

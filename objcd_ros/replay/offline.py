@@ -162,8 +162,8 @@ class _FrameSource:
     """Frames of one camera in a bag: images streamed, companions paired by stamp."""
 
     def __init__(self, path: str, image: str, info: str, pose: str, dets: str, values: Dict[str, Any],
-                 problems: List[str]) -> None:
-        self.path, self.image_topic, self.problems = path, image, problems
+                 problems: List[str], required: tuple = ()) -> None:
+        self.path, self.image_topic, self.problems, self.required = path, image, problems, set(required)
         tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
         wanted = [info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets]
         self.info_t, self.pose_t, self.dets_t = wanted
@@ -186,14 +186,15 @@ class _FrameSource:
                 yield m.timestamp, (SkipReason.BAD_IMAGE, str(exc)), None
                 continue
             ns = _stamp(img)
+            # like the node's synchroniser: a companion found by stamp is used, a missing one is
+            # left out (the frame goes on without it) unless it is required (external detections)
             parts = {}
             missing = []
             for key, topic in (("camera_info", self.info_t), ("pose", self.pose_t), ("detections", self.dets_t)):
-                if topic and topic in self.comp:
-                    parts[key] = self.comp[topic].find(ns)
-                    if parts[key] is None:
-                        missing.append(topic)
-                elif topic and key == "detections":
+                if not topic:
+                    continue
+                parts[key] = self.comp[topic].find(ns) if topic in self.comp else None
+                if parts[key] is None and key in self.required:
                     missing.append(topic)
             if missing:
                 yield ns, (SkipReason.UNPAIRED, f"no {', '.join(missing)} within the sync tolerance"), img
@@ -325,7 +326,8 @@ def replay(opts: ReplayOptions, progress: bool = True,
         cfg = model.cfg
         # live frames
         src = _FrameSource(opts.drive, opts.image_topic, opts.camera_info_topic, opts.pose_topic,
-                           opts.detections_topic if external else "", values, summ.problems)
+                           opts.detections_topic if external else "", values, summ.problems,
+                           required=("detections",))
         rb = ReportBuilder(opts.vote_k, opts.vote_n)
         bar = None
         if progress:

@@ -293,3 +293,20 @@ def evaluate(records: list[dict[str, Any]], gt: dict[str, Any], min_iou: float =
             "status_precision": hits_status / n_pred if n_pred else None,
             "status_recall": len(found_status) / len(truth) if truth else None,
             "truth_by_status": dict(Counter(status_of[i] for i in truth)), "rows": rows}
+
+
+def frames_from_bag(bag: str | Path, topic: str = "/changes") -> tuple[list[FrameChanges], Optional[str]]:
+    """FrameChanges of every ObjectChangeArray on ``topic`` of a bag (rosbags, no rclpy), in stamp order,
+    and the reader's problem line (None for an intact bag)."""
+    from .reader import BagReader
+
+    out = []
+    with BagReader(bag, [topic]) as r:
+        for m in r.messages():
+            try:
+                out.append(frame_from_msg(r.deserialize(m)))
+            except ValueError:
+                continue
+        problem = r.problem
+    out.sort(key=lambda f: f.stamp_ns)
+    return out, problem

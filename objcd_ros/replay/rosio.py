@@ -160,6 +160,7 @@ class Recorder:
         self.subs: dict = {}
         self.count: dict[str, int] = {}
         self.last_rx = None
+        self.idle_topics: Optional[set] = None  # topics whose messages reset the idle timer (None: all)
 
     def poll_topics(self) -> None:
         """Subscribe to every wanted topic that has a publisher now (with its QoS)."""
@@ -188,10 +189,10 @@ class Recorder:
                 msg_class(msgtype), topic, lambda raw, t=topic: self._on(t, raw), qos, raw=True)
 
     def _on(self, topic: str, raw: bytes) -> None:
-        self.writer.write(self.conns[topic], time.time_ns(),
-                          bytes(raw))
+        self.writer.write(self.conns[topic], time.time_ns(), bytes(raw))
         self.count[topic] += 1
-        self.last_rx = time.monotonic()
+        if self.idle_topics is None or topic in self.idle_topics:
+            self.last_rx = time.monotonic()
 
     def close(self) -> None:
         if self.writer is not None:
@@ -201,11 +202,13 @@ class Recorder:
 
 def record(node, out: str | Path, topics: list[str], storage: str = "mcap", duration_s: float = 0.0,
            idle_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,
-           ready_file: Optional[str] = None) -> dict[str, int]:
-    """Record until ``duration_s`` (0: no limit) or ``idle_s`` without messages after the first, or a stop."""
+           ready_file: Optional[str] = None, idle_topics: Optional[list[str]] = None) -> dict[str, int]:
+    """Record until ``duration_s`` (0: no limit), ``idle_s`` without messages (on ``idle_topics``, default
+    all) after the first one, or a stop."""
     import rclpy
 
     rec = Recorder(node, out, topics, storage)
+    rec.idle_topics = set(idle_topics) if idle_topics else None
     t0 = time.monotonic()
     last_poll = -1.0
     try:
