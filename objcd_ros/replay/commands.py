@@ -34,7 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--idle", type=float, default=0.0, help="stop SEC after the last message (default: never)")
     p.add_argument("--idle-topics", nargs="+", default=None,
                    help="only messages on these topics count for --idle (e.g. /changes, not /diagnostics)")
-    p.add_argument("--ready-file", default=None, help="write this file once subscribed (for scripts)")
+    p.add_argument("--ready-file", default=None, help="write this file once started (for scripts)")
+    p.add_argument("--subscribed-file", default=None,
+                   help="write this file once every topic is subscribed (for scripts)")
     p.set_defaults(func=_record)
 
     _register_report(sub)
@@ -189,7 +191,7 @@ def _record(args: argparse.Namespace) -> int:
     node = _ros_node("objcd_record")
     try:
         counts = record(node, args.out, args.topics, args.storage, args.duration, args.idle, stop,
-                        args.ready_file, args.idle_topics)
+                        args.ready_file, args.idle_topics, args.subscribed_file)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

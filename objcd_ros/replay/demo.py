@@ -90,6 +90,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                          "when a trained model is shipped, else external")
     ap.add_argument("--vote", default="3/5", metavar="K/N", help="confirm a change when K of the last N agree")
     ap.add_argument("--threads", type=int, default=2, help="torch threads of the node")
+    ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
+                    help="extra change_node --ros-args argument, e.g. --node-arg=-p --node-arg=gamma:=0.4")
     a = ap.parse_args(argv)
     t_start = time.monotonic()
     from .demo_bags import ensure_demo_bags
@@ -102,19 +104,25 @@ def main(argv: Optional[list[str]] = None) -> int:
         shutil.rmtree(run)
     run.mkdir(parents=True)
     source = a.detections
+    trained = _trained_model_shipped()
     if source == "auto":
-        source = "model" if _trained_model_shipped() else "external"
-        if source == "external":
-            _say("no trained model is shipped yet: change_node runs the seeded UNTRAINED stand-in, so the demo "
-                 "gives it the bag's ground-truth boxes as external detections (matching and change decisions "
-                 "are still the model's, helped by the epipolar geometry from the poses)")
+        source = "model" if trained else "external"
+    extra = []
+    if not trained:
+        _say("no trained model is shipped yet: change_node runs the seeded UNTRAINED stand-in"
+             + (", so the demo gives it the bag's ground-truth boxes as external detections (change_node's "
+                "bring-your-own-detector input)" if source == "external" else "; its own detections mean nothing")
+             + "; matching uses method enn (epipolar-weighted nearest neighbour: with F from the poses the "
+               "geometry carries the matching while the learned parts are untrained)")
+        extra = ["-p", "method:=enn"]
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
                RMW_IMPLEMENTATION=os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
                ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(1, 100))))
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + [
         "--ros-args", "--params-file", str(ROOT / "config" / "change_node.yaml"),
         "-p", f"map_bag:={bags['map']}", "-p", f"threads:={a.threads}",
-        "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose"]
+        "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
+        *extra, *a.node_arg]
     if source == "external":
         node_cmd += ["-p", "detection_source:=external", "-p", "map_detections_topic:=/map/camera/detections",
                      "-r", "external_detections:=/camera/detections"]
@@ -123,11 +131,17 @@ def main(argv: Optional[list[str]] = None) -> int:
     node = rec = None
     node_log = open(run / "change_node.log", "w")
     try:
+        subscribed = run / ".recorder_subscribed"
         rec = subprocess.Popen(objcd + ["record", str(out_bag), "--topics", *RECORD_TOPICS, "--idle", "5",
-                                        "--idle-topics", "/changes", "--duration", "300"],
+                                        "--idle-topics", "/changes", "--duration", "300",
+                                        "--subscribed-file", str(subscribed)],
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         _say(f"starting change_node (log: {run / 'change_node.log'})")
         node = subprocess.Popen(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
+        end = time.monotonic() + 120  # the recorder must hear every output before the first frame goes in
+        while not subscribed.exists() and time.monotonic() < end and node.poll() is None and rec.poll() is None:
+            time.sleep(0.1)
+        subscribed.unlink(missing_ok=True)
         topics = ["/camera/image_raw", "/camera/camera_info", "/camera/pose"] + (
             ["/camera/detections"] if source == "external" else [])
         _say(f"playing {bags['drive']} at {a.rate:g}x (waiting for change_node to subscribe first)")
@@ -154,10 +168,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     if not out_bag.exists():
         _say("nothing was recorded")
         return 1
-    return _report(a, bags, out_bag, run, source, time.monotonic() - t_start)
+    return _report(a, bags, out_bag, run, source, t_start)
 
 
-def _report(a, bags, out_bag: Path, run: Path, source: str, elapsed: float) -> int:
+def _report(a, bags, out_bag: Path, run: Path, source: str, t_start: float) -> int:
     from .report import ReportBuilder, evaluate, frames_from_bag, write_report
     from .sheets import format_summary, write_contact_sheets
 
@@ -181,10 +195,10 @@ def _report(a, bags, out_bag: Path, run: Path, source: str, elapsed: float) -> i
     skipped = {k[len("skipped_"):]: v for k, v in diag.items() if k.startswith("skipped_") and k != "skipped_total"
                and v != "0"}
     print()
-    print(f"change_node ({diag.get('model', '?')}, detections: {source}): {n_in} drive frames played, "
-          f"{diag.get('frames_in', '?')} received, {diag.get('frames_out', '?')} processed, skipped "
-          f"{diag.get('skipped_total', '?')} {skipped or ''}; latency p50 {diag.get('latency_p50_ms', '?')} ms, "
-          f"p95 {diag.get('latency_p95_ms', '?')} ms; keyframes held {diag.get('keyframes_held', '?')}")
+    print(f"change_node ({diag.get('model', '?')}, detections: {source}): {n_in} drive frames played at "
+          f"{10 * a.rate:g} Hz, {diag.get('frames_in', '?')} received, {len(frames)} processed (changes recorded), "
+          f"skipped {diag.get('skipped_total', '?')} {skipped or ''}; latency p50 {diag.get('latency_p50_ms', '?')} "
+          f"ms, p95 {diag.get('latency_p95_ms', '?')} ms; keyframes held {diag.get('keyframes_held', '?')}")
     print(format_summary(header, records, evaluate(records, gt)))
     sheets = write_contact_sheets(header, records, run / "sheets")
     print()
@@ -193,7 +207,7 @@ def _report(a, bags, out_bag: Path, run: Path, source: str, elapsed: float) -> i
     print(f"contact sheets: {sheets[0] if sheets else '(no confirmed changes)'}"
           + (f" and {len(sheets) - 1} per-change PNGs" if sheets else ""))
     print(f"node log:       {run / 'change_node.log'}")
-    print(f"demo time: {elapsed:.0f} s (+ {0:.0f} s report)")
+    print(f"demo time: {time.monotonic() - t_start:.0f} s")
     if problem:
         print(f"warning: {problem}", file=sys.stderr)
     return 0

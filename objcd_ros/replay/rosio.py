@@ -202,7 +202,8 @@ class Recorder:
 
 def record(node, out: str | Path, topics: list[str], storage: str = "mcap", duration_s: float = 0.0,
            idle_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,
-           ready_file: Optional[str] = None, idle_topics: Optional[list[str]] = None) -> dict[str, int]:
+           ready_file: Optional[str] = None, idle_topics: Optional[list[str]] = None,
+           subscribed_file: Optional[str] = None) -> dict[str, int]:
     """Record until ``duration_s`` (0: no limit), ``idle_s`` without messages (on ``idle_topics``, default
     all) after the first one, or a stop."""
     import rclpy
@@ -219,6 +220,8 @@ def record(node, out: str | Path, topics: list[str], storage: str = "mcap", dura
             if now - last_poll > 0.2 and len(rec.subs) < len(rec.topics):
                 rec.poll_topics()
                 last_poll = now
+                if subscribed_file and len(rec.subs) == len(rec.topics):
+                    Path(subscribed_file).write_text("subscribed to every topic\n")
             rclpy.spin_once(node, timeout_sec=0.05)
             if duration_s and now - t0 >= duration_s:
                 break
