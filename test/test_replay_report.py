@@ -126,7 +126,7 @@ def test_cli_report_summary_and_sheets(bags, tmp_path, capsys):
     write_report(path, recs, header)
     assert main(["report", str(path), "--sheets", str(tmp_path / "sheets")]) == 0
     text = capsys.readouterr().out
-    assert "precision 100 %" in text and "confirmed changes:" in text
+    assert "precision 100 %" in text and "confirmed changes (" in text
     import cv2
 
     sheet = cv2.imread(str(tmp_path / "sheets" / "contact_sheet.png"))
