@@ -1,12 +1,13 @@
 """A rosbag2 reader (MCAP and sqlite3, via rosbags) that survives damaged bags.
 
-``BagReader(path)`` opens a bag folder, a ``.mcap`` or a ``.db3`` file. A bag that
-rosbags cannot open or finish (no ``metadata.yaml``, a truncated MCAP without its
-summary, a corrupted chunk, a malformed sqlite file) is read as far as it can be:
-an MCAP is then scanned record by record with the ``mcap`` stream reader up to the
-damage. ``problem`` holds one line naming the file and what was lost, and
-``messages()`` yields everything that could be read, in time order for intact bags
-and in file order after damage. No rclpy.
+``BagReader(path)`` opens a bag folder, a ``.mcap`` or a ``.db3`` file. An MCAP that
+rosbags cannot open or finish (no ``metadata.yaml``, truncated so that its summary
+is gone, a corrupted chunk) is read as far as it can be: it is then scanned record
+by record (``scan_mcap``, which also recovers the complete messages of a cut-off
+chunk) up to the damage. A sqlite3 file that sqlite refuses is a ValueError; one
+that breaks while being read keeps what was read. ``problem`` holds one line
+naming the file and what was lost; ``messages()`` yields everything readable, in
+time order for intact bags and in file order after damage. No rclpy.
 """
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ class BagReader:
         self.topics: dict[str, TopicInfo] = {}
         self.read_count = 0
         self._reader = None
-        self._fallback: Optional[Path] = None  # MCAP file scanned with the stream reader
+        self._fallback: Optional[Path] = None  # MCAP file scanned record by record (scan_mcap)
         self._typestore = None
         self._open()
 
@@ -123,8 +124,9 @@ class BagReader:
                     return
                 # MCAP: continue past what rosbags delivered with the record-by-record reader
                 self._note(f"{f}: damaged bag after {self.read_count} messages ({_why(exc)})")
-                for m in self._fallback_messages(f):
+                for m in self._fallback_messages(f, count=False):
                     if m.timestamp > last_ts or (m.timestamp == last_ts and m.topic not in topics_at_last):
+                        self.read_count += 1
                         yield m
                 return
             if ts != last_ts:
@@ -133,10 +135,10 @@ class BagReader:
             self.read_count += 1
             yield BagMessage(conn.topic, conn.msgtype, ts, bytes(raw))
 
-    def _fallback_messages(self, f: Optional[Path] = None) -> Iterator[BagMessage]:
+    def _fallback_messages(self, f: Optional[Path] = None, count: bool = True) -> Iterator[BagMessage]:
         for kind, rec in self._stream(messages=True, path=f):
             if kind == "message" and rec.topic in self.topics:
-                self.read_count += 1
+                self.read_count += count
                 yield rec
 
     def _stream(self, messages: bool = False, path: Optional[Path] = None) -> Iterator[tuple[str, Any]]:
@@ -307,7 +309,10 @@ def _decompress(comp: str, data: bytes, size: int, where: int) -> bytes:
 def scan_mcap(path: Path) -> Iterator[tuple[str, Any]]:
     """("channel", (id, topic, type, msgdef)) and ("message", BagMessage) records of an MCAP file in file
     order, recovering the readable part of a cut-off chunk; raises _Damage where reading had to stop."""
-    data = Path(path).read_bytes()
-    if not data.startswith(MCAP_MAGIC):
-        raise _Damage("no MCAP magic at the start")
-    yield from _records(_Buf(data[len(MCAP_MAGIC):], "file"), {}, {}, partial_ok=False)
+    import mmap
+
+    with open(path, "rb") as fh:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise _Damage("no MCAP magic at the start")
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)  # not read into memory; freed with its views
+    yield from _records(_Buf(memoryview(mm)[len(MCAP_MAGIC):], "file"), {}, {}, partial_ok=False)
