@@ -37,13 +37,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         bags = ensure_demo_bags(Path(tmp) / "bags", cfg)
         lm = load_model(warn=lambda s: None)
-        print(f"model: {lm.source}; torch threads {a.threads}; drive {cfg.width}x{cfg.height}, "
-              f"{cfg.live_frames} frames at 10 Hz")
+        print(f"model: {lm.source} (method {lm.model.cfg.method}); torch threads {a.threads}; drive "
+              f"{cfg.width}x{cfg.height}, {cfg.live_frames} frames at 10 Hz; load average {os.getloadavg()[0]:.1f}")
         rows = []
+        ext = {"detection_source": "external", "map_detections_topic": "/map/camera/detections"}
         for name, over, dets in (("model detector", {}, ""),
-                                 ("external boxes", {"detection_source": "external",
-                                                     "map_detections_topic": "/map/camera/detections"},
-                                  "/camera/detections")):
+                                 ("external boxes", ext, "/camera/detections"),
+                                 ("external + enn", dict(ext, method="enn"), "/camera/detections")):
             over = dict(over, publish_debug_image=not a.no_debug_image)
             # warm-up run (first-call costs: torch kernels, texture caches), then the measured one
             for i in range(2):
@@ -61,8 +61,9 @@ def main() -> None:
         for name, fps, rec, pipe_ms, rep_ms, objs in rows:
             print(f"{name:<16}{fps:>9.2f}{rec:>10.1f}{fps / rec:>7.2f}{pipe_ms:>13.0f}{rep_ms:>11.0f}"
                   f"{rep_ms / pipe_ms:>10.2f}{objs:>15.1f}")
-        print("ratio = replay frames/s / recorded frames/s (>= 1: faster than real time); "
-              "overhead = replay ms / pipeline ms per frame")
+        print(f"ratio = replay frames/s / recorded frames/s (>= 1: faster than real time); overhead = replay ms / "
+              f"pipeline ms per frame (reading, converting, debug image, serializing, writing); load average now "
+              f"{os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

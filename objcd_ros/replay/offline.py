@@ -301,8 +301,10 @@ def replay(opts: ReplayOptions, progress: bool = True,
     out = _Out(opts.out, opts.storage)  # first: whatever happens next, a valid bag is left behind
     pipe = None
     try:
-        if opts.model is not None:
+        if opts.model is not None:  # a ready model (tests, benchmarks): the method parameter still applies
             model, summ.model = opts.model, "given model"
+            if values["method"]:
+                model.cfg.method = model.matcher.method = values["method"]
         else:
             lm = load_model(values["model_path"], values["model_config"], values["device"], values["method"],
                             warn=log)
@@ -311,9 +313,14 @@ def replay(opts: ReplayOptions, progress: bool = True,
         pipe.set_thresholds(**P.threshold_kwargs(values))
         # keyframes
         map_bag = opts.map or opts.drive
-        ksrc = _FrameSource(map_bag, values["map_image_topic"], values["map_camera_info_topic"],
-                            values["map_pose_topic"], values["map_detections_topic"] if external else "",
-                            values, summ.problems)
+        try:
+            ksrc = _FrameSource(map_bag, values["map_image_topic"], values["map_camera_info_topic"],
+                                values["map_pose_topic"], values["map_detections_topic"] if external else "",
+                                values, summ.problems)
+        except ValueError as exc:
+            if opts.map or "no image topic" not in str(exc):
+                raise
+            raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
         for ns, fr, _ in ksrc.frames():
             if isinstance(fr, tuple):
                 summ.keyframes_skipped[fr[0].value] += 1
