@@ -48,7 +48,7 @@ def test_live_node_matches_offline_replay(tmp_path):
     ready = tmp_path / "ready"
     rec = subprocess.Popen(_tool("objcd", "objcd_ros.cli") + [
         "record", str(rec_bag), "--topics", *TOPICS, "--idle", "6", "--idle-topics", "/changes", "--duration", "240",
-        "--ready-file", str(ready)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        "--subscribed-file", str(ready)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + ["--ros-args", "-p", f"map_bag:={info['map']}"]
     for k, v in PARAMS.items():
         node_cmd += ["-p", f"{k}:={_ros_value(v)}"]
@@ -56,6 +56,10 @@ def test_live_node_matches_offline_replay(tmp_path):
                  "pose:=/camera/pose", "-r", "external_detections:=/camera/detections"]
     node = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        end = time.monotonic() + 180  # the recorder must hear every node output before the first frame goes in
+        while not ready.exists() and time.monotonic() < end and node.poll() is None:
+            time.sleep(0.1)
+        assert ready.exists(), "the recorder never subscribed to all node outputs"
         play = subprocess.run(_tool("objcd", "objcd_ros.cli") + [
             "play", info["drive"], "--wait", "150", "--rate", "0.5"], env=env, capture_output=True, text=True,
             timeout=300)
