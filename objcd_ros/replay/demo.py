@@ -118,6 +118,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
                RMW_IMPLEMENTATION=os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
                ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(1, 100))))
+    profile = ROOT / "config" / "fastdds_large_images.xml"
+    if (env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp" and profile.is_file()
+            and not env.get("FASTDDS_DEFAULT_PROFILES_FILE") and not env.get("FASTRTPS_DEFAULT_PROFILES_FILE")):
+        # the default shared-memory segment (~0.5 MB) is smaller than one 640x360 image: without this,
+        # images go over UDP and best-effort subscribers (the node's default) lose most of them
+        env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+        _say(f"Fast DDS profile {profile} (16 MB shared-memory segments for camera images)")
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + [
         "--ros-args", "--params-file", str(ROOT / "config" / "change_node.yaml"),
         "-p", f"map_bag:={bags['map']}", "-p", f"threads:={a.threads}",
