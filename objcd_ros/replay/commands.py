@@ -71,7 +71,12 @@ def _register_report(sub: argparse._SubParsersAction) -> None:
                        description="Print a change report (JSON Lines from objcd replay) for people, "
                                    "write contact sheets (keyframe crop, keyframe mask, live crop, live mask) "
                                    "of its confirmed changes, and score it against a synth-bag ground truth.")
-    p.add_argument("report", help="report file (JSON Lines)")
+    p.add_argument("report", help="report file (JSON Lines), or a bag with /changes (e.g. from objcd record): "
+                                  "the report is then built from it (temporal voting) and written beside it")
+    p.add_argument("--vote", default="3/5", metavar="K/N", help="building from a bag: K of the last N agree")
+    p.add_argument("--drive", default="", help="building from a bag: the drive bag (live images for the sheets)")
+    p.add_argument("--map", default="", help="building from a bag: the map bag (keyframe images for the sheets)")
+    p.add_argument("--changes-topic", default="/changes", help="building from a bag: the ObjectChangeArray topic")
     p.add_argument("--sheets", default=None, help="contact sheet folder (default REPORT_sheets next to it)")
     p.add_argument("--no-sheets", action="store_true", help="summary only")
     p.add_argument("--ground-truth", default=None,
@@ -86,6 +91,24 @@ def _report(args: argparse.Namespace) -> int:
     from .report import evaluate, read_report
     from .sheets import format_summary, write_contact_sheets
 
+    src = Path(args.report)
+    if src.is_dir() or src.suffix in (".mcap", ".db3"):
+        from .report import build_report, frames_from_bag, write_report
+
+        k, n = _vote(args.vote)
+        frames, problem = frames_from_bag(src, args.changes_topic)
+        if problem:
+            print(f"objcd report: warning: {problem}", file=sys.stderr)
+        header = {"frames": len(frames), "k": k, "n": n, "output_bag": str(src.resolve()),
+                  "drive_bag": str(Path(args.drive).resolve()) if args.drive else "",
+                  "map_bag": str(Path(args.map).resolve()) if args.map else "", "ground_truth": "",
+                  "topics": {"live_image": "/camera/image_raw", "keyframe_image": "/map/camera/image_raw",
+                             "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
+                             "changes": args.changes_topic}}
+        path = src.with_name(src.name + ".report.jsonl")
+        write_report(path, build_report(frames, k, n), header)
+        print(f"report: {path} ({len(frames)} frames from {src})")
+        args.report = str(path)
     header, records = read_report(args.report)
     gt_path = args.ground_truth or header.get("ground_truth")
     ev = None
@@ -111,16 +134,23 @@ def _parse_value(text: str):
         return text
 
 
+def _vote(text: str) -> tuple[int, int]:
+    try:
+        k, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--vote must look like K/N, e.g. 3/5; got {text!r}") from None
+    if not 1 <= k <= n:
+        raise ValueError(f"--vote needs 1 <= K <= N, got {text!r}")
+    return k, n
+
+
 def _replay(args: argparse.Namespace) -> int:
     import json
     import os
 
     from .offline import LIVE_DEFAULTS, ReplayOptions, replay
 
-    try:
-        k, n = (int(v) for v in args.vote.split("/"))
-    except ValueError:
-        raise ValueError(f"--vote must look like K/N, e.g. 3/5; got {args.vote!r}") from None
+    k, n = _vote(args.vote)
     overrides = {}
     for item in args.set:
         if "=" not in item:

@@ -127,8 +127,8 @@ def write_contact_sheets(header: dict[str, Any], records: list[dict[str, Any]], 
         tiles = [_crop(keys.get(kns), kbox), _crop(kmask.get(ns), kbox), _crop(live.get(ns), lbox),
                  _crop(lmask.get(ns), lbox)]
         row = np.concatenate(tiles, axis=1)
-        text = (f"{r['id']} {r['category']} {r['status']} {r['agreements']}/{r['observations']} votes "
-                f"t={ns / 1e9:.2f}")
+        text = (f"{r['status']} {r['category']} {r['agreements']}/{r['observations']} votes, live {ns / 1e9:.1f} s, "
+                f"{r['id']}")
         row = np.concatenate([_caption(text, row.shape[1], _COLOURS.get(r["status"], (255, 255, 255))), row])
         name = out / f"change_{len(files):03d}_{r['id'].replace('/', '_').replace('#', '_')}.png"
         cv2.imwrite(str(name), row)
