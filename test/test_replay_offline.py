@@ -206,3 +206,23 @@ def test_single_bag_and_sqlite(model, tmp_path):
     assert (summ.frames_read, summ.processed) == (3, 3)  # keyframes from the same bag (no --map)
     with pytest.raises(ValueError, match="exists already"):
         replay(ReplayOptions(drive=str(tmp_path / "one"), out=str(tmp_path / "o"), model=model), progress=False)
+
+
+def test_cli_report_from_a_bag(bags, run, tmp_path, capsys):
+    """`objcd report OUT_BAG` builds the same report from the recorded /changes as replay did."""
+    import shutil
+
+    from objcd_ros.cli import main
+    from objcd_ros.replay.report import read_report
+
+    d, info, _ = bags
+    out, summ, _ = run
+    bag = tmp_path / "o"
+    shutil.copytree(out, bag)
+    assert main(["report", str(bag), "--vote", "2/3", "--drive", str(d / "drive"), "--map", str(d / "map"),
+                 "--ground-truth", info["sidecar"], "--sheets", str(tmp_path / "s")]) == 0
+    text = capsys.readouterr().out
+    assert "against the ground truth: precision" in text
+    _, a = read_report(tmp_path / "o.report.jsonl")
+    _, b = read_report(summ.report)
+    assert a == b
