@@ -1,10 +1,16 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- Fast DDS participant profile for camera-sized messages on one machine: the default
-     shared-memory segment (about 0.5 MB) is smaller than one 640x360 bgr8 image (0.7 MB),
-     so such images fall back to UDP, where best-effort (sensor data) subscribers lose most
-     of them. A 16 MB segment keeps them in shared memory. Use with
-       export FASTDDS_DEFAULT_PROFILES_FILE=config/fastdds_large_images.xml
-     in every process (scripts/demo sets it). -->
+<!-- Fast DDS profile for image pipelines on one machine (README "change_node": large images
+     over Fast DDS; README "Bag replay": the demo).
+     1. Shared memory: the default segment (about 0.5 MB) is smaller than one 640x360 bgr8
+        image (0.7 MB), so such images fall back to UDP, where best-effort (sensor data)
+        subscribers lose most of them. 16 MB segments keep them in shared memory (UDP stays
+        for everything else and other hosts).
+     2. A reliable sample lost next to a large image is repaired at the writer's heartbeat;
+        Fast DDS' default period is 3 s, which stalls the whole topic (in-order delivery)
+        that long. 50 ms here.
+     Use for the camera driver / player / map server and the node:
+       export FASTRTPS_DEFAULT_PROFILES_FILE=<share>/objcd_ros/config/fastdds_large_images.xml
+     (scripts/demo sets it). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -26,4 +32,9 @@
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
   </participant>
+  <data_writer profile_name="objcd_large_images_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>
