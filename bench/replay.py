@@ -5,7 +5,7 @@ Baseline (same run): the drive's recorded rate (10 frames/s): a ratio >= 1 is fa
 than real time. Also prints the pipeline's own time per frame (ChangePipeline.process)
 so the replay overhead (reading, converting, serializing, writing) is visible, for the
 model's own detector and for the external (ground-truth) boxes. Run:
-    PYTHONPATH=. python bench/replay.py [--frames 40] [--threads 2]
+    PYTHONPATH=. python bench/replay.py [--frames 40] [--threads 1]
 """
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ from pathlib import Path
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40, help="drive frames (default 40, as the demo)")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2: this machine's cores)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: on this shared 2-core machine 2 threads were 2-7x slower)")
     ap.add_argument("--no-debug-image", action="store_true", help="do not render/write debug_image")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))

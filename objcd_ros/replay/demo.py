@@ -89,7 +89,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="model: the node's own detector; external: the bag's ground-truth boxes; auto: model "
                          "when a trained model is shipped, else external")
     ap.add_argument("--vote", default="3/5", metavar="K/N", help="confirm a change when K of the last N agree")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads of the node")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads of the node (default 1: faster than 2 on a busy 2-core machine)")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="extra change_node --ros-args argument, e.g. --node-arg=-p --node-arg=gamma:=0.4")
     a = ap.parse_args(argv)
