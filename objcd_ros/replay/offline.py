@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from .reader import BagMessage, BagReader
+from .reader import BagReader
 from .report import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
