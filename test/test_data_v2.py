@@ -300,4 +300,4 @@ def test_synth_report_on_an_undecodable_image_names_the_line(broken, capsys):
     (root / "images/000001_s1_0.png").write_bytes(b"not a png")
     assert main(["synth-report", str(root)]) == 1
     err = capsys.readouterr().err
-    assert "pairs.jsonl:3: cannot read image" in err and "Traceback" not in err
+    assert "pairs.jsonl:3: cannot decode image" in err and "Traceback" not in err
