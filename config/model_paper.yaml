@@ -17,10 +17,14 @@ edge_balance: true           # scale Me by n m / (p q) so node and edge terms we
 power_iterations: 50
 tau: 50.0                    # softmax temperature of L_gm
 gamma: 0.5                   # matching confidence threshold
-confidence: softmax          # what gamma thresholds: softmax = min(row, col softmax of tau*S) | raw = S
+confidence: gate             # what gamma thresholds: gate = calibrated p_ij (ours, absolute) | softmax = min(row, col softmax of tau*S) | raw = S
+gate_negatives: 3            # gate BCE negatives: top-k wrong candidates per matched object
+epipolar_norm: box_j         # D normalised by box j (paper's text) | box_i (residual lies in image 0)
 normalization: none          # none (paper: no bistochastic step) | sinkhorn_dustbin (our extension)
 sinkhorn_iterations: 20
-sinkhorn_threshold: 0.2      # replaces gamma with sinkhorn_dustbin
+sinkhorn_threshold: 0.5      # replaces gamma with sinkhorn_dustbin
+train_box_jitter: 0.0        # training graphs: gt boxes jittered by N(0, this * box size) (ours)
+train_false_positives: 0.0   # training graphs: mean number of injected random boxes per view (ours)
 change_hidden: 64
 change_threshold: 0.05       # changed when d > 0.05
 margin: 0.1                  # contrastive margin tau_m

@@ -108,7 +108,7 @@ def test_permuting_one_graph_permutes_S():
     g2p = graph(c2[perm.numpy()], f2[perm], lambda d: pair_feat[perm[d[:, 0]], perm[d[:, 1]]])
     F = torch.as_tensor(fundamental_from_poses(np.diag([100.0, 100, 1]), np.diag([100.0, 100, 1]),
                                                _pose(0.1, [1.0, 0, 0])))
-    matcher = GraphMatcher(C, "egmnet_dt", iterations=200).double()
+    matcher = GraphMatcher(C, method="egmnet_dt", power_iterations=200).double()
     for g in (g1, g2, g2p):
         g.node_feat, g.edge_feat, g.boxes = g.node_feat.double(), g.edge_feat.double(), g.boxes.double()
     S = matcher(g1, g2, F).S
@@ -139,10 +139,10 @@ def test_epipolar_term_resolves_appearance_ambiguity():
     H = torch.ones(2, 4, dtype=torch.float64)
     g1, g2 = ObjectGraph(kb, feat, e, H), ObjectGraph(lb, feat.clone(), e, H.clone())
     for method in ("egmnet_dt", "enn"):
-        S = GraphMatcher(4, method).double()(g1, g2, F).S
+        S = GraphMatcher(4, method=method).double()(g1, g2, F).S
         pairs, conf = mutual_matches(S, 0.5)
         assert pairs.tolist() == [[0, 1], [1, 0]], method
-    S_app = GraphMatcher(4, "gmn").double()(g1, g2, F).S
+    S_app = GraphMatcher(4, method="gmn").double()(g1, g2, F).S
     assert torch.allclose(S_app, torch.ones_like(S_app))  # appearance alone: a tie
 
 
@@ -247,7 +247,7 @@ def test_feature_norm_l2_makes_affinity_scale_free():
     g2 = ObjectGraph(torch.rand(6, 4), torch.rand(6, 6), e2, torch.rand(len(e2), 4))
     scale = torch.linspace(0.5, 20, 5)[:, None]  # per-object feature norms
     g1s = ObjectGraph(g1.boxes, g1.node_feat * scale, e1, g1.edge_feat)
-    l2, raw = GraphMatcher(4, "gmn", feature_norm="l2"), GraphMatcher(4, "gmn", feature_norm="none")
+    l2, raw = GraphMatcher(4, method="gmn", feature_norm="l2"), GraphMatcher(4, method="gmn", feature_norm="none")
     assert torch.allclose(l2(g1, g2).S, l2(g1s, g2).S, atol=1e-5)
     assert not torch.allclose(raw(g1, g2).S, raw(g1s, g2).S, atol=1e-3)
     with pytest.raises(ValueError, match="feature_norm"):
@@ -260,7 +260,7 @@ def test_edge_balance_scales_the_edge_term():
     e1, e2 = (torch.as_tensor(build_graph(c)[1]) for c in (c1, c2))
     g1 = ObjectGraph(torch.rand(6, 4), torch.rand(6, 6), e1, torch.rand(len(e1), 4))
     g2 = ObjectGraph(torch.rand(5, 4), torch.rand(5, 6), e2, torch.rand(len(e2), 4))
-    on, off = GraphMatcher(4, "gmn", edge_balance=True), GraphMatcher(4, "gmn", edge_balance=False)
+    on, off = GraphMatcher(4, method="gmn", edge_balance=True), GraphMatcher(4, method="gmn", edge_balance=False)
     Mp = node_affinity(on._norm(g1.node_feat), on._norm(g2.node_feat))
     Me = on.edge_affinity(on._norm(g1.edge_feat), on._norm(g2.edge_feat)) * (6 * 5 / (len(e1) * len(e2)))
     v = spectral_matching(Mp, Me, e1, e2, iterations=50)

@@ -8,7 +8,11 @@ from torch import Tensor, nn
 
 
 class ObjectAttention(nn.Module):
-    """``o_g = GMP(conv(O))``, ``c_ij = u^T (o_ij + o_g)``, ``alpha = softmax_ij(c)``.
+    """``o_g = GMP(conv(O))``, ``c_ij = u^T ReLU(o_ij + o_g)``, ``alpha = softmax_ij(c)``.
+
+    Correction of the paper's ``c_ij = u^T (o_ij + o_g)``: there ``u^T o_g`` is the
+    same for every cell and cancels in the softmax, so the global context (and the
+    conv) would have no effect and no gradient. The ReLU makes it gate the cells.
 
     Input O: (N, C, h, w) RoI features. Returns the attention map alpha (N, h, w),
     summing to 1 over the cells, and the attended feature ``sum_ij alpha_ij o_ij`` (N, C).
@@ -25,7 +29,7 @@ class ObjectAttention(nn.Module):
             return O.new_zeros((0, h, w)), O.new_zeros((0, C))
         o_g = torch.amax(self.conv(O), dim=(2, 3))  # (N, C)
         cells = O.flatten(2).transpose(1, 2)  # (N, hw, C)
-        c = self.u(cells + o_g[:, None, :]).squeeze(-1)  # (N, hw)
+        c = self.u(torch.relu(cells + o_g[:, None, :])).squeeze(-1)  # (N, hw)
         alpha = torch.softmax(c, dim=1)
         attended = torch.bmm(alpha[:, None, :], cells).squeeze(1)
         return alpha.reshape(N, h, w), attended

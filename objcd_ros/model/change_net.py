@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 @dataclass
 class ChangeOutput:
-    """Per matched pair: change attention maps (K, h, w), attended features (K, C), distance (K,)."""
+    """Per matched pair: change attention maps (K, h, w), unit-length attended features (K, C), distance (K,)."""
 
     beta1: Tensor
     beta2: Tensor
@@ -20,7 +20,8 @@ class ChangeOutput:
 
 class ChangeNet(nn.Module):
     """``beta_v = softmax_ij(conv2(conv1([O_v; O_1 - O_2])))``, ``c_v = sum beta_v O_v``,
-    ``d = ||c_1 - c_2||^2``.
+    ``d = ||c_1 - c_2||^2`` with c_1, c_2 scaled to unit length (ours: d lies in [0, 4]
+    whatever the feature scale, so the margin 0.1 and the threshold 0.05 keep one meaning).
 
     conv1 (3x3, then ReLU) and conv2 (1x1 to one channel) are shared by both views.
     """
@@ -44,6 +45,6 @@ class ChangeNet(nn.Module):
             return ChangeOutput(z, z, O1.new_zeros((0, C)), O1.new_zeros((0, C)), O1.new_zeros((0,)))
         diff = O1 - O2
         b1, b2 = self._beta(O1, diff), self._beta(O2, diff)
-        c1 = torch.einsum("khw,kchw->kc", b1, O1)
-        c2 = torch.einsum("khw,kchw->kc", b2, O2)
+        c1 = nn.functional.normalize(torch.einsum("khw,kchw->kc", b1, O1), dim=1)
+        c2 = nn.functional.normalize(torch.einsum("khw,kchw->kc", b2, O2), dim=1)
         return ChangeOutput(b1, b2, c1, c2, ((c1 - c2) ** 2).sum(1))

@@ -7,9 +7,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Union
 
-from .matching import CONFIDENCES, FEATURE_NORMS, METHODS, NORMALIZATIONS
-
 BACKBONES = ("tiny", "resnet18", "resnet50", "resnet101", "mobilenet_v3_large", "mobilenet_v2_imagenet")
+#: matching method -> (uses the epipolar term, uses graph matching)
+METHODS = {
+    "nn": (False, False),
+    "enn": (True, False),
+    "gmn": (False, True),
+    "egmnet_fc": (True, True),
+    "egmnet_dt": (True, True),
+}
+NORMALIZATIONS = ("none", "sinkhorn_dustbin")
+FEATURE_NORMS = ("l2", "none")
+#: what gamma thresholds: the calibrated gate probability, min(row, col softmax of tau*S), or S
+CONFIDENCES = ("gate", "softmax", "raw")
+#: whose box normalises the epipolar residual in D: box j (the paper's text) or box i (image 0's box)
+EPIPOLAR_NORMS = ("box_j", "box_i")
 
 
 @dataclass
@@ -35,10 +47,16 @@ class ModelConfig:
     power_iterations: int = 50
     tau: float = 50.0  # softmax temperature of L_gm (sec. 5.1)
     gamma: float = 0.5  # matching confidence threshold
-    confidence: str = "softmax"  # what gamma thresholds: "softmax" min(R12, R21) | "raw" S
+    # what gamma thresholds: "gate" = p_ij = sigmoid(w_a cos + w_e log W + b), an absolute,
+    # calibrated probability (ours) | "softmax" min(R12, R21) of tau*S | "raw" S (both relative)
+    confidence: str = "gate"
+    gate_negatives: int = 3  # wrong candidates per matched object used as gate negatives (top-k)
+    epipolar_norm: str = "box_j"  # D normalised by box j's size (paper's text) | "box_i" (residual in image 0)
     normalization: str = "none"  # "none" (paper) | "sinkhorn_dustbin" (our extension)
     sinkhorn_iterations: int = 20
-    sinkhorn_threshold: float = 0.2  # replaces gamma with the dustbin extension
+    sinkhorn_threshold: float = 0.5  # replaces gamma with the dustbin extension
+    train_box_jitter: float = 0.0  # training graphs: gt boxes jittered by N(0, this * box size) (ours)
+    train_false_positives: float = 0.0  # training graphs: Poisson mean of random unmatched boxes per view
     change_hidden: int = 64
     change_threshold: float = 0.05  # changed when d > this
     margin: float = 0.1  # contrastive margin tau_m
@@ -59,6 +77,8 @@ class ModelConfig:
             raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {self.feature_norm!r}")
         if self.confidence not in CONFIDENCES:
             raise ValueError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
+        if self.epipolar_norm not in EPIPOLAR_NORMS:
+            raise ValueError(f"epipolar_norm must be one of {EPIPOLAR_NORMS}, got {self.epipolar_norm!r}")
         if isinstance(self.mu, str):
             if self.mu != "std":
                 raise ValueError(f"mu must be a positive number or 'std', got {self.mu!r}")
@@ -99,6 +119,5 @@ class ModelConfig:
 
     @property
     def graph_kind(self) -> str:
-        from .matching import method_graph_kind
-
-        return method_graph_kind(self.method)
+        """Object graph of the method: full for EGMNet (FC), Delaunay otherwise."""
+        return "full" if self.method == "egmnet_fc" else "delaunay"

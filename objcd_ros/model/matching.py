@@ -6,27 +6,22 @@ object i is live object j.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Optional, Tuple, Union
+from typing import Any, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
 from ..geometry import epipolar_weight, normalized_epipolar_distance
 from .affinity import EdgeAffinity, node_affinity
+from .config import CONFIDENCES, EPIPOLAR_NORMS, FEATURE_NORMS, METHODS, NORMALIZATIONS, ModelConfig
+from .gate import LOG_W_FLOOR, MatchGate
 from .sinkhorn import log_sinkhorn_dustbin
 from .spectral import spectral_matching
 
-#: method -> (uses the epipolar term, uses graph matching)
-METHODS = {
-    "nn": (False, False),
-    "enn": (True, False),
-    "gmn": (False, True),
-    "egmnet_fc": (True, True),
-    "egmnet_dt": (True, True),
-}
-NORMALIZATIONS = ("none", "sinkhorn_dustbin")
-FEATURE_NORMS = ("l2", "none")
+__all__ = ["CONFIDENCES", "FEATURE_NORMS", "METHODS", "NORMALIZATIONS", "GraphMatcher", "MatchOutput",
+           "ObjectGraph", "epipolar_distance", "match_confidence", "method_graph_kind", "mutual_matches"]
 
 
 def method_graph_kind(method: str) -> str:
@@ -39,12 +34,14 @@ def method_graph_kind(method: str) -> str:
 @dataclass
 class ObjectGraph:
     """One view's object graph: boxes (N, 4) xyxy pixels, node features (N, C+2),
-    directed edges (E, 2) and their features (E, C)."""
+    directed edges (E, 2) and their features (E, C); ``appearance`` (N, C) the attended
+    features the match gate compares (default: the node features)."""
 
     boxes: Tensor
     node_feat: Tensor
     edges: Tensor
     edge_feat: Tensor
+    appearance: Optional[Tensor] = None
 
     @property
     def num_nodes(self) -> int:
@@ -53,54 +50,86 @@ class ObjectGraph:
 
 @dataclass
 class MatchOutput:
-    """Matching matrix S (n, m) in [0, 1]; with the dustbin extension also the log
-    assignment (n+1, m+1). D and W: epipolar distance and weight (None without F or term)."""
+    """Matching matrix S (n, m) in [0, 1] (the assignment: mutual argmax); the gate's
+    logits and probabilities P (n, m) (whether a pair exists); with the dustbin
+    extension the log assignment (n+1, m+1). D and W: epipolar distance and weight
+    (None without F or term)."""
 
     S: Tensor
     log_assignment: Optional[Tensor] = None
     D: Optional[Tensor] = None
     W: Optional[Tensor] = None
+    gate_logits: Optional[Tensor] = None
+    P: Optional[Tensor] = None
 
 
 def _max_normalize(v: Tensor) -> Tensor:
     """Scale a nonnegative score matrix so that its largest entry is 1 (the paper does not
-    state S's scale; this makes gamma a fraction of the best match's confidence)."""
+    state S's scale; S is only used for the assignment and the relative L_gm)."""
     if v.numel() == 0:
         return v
     return v / v.max().clamp_min(1e-12)
 
 
+def epipolar_distance(F: Tensor, boxes1: Tensor, boxes2: Tensor, norm: str = "box_j") -> Tensor:
+    """D (n, m) between keyframe boxes (image 0) and live boxes (image 1).
+
+    ``box_j``: the paper's text, the residual divided by live box j's size.
+    ``box_i``: by keyframe box i's size; the residual vector lies in image 0, where
+    box i lives (the paper's commented-out formula).
+    """
+    if norm not in EPIPOLAR_NORMS:
+        raise ValueError(f"epipolar_norm must be one of {EPIPOLAR_NORMS}, got {norm!r}")
+    if norm == "box_j":
+        return normalized_epipolar_distance(F, boxes1, boxes2)
+    F = torch.as_tensor(F, dtype=boxes1.dtype, device=boxes1.device)
+    c1 = (boxes1[:, :2] + boxes1[:, 2:]) * 0.5
+    wh1 = (boxes1[:, 2:] - boxes1[:, :2]).clamp(min=1.0)
+    c2 = (boxes2[:, :2] + boxes2[:, 2:]) * 0.5
+    p1 = torch.cat([c1, c1.new_ones((len(c1), 1))], 1)
+    p2 = torch.cat([c2, c2.new_ones((len(c2), 1))], 1)
+    lines = p2 @ F  # (m, 3): epipolar lines of the live centres in image 0
+    ab = lines[:, :2]
+    norm2 = (ab ** 2).sum(1)
+    residual = p1 @ lines.t()  # (n, m)
+    scale = (((ab[None, :, :] / wh1[:, None, :]) ** 2).sum(2)).sqrt()  # (n, m)
+    safe = torch.where(norm2 > 0, norm2, torch.ones_like(norm2))
+    D = residual.abs() * scale / safe[None, :]
+    return torch.where((norm2 > 0)[None, :], D, torch.zeros_like(D))
+
+
 class GraphMatcher(nn.Module):
-    """S = GraphMatch(Mp, Me) for the selected method.
+    """S = GraphMatch(Mp, Me) for the selected method, plus the match gate.
 
     - nn:  S from the node affinity relu(X1 X2^T) alone;
     - enn: the same times the epipolar weight;
     - gmn: spectral graph matching without the epipolar term (Delaunay graphs);
     - egmnet_fc / egmnet_dt: spectral matching with the epipolar-weighted Mp.
-    ``normalization="sinkhorn_dustbin"`` (our extension) adds a dustbin Sinkhorn.
-    ``feature_norm="l2"`` scales node and edge features to unit length before the
-    affinities (cosine similarities, bounded): with raw inner products a few
-    high-norm objects dominate M and the leading eigenvector concentrates on them.
-    The paper does not say; "none" is the literal X1 X2^T. ``edge_balance`` scales
-    Me by n m / (p q), the inverse of the mean number of edge pairs per node pair.
+    ``normalization="sinkhorn_dustbin"`` (our extension) adds a dustbin Sinkhorn on
+    the gate's logits (plus a learned multiple of S). ``feature_norm="l2"`` scales node
+    and edge features to unit length before the affinities (cosine similarities,
+    bounded); "none" is the literal X1 X2^T. ``edge_balance`` scales Me by n m / (p q),
+    the inverse of the mean number of edge pairs per node pair.
+
+    Built from a ``ModelConfig`` (keyword overrides make a modified copy, e.g.
+    ``GraphMatcher(C, method="gmn")``).
     """
 
-    def __init__(self, edge_channels: int, method: str = "egmnet_dt", mu: Union[float, str] = 2.0,
-                 iterations: int = 50, normalization: str = "none", tau: float = 50.0,
-                 sinkhorn_iterations: int = 20, feature_norm: str = "l2", edge_balance: bool = True) -> None:
+    def __init__(self, edge_channels: int, cfg: Optional[ModelConfig] = None, **overrides: Any) -> None:
         super().__init__()
-        self.edge_balance = bool(edge_balance)
-        method_graph_kind(method)
-        if feature_norm not in FEATURE_NORMS:
-            raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {feature_norm!r}")
-        self.feature_norm = feature_norm
-        if normalization not in NORMALIZATIONS:
-            raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
-        self.method, self.mu, self.iterations = method, mu, int(iterations)
-        self.normalization, self.tau, self.sinkhorn_iterations = normalization, float(tau), sinkhorn_iterations
+        cfg = cfg or ModelConfig()
+        if overrides:
+            cfg = dataclasses.replace(cfg, **overrides)  # validated by ModelConfig.__post_init__
+        self.cfg = cfg
+        self.method, self.mu, self.iterations = cfg.method, cfg.mu, int(cfg.power_iterations)
+        self.normalization, self.tau = cfg.normalization, float(cfg.tau)
+        self.feature_norm, self.edge_balance = cfg.feature_norm, bool(cfg.edge_balance)
         self.edge_affinity = EdgeAffinity(edge_channels)
-        if normalization == "sinkhorn_dustbin":
-            self.bin_score = nn.Parameter(torch.tensor(0.5 * self.tau))
+        self.gate = MatchGate()
+        if cfg.normalization == "sinkhorn_dustbin":
+            # logits are the gate's (an O(1) scale that Adam moves), so is the bin score
+            self.bin_score = nn.Parameter(torch.tensor(0.0))
+            self.dustbin_s_weight = nn.Parameter(torch.tensor(1.0))
 
     @property
     def uses_epipolar(self) -> bool:
@@ -112,12 +141,28 @@ class GraphMatcher(nn.Module):
             return None, None
         b1 = g1.boxes.detach().to(torch.float64)
         b2 = g2.boxes.detach().to(torch.float64)
-        D = normalized_epipolar_distance(torch.as_tensor(F, dtype=torch.float64), b1, b2)
+        D = epipolar_distance(torch.as_tensor(F, dtype=torch.float64), b1, b2, self.cfg.epipolar_norm)
         W = epipolar_weight(D, self.mu)
         return D.to(g1.node_feat.dtype), W.to(g1.node_feat.dtype)
 
     def _norm(self, x: Tensor) -> Tensor:
         return nn.functional.normalize(x, dim=1) if self.feature_norm == "l2" and x.shape[0] else x
+
+    def log_weight(self, D: Optional[Tensor], W: Optional[Tensor]) -> Optional[Tensor]:
+        """log W, computed from D (no underflow) when mu is a number."""
+        if D is None:
+            return None
+        if isinstance(self.mu, str):
+            return torch.log(W.clamp_min(1e-30)).clamp_min(LOG_W_FLOOR)
+        return (-(D ** 2) / (2.0 * float(self.mu) ** 2)).clamp_min(LOG_W_FLOOR)
+
+    def gate_logits(self, g1: ObjectGraph, g2: ObjectGraph, D: Optional[Tensor], W: Optional[Tensor]) -> Tensor:
+        a1 = g1.node_feat if g1.appearance is None else g1.appearance
+        a2 = g2.node_feat if g2.appearance is None else g2.appearance
+        if a1.shape[0] == 0 or a2.shape[0] == 0:
+            return a1.new_zeros((a1.shape[0], a2.shape[0])) + 0.0 * self.gate.b
+        cos = nn.functional.normalize(a1, dim=1) @ nn.functional.normalize(a2, dim=1).t()
+        return self.gate.logits(cos, self.log_weight(D, W))
 
     def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None) -> MatchOutput:
         D, W = self.epipolar(g1, g2, F)
@@ -132,24 +177,28 @@ class GraphMatcher(nn.Module):
         else:
             v = Mp
         S = _max_normalize(v)
-        out = MatchOutput(S=S, D=D, W=W)
+        z = self.gate_logits(g1, g2, D, W)
+        out = MatchOutput(S=S, D=D, W=W, gate_logits=z, P=torch.sigmoid(z))
         if self.normalization == "sinkhorn_dustbin":
-            out.log_assignment = log_sinkhorn_dustbin(self.tau * S, self.bin_score, self.sinkhorn_iterations)
+            out.log_assignment = log_sinkhorn_dustbin(z + self.dustbin_s_weight * S, self.bin_score,
+                                                      self.cfg.sinkhorn_iterations)
             out.S = out.log_assignment[:-1, :-1].exp()
+            out.P = out.S
         return out
 
 
-CONFIDENCES = ("softmax", "raw")
-
-
-def match_confidence(S: Tensor, kind: str = "softmax", tau: float = 50.0) -> Tensor:
+def match_confidence(S: Tensor, kind: str = "softmax", tau: float = 50.0, P: Optional[Tensor] = None) -> Tensor:
     """Confidence compared with gamma at inference.
 
-    ``"raw"``: S itself. ``"softmax"``: ``min(R12, R21)`` with the row / column
-    softmax of ``tau * S`` that L_gm trains (the paper reads S as these two
+    ``"gate"``: the gate probability ``P`` (absolute, the default). ``"raw"``: S
+    itself. ``"softmax"``: ``min(R12, R21)`` with the row / column softmax of ``tau * S`` that L_gm trains (the paper reads S as these two
     probability matrices); it is the probability, both ways, that the pair is the
     match. Row and column argmax are the same for S and R, only the scale differs.
     """
+    if kind == "gate":
+        if P is None:
+            raise ValueError("confidence 'gate' needs the gate probabilities P")
+        return P
     if kind == "raw" or S.numel() == 0:
         return S
     if kind != "softmax":

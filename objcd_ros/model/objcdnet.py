@@ -21,6 +21,7 @@ from .change_net import ChangeNet
 from .config import ModelConfig
 from .detector import DetectorPass, ObjectDetector
 from .graphs import build_graph
+from .gate import gate_loss, gate_targets
 from .losses import contrastive_loss, dustbin_matching_loss, graph_matching_loss
 from .masks import paste_masks
 from .matching import GraphMatcher, MatchOutput, ObjectGraph, match_confidence, mutual_matches
@@ -74,17 +75,15 @@ class OBJCDNet(nn.Module):
         self.detector = ObjectDetector(self.cfg, load_pretrained)
         C = self.detector.out_channels
         self.attention = None if self.cfg.segnet else ObjectAttention(C)
-        self.matcher = GraphMatcher(C, self.cfg.method, self.cfg.mu, self.cfg.power_iterations,
-                                    self.cfg.normalization, self.cfg.tau, self.cfg.sinkhorn_iterations,
-                                    self.cfg.feature_norm, self.cfg.edge_balance)
+        self.matcher = GraphMatcher(C, self.cfg)
         self.change_net = ChangeNet(C, self.cfg.change_hidden)
 
     # ------------------------------------------------------------------ shared
     def _encode(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
-                scores: Tensor) -> EncodedView:
+                scores: Tensor, backbone_grad: float = 1.0) -> EncodedView:
         boxes = boxes.float().reshape(-1, 4)
         H, W = dpass.original_sizes[index]
-        O = self.detector.roi_features(dpass, index, boxes)
+        O = _scale_grad(self.detector.roi_features(dpass, index, boxes), backbone_grad)
         if self.attention is None:
             alpha = self.detector.mask_attention(dpass, index, boxes, labels)
             attended = torch.einsum("nhw,nchw->nc", alpha, O)
@@ -96,14 +95,44 @@ class OBJCDNet(nn.Module):
         und_t = torch.as_tensor(und, device=boxes.device)
         union = torch.cat([torch.minimum(boxes[und_t[:, 0], :2], boxes[und_t[:, 1], :2]),
                            torch.maximum(boxes[und_t[:, 0], 2:], boxes[und_t[:, 1], 2:])], 1)
-        h = self.detector.roi_features(dpass, index, union).mean((2, 3))  # RoI pooling of the union box
-        graph = ObjectGraph(boxes, node_feat, torch.as_tensor(directed, device=boxes.device), torch.cat([h, h], 0))
+        h = _scale_grad(self.detector.roi_features(dpass, index, union), backbone_grad).mean((2, 3))  # union box
+        graph = ObjectGraph(boxes, node_feat, torch.as_tensor(directed, device=boxes.device), torch.cat([h, h], 0),
+                            appearance=attended)
         return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph)
 
-    def _matching_loss(self, out: MatchOutput, matches: Tensor) -> Tensor:
+    def _matching_losses(self, out: MatchOutput, matches: Tensor) -> Tuple[Tensor, Tensor]:
+        """(L_gm, L_gate); the dustbin variant's NLL replaces both."""
         if out.log_assignment is not None:
-            return dustbin_matching_loss(out.log_assignment, matches)
-        return graph_matching_loss(out.S, matches, self.cfg.tau)
+            return dustbin_matching_loss(out.log_assignment, matches), out.S.sum() * 0.0
+        n, m = out.S.shape
+        pos, neg = gate_targets(n, m, matches, out.gate_logits, self.cfg.gate_negatives)
+        return graph_matching_loss(out.S, matches, self.cfg.tau), gate_loss(out.gate_logits, pos, neg)
+
+    def _graph_boxes(self, boxes: Tensor, labels: Tensor, size: Tuple[int, int],
+                     rng: np.random.Generator) -> Tuple[Tensor, Tensor]:
+        """Training graph boxes: ground truth jittered by ``train_box_jitter`` of the box size,
+        with ``train_false_positives`` random boxes appended (unmatched), like detections."""
+        cfg = self.cfg
+        H, W = size
+        b = boxes.clone()
+        if cfg.train_box_jitter > 0 and len(b):
+            wh = (b[:, 2:] - b[:, :2]).clamp_min(1.0).repeat(1, 2)
+            b = b + torch.as_tensor(rng.normal(0, cfg.train_box_jitter, b.shape), dtype=b.dtype) * wh
+            b = torch.stack([b[:, 0].clamp(0, W - 1), b[:, 1].clamp(0, H - 1),
+                             b[:, 2].clamp(1, W), b[:, 3].clamp(1, H)], 1)
+            b[:, 2:] = torch.maximum(b[:, 2:], b[:, :2] + 1.0)
+        k = int(rng.poisson(cfg.train_false_positives)) if cfg.train_false_positives > 0 else 0
+        if k == 0:
+            return b, labels
+        if len(boxes):
+            wh = (boxes[:, 2:] - boxes[:, :2])[torch.as_tensor(rng.integers(0, len(boxes), k))]
+        else:
+            wh = torch.as_tensor(rng.uniform(8, 0.3 * min(H, W), (k, 2)), dtype=torch.float32)
+        x0 = torch.as_tensor(rng.uniform(0, 1, k), dtype=torch.float32) * (W - wh[:, 0]).clamp_min(0)
+        y0 = torch.as_tensor(rng.uniform(0, 1, k), dtype=torch.float32) * (H - wh[:, 1]).clamp_min(0)
+        fp = torch.stack([x0, y0, x0 + wh[:, 0], y0 + wh[:, 1]], 1)
+        fl = torch.as_tensor(rng.integers(0, len(cfg.classes), k), dtype=torch.long)
+        return torch.cat([b, fp]), torch.cat([labels, fl])
 
     def param_groups(self, detector_lr: float = 1e-3, matching_lr: float = 5e-4,
                      change_lr: float = 5e-3) -> list:
@@ -115,7 +144,8 @@ class OBJCDNet(nn.Module):
                 {"params": list(self.change_net.parameters()), "lr": change_lr, "name": "change"}]
 
     # ------------------------------------------------------------------ training
-    def forward(self, pairs: Sequence[Mapping[str, Tensor]]) -> Dict[str, Tensor]:
+    def forward(self, pairs: Sequence[Mapping[str, Tensor]], backbone_grad: float = 1.0,
+                seed: Optional[int] = None) -> Dict[str, Tensor]:
         """Training losses for a batch of pairs (call in ``train()`` mode).
 
         Each pair: ``keyframe_image``, ``live_image`` (3xHxW float RGB [0, 1]);
@@ -123,8 +153,11 @@ class OBJCDNet(nn.Module):
         ``live_labels`` (N,) 0-based class indices; ``F`` (3, 3); ``matches`` (K, 2)
         ground-truth (keyframe index, live index); ``unchanged`` (K,) 1 = not changed;
         with ``segnet`` also ``keyframe_masks``/``live_masks`` (N, H, W) instance masks.
-        Graphs are built on the ground-truth boxes; the change loss uses the
-        ground-truth matching (section 5.1). Returns every loss and their sum ``loss``.
+        Graphs are built on the ground-truth boxes, jittered and with injected false
+        positives as the config says (``seed`` fixes that noise); the change loss uses
+        the ground-truth matching (section 5.1). ``backbone_grad`` scales the gradient
+        that the matching and change losses send into the detector features (0 during a
+        detector warm-up). Returns every loss and their sum ``loss``.
         """
         if not pairs:
             raise ValueError("empty batch")
@@ -141,17 +174,24 @@ class OBJCDNet(nn.Module):
                 targets.append(t)
         dpass = self.detector(images, targets)
         losses = dict(dpass.losses)
-        gm, cd = [], []
+        rng = np.random.default_rng(seed)
+        gm, gate, cd = [], [], []
         for k, p in enumerate(pairs):
-            views = [self._encode(dpass, 2 * k + s, targets[2 * k + s]["boxes"], targets[2 * k + s]["labels"],
-                                  torch.ones(len(targets[2 * k + s]["labels"]))) for s in (0, 1)]
+            views = []
+            for s in (0, 1):
+                t = targets[2 * k + s]
+                b, lab = self._graph_boxes(t["boxes"], t["labels"], dpass.original_sizes[2 * k + s], rng)
+                views.append(self._encode(dpass, 2 * k + s, b, lab, torch.ones(len(lab)), backbone_grad))
             F = p.get("F")
             out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F))
             matches = torch.as_tensor(p["matches"], dtype=torch.long).reshape(-1, 2)
-            gm.append(self._matching_loss(out, matches))
+            l_gm, l_gate = self._matching_losses(out, matches)
+            gm.append(l_gm)
+            gate.append(l_gate)
             ch = self.change_net(views[0].O[matches[:, 0]], views[1].O[matches[:, 1]])
             cd.append(contrastive_loss(ch.distance, torch.as_tensor(p["unchanged"]).reshape(-1), self.cfg.margin))
         losses["loss_gm"] = torch.stack(gm).mean()
+        losses["loss_gate"] = torch.stack(gate).mean()
         losses["loss_cd"] = torch.stack(cd).mean()
         losses["loss"] = sum(losses.values())
         return losses
@@ -198,45 +238,78 @@ class OBJCDNet(nn.Module):
             return self._compare(kv, lv, F)
 
     def _compare(self, kv: EncodedView, lv: EncodedView, F: Optional[np.ndarray]) -> ChangeResult:
-        cfg = self.cfg
         Ft = None if F is None else torch.as_tensor(np.asarray(F, np.float64))
         out = self.matcher(kv.graph, lv.graph, Ft)
-        if cfg.normalization == "sinkhorn_dustbin":  # S is already an assignment probability
-            pairs, conf = mutual_matches(out.S, cfg.sinkhorn_threshold)
-        else:
-            pairs, conf = mutual_matches(out.S, cfg.gamma, match_confidence(out.S, cfg.confidence, cfg.tau))
+        pairs, conf = self._match(out)
         ch = self.change_net(kv.O[pairs[:, 0]], lv.O[pairs[:, 1]])
-        dist = ch.distance
-        changed = dist > cfg.change_threshold
-        names = cfg.classes
-        kd, ld = kv.detections(names), lv.detections(names)
+        changed = ch.distance > self.cfg.change_threshold
+        kd, ld = kv.detections(self.cfg.classes), lv.detections(self.cfg.classes)
+        live_mask, key_mask = self._masks(kv, lv, pairs, changed, ch)
+        return ChangeResult(
+            live=ld, keyframe=kd, S=out.S.detach().cpu().numpy(), matches=pairs.cpu().numpy().astype(np.int64),
+            match_confidence=conf.cpu().numpy().astype(np.float32),
+            distances=ch.distance.cpu().numpy().astype(np.float32),
+            changes=self._changes(kd, ld, pairs, conf, ch.distance, changed), live_mask=live_mask,
+            keyframe_mask=key_mask, method=self.cfg.method,
+            extras={} if out.P is None else {"P": out.P.detach().cpu().numpy()})
+
+    def _match(self, out: MatchOutput) -> Tuple[Tensor, Tensor]:
+        """Mutual-argmax pairs on S whose confidence clears the threshold, and that confidence."""
+        cfg = self.cfg
+        if cfg.normalization == "sinkhorn_dustbin":  # S is already an assignment probability
+            return mutual_matches(out.S, cfg.sinkhorn_threshold)
+        return mutual_matches(out.S, cfg.gamma, match_confidence(out.S, cfg.confidence, cfg.tau, out.P))
+
+    @staticmethod
+    def _changes(kd: Detections, ld: Detections, pairs: Tensor, conf: Tensor, dist: Tensor,
+                 changed: Tensor) -> list:
+        """One ObjectChange per live object (in order), then one per unmatched keyframe object."""
         by_live = {int(j): k for k, j in enumerate(pairs[:, 1].tolist())}
         matched_key = set(pairs[:, 0].tolist())
         changes = []
         for j in range(len(ld)):
             k = by_live.get(j)
             if k is None:
-                changes.append(ObjectChange(ChangeStatus.APPEARED, j, -1, ld.boxes[j], None, ld.name(j), None,
-                                            float(ld.scores[j]), None, 0.0, float("nan")))
+                changes.append(ObjectChange(status=ChangeStatus.APPEARED, live_index=j, keyframe_index=-1,
+                                            live_box=ld.boxes[j], keyframe_box=None, live_class=ld.name(j),
+                                            keyframe_class=None, live_score=float(ld.scores[j]),
+                                            keyframe_score=None, confidence=0.0, distance=float("nan")))
                 continue
             i = int(pairs[k, 0])
-            st = ChangeStatus.CHANGED if bool(changed[k]) else ChangeStatus.UNCHANGED
-            changes.append(ObjectChange(st, j, i, ld.boxes[j], kd.boxes[i], ld.name(j), kd.name(i),
-                                        float(ld.scores[j]), float(kd.scores[i]), float(conf[k]), float(dist[k])))
+            changes.append(ObjectChange(
+                status=ChangeStatus.CHANGED if bool(changed[k]) else ChangeStatus.UNCHANGED, live_index=j,
+                keyframe_index=i, live_box=ld.boxes[j], keyframe_box=kd.boxes[i], live_class=ld.name(j),
+                keyframe_class=kd.name(i), live_score=float(ld.scores[j]), keyframe_score=float(kd.scores[i]),
+                confidence=float(conf[k]), distance=float(dist[k])))
         for i in range(len(kd)):
             if i not in matched_key:
-                changes.append(ObjectChange(ChangeStatus.DISAPPEARED, -1, i, None, kd.boxes[i], None, kd.name(i),
-                                            None, float(kd.scores[i]), 0.0, float("nan")))
-        # masks: m = alpha * beta for changed pairs, alpha for unmatched objects
+                changes.append(ObjectChange(status=ChangeStatus.DISAPPEARED, live_index=-1, keyframe_index=i,
+                                            live_box=None, keyframe_box=kd.boxes[i], live_class=None,
+                                            keyframe_class=kd.name(i), live_score=None,
+                                            keyframe_score=float(kd.scores[i]), confidence=0.0,
+                                            distance=float("nan")))
+        return changes
+
+    def _masks(self, kv: EncodedView, lv: EncodedView, pairs: Tensor, changed: Tensor,
+               ch) -> Tuple[np.ndarray, np.ndarray]:
+        """(live, keyframe) change masks: m = alpha * beta for changed pairs, alpha for unmatched objects."""
         ck = changed.nonzero().flatten()
-        un_l = torch.tensor([j for j in range(len(ld)) if j not in by_live], dtype=torch.long)
-        un_k = torch.tensor([i for i in range(len(kd)) if i not in matched_key], dtype=torch.long)
+        ml, mk = set(pairs[:, 1].tolist()), set(pairs[:, 0].tolist())
+        un_l = torch.tensor([j for j in range(len(lv.boxes)) if j not in ml], dtype=torch.long)
+        un_k = torch.tensor([i for i in range(len(kv.boxes)) if i not in mk], dtype=torch.long)
         live_maps = torch.cat([lv.alpha[pairs[ck, 1]] * ch.beta2[ck], lv.alpha[un_l]])
         live_boxes = torch.cat([lv.boxes[pairs[ck, 1]], lv.boxes[un_l]])
         key_maps = torch.cat([kv.alpha[pairs[ck, 0]] * ch.beta1[ck], kv.alpha[un_k]])
         key_boxes = torch.cat([kv.boxes[pairs[ck, 0]], kv.boxes[un_k]])
-        return ChangeResult(
-            live=ld, keyframe=kd, S=out.S.detach().cpu().numpy(), matches=pairs.numpy().astype(np.int64),
-            match_confidence=conf.cpu().numpy().astype(np.float32), distances=dist.cpu().numpy().astype(np.float32),
-            changes=changes, live_mask=paste_masks(live_maps, live_boxes, lv.image_size, cfg.mask_threshold),
-            keyframe_mask=paste_masks(key_maps, key_boxes, kv.image_size, cfg.mask_threshold), method=cfg.method)
+        t = self.cfg.mask_threshold
+        return (paste_masks(live_maps, live_boxes, lv.image_size, t),
+                paste_masks(key_maps, key_boxes, kv.image_size, t))
+
+
+def _scale_grad(x: Tensor, scale: float) -> Tensor:
+    """x in the forward pass; its gradient multiplied by ``scale`` (0 detaches)."""
+    if scale >= 1.0:
+        return x
+    if scale <= 0.0:
+        return x.detach()
+    return x * scale + x.detach() * (1.0 - scale)

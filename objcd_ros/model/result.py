@@ -26,14 +26,15 @@ class Detections:
         return self.class_names[int(self.labels[i])]
 
 
-@dataclass
+@dataclass(kw_only=True)
 class ObjectChange:
     """One row of an ObjectChangeArray: a live object, or an unmatched keyframe object.
 
     Indices are -1 (and box/class/score None) for the side that has no object.
     ``confidence`` is the matching confidence that gamma was compared with (by
-    default min of the row and column softmax of tau*S, see ``match_confidence``;
-    0.0 when unmatched); ``distance`` the change distance d (NaN when unmatched).
+    default the match gate's probability, see ``match_confidence``; 0.0 when
+    unmatched); ``distance`` the change distance d (NaN when unmatched). Built with
+    keywords only.
     """
 
     status: ChangeStatus

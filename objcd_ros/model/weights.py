@@ -16,7 +16,7 @@ from .config import ModelConfig
 from .objcdnet import OBJCDNet
 
 FORMAT = "objcd_ros.objcdnet"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: match gate, unit-length change features
 
 
 class WeightsError(ValueError):

@@ -1,0 +1,159 @@
+"""Corrections of issue 8, each a test that fails on the earlier model code."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from objcd_ros.geometry import fundamental_from_poses
+from objcd_ros.model import ModelConfig, ObjectChange
+from objcd_ros.model.attention import ObjectAttention
+from objcd_ros.model.change_net import ChangeNet
+from objcd_ros.model.gate import gate_loss, gate_targets
+from objcd_ros.model.matching import GraphMatcher, ObjectGraph, epipolar_distance, match_confidence, mutual_matches
+
+
+def test_attention_global_context_changes_alpha_and_gets_gradient():
+    torch.manual_seed(0)
+    att = ObjectAttention(8)
+    O = torch.randn(4, 8, 7, 7)
+    alpha, _ = att(O)
+    plain = torch.softmax(att.u(O.flatten(2).transpose(1, 2)).squeeze(-1), 1).reshape(4, 7, 7)
+    assert (alpha - plain).abs().max() > 1e-3  # u^T o_g no longer cancels in the softmax
+    (alpha * torch.randn_like(alpha)).sum().backward()
+    g_conv = att.conv.weight.grad.norm()
+    g_u = att.u.weight.grad.norm()
+    assert g_conv > 1e-2 * g_u, (float(g_conv), float(g_u))  # relative, not "!= 0" (round-off)
+
+
+def _graph(feats, boxes):
+    feats = torch.as_tensor(feats, dtype=torch.float64)
+    n = len(feats)
+    e = torch.tensor([[i, j] for i in range(n) for j in range(n) if i != j], dtype=torch.long).reshape(-1, 2)
+    return ObjectGraph(torch.as_tensor(boxes, dtype=torch.float64), feats, e,
+                       torch.ones(len(e), 4, dtype=torch.float64), appearance=feats)
+
+
+def _gated_pairs(matcher, g1, g2, F=None):
+    out = matcher(g1, g2, F)
+    if matcher.normalization == "sinkhorn_dustbin":
+        return mutual_matches(out.S, 0.5)[0]
+    return mutual_matches(out.S, 0.5, match_confidence(out.S, "gate", P=out.P))[0]
+
+
+@pytest.mark.parametrize("normalization", ["none", "sinkhorn_dustbin"])
+@pytest.mark.parametrize("extra", [0, 5])
+def test_gate_lone_unrelated_pair_unmatched_identical_matched(normalization, extra):
+    rng = np.random.default_rng(extra)
+    dim = 16
+    a = np.eye(dim)[0]
+    b = 0.05 * np.eye(dim)[0] + np.sqrt(1 - 0.05 ** 2) * np.eye(dim)[1]  # cosine 0.05 with a
+    distract = rng.normal(size=(extra, dim))
+    distract[:, :2] = 0  # unrelated to a and b
+    box = [[10.0, 10, 30, 30]]
+    boxes = box + [[40.0 + 20 * k, 50, 55 + 20 * k, 65] for k in range(extra)]
+    m = GraphMatcher(4, method="gmn", normalization=normalization).double()
+    # identical object: matched; unrelated object: unmatched, however many others surround it
+    g_a = _graph(np.vstack([a[None], distract]), boxes)
+    g_a2 = _graph(np.vstack([a[None], -distract]), boxes)
+    g_b = _graph(np.vstack([b[None], -distract]), boxes)
+    assert [0, 0] in _gated_pairs(m, g_a, g_a2).tolist()
+    assert [0, 0] not in _gated_pairs(m, g_a, g_b).tolist()
+    if extra == 0:
+        P = m(_graph(a[None], box), _graph(b[None], box)).P
+        assert float(P[0, 0].detach()) < 0.5
+
+
+def test_dustbin_parameters_move_at_adam_scale():
+    m = GraphMatcher(4, normalization="sinkhorn_dustbin")
+    assert abs(float(m.bin_score.detach())) < 5.0  # O(1), not the former 0.5 * tau = 25 that Adam barely moved
+
+
+def test_gate_targets_and_loss_train_a_calibrated_gate():
+    from objcd_ros.model.gate import MatchGate
+
+    torch.manual_seed(0)
+    n = 6
+    X = torch.nn.functional.normalize(torch.randn(n, 32), dim=1)
+    Y = torch.nn.functional.normalize(X + 0.2 * torch.randn(n, 32), dim=1)
+    Y[4:] = torch.nn.functional.normalize(torch.randn(2, 32), dim=1)  # two live objects without a match
+    matches = torch.tensor([[i, i] for i in range(4)])
+    cos = X @ Y.t()
+    pos, neg = gate_targets(n, n, matches, cos, k=2)
+    assert pos.sum() == 4 and not (pos & neg).any()
+    assert neg[4].all() and neg[:, 5].all()  # every candidate of an unmatched object
+    assert neg[0, :4].sum() <= 2  # top-k wrong ones of a matched object (plus unmatched columns)
+    gate = MatchGate(w_a=1.0, b=0.0)
+    opt = torch.optim.Adam(gate.parameters(), lr=0.1)
+    first = None
+    for _ in range(200):
+        opt.zero_grad()
+        loss = gate_loss(gate.logits(cos), pos, neg)
+        first = float(loss) if first is None else first
+        loss.backward()
+        opt.step()
+    p = torch.sigmoid(gate.logits(cos))
+    assert float(loss) < 0.5 * first and p[pos].min() > 0.5 and p[neg].max() < 0.5
+
+
+def test_change_distance_is_scale_free_and_bounded():
+    torch.manual_seed(0)
+    cn = ChangeNet(8, hidden=4)
+    O1, O2 = torch.rand(3, 8, 7, 7), torch.rand(3, 8, 7, 7)
+    d = cn(O1, O2).distance
+    assert torch.all(d <= 4.0 + 1e-6)
+    out = cn(O1 * 20, O2 * 20)
+    assert torch.allclose(out.c1.norm(dim=1), torch.ones(3), atol=1e-5)
+    # the attention sees the scaled input, the distance is still of unit-length features
+    assert torch.all(out.distance <= 4.0 + 1e-6)
+
+
+def test_object_change_takes_keywords_only_and_matcher_takes_the_config():
+    with pytest.raises(TypeError):
+        ObjectChange(0, 1, 2, None, None, "a", "b", 1.0, 1.0, 0.5, 0.1)
+    cfg = ModelConfig(method="enn", mu=3.0, power_iterations=7)
+    m = GraphMatcher(4, cfg)
+    assert (m.method, m.mu, m.iterations) == ("enn", 3.0, 7)
+    assert GraphMatcher(4, cfg, method="gmn").method == "gmn" and cfg.method == "enn"
+    with pytest.raises(ValueError, match="method"):
+        GraphMatcher(4, method="bogus")
+
+
+def test_epipolar_norm_switch():
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 0.2, 0.0]
+    F = torch.as_tensor(fundamental_from_poses(K, K, T))
+    b1 = torch.tensor([[100.0, 100, 120, 130]], dtype=torch.float64)
+    b2 = torch.tensor([[150.0, 60, 170, 80]], dtype=torch.float64)
+    grow = lambda b, s: torch.cat([(b[:, :2] + b[:, 2:]) / 2 - s * (b[:, 2:] - b[:, :2]) / 2,  # noqa: E731
+                                   (b[:, :2] + b[:, 2:]) / 2 + s * (b[:, 2:] - b[:, :2]) / 2], 1)
+    for norm, fixed, scaled in (("box_i", b2, b1), ("box_j", b1, b2)):
+        base = epipolar_distance(F, b1, b2, norm)
+        assert float(base) > 0
+        if norm == "box_i":
+            assert torch.allclose(epipolar_distance(F, b1, grow(b2, 3.0), norm), base)  # box j's size: no effect
+            assert torch.allclose(epipolar_distance(F, grow(b1, 2.0), b2, norm), base / 2)
+        else:
+            assert torch.allclose(epipolar_distance(F, grow(b1, 3.0), b2, norm), base)
+            assert torch.allclose(epipolar_distance(F, b1, grow(b2, 2.0), norm), base / 2)
+    with pytest.raises(ValueError, match="epipolar_norm"):
+        ModelConfig(epipolar_norm="box_k")
+
+
+def test_training_graphs_get_jitter_and_false_positives():
+    from objcd_ros.model import OBJCDNet
+
+    cfg = ModelConfig(classes=["a", "b"], tiny_channels=[8, 16, 16, 32, 32], tiny_fpn_channels=32,
+                      change_hidden=8, train_box_jitter=0.1, train_false_positives=3.0)
+    model = OBJCDNet(cfg)
+    boxes = torch.tensor([[10.0, 10, 40, 50], [60, 20, 90, 40]])
+    b, lab = model._graph_boxes(boxes, torch.tensor([0, 1]), (96, 160), np.random.default_rng(0))
+    assert len(b) == len(lab) > 2 and torch.equal(lab[:2], torch.tensor([0, 1]))
+    assert not torch.equal(b[:2], boxes) and (b[:2] - boxes).abs().max() < 20
+    assert torch.all(b[:, 2:] > b[:, :2]) and b[:, 2].max() <= 160 and b[:, 3].max() <= 96
+    clean = model._graph_boxes(boxes, torch.tensor([0, 1]), (96, 160), np.random.default_rng(0))
+    again = model._graph_boxes(boxes, torch.tensor([0, 1]), (96, 160), np.random.default_rng(0))
+    assert torch.equal(clean[0], again[0])  # seeded
+    plain = OBJCDNet(dataclasses.replace(cfg, train_box_jitter=0.0, train_false_positives=0.0))
+    assert torch.equal(plain._graph_boxes(boxes, torch.tensor([0, 1]), (96, 160), np.random.default_rng(0))[0], boxes)
