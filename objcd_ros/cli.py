@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "objcd_ros.geometry.commands",
     "objcd_ros.data.commands",
     "objcd_ros.model.commands",
+    "objcd_ros.train.commands",
 ]
 
 

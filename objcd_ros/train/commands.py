@@ -1,0 +1,112 @@
+"""CLI: ``objcd train``, ``objcd eval`` and ``objcd export-model``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+METHOD_NAMES = "nn,enn,gmn,egmnet_fc,egmnet_dt"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train OBJ-CDNet from a training config",
+                       description="Train OBJ-CDNet (config/train/NAME.yaml) into a run folder: CSV log, "
+                                   "progress bar, periodic safetensors checkpoints; --resume continues "
+                                   "exactly from the last checkpoint.")
+    p.add_argument("--config", required=True, help="training config YAML (config/train/*.yaml)")
+    p.add_argument("--out", help="run folder (default runs/<config name>)")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--steps", type=int, help="override the config's total steps")
+    p.add_argument("--threads", type=int, help="override the config's torch threads")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("eval", help="evaluate trained weights on a dataset, per viewpoint set",
+                       description="Matching accuracy (gt and detected boxes), detector AP50 per class, "
+                                   "change-mask mIoU, object-level change P/R/F1, latency; writes "
+                                   "results.md, results.csv and results.png.")
+    p.add_argument("--data", required=True, help="dataset folder in our format")
+    p.add_argument("--weights", required=True,
+                   help="model .safetensors, or a comma list with one file per method")
+    p.add_argument("--methods", default="egmnet_dt", help=f"comma list of {METHOD_NAMES} (default egmnet_dt)")
+    p.add_argument("--out", default="eval", help="report folder (default ./eval)")
+    p.add_argument("--limit", type=int, help="evaluate about this many pairs, spread over the sets")
+    p.add_argument("--sets", help="viewpoint sets, e.g. 2,4 (default all)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_eval)
+
+    p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
+                       description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
+                                   "a checkpoint file or a run folder (its latest checkpoint).")
+    p.add_argument("checkpoint", help="checkpoint .safetensors or run folder")
+    p.add_argument("--out", required=True, help="output folder (e.g. objcd_ros/models/) or .safetensors path")
+    p.add_argument("--name", default="default", help="file stem in the output folder (default 'default')")
+    p.add_argument("--calibrate", help="dataset folder to refit the match gate on first (validation split)")
+    p.add_argument("--calibrate-pairs", type=int, default=64)
+    p.set_defaults(func=_export)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .config import TrainConfig
+    from .loop import train
+
+    cfg = TrainConfig.from_file(args.config)
+    if args.steps is not None:
+        cfg.steps = args.steps
+    if args.threads is not None:
+        cfg.threads = args.threads
+    cfg.__post_init__()
+    out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+    s = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    print(f"trained {s['step']}/{s['steps']} steps in {s['wall_s']:.0f} s; loss {s['first_loss']:.3f} -> "
+          f"{s['last_loss_ema']:.3f} (running mean); checkpoint {s['checkpoint']}")
+    if "val" in s:
+        print("validation: " + json.dumps({k: round(v, 4) for k, v in s["val"].items()}))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..data.camera import parse_sets
+    from .evaluate import evaluate
+    from .report import write_report
+
+    torch.set_num_threads(max(1, args.threads))
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHOD_NAMES.split(",")]
+    if bad:
+        raise ValueError(f"unknown methods {bad}; choose from {METHOD_NAMES}")
+    weights = [Path(w) for w in args.weights.split(",")]
+    for w in weights:
+        if not w.is_file():
+            raise FileNotFoundError(f"weights file not found: {w}")
+    sets = None if not args.sets else parse_sets(args.sets)
+    rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress)
+    paths = write_report(rows, Path(args.out), f"objcd eval: {args.data}")
+    for r in rows:
+        if r["set"] == "all":
+            print(f"{r['method']}: acc gt {r['acc_gt']:.3f}, acc det {r['acc_det']:.3f}, AP50 {r['ap50']:.3f}, "
+                  f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}")
+    print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from ..model.weights import save
+    from .checkpoint import model_from_checkpoint
+
+    model, _, meta = model_from_checkpoint(args.checkpoint)
+    if args.calibrate:
+        from .calibrate import calibrate_on
+
+        info = calibrate_on(model, args.calibrate, args.calibrate_pairs)
+        print("gate calibration: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                                                 for k, v in info.items()}), file=sys.stderr)
+    out = Path(args.out)
+    path = save(model.eval(), out if out.suffix == ".safetensors" else out / f"{args.name}.safetensors")
+    mb = path.stat().st_size / 1e6
+    print(f"exported step {meta['step']} to {path} ({mb:.1f} MB) and {path.with_suffix('.yaml')}")
+    return 0

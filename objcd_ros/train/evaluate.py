@@ -1,0 +1,231 @@
+"""``objcd eval``: per viewpoint set and method, the paper's figures and ours.
+
+Per pair, on ground-truth boxes: the paper's matching accuracy and the change-mask
+IoU (the paper's bracketed figures). On detected boxes: detector AP50 (all
+detections down to score 0.01), matching accuracy with detections assigned to
+ground truth by IoU >= 0.5 (a false detection or an undetected object is a wrong
+pair), change-mask mIoU, object-level change precision / recall / F1 (objects
+that are unmatched only because they are out of the other view are counted
+apart), and the latency of ``infer`` on detections.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..data.metrics import matching_counts
+from .metrics import APMeter, ChangeMeter, MaskIoUMeter, assign_detections
+
+AP_SCORE_THRESHOLD = 0.01
+LATENCY_PAIRS = 8  # per set: the first pairs are timed (a third pass costs CPU)
+OOV_WORDS = ("out_of_view", "out-of-view", "outside", "fov", "not_visible", "occluded")
+
+
+def _unmatched_kinds(rec: dict, v: int, unmatched: np.ndarray) -> tuple:
+    """(changed, out_of_view) per object of view v from the raw record.
+
+    An unmatched object is out of view when its record says so (an unmatched reason
+    naming the view) or, in benchmark v1, when its change kind is 'unchanged'.
+    Without either annotation every unmatched object counts as changed.
+    """
+    objs = rec["views"][v].get("objects", [])
+    changed = np.array([bool(o.get("changed", False)) for o in objs], bool)
+    oov = np.zeros(len(objs), bool)
+    for k, o in enumerate(objs):
+        if not unmatched[k]:
+            continue
+        reason = str(o.get("unmatched_reason", o.get("reason", o.get("unmatched", ""))) or "").lower()
+        kind = o.get("change")
+        if any(w in reason for w in OOV_WORDS) or (not reason and kind == "unchanged"):
+            oov[k] = True
+        else:
+            changed[k] = True
+    return changed, oov & ~changed
+
+
+def _F(s) -> Optional[np.ndarray]:
+    from ..geometry import fundamental_from_poses
+
+    if s.F is not None:
+        return np.asarray(s.F, np.float64)
+    return None if s.T_0to1 is None else fundamental_from_poses(s.K0, s.K1, s.T_0to1)
+
+
+def detected_matching_counts(pred: np.ndarray, a0: np.ndarray, a1: np.ndarray, gt: np.ndarray,
+                             n: int, m: int) -> tuple:
+    """(correct, total) pairs with detections mapped to ground truth (a0, a1: det -> gt or -1).
+
+    Predicted pairs (matched and phi) are compared after mapping; a pair with an
+    unmapped (false) detection is wrong; a ground-truth pair of which no object was
+    detected adds one wrong pair.
+    """
+    gt_set = {(int(i), int(j)) for i, j in np.asarray(gt).reshape(-1, 2)}
+    gm0 = {i for i, _ in gt_set}
+    gm1 = {j for _, j in gt_set}
+    gt_set |= {(i, -1) for i in range(n) if i not in gm0} | {(-1, j) for j in range(m) if j not in gm1}
+    pred = np.asarray(pred, np.int64).reshape(-1, 2)
+    pairs = [(int(i), int(j)) for i, j in pred]
+    p0, p1 = set(pred[:, 0].tolist()), set(pred[:, 1].tolist())
+    pairs += [(i, -1) for i in range(len(a0)) if i not in p0] + [(-1, j) for j in range(len(a1)) if j not in p1]
+    correct = 0
+    for i, j in pairs:
+        gi = -1 if i < 0 else int(a0[i])
+        gj = -1 if j < 0 else int(a1[j])
+        if (i >= 0 and gi < 0) or (j >= 0 and gj < 0):
+            continue  # false detection
+        correct += int((gi, gj) in gt_set)
+    found0, found1 = set(a0[a0 >= 0].tolist()), set(a1[a1 >= 0].tolist())
+    missed = sum(1 for i, j in gt_set if (i < 0 or i not in found0) and (j < 0 or j not in found1))
+    return correct, len(pairs) + missed
+
+
+def _masks_update(meter: MaskIoUMeter, r, s) -> None:
+    if s.change_mask0 is not None:
+        meter.update(r.keyframe_mask, s.change_mask0)
+    if s.change_mask1 is not None:
+        meter.update(r.live_mask, s.change_mask1)
+
+
+def _filtered_view(model, image, ev, threshold: float):
+    keep = (ev.scores >= threshold).cpu().numpy()
+    return model.encode(image, boxes=ev.boxes[keep].cpu().numpy(), labels=ev.labels[keep].cpu().numpy(),
+                        scores=ev.scores[keep].cpu().numpy())
+
+
+def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, label: str = "") -> List[Dict[str, Any]]:
+    """Rows (one per viewpoint set, plus 'all') of every figure for one model."""
+    from tqdm import tqdm
+
+    from ..model.status import ChangeStatus
+
+    cfg = model.cfg
+    rh = model.detector.rcnn.roi_heads
+    per: Dict[Any, Dict[str, Any]] = defaultdict(lambda: {
+        "acc_gt": [0, 0], "acc_det": [0, 0], "ap": APMeter(cfg.classes), "miou_gt": MaskIoUMeter(),
+        "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": []})
+    changed_st = {ChangeStatus.CHANGED, ChangeStatus.APPEARED, ChangeStatus.DISAPPEARED}
+    for idx in tqdm(indices, desc=label or cfg.method, unit="pair", disable=not progress, file=sys.stderr):
+        s = ds[idx]
+        rec = ds.records[idx]
+        F = _F(s)
+        n, m = len(s.boxes0), len(s.boxes1)
+        for key in (s.set_id, "all"):
+            per[key]["pairs"] += 1
+        # ground-truth boxes
+        kv = model.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
+        lv = model.encode(s.image1, boxes=s.boxes1, labels=s.labels1)
+        r = model.infer(lv, kv, F)
+        c, t = matching_counts(r.matches, s.matches, n, m)
+        P = r.extras.get("P")
+        gt_mask = np.zeros((n, m), bool)
+        if len(s.matches):
+            gt_mask[s.matches[:, 0], s.matches[:, 1]] = True
+        for key in (s.set_id, "all"):
+            per[key]["acc_gt"][0] += c
+            per[key]["acc_gt"][1] += t
+            _masks_update(per[key]["miou_gt"], r, s)
+            if P is not None and P.size:
+                per[key]["gate_pos"].extend(P[gt_mask].tolist())
+                per[key]["gate_neg"].extend(P[~gt_mask].tolist())
+        # detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold for the rest)
+        old = rh.score_thresh
+        rh.score_thresh = min(AP_SCORE_THRESHOLD, cfg.score_threshold)
+        try:
+            k_all = model.encode(s.image0)
+            l_all = model.encode(s.image1)
+        finally:
+            rh.score_thresh = old
+        kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
+        ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
+        rd = model.infer(ld, kd, F)
+        a0 = assign_detections(rd.keyframe.boxes, rd.keyframe.scores, s.boxes0)
+        a1 = assign_detections(rd.live.boxes, rd.live.scores, s.boxes1)
+        cd, td = detected_matching_counts(rd.matches, a0, a1, s.matches, n, m)
+        un0, un1 = s.unmatched()
+        um0, um1 = np.zeros(n, bool), np.zeros(m, bool)
+        um0[un0], um1[un1] = True, True
+        ch0, oov0 = _unmatched_kinds(rec, 0, um0)
+        ch1, oov1 = _unmatched_kinds(rec, 1, um1)
+        pc0 = np.zeros(len(rd.keyframe), bool)
+        pc1 = np.zeros(len(rd.live), bool)
+        for ch in rd.changes:
+            if ch.status in changed_st:
+                if ch.keyframe_index >= 0:
+                    pc0[ch.keyframe_index] = True
+                if ch.live_index >= 0:
+                    pc1[ch.live_index] = True
+        for key in (s.set_id, "all"):
+            d = per[key]
+            d["acc_det"][0] += cd
+            d["acc_det"][1] += td
+            d["ap"].update(k_all.boxes.numpy(), k_all.labels.numpy(), k_all.scores.numpy(), s.boxes0, s.labels0)
+            d["ap"].update(l_all.boxes.numpy(), l_all.labels.numpy(), l_all.scores.numpy(), s.boxes1, s.labels1)
+            _masks_update(d["miou_det"], rd, s)
+            d["change"].update(pc0, a0, ch0, oov0)
+            d["change"].update(pc1, a1, ch1, oov1)
+        if len(per[s.set_id]["lat"]) < LATENCY_PAIRS:
+            t0 = time.perf_counter()
+            model.infer(s.image1, s.image0, F)
+            dt = (time.perf_counter() - t0) * 1000.0
+            per[s.set_id]["lat"].append(dt)
+            per["all"]["lat"].append(dt)
+    rows = []
+    for key in sorted((k for k in per if k != "all"), key=lambda k: (k is None, k)) + ["all"]:
+        d = per[key]
+        p, rcl, f1 = d["change"].prf()
+        rows.append({
+            "method": label or cfg.method, "set": key, "pairs": d["pairs"],
+            "acc_gt": d["acc_gt"][0] / d["acc_gt"][1] if d["acc_gt"][1] else float("nan"),
+            "acc_det": d["acc_det"][0] / d["acc_det"][1] if d["acc_det"][1] else float("nan"),
+            "ap50": d["ap"].agnostic(), "map50": d["ap"].mean(), "ap50_per_class": d["ap"].per_class(),
+            "miou_det": d["miou_det"].value, "miou_gt": d["miou_gt"].value,
+            "change_p": p, "change_r": rcl, "change_f1": f1,
+            "oov_flagged": d["change"].oov_flagged, "oov_seen": d["change"].oov_seen,
+            "gate_p_true": float(np.mean(d["gate_pos"])) if d["gate_pos"] else float("nan"),
+            "gate_p_wrong": float(np.mean(d["gate_neg"])) if d["gate_neg"] else float("nan"),
+            "latency_ms": float(np.median(d["lat"])) if d["lat"] else float("nan"),
+        })
+    return rows
+
+
+def load_for_method(weights: Path, method: str):
+    """The weights' model with its matching method set to ``method`` (other settings as trained)."""
+    import dataclasses
+
+    from ..model.config import ModelConfig
+    from ..model.weights import config_path_for, load
+
+    cfg = ModelConfig.from_file(config_path_for(weights))
+    return load(weights, dataclasses.replace(cfg, method=method))
+
+
+def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit: Optional[int] = None,
+             sets: Optional[Sequence[int]] = None, progress: bool = True) -> List[Dict[str, Any]]:
+    """Rows for every method (weights: one file for all methods, or one per method)."""
+    from ..data.dataset import load_dataset
+
+    if len(weights) not in (1, len(methods)):
+        raise ValueError(f"give one weights file or one per method ({len(methods)}), got {len(weights)}")
+    ds = load_dataset(data, load_depth=False)
+    idx = ds.select(sets)
+    if limit is not None:
+        per_set: Dict[Any, List[int]] = defaultdict(list)
+        for i in idx:
+            per_set[ds.records[i].get("set")].append(i)
+        k = max(1, limit // max(len(per_set), 1))
+        idx = sorted(i for v in per_set.values() for i in v[:k])
+    if not idx:
+        raise ValueError(f"no pairs to evaluate in {data} (sets {sets})")
+    rows = []
+    for k, method in enumerate(methods):
+        w = Path(weights[0] if len(weights) == 1 else weights[k])
+        model = load_for_method(w, method)
+        with torch.no_grad():
+            rows += evaluate_method(model, ds, idx, progress, method)
+    return rows

@@ -1,0 +1,192 @@
+"""The training loop of ``objcd train``: Adam with the paper's LRs, warm-ups, clipping,
+CSV log, progress bar, periodic checkpoints and an exact ``--resume``."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+import torch
+
+from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from .config import TrainConfig
+from .data import EpochSampler, PairDataset, collate, prepare_dataset
+
+LOSS_KEYS = ("loss", "loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_reg", "loss_mask",
+             "loss_gm", "loss_gate", "loss_cd")
+
+
+def lr_factor(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up from 0 to 1 over ``warmup_steps`` (step counts from 0)."""
+    return 1.0 if cfg.warmup_steps <= 0 else min(1.0, (step + 1) / cfg.warmup_steps)
+
+
+def backbone_grad(cfg: TrainConfig, step: int) -> float:
+    """Share of the matching / change gradients that reaches the detector at ``step``."""
+    if step < cfg.detector_warmup_steps:
+        return 0.0
+    if cfg.ramp_steps <= 0:
+        return 1.0
+    return min(1.0, (step - cfg.detector_warmup_steps + 1) / cfg.ramp_steps)
+
+
+def _freeze_bn(model: torch.nn.Module) -> None:
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+@torch.no_grad()
+def validation_losses(model, dataset: PairDataset, pairs: int, batch_size: int, seed: int) -> Dict[str, float]:
+    """Mean losses on the first ``pairs`` validation pairs (train-mode heads, BN frozen, RNG untouched)."""
+    was = model.training
+    sums: Dict[str, float] = {}
+    count = 0
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model.train()
+        _freeze_bn(model)
+        n = min(pairs, len(dataset))
+        for start in range(0, n, batch_size):
+            batch = [dataset[i] for i in range(start, min(n, start + batch_size))]
+            losses = model(batch, seed=seed + start)
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(batch)
+            count += len(batch)
+    model.train(was)
+    return {k: v / max(count, 1) for k, v in sums.items()}
+
+
+class _Log:
+    """CSV log (appended on resume) and running means for the progress bar."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fields = ["step", "wall_s", "lr_scale", "backbone_grad", "grad_norm", *LOSS_KEYS]
+        new = not path.is_file()
+        self.f = open(path, "a", newline="")
+        self.w = csv.DictWriter(self.f, self.fields, extrasaction="ignore")
+        if new:
+            self.w.writeheader()
+        self.ema: Dict[str, float] = {}
+
+    def add(self, row: Dict[str, Any]) -> None:
+        for k in LOSS_KEYS:
+            if k in row and math.isfinite(row[k]):
+                self.ema[k] = row[k] if k not in self.ema else 0.9 * self.ema[k] + 0.1 * row[k]
+
+    def write(self, row: Dict[str, Any]) -> None:
+        self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+          max_steps: Optional[int] = None) -> Dict[str, Any]:
+    """Train into ``run_dir``; returns a summary (steps, losses, wall time, last checkpoint).
+
+    ``max_steps`` stops after that many steps of this invocation (tests of --resume).
+    """
+    import yaml
+    from tqdm import tqdm
+
+    from ..model.objcdnet import OBJCDNet
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(int(cfg.threads))
+    existing = latest_checkpoint(run_dir)
+    if existing is not None and not resume:
+        raise ValueError(f"{run_dir} already has checkpoints ({existing.name}); pass --resume or another --out")
+    train_root = prepare_dataset(cfg.train_data, run_dir / "data" / "train")
+    val_root = None if cfg.val_data is None else prepare_dataset(cfg.val_data, run_dir / "data" / "val")
+    from ..data.dataset import read_meta
+
+    classes = read_meta(train_root).get("categories")
+    mcfg = cfg.model_config(classes)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = OBJCDNet(mcfg).train()
+    opt = torch.optim.Adam(model.param_groups(cfg.lr_detector, cfg.lr_matching, cfg.lr_change))
+    base_lrs = [g["lr"] for g in opt.param_groups]
+    step = 0
+    if existing is not None:
+        step = load_checkpoint(existing, model, opt)
+        for g, lr in zip(opt.param_groups, base_lrs):
+            g["lr"] = lr  # the schedule sets it per step below
+    (run_dir / "train_config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    (run_dir / "model.yaml").write_text(yaml.safe_dump(mcfg.to_dict(), sort_keys=False))
+    ds = PairDataset(train_root, masks=mcfg.segnet)
+    val_ds = None if val_root is None else PairDataset(val_root, masks=mcfg.segnet)
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, collate_fn=collate,
+                                         sampler=EpochSampler(len(ds), cfg.seed, step * cfg.batch_size),
+                                         num_workers=cfg.workers,
+                                         generator=torch.Generator().manual_seed(cfg.seed))  # not the global RNG
+    log = _Log(run_dir / "log.csv")
+    first_losses: List[float] = []
+    t0 = time.perf_counter()
+    last_ckpt_time = t0
+    end = cfg.steps if max_steps is None else min(cfg.steps, step + max_steps)
+    ckpt = existing
+    bar = tqdm(total=cfg.steps, initial=step, unit="step", disable=not progress, file=sys.stderr,
+               dynamic_ncols=True, mininterval=5.0)
+    it = iter(loader)
+    try:
+        while step < end:
+            batch = next(it)
+            f = lr_factor(cfg, step)
+            for g, lr in zip(opt.param_groups, base_lrs):
+                g["lr"] = lr * f
+            bg = backbone_grad(cfg, step)
+            opt.zero_grad(set_to_none=True)
+            losses = model(batch, backbone_grad=bg, seed=cfg.seed * 1_000_003 + step)
+            losses["loss"].backward()
+            params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+            gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+            if torch.isfinite(gn):
+                opt.step()
+            step += 1
+            row = {"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": f, "backbone_grad": bg,
+                   "grad_norm": float(gn), **{k: float(v.detach()) for k, v in losses.items()}}
+            log.add(row)
+            if len(first_losses) < 10:
+                first_losses.append(row["loss"])
+            if step % cfg.log_every == 0 or step == end:
+                log.write(row)
+            bar.update(1)
+            bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in log.ema.items()
+                             if k in ("loss", "loss_classifier", "loss_gm", "loss_gate", "loss_cd")}, refresh=False)
+            if val_ds is not None and cfg.val_every and step % cfg.val_every == 0:
+                v = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed)
+                log.write({"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": "val",
+                           **{k: v[k] for k in v}})
+            now = time.perf_counter()
+            if step % cfg.checkpoint_every == 0 or now - last_ckpt_time >= 60 * cfg.checkpoint_minutes or step == end:
+                ckpt = save_checkpoint(run_dir, model, opt, step, cfg.to_dict(), keep=cfg.keep_checkpoints)
+                last_ckpt_time = now
+    finally:
+        bar.close()
+        log.close()
+    summary: Dict[str, Any] = {"run_dir": str(run_dir), "step": step, "steps": cfg.steps,
+                               "wall_s": time.perf_counter() - t0, "checkpoint": None if ckpt is None else str(ckpt),
+                               "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
+                               "last_loss_ema": log.ema.get("loss", float("nan")), "ema": dict(log.ema)}
+    if step >= cfg.steps and val_ds is not None:
+        summary["val"] = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed)
+        if cfg.calibrate_gate and mcfg.normalization == "none" and mcfg.confidence == "gate":
+            from .calibrate import calibrate_gate
+
+            idx = np.linspace(0, len(val_ds) - 1, min(cfg.val_pairs, len(val_ds))).round().astype(int)
+            summary["gate_calibration"] = calibrate_gate(model, (val_ds.ds[int(i)] for i in idx))
+            ckpt = save_checkpoint(run_dir, model, opt, step, cfg.to_dict(),
+                                   extra={"gate_calibrated": True}, keep=cfg.keep_checkpoints)
+            summary["checkpoint"] = str(ckpt)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
