@@ -13,8 +13,11 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config/train", glob("config/train/*.yaml")),
+        (f"share/{PACKAGE}/models", glob(f"{PACKAGE}/models/*.safetensors") + glob(f"{PACKAGE}/models/*.yaml")),
     ],
-    package_data={PACKAGE: ["py.typed"]},
+    # the shipped default model travels with the Python package (load_default finds it beside the code)
+    package_data={PACKAGE: ["py.typed", "models/*.safetensors", "models/*.yaml", "models/*.json"]},
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="objcd_ros developers",

@@ -1,0 +1,127 @@
+"""CI smoke test of training and evaluation: `objcd train` (CI config, ~20 s), exact
+--resume, `objcd export-model`, `objcd eval` on 8 pairs, and the shipped-model loader."""
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from objcd_ros.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CI = ROOT / "config" / "train" / "ci.yaml"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("run")
+    assert main(["train", "--config", str(CI), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def _log(run):
+    with open(run / "log.csv") as f:
+        return [r for r in csv.DictReader(f) if r["lr_scale"] != "val"]
+
+
+def test_training_loss_falls_and_gate_learns(run):
+    rows = _log(run)
+    assert int(rows[-1]["step"]) == 60
+    first = np.mean([float(r["loss"]) for r in rows[:2]])
+    last = np.mean([float(r["loss"]) for r in rows[-3:]])
+    assert last < 0.6 * first, (first, last)
+    gate = [float(r["loss_gate"]) for r in rows]
+    assert np.mean(gate[-3:]) < np.mean(gate[:2])
+    assert all(np.isfinite(float(r["grad_norm"])) for r in rows)
+    assert [float(r["backbone_grad"]) for r in rows[:2]] == [0.0, 0.0]  # detector warm-up
+    s = json.loads((run / "summary.json").read_text())
+    cal = s["gate_calibration"]
+    assert cal["gate_loss_after"] <= cal["gate_loss_before"] and cal["positives"] > 0
+    assert (run / "data" / "train" / "pairs.jsonl").is_file()  # rendered to disk once
+    assert (run / "latest").read_text().strip() == "checkpoint-0000060.safetensors"
+
+
+def test_existing_run_needs_resume(run, capsys):
+    assert main(["train", "--config", str(CI), "--out", str(run), "--no-progress"]) == 1
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_export_and_eval_write_sane_reports(run, tmp_path, capsys):
+    models = tmp_path / "models"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    w = models / "default.safetensors"
+    assert w.is_file() and (models / "default.yaml").is_file() and w.stat().st_size < 20e6
+    from objcd_ros.model import load_default
+
+    model = load_default(models)
+    assert model.cfg.classes == json.loads((run / "data" / "train" / "dataset.json").read_text())["categories"]
+    rep = tmp_path / "eval"
+    assert main(["eval", "--data", str(run / "data" / "val"), "--weights", str(w), "--methods", "egmnet_dt,nn",
+                 "--limit", "8", "--out", str(rep), "--no-progress"]) == 0
+    for name in ("results.md", "results.csv", "results.png"):
+        assert (rep / name).is_file() and (rep / name).stat().st_size > 100
+    with open(rep / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["method"] for r in rows} == {"egmnet_dt", "nn"} and {r["set"] for r in rows} == {"1", "2", "3", "4", "all"}
+    for r in rows:
+        for k in ("acc_gt", "acc_det", "ap50", "miou_det", "miou_gt"):
+            assert 0.0 <= float(r[k]) <= 1.0, (k, r[k])
+        assert float(r["latency_ms"]) > 0
+    allrow = next(r for r in rows if r["method"] == "egmnet_dt" and r["set"] == "all")
+    assert int(allrow["pairs"]) == 8
+    assert float(allrow["acc_gt"]) > 0.3
+    assert float(allrow["gate_p_true"]) > float(allrow["gate_p_wrong"]) + 0.2  # the gate learned something
+    assert "| egmnet_dt | 1 |" in (rep / "results.md").read_text()
+    import cv2
+
+    assert cv2.imread(str(rep / "results.png")).shape[:2] == (400, 640)
+
+
+def test_resume_continues_exactly(run, tmp_path):
+    from objcd_ros.train.checkpoint import read_checkpoint
+    from objcd_ros.train.config import TrainConfig
+    from objcd_ros.train.loop import train
+
+    cfg = TrainConfig.from_file(CI)
+    cfg.train_data, cfg.val_data = str(run / "data" / "train"), None
+    cfg.steps, cfg.checkpoint_every = 6, 3
+    a = train(cfg, tmp_path / "a", progress=False)
+    train(cfg, tmp_path / "b", progress=False, max_steps=4)  # "interrupted" after step 4
+    b = train(cfg, tmp_path / "b", resume=True, progress=False)
+    ta, _ = read_checkpoint(a["checkpoint"])
+    tb, _ = read_checkpoint(b["checkpoint"])
+    assert ta.keys() == tb.keys() and any(k.startswith("optim.") for k in ta)
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def test_load_default_fails_clearly_without_shipped_files(tmp_path):
+    from objcd_ros.model import load_default
+
+    with pytest.raises(FileNotFoundError, match="no shipped default model"):
+        load_default(tmp_path)
+
+
+def test_shipped_model_is_package_data():
+    from setuptools import distutils  # noqa: F401  (setuptools' bundled distutils)
+    from distutils.core import run_setup
+    import os
+
+    cwd = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        dist = run_setup(str(ROOT / "setup.py"), stop_after="init")
+    finally:
+        os.chdir(cwd)
+    assert "models/*.safetensors" in dist.package_data["objcd_ros"]
+    assert "models/*.yaml" in dist.package_data["objcd_ros"]
+    from objcd_ros.model import default_weights_path
+
+    p = default_weights_path()
+    assert p.parent == ROOT / "objcd_ros" / "models" or p.parent.name == "models"
+    if p.is_file():  # once the trained model is committed, it must load
+        from objcd_ros.model import load_default
+
+        assert p.stat().st_size <= 20e6 and load_default().cfg.method == "egmnet_dt"
