@@ -157,3 +157,23 @@ def test_training_graphs_get_jitter_and_false_positives():
     assert torch.equal(clean[0], again[0])  # seeded
     plain = OBJCDNet(dataclasses.replace(cfg, train_box_jitter=0.0, train_false_positives=0.0))
     assert torch.equal(plain._graph_boxes(boxes, torch.tensor([0, 1]), (96, 160), np.random.default_rng(0))[0], boxes)
+
+
+def test_mobilenet_v2_fpn_uses_strides_8_16_32_and_small_heads():
+    from objcd_ros.model import OBJCDNet
+
+    model = OBJCDNet(ModelConfig(backbone="mobilenet_v2_imagenet", min_size=128, max_size=256),
+                     load_pretrained=False)
+    bb = model.detector.rcnn.backbone
+    feats = bb(torch.rand(1, 3, 128, 256))
+    assert [tuple(v.shape[-2:]) for v in feats.values()] == [(16, 32), (8, 16), (4, 8), (2, 4)]
+    assert bb.out_channels == 96
+    assert min(s[0] for s in model.detector.rcnn.rpn.anchor_generator.sizes) == 16
+    assert sum(p.numel() for p in model.parameters()) < 5e6  # torchvision's default heads: 19.2 M
+    frozen = [p.requires_grad for p in bb.body[0].parameters()]
+    assert frozen and not any(frozen)
+    assert any(p.requires_grad for p in bb.body[10].parameters())
+    from torchvision.ops.misc import FrozenBatchNorm2d
+
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in bb.body.modules())
+    assert any(isinstance(m, FrozenBatchNorm2d) for m in bb.body.modules())

@@ -42,6 +42,9 @@ class DetectorPass:
         return boxes * s
 
 
+SMALL_HEADS = ("tiny", "mobilenet_v2_imagenet")  # 256-wide box head, fewer proposals (CPU-sized)
+
+
 def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
     """The torchvision detector for a config (num_classes = len(classes) + background)."""
     backbone, sizes, ratios = build_backbone(cfg.backbone, tiny_channels=cfg.tiny_channels,
@@ -54,7 +57,7 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
               rpn_anchor_generator=AnchorGenerator(sizes, ratios))
     names = [str(k) for k in range(len(sizes) - 1)]  # pooled levels (not the extra "pool")
     kw["box_roi_pool"] = MultiScaleRoIAlign(names, output_size=7, sampling_ratio=2)
-    if cfg.backbone == "tiny":
+    if cfg.backbone in SMALL_HEADS:
         rep = 256
         kw.update(box_head=TwoMLPHead(C * 49, rep), box_predictor=FastRCNNPredictor(rep, num_classes),
                   rpn_pre_nms_top_n_train=600, rpn_post_nms_top_n_train=300,
@@ -64,7 +67,7 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
         kw.update(num_classes=num_classes, rpn_post_nms_top_n_test=cfg.proposals)
     if cfg.segnet:
         kw["mask_roi_pool"] = MultiScaleRoIAlign(names, output_size=14, sampling_ratio=2)
-        if cfg.backbone == "tiny":
+        if cfg.backbone in SMALL_HEADS:
             kw["mask_head"] = MaskRCNNHeads(C, (C, C), 1)
             kw["mask_predictor"] = MaskRCNNPredictor(C, C, num_classes)
         return MaskRCNN(backbone, **kw)

@@ -40,6 +40,7 @@ class TrainConfig:
     log_every: int = 10
     val_every: int = 0  # steps between validation losses (0: only at the end)
     val_pairs: int = 16
+    max_minutes: float = 0.0  # stop (with a checkpoint) after this much wall time in one invocation (0: off)
     seed: int = 0
     threads: int = 1
     workers: int = 0  # DataLoader worker processes

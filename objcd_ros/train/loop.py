@@ -168,6 +168,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
                 log.write({"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": "val",
                            **{k: v[k] for k in v}})
             now = time.perf_counter()
+            if cfg.max_minutes > 0 and now - t0 >= 60 * cfg.max_minutes:
+                end = step  # wall-time budget spent: checkpoint and stop
             if step % cfg.checkpoint_every == 0 or now - last_ckpt_time >= 60 * cfg.checkpoint_minutes or step == end:
                 ckpt = save_checkpoint(run_dir, model, opt, step, cfg.to_dict(), keep=cfg.keep_checkpoints)
                 last_ckpt_time = now
