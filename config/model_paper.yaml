@@ -19,6 +19,8 @@ tau: 50.0                    # softmax temperature of L_gm
 gamma: 0.5                   # matching confidence threshold
 confidence: gate             # what gamma thresholds: gate = calibrated p_ij (ours, absolute) | softmax = min(row, col softmax of tau*S) | raw = S
 gate_negatives: 3            # gate BCE negatives: top-k wrong candidates per matched object
+position_prior: none           # ours: homography = rotation homography H = K1 R K0^-1 as a position prior at small baselines
+homography_max_baseline: 0.5  # metres; larger baselines use the epipolar term alone
 epipolar_norm: box_j         # D normalised by box j (paper's text) | box_i (residual lies in image 0)
 normalization: none          # none (paper: no bistochastic step) | sinkhorn_dustbin (our extension)
 sinkhorn_iterations: 20

@@ -89,7 +89,7 @@ def test_gate_targets_and_loss_train_a_calibrated_gate():
     for _ in range(200):
         opt.zero_grad()
         loss = gate_loss(gate.logits(cos), pos, neg)
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         loss.backward()
         opt.step()
     p = torch.sigmoid(gate.logits(cos))
@@ -177,3 +177,33 @@ def test_mobilenet_v2_fpn_uses_strides_8_16_32_and_small_heads():
 
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in bb.body.modules())
     assert any(isinstance(m, FrozenBatchNorm2d) for m in bb.body.modules())
+
+
+def test_rotation_homography_prior_disambiguates_a_standing_camera():
+    """Zero baseline: F = 0 and appearance ties; only the homography prior places the objects."""
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    yaw = np.deg2rad(5.0)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]
+    from objcd_ros.model.matching import homography_distance, rotation_homography
+
+    H = torch.as_tensor(rotation_homography(K, K, T, max_baseline=0.1))
+    assert rotation_homography(K, K, np.block([[T[:3, :3], np.ones((3, 1))], [np.zeros((1, 3)), 1]]), 0.1) is None
+    kb = torch.tensor([[60.0, 100, 80, 120], [200, 100, 220, 120]], dtype=torch.float64)
+    c = torch.cat([(kb[:, :2] + kb[:, 2:]) / 2, torch.ones(2, 1, dtype=torch.float64)], 1) @ H.t()
+    c = c[:, :2] / c[:, 2:]
+    lb = torch.cat([c - 10, c + 10], 1)[[1, 0]]  # live 0 is keyframe 1 and vice versa
+    Dh = homography_distance(H, kb, lb)
+    assert Dh[0, 1] < 1e-6 and Dh[1, 0] < 1e-6 and Dh[0, 0] > 5 and Dh[1, 1] > 5
+    feat = torch.ones(2, 4, dtype=torch.float64)
+    e = torch.tensor([[0, 1], [1, 0]])
+    g1 = ObjectGraph(kb, feat, e, torch.ones(2, 4, dtype=torch.float64))
+    g2 = ObjectGraph(lb, feat.clone(), e, torch.ones(2, 4, dtype=torch.float64))
+    F0 = torch.zeros(3, 3, dtype=torch.float64)
+    on = GraphMatcher(4, method="egmnet_dt", position_prior="homography").double()
+    off = GraphMatcher(4, method="egmnet_dt").double()
+    assert torch.allclose(off(g1, g2, F0, H).S, torch.ones(2, 2, dtype=torch.float64))  # a tie without it
+    out = on(g1, g2, F0, H)
+    pairs = mutual_matches(out.S, 0.5, match_confidence(out.S, "gate", P=out.P))[0]
+    assert pairs.tolist() == [[0, 1], [1, 0]]
+    assert out.P[0, 1] > out.P[0, 0]

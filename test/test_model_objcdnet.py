@@ -131,8 +131,10 @@ def test_every_method_runs(pair, method):
 @pytest.mark.parametrize("normalization", ["none", "sinkhorn_dustbin"])
 def test_gradients_reach_every_learnable_part(pair, normalization):
     torch.manual_seed(0)
-    model = OBJCDNet(small_cfg(normalization=normalization)).train()
-    losses = model([pair, make_pair(1)])
+    model = OBJCDNet(small_cfg(normalization=normalization, position_prior="homography")).train()
+    p2 = make_pair(1)
+    p2["H"], p2["baseline"] = torch.as_tensor(np.diag([1.0, 1.0, 1.0])), 0.0  # position prior on one pair
+    losses = model([pair, p2])
     for k in ("loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_reg", "loss_gm", "loss_cd"):
         assert torch.isfinite(losses[k]), k
     assert torch.allclose(losses["loss"], sum(v for k, v in losses.items() if k != "loss"))

@@ -38,6 +38,12 @@ def training_pair(sample: Any) -> Dict[str, Any]:
         "F": torch.as_tensor(np.asarray(F, np.float64)),
         "matches": torch.as_tensor(matches), "unchanged": torch.as_tensor((~changed).astype(np.float32)),
     }
+    T = getattr(sample, "T_0to1", None)
+    if T is not None:  # rotation homography and baseline, for the optional position prior
+        from .matching import rotation_homography
+
+        out["H"] = torch.as_tensor(rotation_homography(sample.K0, sample.K1, T))
+        out["baseline"] = float(np.linalg.norm(np.asarray(T, np.float64)[:3, 3]))
     for v, side in ((0, "keyframe"), (1, "live")):
         inst = getattr(sample, f"instances{v}", None)
         ids = getattr(sample, f"ids{v}", None)

@@ -22,6 +22,7 @@ FEATURE_NORMS = ("l2", "none")
 CONFIDENCES = ("gate", "softmax", "raw")
 #: whose box normalises the epipolar residual in D: box j (the paper's text) or box i (image 0's box)
 EPIPOLAR_NORMS = ("box_j", "box_i")
+POSITION_PRIORS = ("none", "homography")
 
 
 @dataclass
@@ -51,6 +52,10 @@ class ModelConfig:
     # calibrated probability (ours) | "softmax" min(R12, R21) of tau*S | "raw" S (both relative)
     confidence: str = "gate"
     gate_negatives: int = 3  # wrong candidates per matched object used as gate negatives (top-k)
+    # position prior beyond the paper: "homography" uses H = K1 R K0^-1 (given with the pair) when the
+    # baseline is at most homography_max_baseline metres, with a learned weight; "none" = the paper
+    position_prior: str = "none"
+    homography_max_baseline: float = 0.5
     epipolar_norm: str = "box_j"  # D normalised by box j's size (paper's text) | "box_i" (residual in image 0)
     normalization: str = "none"  # "none" (paper) | "sinkhorn_dustbin" (our extension)
     sinkhorn_iterations: int = 20
@@ -77,6 +82,8 @@ class ModelConfig:
             raise ValueError(f"feature_norm must be one of {FEATURE_NORMS}, got {self.feature_norm!r}")
         if self.confidence not in CONFIDENCES:
             raise ValueError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
+        if self.position_prior not in POSITION_PRIORS:
+            raise ValueError(f"position_prior must be one of {POSITION_PRIORS}, got {self.position_prior!r}")
         if self.epipolar_norm not in EPIPOLAR_NORMS:
             raise ValueError(f"epipolar_norm must be one of {EPIPOLAR_NORMS}, got {self.epipolar_norm!r}")
         if isinstance(self.mu, str):

@@ -5,10 +5,12 @@ softmax over a row), so a lone unrelated pair always clears the threshold. The g
 decides existence per candidate pair with a probability that does not depend on
 the other objects of the scene::
 
-    p_ij = sigmoid(w_a cos(x_i, x_j) + w_e log W_ij + b)
+    p_ij = sigmoid(w_a cos(x_i, x_j) + w_e log W_ij + w_h log W^H_ij + b)
 
 with the unit-length attended features x and the epipolar weight W (log W =
--D^2 / 2 mu^2, so w_e scales the geometric evidence). The paper's assignment is
+-D^2 / 2 mu^2, so w_e scales the geometric evidence) and, when the baseline is
+small and the poses known, the rotation-homography position prior W^H (see
+``matching.homography_distance``). The paper's assignment is
 kept (mutual argmax on S); gamma = 0.5 then thresholds a real probability. It is
 trained with a class-balanced binary cross entropy: positives are the true pairs,
 negatives every candidate of an unmatched object and the top-k wrong candidates
@@ -27,20 +29,23 @@ LOG_W_FLOOR = -20.0  # log W is clamped here: a pair 6 mu off its epipolar line 
 class MatchGate(nn.Module):
     """``logits(cos, log_w)`` and ``forward`` -> probabilities; three scalars."""
 
-    def __init__(self, w_a: float = 10.0, w_e: float = 1.0, b: float = -5.0) -> None:
+    def __init__(self, w_a: float = 10.0, w_e: float = 1.0, b: float = -5.0, w_h: float = 1.0) -> None:
         super().__init__()
         self.w_a = nn.Parameter(torch.tensor(float(w_a)))
         self.w_e = nn.Parameter(torch.tensor(float(w_e)))
         self.b = nn.Parameter(torch.tensor(float(b)))
+        self.w_h = nn.Parameter(torch.tensor(float(w_h)))
 
-    def logits(self, cos: Tensor, log_w: Optional[Tensor] = None) -> Tensor:
+    def logits(self, cos: Tensor, log_w: Optional[Tensor] = None, log_wh: Optional[Tensor] = None) -> Tensor:
         z = self.w_a * cos + self.b
         if log_w is not None:
             z = z + self.w_e * log_w.to(z.dtype).clamp_min(LOG_W_FLOOR)
+        if log_wh is not None:
+            z = z + self.w_h * log_wh.to(z.dtype).clamp_min(LOG_W_FLOOR)
         return z
 
-    def forward(self, cos: Tensor, log_w: Optional[Tensor] = None) -> Tensor:
-        return torch.sigmoid(self.logits(cos, log_w))
+    def forward(self, cos: Tensor, log_w: Optional[Tensor] = None, log_wh: Optional[Tensor] = None) -> Tensor:
+        return torch.sigmoid(self.logits(cos, log_w, log_wh))
 
 
 def gate_targets(n: int, m: int, matches: Tensor, scores: Tensor, k: int = 3) -> tuple:

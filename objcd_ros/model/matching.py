@@ -98,6 +98,34 @@ def epipolar_distance(F: Tensor, boxes1: Tensor, boxes2: Tensor, norm: str = "bo
     return torch.where((norm2 > 0)[None, :], D, torch.zeros_like(D))
 
 
+def rotation_homography(K0, K1, T_0to1, max_baseline: float = float("inf")):
+    """``H = K1 R K0^-1`` (numpy 3x3) mapping keyframe pixels to live pixels when the
+    camera only rotated; None when the baseline ``|t|`` exceeds ``max_baseline``."""
+    import numpy as np
+
+    T = np.asarray(T_0to1, np.float64)
+    if not np.linalg.norm(T[:3, 3]) <= max_baseline:
+        return None
+    return np.asarray(K1, np.float64) @ T[:3, :3] @ np.linalg.inv(np.asarray(K0, np.float64))
+
+
+def homography_distance(H: Tensor, boxes1: Tensor, boxes2: Tensor, norm: str = "box_j") -> Tensor:
+    """(n, m) distance between keyframe box centres moved by H and live box centres,
+    normalised per axis by box j's size (``box_j``) or box i's (``box_i``), like D."""
+    H = torch.as_tensor(H, dtype=boxes1.dtype, device=boxes1.device)
+    c1 = (boxes1[:, :2] + boxes1[:, 2:]) * 0.5
+    p = torch.cat([c1, c1.new_ones((len(c1), 1))], 1) @ H.t()
+    z = p[:, 2:3]
+    p = p[:, :2] / torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
+    c2 = (boxes2[:, :2] + boxes2[:, 2:]) * 0.5
+    diff = p[:, None, :] - c2[None, :, :]  # (n, m, 2)
+    wh = (boxes2 if norm == "box_j" else boxes1)
+    wh = (wh[:, 2:] - wh[:, :2]).clamp(min=1.0)
+    wh = wh[None, :, :] if norm == "box_j" else wh[:, None, :]
+    D = ((diff / wh) ** 2).sum(2).sqrt()
+    return torch.where(z[:, :1] > 0, D, torch.full_like(D, 1e3))  # behind the camera: far away
+
+
 class GraphMatcher(nn.Module):
     """S = GraphMatch(Mp, Me) for the selected method, plus the match gate.
 
@@ -126,6 +154,8 @@ class GraphMatcher(nn.Module):
         self.feature_norm, self.edge_balance = cfg.feature_norm, bool(cfg.edge_balance)
         self.edge_affinity = EdgeAffinity(edge_channels)
         self.gate = MatchGate()
+        # learned weight of the rotation-homography position prior in Mp (beyond the paper)
+        self.position_weight = nn.Parameter(torch.tensor(1.0))
         if cfg.normalization == "sinkhorn_dustbin":
             # logits are the gate's (an O(1) scale that Adam moves), so is the bin score
             self.bin_score = nn.Parameter(torch.tensor(0.0))
@@ -156,17 +186,34 @@ class GraphMatcher(nn.Module):
             return torch.log(W.clamp_min(1e-30)).clamp_min(LOG_W_FLOOR)
         return (-(D ** 2) / (2.0 * float(self.mu) ** 2)).clamp_min(LOG_W_FLOOR)
 
-    def gate_logits(self, g1: ObjectGraph, g2: ObjectGraph, D: Optional[Tensor], W: Optional[Tensor]) -> Tensor:
+    def position_log_weight(self, g1: ObjectGraph, g2: ObjectGraph, H: Optional[Tensor]) -> Optional[Tensor]:
+        """log W^H = -D_H^2 / 2 mu^2 of the rotation-homography prior, or None (off / no H)."""
+        if H is None or self.cfg.position_prior != "homography" or g1.num_nodes == 0 or g2.num_nodes == 0:
+            return None
+        mu = 2.0 if isinstance(self.mu, str) else float(self.mu)
+        Dh = homography_distance(torch.as_tensor(H, dtype=torch.float64), g1.boxes.detach().double(),
+                                 g2.boxes.detach().double(), self.cfg.epipolar_norm)
+        return (-(Dh ** 2) / (2.0 * mu * mu)).clamp_min(LOG_W_FLOOR).to(g1.node_feat.dtype)
+
+    def gate_logits(self, g1: ObjectGraph, g2: ObjectGraph, D: Optional[Tensor], W: Optional[Tensor],
+                    log_wh: Optional[Tensor] = None) -> Tensor:
         a1 = g1.node_feat if g1.appearance is None else g1.appearance
         a2 = g2.node_feat if g2.appearance is None else g2.appearance
         if a1.shape[0] == 0 or a2.shape[0] == 0:
             return a1.new_zeros((a1.shape[0], a2.shape[0])) + 0.0 * self.gate.b
         cos = nn.functional.normalize(a1, dim=1) @ nn.functional.normalize(a2, dim=1).t()
-        return self.gate.logits(cos, self.log_weight(D, W))
+        return self.gate.logits(cos, self.log_weight(D, W), log_wh)
 
-    def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None) -> MatchOutput:
+    def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None,
+                H: Optional[Tensor] = None) -> MatchOutput:
+        """``H``: rotation homography keyframe -> live (small baselines, ``position_prior``)."""
         D, W = self.epipolar(g1, g2, F)
-        Mp = node_affinity(self._norm(g1.node_feat), self._norm(g2.node_feat), W)
+        log_wh = self.position_log_weight(g1, g2, H)
+        Wn = W
+        if log_wh is not None:  # position prior: (W^H) ** w_p with a learned weight w_p
+            wh = torch.exp(self.position_weight.clamp_min(0.0) * log_wh)
+            Wn = wh if W is None else W * wh
+        Mp = node_affinity(self._norm(g1.node_feat), self._norm(g2.node_feat), Wn)
         if METHODS[self.method][1]:
             Me = self.edge_affinity(self._norm(g1.edge_feat), self._norm(g2.edge_feat))
             if self.edge_balance and Me.numel():
@@ -177,7 +224,7 @@ class GraphMatcher(nn.Module):
         else:
             v = Mp
         S = _max_normalize(v)
-        z = self.gate_logits(g1, g2, D, W)
+        z = self.gate_logits(g1, g2, D, W, log_wh)
         out = MatchOutput(S=S, D=D, W=W, gate_logits=z, P=torch.sigmoid(z))
         if self.normalization == "sinkhorn_dustbin":
             out.log_assignment = log_sinkhorn_dustbin(z + self.dustbin_s_weight * S, self.bin_score,

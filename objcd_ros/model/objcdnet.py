@@ -183,7 +183,9 @@ class OBJCDNet(nn.Module):
                 b, lab = self._graph_boxes(t["boxes"], t["labels"], dpass.original_sizes[2 * k + s], rng)
                 views.append(self._encode(dpass, 2 * k + s, b, lab, torch.ones(len(lab)), backbone_grad))
             F = p.get("F")
-            out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F))
+            H = p.get("H") if float(p.get("baseline", float("inf"))) <= self.cfg.homography_max_baseline else None
+            out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F),
+                               None if H is None else torch.as_tensor(H))
             matches = torch.as_tensor(p["matches"], dtype=torch.long).reshape(-1, 2)
             l_gm, l_gate = self._matching_losses(out, matches)
             gm.append(l_gm)
@@ -227,19 +229,24 @@ class OBJCDNet(nn.Module):
             return self._encode(dpass, 0, b, l, s)
 
     def infer(self, live_image: Union[ImageLike, EncodedView], keyframe: Union[ImageLike, EncodedView],
-              F: Optional[np.ndarray]) -> ChangeResult:
+              F: Optional[np.ndarray], H: Optional[np.ndarray] = None) -> ChangeResult:
         """Changes between a live frame and a map keyframe (image or its ``encode`` result).
 
         F (3, 3) with ``x_live^T F x_keyframe = 0``; None disables the epipolar term.
+        ``H`` (3, 3): the rotation homography keyframe -> live pixels, for the optional
+        position prior (pass it when the poses are known and the baseline is small, see
+        ``matching.rotation_homography``); ignored unless ``position_prior: homography``.
         """
         lv = live_image if isinstance(live_image, EncodedView) else self.encode(live_image)
         kv = keyframe if isinstance(keyframe, EncodedView) else self.encode(keyframe)
         with self._eval():
-            return self._compare(kv, lv, F)
+            return self._compare(kv, lv, F, H)
 
-    def _compare(self, kv: EncodedView, lv: EncodedView, F: Optional[np.ndarray]) -> ChangeResult:
+    def _compare(self, kv: EncodedView, lv: EncodedView, F: Optional[np.ndarray],
+                 H: Optional[np.ndarray] = None) -> ChangeResult:
         Ft = None if F is None else torch.as_tensor(np.asarray(F, np.float64))
-        out = self.matcher(kv.graph, lv.graph, Ft)
+        Ht = None if H is None else torch.as_tensor(np.asarray(H, np.float64))
+        out = self.matcher(kv.graph, lv.graph, Ft, Ht)
         pairs, conf = self._match(out)
         ch = self.change_net(kv.O[pairs[:, 0]], lv.O[pairs[:, 1]])
         changed = ch.distance > self.cfg.change_threshold

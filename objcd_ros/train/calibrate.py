@@ -16,10 +16,12 @@ from ..model.gate import LOG_W_FLOOR, gate_loss, gate_targets
 
 @torch.no_grad()
 def gate_features(model, samples: Iterable) -> tuple:
-    """(cos, log_w, pos, neg) flattened over the candidate pairs of every sample."""
+    """(cos, log_w, position offset, pos, neg) flattened over the candidate pairs of every sample."""
     from ..geometry import fundamental_from_poses
 
-    cos_l, lw_l, pos_l, neg_l = [], [], [], []
+    from ..model.matching import rotation_homography
+
+    cos_l, lw_l, off_l, pos_l, neg_l = [], [], [], [], []
     k = model.cfg.gate_negatives
     for s in samples:
         kv = model.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
@@ -35,27 +37,31 @@ def gate_features(model, samples: Iterable) -> tuple:
         cos = a1 @ a2.t()
         lw = mt.log_weight(D, W)
         lw = torch.zeros_like(cos) if lw is None else lw.to(cos.dtype)
-        z = mt.gate.logits(cos, None if D is None else lw)
+        H = None if s.T_0to1 is None else rotation_homography(s.K0, s.K1, s.T_0to1, model.cfg.homography_max_baseline)
+        lwh = mt.position_log_weight(kv.graph, lv.graph, None if H is None else torch.as_tensor(H))
+        off = torch.zeros_like(cos) if lwh is None else mt.gate.w_h.detach() * lwh.to(cos.dtype)
+        z = mt.gate.logits(cos, None if D is None else lw) + off
         pos, neg = gate_targets(n, m, torch.as_tensor(s.matches).reshape(-1, 2), z, k)
         cos_l.append(cos.flatten())
         lw_l.append(lw.flatten())
+        off_l.append(off.flatten())
         pos_l.append(pos.flatten())
         neg_l.append(neg.flatten())
     if not cos_l:
         raise ValueError("no validation pair with objects in both views to calibrate the gate on")
-    return torch.cat(cos_l), torch.cat(lw_l), torch.cat(pos_l), torch.cat(neg_l)
+    return torch.cat(cos_l), torch.cat(lw_l), torch.cat(off_l), torch.cat(pos_l), torch.cat(neg_l)
 
 
 def calibrate_gate(model, samples: Iterable, steps: int = 300) -> dict:
     """Refit ``model.matcher.gate`` in place; returns before/after balanced losses and the scalars."""
-    cos, lw, pos, neg = gate_features(model, samples)
+    cos, lw, off, pos, neg = gate_features(model, samples)
     g = model.matcher.gate
     uses_e = model.matcher.uses_epipolar
     params = torch.nn.Parameter(torch.stack([g.w_a.detach(), g.w_e.detach(), g.b.detach()]).clone())
     opt = torch.optim.Adam([params], lr=0.05)
 
     def loss_of(p: torch.Tensor) -> torch.Tensor:
-        z = p[0] * cos + p[2] + (p[1] * lw.clamp_min(LOG_W_FLOOR) if uses_e else 0.0)
+        z = p[0] * cos + p[2] + off + (p[1] * lw.clamp_min(LOG_W_FLOOR) if uses_e else 0.0)
         return gate_loss(z, pos, neg)
 
     before = float(loss_of(params).detach())

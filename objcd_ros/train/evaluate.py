@@ -57,6 +57,15 @@ def _F(s) -> Optional[np.ndarray]:
     return None if s.T_0to1 is None else fundamental_from_poses(s.K0, s.K1, s.T_0to1)
 
 
+def _H(s, cfg) -> Optional[np.ndarray]:
+    """The rotation homography when the pose is known and the baseline small (position prior)."""
+    from ..model.matching import rotation_homography
+
+    if cfg.position_prior != "homography" or s.T_0to1 is None:
+        return None
+    return rotation_homography(s.K0, s.K1, s.T_0to1, cfg.homography_max_baseline)
+
+
 def detected_matching_counts(pred: np.ndarray, a0: np.ndarray, a1: np.ndarray, gt: np.ndarray,
                              n: int, m: int) -> tuple:
     """(correct, total) pairs with detections mapped to ground truth (a0, a1: det -> gt or -1).
@@ -113,14 +122,14 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     for idx in tqdm(indices, desc=label or cfg.method, unit="pair", disable=not progress, file=sys.stderr):
         s = ds[idx]
         rec = ds.records[idx]
-        F = _F(s)
+        F, H = _F(s), _H(s, cfg)
         n, m = len(s.boxes0), len(s.boxes1)
         for key in (s.set_id, "all"):
             per[key]["pairs"] += 1
         # ground-truth boxes
         kv = model.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
         lv = model.encode(s.image1, boxes=s.boxes1, labels=s.labels1)
-        r = model.infer(lv, kv, F)
+        r = model.infer(lv, kv, F, H)
         c, t = matching_counts(r.matches, s.matches, n, m)
         P = r.extras.get("P")
         gt_mask = np.zeros((n, m), bool)
@@ -143,7 +152,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             rh.score_thresh = old
         kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
         ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
-        rd = model.infer(ld, kd, F)
+        rd = model.infer(ld, kd, F, H)
         a0 = assign_detections(rd.keyframe.boxes, rd.keyframe.scores, s.boxes0)
         a1 = assign_detections(rd.live.boxes, rd.live.scores, s.boxes1)
         cd, td = detected_matching_counts(rd.matches, a0, a1, s.matches, n, m)
@@ -171,7 +180,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             d["change"].update(pc1, a1, ch1, oov1)
         if len(per[s.set_id]["lat"]) < LATENCY_PAIRS:
             t0 = time.perf_counter()
-            model.infer(s.image1, s.image0, F)
+            model.infer(s.image1, s.image0, F, H)
             dt = (time.perf_counter() - t0) * 1000.0
             per[s.set_id]["lat"].append(dt)
             per["all"]["lat"].append(dt)
