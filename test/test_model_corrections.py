@@ -207,3 +207,26 @@ def test_rotation_homography_prior_disambiguates_a_standing_camera():
     pairs = mutual_matches(out.S, 0.5, match_confidence(out.S, "gate", P=out.P))[0]
     assert pairs.tolist() == [[0, 1], [1, 0]]
     assert out.P[0, 1] > out.P[0, 0]
+
+
+def test_segnet_change_masks_use_the_full_resolution_mask():
+    from objcd_ros.model import OBJCDNet
+    from objcd_ros.model.masks import paste_masks
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(classes=["a"], segnet=True, min_size=96, max_size=160, tiny_channels=[8, 16, 16, 32, 32],
+                      tiny_fpn_channels=32, change_hidden=8)
+    model = OBJCDNet(cfg)
+    img = (np.random.default_rng(0).random((96, 160, 3)) * 255).astype(np.uint8)
+    boxes = np.array([[10.0, 10, 70, 80]], np.float32)
+    kv = model.encode(img, boxes=boxes)
+    lv = model.encode(img, boxes=np.zeros((0, 4), np.float32))
+    assert kv.mask.shape == (1, 28, 28) and kv.alpha.shape == (1, 7, 7)
+    fine = torch.zeros(1, 28, 28)
+    fine[0, :, ::4] = 1.0  # thin stripes: lost at 7x7
+    kv.mask = fine
+    kv.alpha = torch.nn.functional.adaptive_avg_pool2d(fine[:, None], 7)[:, 0]
+    r = model.infer(lv, kv, None)  # the keyframe object is unmatched: its mask is pasted
+    expect = paste_masks(kv.mask, kv.boxes, (96, 160), cfg.mask_threshold)
+    coarse = paste_masks(kv.alpha, kv.boxes, (96, 160), cfg.mask_threshold)
+    assert np.array_equal(r.keyframe_mask, expect) and not np.array_equal(expect, coarse)

@@ -126,17 +126,22 @@ class ObjectDetector(nn.Module):
         return pool(feats, [dpass.scale_boxes(index, boxes.float())], [dpass.image_sizes[index]])
 
     def mask_attention(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
-                       size: int = 7) -> Tensor:
-        """OBJ-CDSegNet: the mask branch's mask of each box's class, pooled to size x size and
-        normalised to sum 1 (the replacement of alpha). (N, size, size)."""
+                       size: int = 7) -> Tuple[Tensor, Tensor]:
+        """OBJ-CDSegNet: the mask branch's mask of each box's class.
+
+        Returns (alpha, mask): alpha (N, size, size) pooled to the RoI grid and
+        normalised to sum 1 (the replacement of the object attention, for pooling the
+        7x7 features) and the mask at its own resolution (N, 28, 28) in [0, 1], which
+        the change masks use (pooling it to 7x7 would throw the finer mask away).
+        """
         rh = self.rcnn.roi_heads
         if not rh.has_mask():
             raise ValueError("mask attention needs the Mask R-CNN detector (segnet: true)")
         if boxes.shape[0] == 0:
-            return boxes.new_zeros((0, size, size))
+            return boxes.new_zeros((0, size, size)), boxes.new_zeros((0, 28, 28))
         feats = OrderedDict((k, v[index:index + 1]) for k, v in dpass.features.items())
         x = rh.mask_roi_pool(feats, [dpass.scale_boxes(index, boxes.float())], [dpass.image_sizes[index]])
         logits = rh.mask_predictor(rh.mask_head(x))  # (N, classes, 28, 28)
-        m = torch.sigmoid(logits[torch.arange(len(labels)), labels.long() + 1])
-        m = Fn.adaptive_avg_pool2d(m[:, None], size)[:, 0]
-        return m / m.sum((1, 2), keepdim=True).clamp_min(1e-12)
+        full = torch.sigmoid(logits[torch.arange(len(labels)), labels.long() + 1])
+        m = Fn.adaptive_avg_pool2d(full[:, None], size)[:, 0]
+        return m / m.sum((1, 2), keepdim=True).clamp_min(1e-12), full

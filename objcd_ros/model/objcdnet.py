@@ -59,6 +59,7 @@ class EncodedView:
     O: Tensor
     alpha: Tensor
     graph: ObjectGraph
+    mask: Optional[Tensor] = None  # OBJ-CDSegNet: the mask branch's (N, 28, 28) masks for the change masks
 
     def detections(self, class_names: Sequence[str]) -> Detections:
         return Detections(self.boxes.detach().cpu().numpy().astype(np.float32),
@@ -84,8 +85,9 @@ class OBJCDNet(nn.Module):
         boxes = boxes.float().reshape(-1, 4)
         H, W = dpass.original_sizes[index]
         O = _scale_grad(self.detector.roi_features(dpass, index, boxes), backbone_grad)
+        mask = None
         if self.attention is None:
-            alpha = self.detector.mask_attention(dpass, index, boxes, labels)
+            alpha, mask = self.detector.mask_attention(dpass, index, boxes, labels)
             attended = torch.einsum("nhw,nchw->nc", alpha, O)
         else:
             alpha, attended = self.attention(O)
@@ -98,7 +100,7 @@ class OBJCDNet(nn.Module):
         h = _scale_grad(self.detector.roi_features(dpass, index, union), backbone_grad).mean((2, 3))  # union box
         graph = ObjectGraph(boxes, node_feat, torch.as_tensor(directed, device=boxes.device), torch.cat([h, h], 0),
                             appearance=attended)
-        return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph)
+        return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph, mask)
 
     def _matching_losses(self, out: MatchOutput, matches: Tensor) -> Tuple[Tensor, Tensor]:
         """(L_gm, L_gate); the dustbin variant's NLL replaces both."""
@@ -304,13 +306,25 @@ class OBJCDNet(nn.Module):
         ml, mk = set(pairs[:, 1].tolist()), set(pairs[:, 0].tolist())
         un_l = torch.tensor([j for j in range(len(lv.boxes)) if j not in ml], dtype=torch.long)
         un_k = torch.tensor([i for i in range(len(kv.boxes)) if i not in mk], dtype=torch.long)
-        live_maps = torch.cat([lv.alpha[pairs[ck, 1]] * ch.beta2[ck], lv.alpha[un_l]])
+        live_maps = torch.cat([_object_maps(lv, pairs[ck, 1], ch.beta2[ck]), _object_maps(lv, un_l)])
         live_boxes = torch.cat([lv.boxes[pairs[ck, 1]], lv.boxes[un_l]])
-        key_maps = torch.cat([kv.alpha[pairs[ck, 0]] * ch.beta1[ck], kv.alpha[un_k]])
+        key_maps = torch.cat([_object_maps(kv, pairs[ck, 0], ch.beta1[ck]), _object_maps(kv, un_k)])
         key_boxes = torch.cat([kv.boxes[pairs[ck, 0]], kv.boxes[un_k]])
         t = self.cfg.mask_threshold
         return (paste_masks(live_maps, live_boxes, lv.image_size, t),
                 paste_masks(key_maps, key_boxes, kv.image_size, t))
+
+
+def _object_maps(view: EncodedView, idx: Tensor, beta: Optional[Tensor] = None) -> Tensor:
+    """Per-object mask maps: alpha (7x7) or, with OBJ-CDSegNet, the 28x28 mask; times the
+    change attention beta (upsampled to the map's size) for changed pairs."""
+    maps = view.alpha[idx] if view.mask is None else view.mask[idx]
+    if beta is not None and len(idx):
+        if beta.shape[-2:] != maps.shape[-2:]:
+            beta = torch.nn.functional.interpolate(beta[:, None], size=maps.shape[-2:], mode="bilinear",
+                                                   align_corners=False)[:, 0]
+        maps = maps * beta
+    return maps
 
 
 def _scale_grad(x: Tensor, scale: float) -> Tensor:
