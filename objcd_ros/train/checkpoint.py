@@ -94,15 +94,24 @@ def model_from_checkpoint(path: Union[str, Path]):
     cfg = ModelConfig.from_dict(json.loads(meta["model_config"]))
     model = OBJCDNet(cfg, load_pretrained=False)
     state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-    model.load_state_dict(state, strict=True)
+    _load_state(model, state, path)
     return model, tensors, meta
+
+
+def _load_state(model, state: Dict[str, torch.Tensor], path) -> None:
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise ValueError(f"checkpoint {path} does not fit this code's model: "
+                         f"{' '.join(line.strip() for line in first[1:3])}") from exc
 
 
 def load_checkpoint(path: Union[str, Path], model, optimizer: torch.optim.Optimizer) -> int:
     """Restore model, optimizer and torch RNG state in place; returns the step."""
     tensors, meta = read_checkpoint(path)
     state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-    model.load_state_dict(state, strict=True)
+    _load_state(model, state, path)
     groups = json.loads(meta["param_groups"])
     ostate: Dict[int, Dict[str, torch.Tensor]] = {}
     for k, v in tensors.items():
