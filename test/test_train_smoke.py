@@ -125,3 +125,19 @@ def test_shipped_model_is_package_data():
         from objcd_ros.model import load_default
 
         assert p.stat().st_size <= 20e6 and load_default().cfg.method == "egmnet_dt"
+
+
+def test_eval_overrides_and_bad_input(run, tmp_path, capsys):
+    models = tmp_path / "m"
+    assert main(["export-model", str(run / "latest").replace("/latest", ""), "--out", str(models)]) == 0
+    w = str(models / "default.safetensors")
+    assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--limit", "4", "--sets", "2,4",
+                 "--override", "epipolar_norm=box_i", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
+    with open(tmp_path / "e" / "results.csv") as f:
+        assert {r["set"] for r in csv.DictReader(f)} == {"2", "4", "all"}
+    capsys.readouterr()
+    assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--override", "bogus=1",
+                 "--out", str(tmp_path / "e2"), "--no-progress"]) == 1
+    assert "bogus" in capsys.readouterr().err
+    assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--methods", "xyz"]) == 1
+    assert main(["export-model", str(tmp_path / "nothing"), "--out", str(models)]) == 1

@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="eval", help="report folder (default ./eval)")
     p.add_argument("--limit", type=int, help="evaluate about this many pairs, spread over the sets")
     p.add_argument("--sets", help="viewpoint sets, e.g. 2,4 (default all)")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="model config setting for this evaluation (not architecture), e.g. epipolar_norm=box_i")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
@@ -84,7 +86,16 @@ def _eval(args: argparse.Namespace) -> int:
         if not w.is_file():
             raise FileNotFoundError(f"weights file not found: {w}")
     sets = None if not args.sets else parse_sets(args.sets)
-    rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress)
+    overrides = {}
+    for item in args.override:
+        import yaml
+
+        if "=" not in item:
+            raise ValueError(f"--override needs KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = yaml.safe_load(v)
+    rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress,
+                    overrides=overrides)
     paths = write_report(rows, Path(args.out), f"objcd eval: {args.data}")
     for r in rows:
         if r["set"] == "all":

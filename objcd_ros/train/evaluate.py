@@ -203,19 +203,25 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     return rows
 
 
-def load_for_method(weights: Path, method: str):
-    """The weights' model with its matching method set to ``method`` (other settings as trained)."""
+def load_for_method(weights: Path, method: str, overrides: Optional[Dict[str, Any]] = None):
+    """The weights' model with its matching method set to ``method`` (other settings as trained
+    unless ``overrides`` changes them; architecture keys cannot change)."""
     import dataclasses
 
     from ..model.config import ModelConfig
     from ..model.weights import config_path_for, load
 
     cfg = ModelConfig.from_file(config_path_for(weights))
-    return load(weights, dataclasses.replace(cfg, method=method))
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides or {}) - names)
+    if unknown:
+        raise ValueError(f"unknown model config keys in --override: {unknown}")
+    return load(weights, dataclasses.replace(cfg, method=method, **(overrides or {})))
 
 
 def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit: Optional[int] = None,
-             sets: Optional[Sequence[int]] = None, progress: bool = True) -> List[Dict[str, Any]]:
+             sets: Optional[Sequence[int]] = None, progress: bool = True,
+             overrides: Optional[Dict[str, Any]] = None) -> List[Dict[str, Any]]:
     """Rows for every method (weights: one file for all methods, or one per method)."""
     from ..data.dataset import load_dataset
 
@@ -234,7 +240,7 @@ def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit:
     rows = []
     for k, method in enumerate(methods):
         w = Path(weights[0] if len(weights) == 1 else weights[k])
-        model = load_for_method(w, method)
+        model = load_for_method(w, method, overrides)
         with torch.no_grad():
             rows += evaluate_method(model, ds, idx, progress, method)
     return rows
