@@ -24,7 +24,8 @@ from .metrics import APMeter, ChangeMeter, MaskIoUMeter, assign_detections
 
 AP_SCORE_THRESHOLD = 0.01
 LATENCY_PAIRS = 8  # per set: the first pairs are timed (a third pass costs CPU)
-OOV_WORDS = ("out_of_view", "out-of-view", "outside", "fov", "not_visible", "occluded")
+# benchmark v2 reasons for an unmatched object that did not change (it is just not seen in the other view)
+OOV_WORDS = ("out_of_view", "out-of-view", "outside", "fov", "not_visible", "occluded", "too_small")
 
 
 def _unmatched_kinds(rec: dict, v: int, unmatched: np.ndarray) -> tuple:
@@ -173,8 +174,10 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             d = per[key]
             d["acc_det"][0] += cd
             d["acc_det"][1] += td
-            d["ap"].update(k_all.boxes.numpy(), k_all.labels.numpy(), k_all.scores.numpy(), s.boxes0, s.labels0)
-            d["ap"].update(l_all.boxes.numpy(), l_all.labels.numpy(), l_all.scores.numpy(), s.boxes1, s.labels1)
+            d["ap"].update(k_all.boxes.numpy(), k_all.labels.numpy(), k_all.scores.numpy(), s.boxes0, s.labels0,
+                           getattr(s, "ignore0", None))
+            d["ap"].update(l_all.boxes.numpy(), l_all.labels.numpy(), l_all.scores.numpy(), s.boxes1, s.labels1,
+                           getattr(s, "ignore1", None))
             _masks_update(d["miou_det"], rd, s)
             d["change"].update(pc0, a0, ch0, oov0)
             d["change"].update(pc1, a1, ch1, oov1)

@@ -68,9 +68,17 @@ class APMeter:
         self.agn: List[Tuple[float, bool]] = []
         self.agn_gt = 0
 
-    def update(self, boxes, labels, scores, gt_boxes, gt_labels) -> None:
+    def update(self, boxes, labels, scores, gt_boxes, gt_labels, ignore=None) -> None:
+        """One image; ``ignore`` (K, 4): regions of objects too small to annotate (benchmark v2):
+        a detection there that matches no annotated object is neither right nor wrong."""
         gt_labels = np.asarray(gt_labels, np.int64)
         labels = np.asarray(labels, np.int64)
+        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        scores = np.asarray(scores, np.float64).reshape(-1)
+        if ignore is not None and len(ignore) and len(boxes):
+            free = assign_detections(boxes, scores, gt_boxes, 0.5) < 0
+            drop = free & (box_iou(boxes, ignore).max(1) >= 0.5)
+            boxes, labels, scores = boxes[~drop], labels[~drop], scores[~drop]
         for c in np.unique(gt_labels):
             self.n_gt[int(c)] += int((gt_labels == c).sum())
         self.agn_gt += len(gt_labels)
