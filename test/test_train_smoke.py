@@ -132,9 +132,11 @@ def test_eval_overrides_and_bad_input(run, tmp_path, capsys):
     assert main(["export-model", str(run / "latest").replace("/latest", ""), "--out", str(models)]) == 0
     w = str(models / "default.safetensors")
     assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--limit", "4", "--sets", "2,4",
-                 "--override", "epipolar_norm=box_i", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
+                 "--override", "epipolar_norm=box_i", "--gt-only", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
     with open(tmp_path / "e" / "results.csv") as f:
-        assert {r["set"] for r in csv.DictReader(f)} == {"2", "4", "all"}
+        rows = list(csv.DictReader(f))
+    assert {r["set"] for r in rows} == {"2", "4", "all"}
+    assert all(0 <= float(r["acc_gt"]) <= 1 and r["acc_det"] == "-" for r in rows)
     capsys.readouterr()
     assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--override", "bogus=1",
                  "--out", str(tmp_path / "e2"), "--no-progress"]) == 1

@@ -35,6 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sets", help="viewpoint sets, e.g. 2,4 (default all)")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="model config setting for this evaluation (not architecture), e.g. epipolar_norm=box_i")
+    p.add_argument("--gt-only", action="store_true",
+                   help="only the figures on ground-truth boxes (matching accuracy, mIoU): no detection passes")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
@@ -95,7 +97,7 @@ def _eval(args: argparse.Namespace) -> int:
         k, v = item.split("=", 1)
         overrides[k.strip()] = yaml.safe_load(v)
     rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress,
-                    overrides=overrides)
+                    overrides=overrides, gt_only=args.gt_only)
     paths = write_report(rows, Path(args.out), f"objcd eval: {args.data}")
     for r in rows:
         if r["set"] == "all":

@@ -108,8 +108,10 @@ def _filtered_view(model, image, ev, threshold: float):
                         scores=ev.scores[keep].cpu().numpy())
 
 
-def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, label: str = "") -> List[Dict[str, Any]]:
-    """Rows (one per viewpoint set, plus 'all') of every figure for one model."""
+def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, label: str = "",
+                    gt_only: bool = False) -> List[Dict[str, Any]]:
+    """Rows (one per viewpoint set, plus 'all') of every figure for one model
+    (``gt_only``: only the ground-truth-box figures; the detection ones are NaN)."""
     from tqdm import tqdm
 
     from ..model.status import ChangeStatus
@@ -143,6 +145,8 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             if P is not None and P.size:
                 per[key]["gate_pos"].extend(P[gt_mask].tolist())
                 per[key]["gate_neg"].extend(P[~gt_mask].tolist())
+        if gt_only:
+            continue
         # detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold for the rest)
         old = rh.score_thresh
         rh.score_thresh = min(AP_SCORE_THRESHOLD, cfg.score_threshold)
@@ -224,7 +228,7 @@ def load_for_method(weights: Path, method: str, overrides: Optional[Dict[str, An
 
 def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit: Optional[int] = None,
              sets: Optional[Sequence[int]] = None, progress: bool = True,
-             overrides: Optional[Dict[str, Any]] = None) -> List[Dict[str, Any]]:
+             overrides: Optional[Dict[str, Any]] = None, gt_only: bool = False) -> List[Dict[str, Any]]:
     """Rows for every method (weights: one file for all methods, or one per method)."""
     from ..data.dataset import load_dataset
 
@@ -245,5 +249,5 @@ def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit:
         w = Path(weights[0] if len(weights) == 1 else weights[k])
         model = load_for_method(w, method, overrides)
         with torch.no_grad():
-            rows += evaluate_method(model, ds, idx, progress, method)
+            rows += evaluate_method(model, ds, idx, progress, method, gt_only)
     return rows
