@@ -14,7 +14,6 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/config/train", glob("config/train/*.yaml")),
-        (f"share/{PACKAGE}/models", glob(f"{PACKAGE}/models/*.safetensors") + glob(f"{PACKAGE}/models/*.yaml")),
     ],
     # the shipped default model travels with the Python package (load_default finds it beside the code)
     package_data={PACKAGE: ["py.typed", "models/*.safetensors", "models/*.yaml", "models/*.json"]},

@@ -39,6 +39,7 @@ def save(model: OBJCDNet, path: Union[str, Path]) -> Path:
     state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "config": model.cfg.to_json()}
     save_file(state, str(path), metadata=meta)
+    path.chmod(0o644)  # safetensors writes 0600; installed package data must be readable by everyone
     config_path_for(path).write_text(yaml.safe_dump(model.cfg.to_dict(), sort_keys=False))
     return path
 
