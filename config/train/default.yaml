@@ -20,10 +20,11 @@ model_overrides:
 train_data: ../../runs/v2/train
 val_data: ../../runs/v2/val
 steps: 6000
+lr_detector: 0.0002       # paper: 1e-3 (Adam); from an ImageNet start 1e-3 undid the RPN (loss rose after step 300)
 batch_size: 2
 warmup_steps: 100
-detector_warmup_steps: 150
-ramp_steps: 150
+detector_warmup_steps: 100000   # matching / change losses never reach the detector (they raised its losses when ramped in at step 150-300)
+ramp_steps: 0
 grad_clip: 10.0
 checkpoint_every: 250
 checkpoint_minutes: 5
