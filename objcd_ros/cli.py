@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "objcd_ros.data.commands",
     "objcd_ros.model.commands",
     "objcd_ros.replay.commands",
+    "objcd_ros.train.commands",
 ]
 
 

@@ -42,6 +42,9 @@ class DetectorPass:
         return boxes * s
 
 
+SMALL_HEADS = ("tiny", "mobilenet_v2_imagenet")  # 256-wide box head, fewer proposals (CPU-sized)
+
+
 def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
     """The torchvision detector for a config (num_classes = len(classes) + background)."""
     backbone, sizes, ratios = build_backbone(cfg.backbone, tiny_channels=cfg.tiny_channels,
@@ -54,7 +57,7 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
               rpn_anchor_generator=AnchorGenerator(sizes, ratios))
     names = [str(k) for k in range(len(sizes) - 1)]  # pooled levels (not the extra "pool")
     kw["box_roi_pool"] = MultiScaleRoIAlign(names, output_size=7, sampling_ratio=2)
-    if cfg.backbone == "tiny":
+    if cfg.backbone in SMALL_HEADS:
         rep = 256
         kw.update(box_head=TwoMLPHead(C * 49, rep), box_predictor=FastRCNNPredictor(rep, num_classes),
                   rpn_pre_nms_top_n_train=600, rpn_post_nms_top_n_train=300,
@@ -64,7 +67,7 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
         kw.update(num_classes=num_classes, rpn_post_nms_top_n_test=cfg.proposals)
     if cfg.segnet:
         kw["mask_roi_pool"] = MultiScaleRoIAlign(names, output_size=14, sampling_ratio=2)
-        if cfg.backbone == "tiny":
+        if cfg.backbone in SMALL_HEADS:
             kw["mask_head"] = MaskRCNNHeads(C, (C, C), 1)
             kw["mask_predictor"] = MaskRCNNPredictor(C, C, num_classes)
         return MaskRCNN(backbone, **kw)
@@ -123,17 +126,22 @@ class ObjectDetector(nn.Module):
         return pool(feats, [dpass.scale_boxes(index, boxes.float())], [dpass.image_sizes[index]])
 
     def mask_attention(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
-                       size: int = 7) -> Tensor:
-        """OBJ-CDSegNet: the mask branch's mask of each box's class, pooled to size x size and
-        normalised to sum 1 (the replacement of alpha). (N, size, size)."""
+                       size: int = 7) -> Tuple[Tensor, Tensor]:
+        """OBJ-CDSegNet: the mask branch's mask of each box's class.
+
+        Returns (alpha, mask): alpha (N, size, size) pooled to the RoI grid and
+        normalised to sum 1 (the replacement of the object attention, for pooling the
+        7x7 features) and the mask at its own resolution (N, 28, 28) in [0, 1], which
+        the change masks use (pooling it to 7x7 would throw the finer mask away).
+        """
         rh = self.rcnn.roi_heads
         if not rh.has_mask():
             raise ValueError("mask attention needs the Mask R-CNN detector (segnet: true)")
         if boxes.shape[0] == 0:
-            return boxes.new_zeros((0, size, size))
+            return boxes.new_zeros((0, size, size)), boxes.new_zeros((0, 28, 28))
         feats = OrderedDict((k, v[index:index + 1]) for k, v in dpass.features.items())
         x = rh.mask_roi_pool(feats, [dpass.scale_boxes(index, boxes.float())], [dpass.image_sizes[index]])
         logits = rh.mask_predictor(rh.mask_head(x))  # (N, classes, 28, 28)
-        m = torch.sigmoid(logits[torch.arange(len(labels)), labels.long() + 1])
-        m = Fn.adaptive_avg_pool2d(m[:, None], size)[:, 0]
-        return m / m.sum((1, 2), keepdim=True).clamp_min(1e-12)
+        full = torch.sigmoid(logits[torch.arange(len(labels)), labels.long() + 1])
+        m = Fn.adaptive_avg_pool2d(full[:, None], size)[:, 0]
+        return m / m.sum((1, 2), keepdim=True).clamp_min(1e-12), full
