@@ -354,7 +354,10 @@ def test_node_a_map_bag_keyframe_statuses_outputs_and_external_detections(nodes,
     dbg = [m for k in range(6) for m in a.by_stamp("debug_image", ns + k)][0]
     assert dbg.encoding == "rgb8" and dbg.width == 2 * W and dbg.height > H
     li = a.got["label_info"][-1]
-    assert [c.class_name for c in li.class_map] == ["object"]
+    from objcd_ros.pipeline import load_model  # the node's model: the shipped one, else the stand-in
+
+    classes = list(load_model(warn=lambda s: None).model.cfg.classes)
+    assert [c.class_name for c in li.class_map] == classes and [c.class_id for c in li.class_map] == list(range(len(classes)))
 
 
 def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(nodes, scene_images):

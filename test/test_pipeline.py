@@ -284,3 +284,26 @@ def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
             extra += int(g and not inside)  # the exact test may find a crossing between samples
             visible_total += int(inside)
     assert extra <= 2 and 0 < visible_total < 6 * 60  # both outcomes occur
+
+
+def test_rotation_homography_from_poses_maps_keyframe_pixels_when_the_camera_only_rotates():
+    """The position prior's H: a pure rotation maps keyframe pixels onto the live pixels of the
+    same ray; a baseline beyond the limit, or a missing pose, gives no H."""
+    from objcd_ros.pipeline.fundamental import rotation_homography_from_poses
+
+    K = np.array([[300.0, 0, 160], [0, 300.0, 90], [0, 0, 1]])
+    c, s_ = np.cos(0.2), np.sin(0.2)
+    T_world_live = np.eye(4)
+    T_world_live[:3, :3] = [[c, 0, s_], [0, 1, 0], [-s_, 0, c]]  # yawed, same centre
+    key = Frame(stamp_ns=1, frame_id="k", image=np.zeros((180, 320, 3), np.uint8), K=K, pose=np.eye(4))
+    live = Frame(stamp_ns=2, frame_id="l", image=np.zeros((180, 320, 3), np.uint8), K=K, pose=T_world_live)
+    H = rotation_homography_from_poses(key, live, 0.5)
+    X = np.array([0.3, -0.1, 5.0])  # a point in the world (= keyframe camera) frame
+    x_key = K @ X
+    x_live = K @ (np.linalg.inv(T_world_live) @ np.r_[X, 1.0])[:3]
+    p = H @ x_key
+    assert np.allclose(p[:2] / p[2], x_live[:2] / x_live[2], atol=1e-6)
+    moved = T_world_live.copy()
+    moved[:3, 3] = [2.0, 0, 0]
+    assert rotation_homography_from_poses(key, Frame(stamp_ns=3, frame_id="l", image=live.image, K=K, pose=moved), 0.5) is None
+    assert rotation_homography_from_poses(key, Frame(stamp_ns=4, frame_id="l", image=live.image, K=K, pose=None), 0.5) is None

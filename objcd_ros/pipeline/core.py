@@ -18,7 +18,8 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .fundamental import EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features
+from .fundamental import (EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features,
+                          rotation_homography_from_poses)
 from .frame import ExternalDetections, Frame
 from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
 from .skip import Skip, SkipReason
@@ -233,7 +234,10 @@ class ChangePipeline:
         assert fchoice is not None
         t0 = time.perf_counter()
         try:
-            result = self.model.infer(live_view, kf.encoded, fchoice.F)
+            H = None  # the model's position prior (beyond the paper), for small baselines with known poses
+            if getattr(self.model.cfg, "position_prior", "none") == "homography":
+                H = rotation_homography_from_poses(kf.frame, frame, self.model.cfg.homography_max_baseline)
+            result = self.model.infer(live_view, kf.encoded, fchoice.F, H)
         except (ValueError, RuntimeError) as exc:
             return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
         timings["match"] = _ms(t0)

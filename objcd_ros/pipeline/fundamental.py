@@ -49,6 +49,18 @@ def from_poses(keyframe: Frame, live: Frame) -> Optional[FundamentalChoice]:
     return FundamentalChoice(F, FSource.POSES)
 
 
+def rotation_homography_from_poses(keyframe: Frame, live: Frame, max_baseline: float) -> Optional[np.ndarray]:
+    """``H = K_live R K_key^-1`` (keyframe pixels -> live pixels if the camera only rotated),
+    the model's position prior at small baselines; None without both poses and
+    intrinsics or when the baseline exceeds ``max_baseline`` metres."""
+    if keyframe.pose is None or live.pose is None or keyframe.K is None or live.K is None:
+        return None
+    T = relative_pose(keyframe.pose, live.pose)
+    if not np.linalg.norm(T[:3, 3]) <= max_baseline:
+        return None
+    return np.asarray(live.K, np.float64) @ T[:3, :3] @ np.linalg.inv(np.asarray(keyframe.K, np.float64))
+
+
 def keyframe_features(image: np.ndarray, s: EstimationSettings) -> Any:
     return extract_features(image, kind=s.feature, max_features=s.max_features, scale=s.scale)
 
