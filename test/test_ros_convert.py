@@ -79,6 +79,28 @@ def test_compressed_images():
         cv.compressed_to_bgr(CompressedImage(format="jpeg", data=b"not a jpeg at all"))
 
 
+def huge_png(w: int = 100000, h: int = 100000) -> bytes:
+    """A small valid PNG whose IHDR (with a correct CRC) claims w x h pixels."""
+    import struct
+    import zlib
+
+    data = bytearray(cv2.imencode(".png", BGR)[1].tobytes())
+    ihdr = b"IHDR" + struct.pack(">II", w, h) + bytes(data[24:29])
+    data[12:29] = ihdr
+    data[29:33] = struct.pack(">I", zlib.crc32(ihdr) & 0xFFFFFFFF)
+    return bytes(data)
+
+
+def test_compressed_image_claiming_a_huge_size_is_a_bad_image():
+    """OpenCV raises cv2.error on such a header; it must be an InputError (a counted
+    bad-image skip), not an exception that ends a replay."""
+    from sensor_msgs.msg import CompressedImage
+
+    with pytest.raises(InputError, match="too large") as e:
+        cv.compressed_to_bgr(CompressedImage(format="png", data=huge_png()))
+    assert e.value.reason == SkipReason.BAD_IMAGE
+
+
 def _bad(fn, reason, match, *args):
     with pytest.raises(InputError, match=match) as e:
         fn(*args)

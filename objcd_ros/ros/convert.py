@@ -98,7 +98,17 @@ def compressed_to_bgr(msg: Any) -> np.ndarray:
     buf = _buffer(msg.data)
     if buf.size == 0:
         raise InputError(SkipReason.BAD_IMAGE, "compressed image has no data")
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    from ..imageio import header_size
+
+    size = header_size(buf[:65536].tobytes())
+    if size is not None:  # refuse a huge claimed size before OpenCV allocates (or asserts on) it
+        _check_size(int(size[1]), int(size[0]), f"compressed image ({fmt}) header")
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    except cv2.error as exc:
+        detail = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
+        raise InputError(SkipReason.BAD_IMAGE, f"compressed image ({fmt}, {buf.size} bytes) cannot be "
+                                               f"decoded: {detail}") from None
     if img is None:
         raise InputError(SkipReason.BAD_IMAGE, f"compressed image ({fmt}, {buf.size} bytes) cannot be decoded")
     _check_size(img.shape[0], img.shape[1], "decoded image")
