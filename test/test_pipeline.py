@@ -241,6 +241,12 @@ def test_parameter_file_and_validation(tmp_path):
     bad.write_text("change_node:\n  ros__parameters:\n    qamma: 0.4\n")
     with pytest.raises(ValueError, match="unknown parameter 'qamma'"):
         params.load_yaml(bad)
+    bad.write_text("change_node:\n  ros__parameters: [gamma: 0.4\n")  # unclosed flow sequence
+    with pytest.raises(ValueError, match=r"bad\.yaml: not valid YAML at line \d+"):
+        params.load_yaml(bad)
+    bad.write_text("change_node: {ros__parameters: 5}\n")
+    with pytest.raises(ValueError, match=r"bad\.yaml: change_node\.ros__parameters must be a mapping"):
+        params.load_yaml(bad)
 
 
 def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():

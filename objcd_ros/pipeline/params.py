@@ -145,12 +145,21 @@ def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[st
     import yaml
 
     path = Path(path)
-    data = yaml.safe_load(path.read_text()) or {}
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).strip().splitlines()[0]
+        raise ValueError(f"{path}: not valid YAML{where}: {problem}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: not a mapping")
     for key in (node_name, f"/{node_name}", "/**"):
         if isinstance(data.get(key), dict) and "ros__parameters" in data[key]:
             data = data[key]["ros__parameters"]
+            if not isinstance(data, dict):
+                raise ValueError(f"{path}: {key}.ros__parameters must be a mapping of parameter "
+                                 f"names to values, not {type(data).__name__}")
             break
     values = defaults()
     for name, value in data.items():
