@@ -139,3 +139,15 @@ def test_cli_report_summary_and_sheets(bags, tmp_path, capsys):
     assert main(["report", str(bad)]) == 1
     err = capsys.readouterr().err
     assert "bad.jsonl:2" in err and "Traceback" not in err
+
+    # records missing a field the summary or the sheets read: FILE:LINE: field: message, exit 1
+    rec = json.loads(json.dumps(next(r for r in recs if r["change"])))
+    for broken, field in ((dict(rec, frames=[{k: v for k, v in rec["frames"][0].items() if k != "status"}]),
+                           "frames[0].status: missing"),
+                          ({k: v for k, v in rec.items() if k != "confirmed"}, "confirmed: missing"),
+                          (dict(rec, first_stamp_ns="soon"), "first_stamp_ns: must be an integer")):
+        bad.write_text(json.dumps(header) .replace('{', '{"record": "header", ', 1) + "\n"
+                       + json.dumps(rec) + "\n" + json.dumps(broken) + "\n")
+        assert main(["report", str(bad), "--no-sheets"]) == 1
+        err = capsys.readouterr().err
+        assert f"bad.jsonl:3: {field}" in err and "Traceback" not in err, err

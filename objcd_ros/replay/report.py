@@ -239,8 +239,62 @@ def read_report(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]
         if r["record"] == "header":
             header = r
         else:
+            problem = record_problem(r)
+            if problem:
+                raise ValueError(f"{p}:{i}: {problem}")
             records.append(r)
     return header, records
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_box(v: Any) -> bool:
+    return v is None or (isinstance(v, list) and len(v) == 4
+                         and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v))
+
+
+_RECORD_FIELDS: dict[str, tuple[str, Any]] = {
+    "id": ("a string", lambda v: isinstance(v, str)),
+    "category": ("a string", lambda v: isinstance(v, str)),
+    "status": ("a string", lambda v: isinstance(v, str)),
+    "confirmed": ("true or false", lambda v: isinstance(v, bool)),
+    "change": ("true or false", lambda v: isinstance(v, bool)),
+    "observations": ("an integer", _is_int),
+    "agreements": ("an integer", _is_int),
+    "first_stamp_ns": ("an integer", _is_int),
+    "last_stamp_ns": ("an integer", _is_int),
+    "keyframe_stamp_ns": ("an integer", _is_int),
+    "keyframe_box": ("null or 4 numbers", _is_box),
+    "frames": ("a non-empty list", lambda v: isinstance(v, list) and len(v) > 0),
+}
+_FRAME_FIELDS: dict[str, tuple[str, Any]] = {
+    "stamp_ns": ("an integer", _is_int),
+    "status": ("a string", lambda v: isinstance(v, str)),
+    "live_box": ("null or 4 numbers", _is_box),
+}
+
+
+def record_problem(r: dict[str, Any]) -> Optional[str]:
+    """'field: message' for the first field of an object record that the report readers
+    (summary, contact sheets, evaluation) cannot use; None when the record is usable."""
+    if r["record"] not in ("map_object", "new_object"):
+        return f"record: must be header, map_object or new_object, got {r['record']!r}"
+    for name, (what, ok) in _RECORD_FIELDS.items():
+        if name not in r:
+            return f"{name}: missing"
+        if not ok(r[name]):
+            return f"{name}: must be {what}, got {json.dumps(r[name])[:40]}"
+    for j, f in enumerate(r["frames"]):
+        if not isinstance(f, dict):
+            return f"frames[{j}]: must be an object"
+        for name, (what, ok) in _FRAME_FIELDS.items():
+            if name not in f:
+                return f"frames[{j}].{name}: missing"
+            if not ok(f[name]):
+                return f"frames[{j}].{name}: must be {what}, got {json.dumps(f[name])[:40]}"
+    return None
 
 
 # ----------------------------------------------------------------------------- ground truth
