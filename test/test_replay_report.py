@@ -20,6 +20,11 @@ def test_vote_k_of_last_n():
     assert vote(["DISAPPEARED", "OUT_OF_VIEW", "DISAPPEARED", "UNKNOWN", "OUT_OF_VIEW", "DISAPPEARED"], 3, 3) \
         == ("DISAPPEARED", 3)
     assert vote(["OUT_OF_VIEW"] * 9, 1, 1) == (None, 0)
+    # k <= n / 2: a tie confirms neither status, whichever arrived first
+    assert vote(["CHANGED", "CHANGED", "UNCHANGED", "UNCHANGED"], 2, 4) == (None, 2)
+    assert vote(["UNCHANGED", "UNCHANGED", "CHANGED", "CHANGED"], 2, 4) == (None, 2)
+    assert vote(["CHANGED", "UNCHANGED", "UNCHANGED", "CHANGED", "DISAPPEARED"], 2, 5) == (None, 2)
+    assert vote(["CHANGED", "UNCHANGED", "UNCHANGED", "DISAPPEARED"], 2, 4) == ("UNCHANGED", 2)
     with pytest.raises(ValueError):
         ReportBuilder(k=4, n=3)
 

@@ -107,12 +107,17 @@ def iou(a: list[float], b: list[float]) -> float:
 
 
 def vote(statuses: list[str], k: int, n: int) -> tuple[Optional[str], int]:
-    """(status confirmed by >= k of the last n votes or None, how many of those agree)."""
+    """(status confirmed by >= k of the last n votes or None, how many of those agree).
+
+    A tie for the most votes confirms nothing (possible when k <= n / 2): which status
+    won must not depend on the order the votes arrived in."""
     votes = [s for s in statuses if s not in NON_VOTING][-n:]
     if not votes:
         return None, 0
-    best, count = Counter(votes).most_common(1)[0]
-    return (best if count >= k else None), count
+    top = Counter(votes).most_common(2)
+    best, count = top[0]
+    tied = len(top) > 1 and top[1][1] == count
+    return (best if count >= k and not tied else None), count
 
 
 @dataclass
