@@ -99,6 +99,15 @@ def test_ray_visibility():
     side = camera_pose(0, 0, 1.5, yaw=np.radians(90))
     assert not ray_visible(box, K, T, K, side, (H, W), 1.0, 80.0)
 
+    # an object at the image's right edge, live camera turned 4 degrees left: its centre ray
+    # leaves the live image but its left corners stay inside, so it is visible (DISAPPEARED)
+    edge = np.array([290, 80, 318, 100.0])
+    left = camera_pose(0, 0, 1.5, yaw=np.radians(4))
+    centre = np.array([304, 90, 304, 90.0])  # a box that is only the centre point
+    assert not ray_visible(centre, K, T, K, left, (H, W), 1.0, 80.0)
+    assert ray_visible(edge, K, T, K, left, (H, W), 1.0, 80.0)
+    assert not ray_visible(edge, K, T, K, camera_pose(0, 0, 1.5, yaw=np.radians(12)), (H, W), 1.0, 80.0)
+
 
 # ------------------------------------------------------------------ pipeline
 def test_identical_views_with_given_boxes_are_unchanged(model, images):
@@ -265,7 +274,8 @@ def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
 
 
 def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
-    """rays_visible against brute force: sample 2000 points along each ray and project them."""
+    """rays_visible against brute force: sample 2000 points along each box's centre and corner
+    rays and project them."""
     from objcd_ros.pipeline import rays_visible
 
     rng = np.random.default_rng(1)
@@ -278,13 +288,16 @@ def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
         got = rays_visible(boxes, K, T_kf, K, T_live, (H, W), 1.0, 80.0)
         T = np.linalg.inv(T_live) @ T_kf
         for b, g in zip(boxes, got):
-            ray = np.linalg.solve(K, [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, 1.0])
-            X = np.linspace(1.0, 80.0, 2000)[:, None] * ray
-            Xl = X @ T[:3, :3].T + T[:3, 3]
-            front = Xl[:, 2] > 0.01
-            uv = (Xl[front] @ K.T)
-            uv = uv[:, :2] / uv[:, 2:]
-            inside = bool(np.any((uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)))
+            inside = False
+            for u, v in (((b[0] + b[2]) / 2, (b[1] + b[3]) / 2), (b[0], b[1]), (b[2], b[1]), (b[0], b[3]),
+                         (b[2], b[3])):
+                ray = np.linalg.solve(K, [u, v, 1.0])
+                X = np.linspace(1.0, 80.0, 2000)[:, None] * ray
+                Xl = X @ T[:3, :3].T + T[:3, 3]
+                front = Xl[:, 2] > 0.01
+                uv = (Xl[front] @ K.T)
+                uv = uv[:, :2] / uv[:, 2:]
+                inside |= bool(np.any((uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)))
             if inside:
                 assert g, (yaw, b)
             extra += int(g and not inside)  # the exact test may find a crossing between samples

@@ -1,10 +1,12 @@
 """Could the live camera have seen a keyframe object? (OUT_OF_VIEW vs DISAPPEARED)
 
-The object's viewing ray is the keyframe camera's ray through its box centre;
-the object lies somewhere on it between ``near`` and ``far`` metres (depth along
-the keyframe optical axis). If that 3D segment, clipped to the live camera's
-front (z > 1 cm), projects entirely outside the live image, the live camera
-could not see the object wherever on the ray it is: OUT_OF_VIEW.
+The object's viewing rays are the keyframe camera's rays through its box centre
+and its four corners; the object lies somewhere on them between ``near`` and
+``far`` metres (depth along the keyframe optical axis). If each of those 3D
+segments, clipped to the live camera's front (z > 1 cm), projects entirely
+outside the live image, the live camera could not see the object wherever it
+is: OUT_OF_VIEW. (The centre ray alone would call an object half inside the
+live image OUT_OF_VIEW.)
 """
 from __future__ import annotations
 
@@ -17,13 +19,25 @@ _MIN_Z = 0.01
 
 def rays_visible(boxes: np.ndarray, K_kf: np.ndarray, T_map_kf: np.ndarray, K_live: np.ndarray,
                  T_map_live: np.ndarray, live_size: Tuple[int, int], near: float, far: float) -> np.ndarray:
-    """(N,) bool: some point of box i's centre ray between near and far projects into the live image."""
+    """(N,) bool: some point of box i's centre or corner rays between near and far projects into
+    the live image."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    n = len(boxes)
-    if n == 0:
+    if len(boxes) == 0:
         return np.zeros(0, bool)
+    x0, y0, x1, y1 = boxes.T
+    pts = np.stack([np.stack([(x0 + x1) / 2, (y0 + y1) / 2], 1), np.stack([x0, y0], 1), np.stack([x1, y0], 1),
+                    np.stack([x0, y1], 1), np.stack([x1, y1], 1)], 1)  # (N, 5, 2)
+    seen = _points_visible(pts.reshape(-1, 2), K_kf, T_map_kf, K_live, T_map_live, live_size, near, far)
+    return seen.reshape(-1, 5).any(axis=1)
+
+
+def _points_visible(uv: np.ndarray, K_kf: np.ndarray, T_map_kf: np.ndarray, K_live: np.ndarray,
+                    T_map_live: np.ndarray, live_size: Tuple[int, int], near: float, far: float) -> np.ndarray:
+    """(M,) bool: some point of the keyframe ray through pixel uv[i] between near and far
+    projects into the live image."""
+    n = len(uv)
     h, w = live_size
-    uv1 = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2, np.ones(n)], 1)
+    uv1 = np.concatenate([uv, np.ones((n, 1))], 1)
     rays = np.linalg.solve(K_kf, uv1.T).T  # (N, 3) with z = 1
     T = np.linalg.inv(T_map_live) @ T_map_kf  # keyframe camera -> live camera
     R, t = T[:3, :3], T[:3, 3]
