@@ -445,6 +445,7 @@ def test_node_a_parameters_at_run_time_latched_keyframe_and_out_of_view(nodes, s
     a.send(KF2_NS, image_msg(KF2_NS, kf2_img, "map_cam"), info_msg(KF2_NS, frame="map_cam"),
            pose_msg(KF2_NS, T_KF2), dets_msg(KF2_NS, kf2_boxes, ["bin", "bin"], "map_cam"), keyframe=True)
     a.wait(lambda: a.diagnostics("/a").get("keyframes_held") == "2", 20, "the latched keyframe")
+    assert a.diagnostics("/a").get("keyframes_evicted") == "0"  # capacity 50: nothing dropped
     ns = 4_000 * 10**9
     a.send(ns, image_msg(ns, kf2_img), info_msg(ns), pose_msg(ns, camera_pose(7.5, 0.2, 1.5)),
            dets_msg(ns, kf2_boxes, ["bin", "bin"]))

@@ -208,6 +208,22 @@ def test_single_bag_and_sqlite(model, tmp_path):
         replay(ReplayOptions(drive=str(tmp_path / "one"), out=str(tmp_path / "o"), model=model), progress=False)
 
 
+def test_keyframes_beyond_capacity_are_counted_as_evicted(model, tmp_path):
+    from objcd_ros.data.bag import write_demo_bag
+
+    info = write_demo_bag(tmp_path / "one", BagConfig(**{**CFG, "bad_frames": False, "live_frames": 2}))
+    assert info["keyframes"] >= 3
+    model.cfg.method = model.matcher.method = "enn"
+    said = []
+    summ = replay(ReplayOptions(drive=str(tmp_path / "one"), out=str(tmp_path / "o"), model=model,
+                                detections_topic="/camera/detections",
+                                overrides={**EXTERNAL, "keyframe_capacity": 2}), progress=False, log=said.append)
+    assert summ.keyframes == info["keyframes"] and summ.keyframes_evicted == info["keyframes"] - 2
+    assert summ.as_dict()["keyframes_evicted"] == info["keyframes"] - 2
+    assert f"evicted {info['keyframes'] - 2} " in summ.format()
+    assert len([s for s in said if "keyframe_capacity 2 reached" in s]) == 1  # warned once
+
+
 def test_cli_report_from_a_bag(bags, run, tmp_path, capsys):
     """`objcd report OUT_BAG` builds the same report from the recorded /changes as replay did."""
     import shutil

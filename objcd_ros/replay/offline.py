@@ -66,6 +66,7 @@ class ReplaySummary:
     skipped: Counter = field(default_factory=Counter)
     keyframes: int = 0
     keyframes_skipped: Counter = field(default_factory=Counter)
+    keyframes_evicted: int = 0  # of the loaded keyframes, dropped (oldest first) beyond keyframe_capacity
     statuses: Counter = field(default_factory=Counter)
     f_sources: Counter = field(default_factory=Counter)
     ms_per_frame: List[float] = field(default_factory=list)  # pipeline total per processed frame
@@ -87,6 +88,7 @@ class ReplaySummary:
         return {"frames_read": self.frames_read, "processed": self.processed,
                 "skipped": dict(sorted(self.skipped.items())), "keyframes": self.keyframes,
                 "keyframes_skipped": dict(sorted(self.keyframes_skipped.items())),
+                "keyframes_evicted": self.keyframes_evicted,
                 "statuses": dict(sorted(self.statuses.items())), "f_sources": dict(sorted(self.f_sources.items())),
                 "ms_per_frame_mean": float(ms.mean()) if ms.size else None,
                 "ms_per_frame_p50": float(np.median(ms)) if ms.size else None,
@@ -103,7 +105,9 @@ class ReplaySummary:
         lines = [f"frames read {self.frames_read}: processed {self.processed}, skipped "
                  f"{sum(self.skipped.values())} ({skipped})",
                  f"keyframes loaded {self.keyframes}" + (
-                     f", skipped {dict(self.keyframes_skipped)}" if self.keyframes_skipped else ""),
+                     f", skipped {dict(self.keyframes_skipped)}" if self.keyframes_skipped else "") + (
+                     f", evicted {self.keyframes_evicted} (oldest first, beyond keyframe_capacity; "
+                     f"{self.keyframes - self.keyframes_evicted} held)" if self.keyframes_evicted else ""),
                  f"object statuses over all frames: {st}",
                  f"time: {per}; {wall:.0f} ms/frame with reading and writing ({self.frames_read / max(self.loop_s, 1e-9):.1f}"
                  f" frames/s; the drive spans {self.drive_span_s:.1f} s); {self.wall_s:.1f} s in all",
@@ -328,6 +332,10 @@ def replay(opts: ReplayOptions, progress: bool = True,
             kf = pipe.add_keyframe(fr)
             if kf.ok:
                 summ.keyframes += 1
+                if pipe.store.evicted and not summ.keyframes_evicted:
+                    log(f"warning: keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
+                        f"evicted and live frames cannot use them (raise keyframe_capacity to keep them all)")
+                summ.keyframes_evicted = pipe.store.evicted
             else:
                 summ.keyframes_skipped[kf.reason.value] += 1
         cfg = model.cfg

@@ -81,6 +81,7 @@ class ChangeNode(LifecycleNode):
         self.loaded = None
         self.pipeline = None
         self.keyframes_rejected = 0
+        self._evict_warned = False
         self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
         self.queue = LatestQueue(self.values["queue_size"])
         self._stop = threading.Event()
@@ -157,6 +158,7 @@ class ChangeNode(LifecycleNode):
                                      warn=lambda m: log.warn(m))
             log.info(f"model: {self.loaded.source}, method {self.loaded.model.cfg.method}")
             self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
+            self._evict_warned = False
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
@@ -188,6 +190,7 @@ class ChangeNode(LifecycleNode):
             res = self.pipeline.add_keyframe(frame)
             if res.ok:
                 n += 1
+                self._warn_evictions()
             else:
                 self.keyframes_rejected += 1
                 self.get_logger().warn(f"map bag keyframe skipped: {res}")
@@ -367,6 +370,16 @@ class ChangeNode(LifecycleNode):
         else:
             self.get_logger().info(f"keyframe {res.keyframe_id}: {len(res.object_ids)} objects "
                                    f"({len(pipe.store)} held)")
+            self._warn_evictions()
+
+    def _warn_evictions(self) -> None:
+        """Once per pipeline: say that keyframe_capacity is reached and old keyframes are dropped."""
+        pipe = self.pipeline
+        if pipe is not None and pipe.store.evicted and not self._evict_warned:
+            self._evict_warned = True
+            self.get_logger().warn(f"keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
+                                   f"evicted and live frames cannot use them (counted in diagnostics "
+                                   f"keyframes_evicted; raise keyframe_capacity to keep them all)")
 
     def _live(self, em: Emission) -> None:
         t_pick = time.monotonic_ns()
@@ -426,6 +439,7 @@ class ChangeNode(LifecycleNode):
                   "queue_drops": str(skipped.get(SkipReason.QUEUE_DROPPED.value, 0)),
                   "keyframes_held": str(len(pipe.store) if pipe else 0),
                   "keyframes_rejected": str(self.keyframes_rejected),
+                  "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
         for r in SkipReason:
