@@ -130,6 +130,25 @@ def test_identical_views_with_given_boxes_are_unchanged(model, images):
     assert {"associate", "encode", "match", "total"} <= set(out.timings_ms)
 
 
+def test_unknown_external_classes_keep_their_names_and_are_counted(model, images):
+    """Classes the model lacks ("zebra", "car") are encoded with label 0 but published
+    with the detector's own names, and counted."""
+    from objcd_ros.ros import convert as cv
+
+    _, img = images
+    names = ["zebra", "pole", "bin", "car"]
+    p = _pipeline(model)
+    p.add_keyframe(_frame(1, img, boxes=BOXES, names=names))
+    assert p.unknown_class_detections == 2
+    out = p.process(_frame(2, img, boxes=BOXES, names=names))
+    assert out.ok and p.unknown_class_detections == 4
+    msgs = cv.result_msgs(out, img, img)
+    for topic in ("detections", "keyframe_detections"):
+        assert [d.results[0].hypothesis.class_id for d in msgs[topic].detections] == names
+    assert [c.live.results[0].hypothesis.class_id for c in msgs["changes"].changes] == names
+    assert [c.keyframe.results[0].hypothesis.class_id for c in msgs["changes"].changes] == names
+
+
 def test_removed_and_added_objects(model, images):
     """Live boxes: 0, 1, 3 of the keyframe plus a new one -> keyframe box 2 DISAPPEARED
     (poses say the live camera could see it), the new box APPEARED."""

@@ -100,6 +100,7 @@ class ChangePipeline:
         self._lock = threading.RLock()
         self._version = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
+        self.unknown_class_detections = 0  # external detections (live + new keyframes) of a class the model lacks
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -140,8 +141,12 @@ class ChangePipeline:
             self.config.near_m, self.config.far_m = near, far
 
     # ------------------------------------------------------------------ encoding
-    def _encode(self, frame: Frame) -> Tuple[Any, Optional[List[str]]]:
-        """EncodedView of a frame and, with external detections, their class names."""
+    def _encode(self, frame: Frame, count_unknown: bool = True) -> Tuple[Any, Optional[List[str]]]:
+        """EncodedView of a frame and, with external detections, their class names.
+
+        A detection of a class the model does not know is encoded with label 0
+        (``classes[0]``: that class's mask channel); the result keeps the detector's
+        own class name. Such detections are counted in ``unknown_class_detections``."""
         if self.config.detection_source == "external":
             dets = frame.detections
             if dets is None:
@@ -149,6 +154,8 @@ class ChangePipeline:
             dets = dets.top(self.model.cfg.detections_per_image)
             classes = self.model.cfg.classes
             labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)
+            if count_unknown:
+                self.unknown_class_detections += sum(1 for n in dets.class_names if n not in classes)
             return self.model.encode(frame.image, dets.boxes, labels, dets.scores), list(dets.class_names)
         return self.model.encode(frame.image), None
 
@@ -167,7 +174,7 @@ class ChangePipeline:
         if kf.encoded is not None and kf.encoded_version == self._version:
             return None
         try:
-            kf.encoded, kf.class_names = self._encode(kf.frame)
+            kf.encoded, kf.class_names = self._encode(kf.frame, count_unknown=kf.encoded is None)
         except LookupError as exc:
             return Skip(kf.frame.stamp_ns, kf.frame.frame_id, SkipReason.MISSING_DETECTIONS, str(exc))
         except (ValueError, RuntimeError) as exc:

@@ -440,6 +440,7 @@ class ChangeNode(LifecycleNode):
                   "keyframes_held": str(len(pipe.store) if pipe else 0),
                   "keyframes_rejected": str(self.keyframes_rejected),
                   "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
+                  "unknown_class_detections": str(pipe.unknown_class_detections if pipe else 0),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
         for r in SkipReason:
