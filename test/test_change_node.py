@@ -541,7 +541,16 @@ def test_node_b_lifecycle_services_compressed_input_and_latched_keyframe(nodes, 
     assert [c.live_index for c in ch.changes[:n_live]] == list(range(n_live))
     assert all(c.live_index == -1 and 0 <= c.keyframe_index < n_key for c in ch.changes[n_live:])
     assert ch.fundamental_source in (0, 2)  # no poses: estimated, or none when estimation fails
+    # an image without its camera_info waits in the synchroniser (sync_timeout_s 5): deactivating
+    # then drops it, counted as skipped inactive so that frames_in = frames_out + skipped still holds
+    seen = int(b.diagnostics("/b").get("frames_in", 0))
+    b.send(5_000 * 10**9 + 500_000_000, jpeg(5_000 * 10**9 + 500_000_000, scene_images, "cam"))
+    b.wait(lambda: int(b.diagnostics("/b").get("frames_in", 0)) > seen, 10, "node b receiving the lone image")
     assert change(Transition.TRANSITION_DEACTIVATE) and state() == State.PRIMARY_STATE_INACTIVE
+    d = b.wait(lambda: b.diagnostics("/b") if b.diagnostics("/b").get("state") == "inactive" else None, 10,
+               "diagnostics of inactive node b")
+    assert d["skipped_inactive"] == "1", sorted(d.items())
+    assert int(d["frames_in"]) == int(d["frames_out"]) + int(d["skipped_total"]), d
     ns = 5_001 * 10**9
     b.send(ns, jpeg(ns, scene_images, "cam"), info_msg(ns))
     time.sleep(1.5)

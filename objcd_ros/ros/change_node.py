@@ -250,6 +250,16 @@ class ChangeNode(LifecycleNode):
             self._sync_timer = None
         for _ in self.queue.clear():
             self._skip(SkipReason.INACTIVE, "deactivated before it was processed", log=False)
+        # frames still waiting for their companions would vanish with the synchroniser
+        # (on_activate makes a new one): counted, so frames_in = frames_out + skipped holds
+        if self._live_sync is not None:
+            for _ in range(self._live_sync.discard()):
+                self._skip(SkipReason.INACTIVE, "deactivated while waiting for its companions", log=False)
+        if self._kf_sync is not None:
+            n = self._kf_sync.discard()
+            if n:
+                self.keyframes_rejected += n
+                self.get_logger().warn(f"{n} keyframe(s) skipped: deactivated while waiting for their companions")
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_subscriptions()
@@ -335,7 +345,12 @@ class ChangeNode(LifecycleNode):
             try:
                 self._keyframe(em) if kind == "keyframe" else self._live(em)
             except Exception as exc:  # never let one frame stop the worker
-                self._skip(SkipReason.MODEL_ERROR, f"{type(exc).__name__}: {exc}", em.stamp_ns)
+                if kind == "keyframe":  # not a live frame: frames_in = frames_out + skipped is for live ones
+                    self.keyframes_rejected += 1
+                    self.get_logger().error(f"keyframe skipped: {SkipReason.MODEL_ERROR.value}: "
+                                            f"{type(exc).__name__}: {exc}")
+                else:
+                    self._skip(SkipReason.MODEL_ERROR, f"{type(exc).__name__}: {exc}", em.stamp_ns)
 
     def _frame(self, em: Emission, live: bool = False):
         c = em.companions

@@ -116,6 +116,13 @@ class StampSynchronizer:
     def pending(self) -> int:
         return len(self._pending)
 
+    def discard(self) -> int:
+        """Drop the masters still waiting for companions; returns how many there were."""
+        with self._lock:
+            n = len(self._pending)
+            self._pending.clear()
+            return n
+
 
 class LatestQueue:
     """Bounded queue where a put beyond ``maxsize`` drops the oldest item (latest wins).
