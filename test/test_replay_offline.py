@@ -224,6 +224,45 @@ def test_keyframes_beyond_capacity_are_counted_as_evicted(model, tmp_path):
     assert len([s for s in said if "keyframe_capacity 2 reached" in s]) == 1  # warned once
 
 
+def test_compressed_frame_claiming_a_huge_size_is_a_counted_bad_image(model, tmp_path):
+    """A PNG CompressedImage whose header claims 100000 x 100000 pixels is one bad_image skip;
+    the frames after it are still processed (frames read = processed + skipped)."""
+    from rosbags.rosbag2 import Reader, Writer
+
+    from objcd_ros.data.bag import _plugin, typestore, write_demo_bag
+    from test_ros_convert import huge_png
+
+    write_demo_bag(tmp_path / "raw", BagConfig(**{**CFG, "bad_frames": False, "live_frames": 3}))
+    ts = typestore()
+    C = ts.types["sensor_msgs/msg/CompressedImage"]
+    ctype = C.__msgtype__
+    with Reader(tmp_path / "raw") as r, Writer(tmp_path / "drive", version=9, storage_plugin=_plugin("mcap")) as w:
+        conns = {}
+        lives = []
+        for c in r.connections:
+            topic, typ = ((c.topic + "/compressed", ctype) if c.topic == "/camera/image_raw"
+                          else (c.topic, c.msgtype))
+            conns[c.id] = w.add_connection(topic, typ, typestore=ts)
+        for c, t, raw in r.messages():
+            if c.topic != "/camera/image_raw":
+                w.write(conns[c.id], t, raw)
+                continue
+            m = ts.deserialize_cdr(raw, c.msgtype)
+            img = np.asarray(m.data, np.uint8).reshape(m.height, m.width, 3)
+            import cv2
+
+            lives.append(t)
+            data = huge_png() if len(lives) == 2 else cv2.imencode(".png", img)[1].tobytes()
+            w.write(conns[c.id], t, ts.serialize_cdr(C(header=m.header, format="bgr8; png compressed bgr8",
+                                                        data=np.frombuffer(data, np.uint8)), ctype))
+    model.cfg.method = model.matcher.method = "enn"
+    summ = replay(ReplayOptions(drive=str(tmp_path / "drive"), out=str(tmp_path / "o"), model=model,
+                                detections_topic="/camera/detections",
+                                overrides={**EXTERNAL, "input_transport": "compressed",
+                                           "map_image_topic": "/map/camera/image_raw"}), progress=False)
+    assert summ.frames_read == 3 and summ.processed == 2 and dict(summ.skipped) == {"bad_image": 1}
+
+
 def test_cli_report_from_a_bag(bags, run, tmp_path, capsys):
     """`objcd report OUT_BAG` builds the same report from the recorded /changes as replay did."""
     import shutil
