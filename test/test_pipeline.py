@@ -99,6 +99,15 @@ def test_ray_visibility():
     side = camera_pose(0, 0, 1.5, yaw=np.radians(90))
     assert not ray_visible(box, K, T, K, side, (H, W), 1.0, 80.0)
 
+    # an object at the image's right edge, live camera turned 4 degrees left: its centre ray
+    # leaves the live image but its left corners stay inside, so it is visible (DISAPPEARED)
+    edge = np.array([290, 80, 318, 100.0])
+    left = camera_pose(0, 0, 1.5, yaw=np.radians(4))
+    centre = np.array([304, 90, 304, 90.0])  # a box that is only the centre point
+    assert not ray_visible(centre, K, T, K, left, (H, W), 1.0, 80.0)
+    assert ray_visible(edge, K, T, K, left, (H, W), 1.0, 80.0)
+    assert not ray_visible(edge, K, T, K, camera_pose(0, 0, 1.5, yaw=np.radians(12)), (H, W), 1.0, 80.0)
+
 
 # ------------------------------------------------------------------ pipeline
 def test_identical_views_with_given_boxes_are_unchanged(model, images):
@@ -119,6 +128,25 @@ def test_identical_views_with_given_boxes_are_unchanged(model, images):
     assert out.f_source == FSource.NONE and "degenerate" in out.f_reason, out.f_reason
     assert out.change.live_mask.shape == (H, W) and not out.change.live_mask.any()
     assert {"associate", "encode", "match", "total"} <= set(out.timings_ms)
+
+
+def test_unknown_external_classes_keep_their_names_and_are_counted(model, images):
+    """Classes the model lacks ("zebra", "car") are encoded with label 0 but published
+    with the detector's own names, and counted."""
+    from objcd_ros.ros import convert as cv
+
+    _, img = images
+    names = ["zebra", "pole", "bin", "car"]
+    p = _pipeline(model)
+    p.add_keyframe(_frame(1, img, boxes=BOXES, names=names))
+    assert p.unknown_class_detections == 2
+    out = p.process(_frame(2, img, boxes=BOXES, names=names))
+    assert out.ok and p.unknown_class_detections == 4
+    msgs = cv.result_msgs(out, img, img)
+    for topic in ("detections", "keyframe_detections"):
+        assert [d.results[0].hypothesis.class_id for d in msgs[topic].detections] == names
+    assert [c.live.results[0].hypothesis.class_id for c in msgs["changes"].changes] == names
+    assert [c.keyframe.results[0].hypothesis.class_id for c in msgs["changes"].changes] == names
 
 
 def test_removed_and_added_objects(model, images):
@@ -241,6 +269,12 @@ def test_parameter_file_and_validation(tmp_path):
     bad.write_text("change_node:\n  ros__parameters:\n    qamma: 0.4\n")
     with pytest.raises(ValueError, match="unknown parameter 'qamma'"):
         params.load_yaml(bad)
+    bad.write_text("change_node:\n  ros__parameters: [gamma: 0.4\n")  # unclosed flow sequence
+    with pytest.raises(ValueError, match=r"bad\.yaml: not valid YAML at line \d+"):
+        params.load_yaml(bad)
+    bad.write_text("change_node: {ros__parameters: 5}\n")
+    with pytest.raises(ValueError, match=r"bad\.yaml: change_node\.ros__parameters must be a mapping"):
+        params.load_yaml(bad)
 
 
 def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
@@ -259,7 +293,8 @@ def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
 
 
 def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
-    """rays_visible against brute force: sample 2000 points along each ray and project them."""
+    """rays_visible against brute force: sample 2000 points along each box's centre and corner
+    rays and project them."""
     from objcd_ros.pipeline import rays_visible
 
     rng = np.random.default_rng(1)
@@ -272,13 +307,16 @@ def test_vectorized_visibility_agrees_with_a_dense_ray_sample():
         got = rays_visible(boxes, K, T_kf, K, T_live, (H, W), 1.0, 80.0)
         T = np.linalg.inv(T_live) @ T_kf
         for b, g in zip(boxes, got):
-            ray = np.linalg.solve(K, [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, 1.0])
-            X = np.linspace(1.0, 80.0, 2000)[:, None] * ray
-            Xl = X @ T[:3, :3].T + T[:3, 3]
-            front = Xl[:, 2] > 0.01
-            uv = (Xl[front] @ K.T)
-            uv = uv[:, :2] / uv[:, 2:]
-            inside = bool(np.any((uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)))
+            inside = False
+            for u, v in (((b[0] + b[2]) / 2, (b[1] + b[3]) / 2), (b[0], b[1]), (b[2], b[1]), (b[0], b[3]),
+                         (b[2], b[3])):
+                ray = np.linalg.solve(K, [u, v, 1.0])
+                X = np.linspace(1.0, 80.0, 2000)[:, None] * ray
+                Xl = X @ T[:3, :3].T + T[:3, 3]
+                front = Xl[:, 2] > 0.01
+                uv = (Xl[front] @ K.T)
+                uv = uv[:, :2] / uv[:, 2:]
+                inside |= bool(np.any((uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)))
             if inside:
                 assert g, (yaw, b)
             extra += int(g and not inside)  # the exact test may find a crossing between samples
