@@ -109,6 +109,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     if source == "auto":
         source = "model" if trained else "external"
     extra = []
+    if trained and source == "model":
+        _say("the shipped model's detector is still weakly trained (class-agnostic AP50 about 0.14 on the "
+             "held-out town, docs/results.md), so expect missed and spurious objects; `scripts/demo "
+             "--detections external` feeds the bag's ground-truth boxes instead and shows the matching and "
+             "change network on their own")
     if not trained:
         _say("no trained model is shipped yet: change_node runs the seeded UNTRAINED stand-in"
              + (", so the demo gives it the bag's ground-truth boxes as external detections (change_node's "
