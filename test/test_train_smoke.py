@@ -143,3 +143,28 @@ def test_eval_overrides_and_bad_input(run, tmp_path, capsys):
     assert "bogus" in capsys.readouterr().err
     assert main(["eval", "--data", str(run / "data" / "val"), "--weights", w, "--methods", "xyz"]) == 1
     assert main(["export-model", str(tmp_path / "nothing"), "--out", str(models)]) == 1
+
+
+def test_init_starts_a_new_run_from_exported_weights(run, tmp_path, capsys):
+    """--init: a later session continues training from the shipped weights when the run
+    folder (checkpoints with optimizer state) is gone."""
+    from objcd_ros.model import ModelConfig, OBJCDNet, load_default
+    from objcd_ros.train.loop import _init_from
+
+    models = tmp_path / "models"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    src = load_default(models)
+    torch.manual_seed(123)
+    fresh = OBJCDNet(ModelConfig.from_file(run / "model.yaml"), load_pretrained=False)
+    key = next(k for k, v in src.state_dict().items() if v.is_floating_point() and v.numel() > 10)
+    assert not torch.equal(fresh.state_dict()[key], src.state_dict()[key])
+    _init_from(fresh, str(models / "default.safetensors"))
+    for k, v in src.state_dict().items():
+        assert torch.equal(fresh.state_dict()[k], v), k
+    other = ModelConfig.from_file(run / "model.yaml").to_dict()
+    other["change_hidden"] = int(other["change_hidden"]) * 2
+    with pytest.raises(ValueError, match="architecture differs"):
+        _init_from(OBJCDNet(ModelConfig.from_dict(other), load_pretrained=False), str(models / "default.safetensors"))
+    assert main(["train", "--config", str(CI), "--out", str(tmp_path / "r2"), "--init", str(tmp_path / "nope.safetensors"),
+                 "--no-progress"]) == 1
+    assert "no such weights file" in capsys.readouterr().err

@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", required=True, help="training config YAML (config/train/*.yaml)")
     p.add_argument("--out", help="run folder (default runs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--init", metavar="WEIGHTS",
+                   help="start a new run from exported model weights (e.g. objcd_ros/models/default.safetensors): "
+                        "step 0, fresh optimizer; for continuing when the run folder is gone")
     p.add_argument("--steps", type=int, help="override the config's total steps")
     p.add_argument("--threads", type=int, help="override the config's torch threads")
     p.add_argument("--no-progress", action="store_true")
@@ -63,7 +66,9 @@ def _train(args: argparse.Namespace) -> int:
         cfg.threads = args.threads
     cfg.__post_init__()
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
-    s = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    if args.init and not Path(args.init).is_file():
+        raise FileNotFoundError(f"--init: no such weights file: {args.init}")
+    s = train(cfg, out, resume=args.resume, progress=not args.no_progress, init=args.init)
     print(f"trained {s['step']}/{s['steps']} steps in {s['wall_s']:.0f} s; loss {s['first_loss']:.3f} -> "
           f"{s['last_loss_ema']:.3f} (running mean); checkpoint {s['checkpoint']}")
     if "val" in s:

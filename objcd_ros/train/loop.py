@@ -88,11 +88,25 @@ class _Log:
         self.f.close()
 
 
+def _init_from(model, path: str) -> None:
+    """Copy the weights of an exported model into ``model`` (same architecture required)."""
+    from ..model.weights import load as load_weights
+
+    src = load_weights(path)
+    try:
+        model.load_state_dict(src.state_dict())
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ValueError(f"--init {path}: its architecture differs from the training config's model ({first})") from None
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-          max_steps: Optional[int] = None) -> Dict[str, Any]:
+          max_steps: Optional[int] = None, init: Optional[str] = None) -> Dict[str, Any]:
     """Train into ``run_dir``; returns a summary (steps, losses, wall time, last checkpoint).
 
     ``max_steps`` stops after that many steps of this invocation (tests of --resume).
+    ``init``: model weights (.safetensors of ``objcd export-model``, e.g. the shipped
+    model) a NEW run starts from (step 0, fresh optimizer); ignored when resuming.
     """
     import yaml
     from tqdm import tqdm
@@ -117,6 +131,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
     opt = torch.optim.Adam(model.param_groups(cfg.lr_detector, cfg.lr_matching, cfg.lr_change))
     base_lrs = [g["lr"] for g in opt.param_groups]
     step = 0
+    if existing is None and init:
+        _init_from(model, init)
     if existing is not None:
         step = load_checkpoint(existing, model, opt)
         for g, lr in zip(opt.param_groups, base_lrs):
