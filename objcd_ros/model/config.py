@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Union
 
+from .._config import read_yaml_mapping, strict_from_dict
+
 BACKBONES = ("tiny", "resnet18", "resnet50", "resnet101", "mobilenet_v3_large", "mobilenet_v2_imagenet")
 #: matching method -> (uses the epipolar term, uses graph matching)
 METHODS = {
@@ -97,23 +99,13 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
         """Build from a mapping; unknown keys are an error naming them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown model config keys: {unknown}")
-        return cls(**dict(d))
+        return strict_from_dict(cls, d, "model config")
 
     @classmethod
     def from_file(cls, path: Union[str, Path]) -> "ModelConfig":
         """Read a YAML or JSON file (a top-level ``model:`` section is accepted too)."""
-        import yaml
-
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"model config not found: {path}")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"model config {path} is not a mapping")
+        data = read_yaml_mapping(path, "model config")
         if "model" in data and isinstance(data["model"], dict):
             data = data["model"]
         return cls.from_dict(data)

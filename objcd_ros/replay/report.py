@@ -286,19 +286,26 @@ def record_problem(r: dict[str, Any]) -> Optional[str]:
     (summary, contact sheets, evaluation) cannot use; None when the record is usable."""
     if r["record"] not in ("map_object", "new_object"):
         return f"record: must be header, map_object or new_object, got {r['record']!r}"
-    for name, (what, ok) in _RECORD_FIELDS.items():
-        if name not in r:
-            return f"{name}: missing"
-        if not ok(r[name]):
-            return f"{name}: must be {what}, got {json.dumps(r[name])[:40]}"
+    problem = _fields_problem(r, _RECORD_FIELDS, "")
+    if problem:
+        return problem
     for j, f in enumerate(r["frames"]):
         if not isinstance(f, dict):
             return f"frames[{j}]: must be an object"
-        for name, (what, ok) in _FRAME_FIELDS.items():
-            if name not in f:
-                return f"frames[{j}].{name}: missing"
-            if not ok(f[name]):
-                return f"frames[{j}].{name}: must be {what}, got {json.dumps(f[name])[:40]}"
+        problem = _fields_problem(f, _FRAME_FIELDS, f"frames[{j}].")
+        if problem:
+            return problem
+    return None
+
+
+def _fields_problem(obj: dict[str, Any], fields: dict[str, Any], prefix: str) -> Optional[str]:
+    """'PREFIXfield: message' for the first of ``fields`` (name -> (what, check)) that
+    ``obj`` lacks or fails; None when all are usable."""
+    for name, (what, ok) in fields.items():
+        if name not in obj:
+            return f"{prefix}{name}: missing"
+        if not ok(obj[name]):
+            return f"{prefix}{name}: must be {what}, got {json.dumps(obj[name])[:40]}"
     return None
 
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Union
 
+from .._config import read_yaml_mapping, strict_from_dict
+
 DataSpec = Union[str, Dict[str, Any]]
 
 
@@ -58,22 +60,12 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown train config keys: {unknown}")
-        return cls(**dict(d))
+        return strict_from_dict(cls, d, "train config")
 
     @classmethod
     def from_file(cls, path: Union[str, Path]) -> "TrainConfig":
-        import yaml
-
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"train config not found: {path}")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"train config {path} is not a mapping")
+        data = read_yaml_mapping(path, "train config")
         cfg = cls.from_dict(data)
         if isinstance(cfg.model, str):  # resolve relative to the config file first
             p = Path(cfg.model)
