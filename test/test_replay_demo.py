@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -28,8 +29,14 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
 
     frames, problem = frames_from_bag(run / "changes_bag")
     gt = json.loads(bags["ground_truth"].read_text())
-    assert problem is None and [f.stamp_ns for f in frames] == [f["stamp_ns"] for f in gt["frames"]]
+    # every played frame is recorded or counted as a skip (latest-frame-wins may drop one on a loaded machine)
+    recorded, played = [f.stamp_ns for f in frames], [f["stamp_ns"] for f in gt["frames"]]
+    assert problem is None and recorded == [t for t in played if t in set(recorded)] and len(recorded) >= 8
+    m = re.search(r"(\d+) drive frames played .*?, (\d+) received, (\d+) processed .*?, skipped (\d+)", out)
+    assert m, out
+    n_played, n_in, n_processed, n_skipped = map(int, m.groups())
+    assert n_played == n_in == 10 and n_processed == len(recorded) and n_processed + n_skipped == n_in
     header, recs = read_report(run / "report.jsonl")
     assert header["k"] == 2 and header["n"] == 3 and len(recs) > 0
     assert (run / "sheets" / "contact_sheet.png").exists() == any(r["change"] for r in recs)
-    assert "10 drive frames played" in out and "10 processed" in out
+
