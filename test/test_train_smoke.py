@@ -168,3 +168,59 @@ def test_init_starts_a_new_run_from_exported_weights(run, tmp_path, capsys):
     assert main(["train", "--config", str(CI), "--out", str(tmp_path / "r2"), "--init", str(tmp_path / "nope.safetensors"),
                  "--no-progress"]) == 1
     assert "no such weights file" in capsys.readouterr().err
+
+
+def test_lr_schedule_warmup_then_cosine_to_floor():
+    from objcd_ros.train.config import TrainConfig
+    from objcd_ros.train.loop import lr_factor
+
+    const = TrainConfig(steps=100, warmup_steps=10)
+    assert lr_factor(const, 0) == pytest.approx(0.1)
+    assert lr_factor(const, 9) == pytest.approx(1.0)
+    assert lr_factor(const, 99) == 1.0
+    cos = TrainConfig(steps=100, warmup_steps=10, lr_schedule="cosine", lr_min_factor=0.05)
+    assert lr_factor(cos, 4) == pytest.approx(0.5)  # warm-up is the same
+    assert lr_factor(cos, 10) == pytest.approx(1.0)
+    assert lr_factor(cos, 99) == pytest.approx(0.05)
+    assert lr_factor(cos, 500) == pytest.approx(0.05)  # past the end: stays at the floor
+    mid = lr_factor(cos, 10 + 89 // 2)
+    assert 0.05 < mid < 1.0 and mid == pytest.approx(0.525, abs=0.01)
+    falling = [lr_factor(cos, s) for s in range(10, 100)]
+    assert all(a >= b for a, b in zip(falling, falling[1:]))
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="lr_min_factor"):
+        TrainConfig(lr_schedule="cosine", lr_min_factor=1.5)
+
+
+def test_frozen_detector_trains_only_the_heads(run, tmp_path):
+    """train_detector: false (per-method heads on a shared detector): the detector's weights
+    stay exactly as initialised, the matcher's move, and the loss is the heads' losses only."""
+    import yaml
+
+    from objcd_ros.model import load_default
+    from objcd_ros.train.config import TrainConfig
+    from objcd_ros.train.loop import train
+
+    models = tmp_path / "models"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    data = yaml.safe_load(CI.read_text())
+    data.update(train_detector=False, steps=6, detector_warmup_steps=0, ramp_steps=0, warmup_steps=0,
+                train_data=str(run / "data" / "train"), val_data=None, checkpoint_every=6,
+                model=str(run / "model.yaml"), model_overrides={"method": "gmn"})
+    cfg = TrainConfig.from_dict(data)
+    out = tmp_path / "heads"
+    train(cfg, out, progress=False, init=str(models / "default.safetensors"))
+    src = load_default(models).state_dict()
+    from safetensors.torch import load_file
+
+    ckpt = sorted(out.glob("checkpoint-*.safetensors"))[-1]
+    got = {k[len("model."):]: v for k, v in load_file(str(ckpt)).items() if k.startswith("model.")}
+    det = [k for k in src if k.startswith("detector.") and src[k].is_floating_point()]
+    assert det and all(torch.equal(got[k], src[k]) for k in det)
+    heads = [k for k in src if k.startswith("matcher.") and src[k].is_floating_point()]
+    assert any(not torch.equal(got[k], src[k]) for k in heads)
+    with open(out / "log.csv") as f:
+        row = next(csv.DictReader(f))
+    total = sum(float(row[k]) for k in ("loss_gm", "loss_gate", "loss_cd"))
+    assert float(row["loss"]) == pytest.approx(total, rel=1e-4)

@@ -33,6 +33,8 @@ class TrainConfig:
     lr_matching: float = 5e-4
     lr_change: float = 5e-3
     warmup_steps: int = 50  # linear LR warm-up from 0
+    lr_schedule: str = "constant"  # after the warm-up: "constant", or "cosine" down to lr_min_factor at `steps`
+    lr_min_factor: float = 0.05  # cosine only: the LR scale reached at the last step
     detector_warmup_steps: int = 0  # matching / change losses send no gradient into the detector until here
     ramp_steps: int = 0  # ... then their gradient into the detector ramps linearly to 1 over these steps
     grad_clip: float = 10.0  # max global gradient norm (0: off)
@@ -46,6 +48,8 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1
     workers: int = 0  # DataLoader worker processes
+    train_detector: bool = True  # False: the detector is frozen and its losses are off; only object
+    # attention, matching and change heads learn (per-method heads on a shared detector)
     calibrate_gate: bool = True  # refit the gate's three scalars on the validation split at the end
 
     def __post_init__(self) -> None:
@@ -55,6 +59,10 @@ class TrainConfig:
         for name in ("warmup_steps", "detector_warmup_steps", "ramp_steps", "val_every", "workers", "val_pairs"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0.0 <= float(self.lr_min_factor) <= 1.0:
+            raise ValueError(f"lr_min_factor must be in [0, 1], got {self.lr_min_factor}")
         if self.keep_checkpoints < 1:
             raise ValueError("keep_checkpoints must be >= 1")
 

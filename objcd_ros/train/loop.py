@@ -22,8 +22,15 @@ LOSS_KEYS = ("loss", "loss_objectness", "loss_rpn_box_reg", "loss_classifier", "
 
 
 def lr_factor(cfg: TrainConfig, step: int) -> float:
-    """Linear warm-up from 0 to 1 over ``warmup_steps`` (step counts from 0)."""
-    return 1.0 if cfg.warmup_steps <= 0 else min(1.0, (step + 1) / cfg.warmup_steps)
+    """LR scale at ``step`` (from 0): linear warm-up from 0 to 1 over ``warmup_steps``, then
+    1 (``lr_schedule: constant``) or a cosine from 1 to ``lr_min_factor`` at step ``steps - 1``."""
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return 1.0
+    span = max(1, cfg.steps - 1 - cfg.warmup_steps)
+    t = min(1.0, max(0.0, (step - cfg.warmup_steps) / span))
+    return cfg.lr_min_factor + (1.0 - cfg.lr_min_factor) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
 def backbone_grad(cfg: TrainConfig, step: int) -> float:
@@ -137,6 +144,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
         step = load_checkpoint(existing, model, opt)
         for g, lr in zip(opt.param_groups, base_lrs):
             g["lr"] = lr  # the schedule sets it per step below
+    if not cfg.train_detector:
+        for p in model.detector.parameters():
+            p.requires_grad_(False)
     (run_dir / "train_config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     (run_dir / "model.yaml").write_text(yaml.safe_dump(mcfg.to_dict(), sort_keys=False))
     ds = PairDataset(train_root, masks=mcfg.segnet)
@@ -161,8 +171,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
             for g, lr in zip(opt.param_groups, base_lrs):
                 g["lr"] = lr * f
             bg = backbone_grad(cfg, step)
+            if not cfg.train_detector:
+                _freeze_bn(model.detector)  # frozen means its BatchNorm statistics too
             opt.zero_grad(set_to_none=True)
             losses = model(batch, backbone_grad=bg, seed=cfg.seed * 1_000_003 + step)
+            if not cfg.train_detector:  # a frozen detector: only the heads' losses count
+                losses["loss"] = losses["loss_gm"] + losses["loss_gate"] + losses["loss_cd"]
             losses["loss"].backward()
             params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
             gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
