@@ -230,3 +230,32 @@ def test_segnet_change_masks_use_the_full_resolution_mask():
     expect = paste_masks(kv.mask, kv.boxes, (96, 160), cfg.mask_threshold)
     coarse = paste_masks(kv.alpha, kv.boxes, (96, 160), cfg.mask_threshold)
     assert np.array_equal(r.keyframe_mask, expect) and not np.array_equal(expect, coarse)
+
+
+def test_class_agnostic_nms_drops_cross_class_duplicates():
+    """One object, one box: torchvision's per-class NMS keeps a 'car' and a 'bus_stop' box on the
+    same object, which the change pipeline would report as an appeared object."""
+    from objcd_ros.model.config import ModelConfig
+    from objcd_ros.model.detector import ObjectDetector, suppress_across_classes
+
+    det = {"boxes": torch.tensor([[10., 10., 50., 50.], [12., 11., 51., 52.], [100., 10., 140., 50.]]),
+           "labels": torch.tensor([0, 1, 1]), "scores": torch.tensor([0.6, 0.9, 0.7])}
+    out = suppress_across_classes(det, 0.3)
+    assert out["labels"].tolist() == [1, 1] and out["scores"].tolist() == pytest.approx([0.9, 0.7])
+    assert torch.equal(out["boxes"][0], det["boxes"][1])
+    assert suppress_across_classes(det, 0.0) is det  # off
+    assert len(suppress_across_classes(det, 0.99)["boxes"]) == 3  # the pair's IoU is below 0.99
+    with pytest.raises(ValueError, match="class_agnostic_nms"):
+        ModelConfig(class_agnostic_nms=1.5)
+    # wired into the detector's inference output
+    cfg = ModelConfig(classes=["a", "b"], score_threshold=0.0, class_agnostic_nms=0.3, min_size=128, max_size=256,
+                      tiny_channels=[8, 16, 24, 32, 48], tiny_fpn_channels=32)
+    d = ObjectDetector(cfg, load_pretrained=False).eval()
+    with torch.no_grad():
+        dets = d([torch.rand(3, 128, 256)]).detections[0]
+    b = dets["boxes"]
+    if len(b) > 1:
+        from torchvision.ops import box_iou
+
+        iou = box_iou(b, b).fill_diagonal_(0)
+        assert float(iou.max()) <= 0.3 + 1e-6

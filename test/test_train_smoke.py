@@ -224,3 +224,27 @@ def test_frozen_detector_trains_only_the_heads(run, tmp_path):
         row = next(csv.DictReader(f))
     total = sum(float(row[k]) for k in ("loss_gm", "loss_gate", "loss_cd"))
     assert float(row["loss"]) == pytest.approx(total, rel=1e-4)
+
+
+def test_export_sets_inference_settings_only(run, tmp_path, capsys):
+    import yaml
+
+    from objcd_ros.model import load_default
+
+    models = tmp_path / "m"
+    assert main(["export-model", str(run), "--out", str(models), "--set", "score_threshold=0.6",
+                 "--set", "class_agnostic_nms=0.3", "--set", "change_threshold=0.4"]) == 0
+    cfg = yaml.safe_load((models / "default.yaml").read_text())
+    cfg = cfg.get("config", cfg)
+    assert (cfg["score_threshold"], cfg["class_agnostic_nms"], cfg["change_threshold"]) == (0.6, 0.3, 0.4)
+    m = load_default(models)
+    assert m.cfg.score_threshold == 0.6 and m.detector.rcnn.roi_heads.score_thresh == 0.6
+    plain = tmp_path / "plain"
+    assert main(["export-model", str(run), "--out", str(plain)]) == 0
+    a, b = load_default(plain).state_dict(), m.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # same weights
+    capsys.readouterr()
+    assert main(["export-model", str(run), "--out", str(tmp_path / "x"), "--set", "change_hidden=8"]) == 1
+    assert "cannot be set at export" in capsys.readouterr().err
+    assert main(["export-model", str(run), "--out", str(tmp_path / "x"), "--set", "class_agnostic_nms=2"]) == 1
+    assert "class_agnostic_nms" in capsys.readouterr().err

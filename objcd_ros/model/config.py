@@ -38,6 +38,9 @@ class ModelConfig:
     max_size: int = 640
     score_threshold: float = 0.5  # detections kept at inference
     detections_per_image: int = 50
+    # IoU above which a detection is dropped for a higher-scoring one of ANOTHER class (one object,
+    # one box: a duplicate would be reported as an appeared object); 0 = off (torchvision: per class)
+    class_agnostic_nms: float = 0.0
     proposals: int = 300  # RPN proposals kept at inference (torchvision: 1000; the tiny model uses 100)
     tiny_channels: List[int] = field(default_factory=lambda: [16, 32, 64, 96, 128])
     tiny_fpn_channels: int = 64
@@ -93,6 +96,8 @@ class ModelConfig:
                 raise ValueError(f"mu must be a positive number or 'std', got {self.mu!r}")
         elif not float(self.mu) > 0:
             raise ValueError(f"mu must be positive, got {self.mu}")
+        if not 0.0 <= float(self.class_agnostic_nms) <= 1.0:
+            raise ValueError(f"class_agnostic_nms must be an IoU in [0, 1] (0 = off), got {self.class_agnostic_nms}")
         if len(self.tiny_channels) != 5:
             raise ValueError(f"tiny_channels needs 5 stage widths, got {self.tiny_channels}")
 

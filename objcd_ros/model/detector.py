@@ -18,7 +18,7 @@ from torchvision.models.detection import FasterRCNN, MaskRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import MultiScaleRoIAlign, nms
 
 from .backbones import build_backbone
 from .config import ModelConfig
@@ -74,6 +74,15 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
     return FasterRCNN(backbone, **kw)
 
 
+def suppress_across_classes(det: Dict[str, Tensor], iou: float) -> Dict[str, Tensor]:
+    """Drop every detection that overlaps a higher-scoring one by more than ``iou``, whatever
+    their classes (torchvision's NMS is per class); ``iou <= 0`` returns ``det`` unchanged."""
+    if iou <= 0 or len(det["boxes"]) < 2:
+        return det
+    keep = nms(det["boxes"], det["scores"], float(iou))  # sorted by score, like torchvision's output
+    return {k: v[keep] for k, v in det.items()}
+
+
 class ObjectDetector(nn.Module):
     """Faster R-CNN (Mask R-CNN for OBJ-CDSegNet) with feature access for given boxes."""
 
@@ -113,7 +122,8 @@ class ObjectDetector(nn.Module):
         out.losses = {**rpn_losses, **head_losses}
         if not self.training:
             dets = self.rcnn.transform.postprocess(dets, batch.image_sizes, original)
-            out.detections = [{"boxes": d["boxes"], "labels": d["labels"] - 1, "scores": d["scores"]}
+            out.detections = [suppress_across_classes({"boxes": d["boxes"], "labels": d["labels"] - 1,
+                                                       "scores": d["scores"]}, self.cfg.class_agnostic_nms)
                               for d in dets]
         return out
 

@@ -5,6 +5,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any, Dict, List
 
 METHOD_NAMES = "nn,enn,gmn,egmnet_fc,egmnet_dt"
 
@@ -52,7 +53,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default="default", help="file stem in the output folder (default 'default')")
     p.add_argument("--calibrate", help="dataset folder to refit the match gate on first (validation split)")
     p.add_argument("--calibrate-pairs", type=int, default=64)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"an inference setting written into the model file ({', '.join(EXPORT_SETTINGS)})")
     p.set_defaults(func=_export)
+
+
+#: model settings export-model --set may change: inference decisions only, never the architecture
+EXPORT_SETTINGS = ("score_threshold", "class_agnostic_nms", "detections_per_image", "gamma", "change_threshold",
+                   "mask_threshold", "sinkhorn_threshold")
+
+
+def _key_values(items: List[str], flag: str) -> Dict[str, Any]:
+    """KEY=VALUE strings (VALUE parsed as YAML) -> dict; a clear error for anything else."""
+    import yaml
+
+    out: Dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"{flag} needs KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -93,14 +114,7 @@ def _eval(args: argparse.Namespace) -> int:
         if not w.is_file():
             raise FileNotFoundError(f"weights file not found: {w}")
     sets = None if not args.sets else parse_sets(args.sets)
-    overrides = {}
-    for item in args.override:
-        import yaml
-
-        if "=" not in item:
-            raise ValueError(f"--override needs KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        overrides[k.strip()] = yaml.safe_load(v)
+    overrides = _key_values(args.override, "--override")
     rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress,
                     overrides=overrides, gt_only=args.gt_only)
     paths = write_report(rows, Path(args.out), f"objcd eval: {args.data}")
@@ -116,7 +130,19 @@ def _export(args: argparse.Namespace) -> int:
     from ..model.weights import save
     from .checkpoint import model_from_checkpoint
 
+    settings = _key_values(args.set, "--set")
+    bad = sorted(set(settings) - set(EXPORT_SETTINGS))
+    if bad:
+        raise ValueError(f"--set: {', '.join(bad)} cannot be set at export; choose from {', '.join(EXPORT_SETTINGS)}")
     model, _, meta = model_from_checkpoint(args.checkpoint)
+    if settings:
+        import dataclasses
+
+        from ..model.objcdnet import OBJCDNet
+
+        state = model.state_dict()
+        model = OBJCDNet(dataclasses.replace(model.cfg, **settings), load_pretrained=False)
+        model.load_state_dict(state)
     if args.calibrate:
         from .calibrate import calibrate_on
 
