@@ -205,3 +205,23 @@ def test_bad_first_chunk_keeps_the_channels_of_the_summary(intact, tmp_path):
     r, got = _read(path)
     assert _key(got) == _key(msgs)[6:] and r.lost_count == 6 and "damaged bag after 0 messages" in r.problem
 
+
+def test_replay_counts_the_frames_of_a_bad_chunk(intact, tmp_path):
+    """objcd replay's frame source: a lost image is a bad_chunk skip at its bag time (played = processed
+    + skipped holds), not a missing frame."""
+    from objcd_ros.pipeline import params as P
+    from objcd_ros.pipeline.skip import SkipReason
+    from objcd_ros.replay.offline import _FrameSource
+
+    path, f, msgs, comp = _copy(intact, tmp_path)
+    chunk = _chunks(f)[2]
+    _flip(f, chunk)
+    problems = []
+    src = _FrameSource(str(path), IMAGE, "", POSE, "", P.defaults(), problems)
+    out = list(src.frames())
+    assert len(out) == FRAMES
+    skipped = [(ns, fr) for ns, fr, _ in out if isinstance(fr, tuple)]
+    assert [ns for ns, _ in skipped] == [T0 + i * DT for i in (6, 7, 8)]
+    assert all(fr[0] is SkipReason.BAD_CHUNK and f"chunk at byte {chunk.chunk_start_offset}" in fr[1]
+               for _, fr in skipped)
+    assert len(problems) == 2 and all(f"chunk at byte {chunk.chunk_start_offset}" in p for p in problems)

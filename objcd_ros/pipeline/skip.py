@@ -15,6 +15,7 @@ pipeline, the message converters, the node and replay (diagnostics count them).
 | ``queue_dropped`` | (node) replaced by a newer frame before the worker took it (latest frame wins) |
 | ``inactive`` | (node) frame arrived while the pipeline was not ready (e.g. no model) |
 | ``model_error`` | the model raised on this frame (the message says what) |
+| ``bad_chunk`` | (replay) the image is in an MCAP chunk of the bag that fails its CRC check or does not decompress |
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ class SkipReason(str, Enum):
     QUEUE_DROPPED = "queue_dropped"
     INACTIVE = "inactive"
     MODEL_ERROR = "model_error"
+    BAD_CHUNK = "bad_chunk"
 
 
 class InputError(ValueError):

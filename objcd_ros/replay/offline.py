@@ -9,8 +9,10 @@ and the node's output messages (built by the same converters, serialized with
 MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
 no result is counted by reason and recorded as a ``/diagnostics`` message with its
 stamp, so ``frames read = processed + skipped`` and the bag accounts for every one.
-A damaged input bag is read as far as it can be; the output bag is always closed
-properly. Also writes the change report (JSON Lines, see ``report``).
+A damaged input bag is read as far as it can be; the images of an MCAP chunk that
+fails its CRC check are ``bad_chunk`` skips at their bag time (the reader names the
+chunk in its problem line); the output bag is always closed properly. Also writes
+the change report (JSON Lines, see ``report``).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from .reader import BagReader
+from .reader import BagReader, LostMessage
 from .report import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -183,7 +185,10 @@ class _FrameSource:
         from ..pipeline.skip import InputError, SkipReason
         from ..ros.convert import frame_from_msgs
 
-        for m in self.reader.messages():
+        for m in self.reader.messages(lost=True):
+            if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
+                yield m.timestamp, (SkipReason.BAD_CHUNK, m.why), None
+                continue
             try:
                 img = self.reader.deserialize(m)
             except ValueError as exc:
