@@ -225,3 +225,19 @@ def test_replay_counts_the_frames_of_a_bad_chunk(intact, tmp_path):
     assert all(fr[0] is SkipReason.BAD_CHUNK and f"chunk at byte {chunk.chunk_start_offset}" in fr[1]
                for _, fr in skipped)
     assert len(problems) == 2 and all(f"chunk at byte {chunk.chunk_start_offset}" in p for p in problems)
+
+
+def test_chunk_claiming_more_data_than_its_record_holds_is_bad(intact, tmp_path):
+    """A damaged chunk header (data size past the record's end) in a bag read by the record scanner: the
+    chunk is skipped, not taken as cut off with the following records read as its data."""
+    path, f, msgs, comp = _copy(intact, tmp_path)
+    chunk = _chunks(f)[1]
+    data = bytearray(f.read_bytes())
+    (end,) = [at for op, at, _, _ in _records(data) if op == 0x0F]
+    at = _chunk_data(data, chunk.chunk_start_offset + 9)[2] - 8
+    data[at:at + 8] = (int.from_bytes(data[at:at + 8], "little") + 1).to_bytes(8, "little")
+    f.write_bytes(bytes(data[:end]))
+    r, got = _read(path)
+    assert _key(got) == [(m.topic, m.timestamp, m.raw) for m in msgs
+                         if not chunk.message_start_time <= m.timestamp <= chunk.message_end_time]
+    assert f"chunk at byte {chunk.chunk_start_offset} " in r.problem and "claims " in r.problem and r.lost_count == 6

@@ -375,6 +375,10 @@ def _records(buf: _Buf, schemas: dict, channels: dict, partial_ok: bool,
                 continue  # all its messages were delivered already: not decompressed again
             avail = min(clen, body.left())
             data = body.take(avail)
+            if avail < clen and not cut:  # a whole record that cannot hold the data its header claims
+                yield "bad_chunk", BadChunk(start, t0, t1, f"claims {clen} bytes of data, its record holds {avail}",
+                                            _index_after(buf, channels))
+                continue
             if avail < clen:  # cut off: the complete records of an uncompressed chunk (cannot be checked)
                 if comp:
                     raise _Damage(f"compressed chunk at byte {start} cut off")
