@@ -40,6 +40,9 @@ def test_assignment_masks_and_change_counts():
     p, r, f = cm.prf()
     assert (cm.tp, cm.fp, cm.fn, cm.oov_flagged, cm.oov_seen) == (1, 1, 1, 1, 1)
     assert p == pytest.approx(0.5) and r == pytest.approx(0.5) and f == pytest.approx(0.5)
+    pooled = ChangeMeter().merge(cm).merge(cm)  # pooling per-pair meters (objcd tune's folds)
+    assert (pooled.tp, pooled.fp, pooled.fn, pooled.oov_flagged, pooled.oov_seen) == (2, 2, 2, 2, 2)
+    assert pooled.prf() == cm.prf() and cm.tp == 1
 
 
 def test_detected_matching_counts():

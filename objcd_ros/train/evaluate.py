@@ -50,6 +50,46 @@ def _unmatched_kinds(rec: dict, v: int, unmatched: np.ndarray) -> tuple:
     return changed, oov & ~changed
 
 
+def gt_change_kinds(s, rec: dict) -> tuple:
+    """((changed, out_of_view) of view 0, (changed, out_of_view) of view 1): per ground-truth
+    object of a pair (sample ``s``, raw record ``rec``), what the change scoring compares with."""
+    n, m = len(s.boxes0), len(s.boxes1)
+    un0, un1 = s.unmatched()
+    um0, um1 = np.zeros(n, bool), np.zeros(m, bool)
+    um0[un0], um1[un1] = True, True
+    return _unmatched_kinds(rec, 0, um0), _unmatched_kinds(rec, 1, um1)
+
+
+def detection_assignment(rd, s) -> tuple:
+    """(keyframe, live) detection -> ground-truth index (-1: none) of an ``infer`` result."""
+    return (assign_detections(rd.keyframe.boxes, rd.keyframe.scores, s.boxes0),
+            assign_detections(rd.live.boxes, rd.live.scores, s.boxes1))
+
+
+def change_flags(rd) -> tuple:
+    """(keyframe, live) per detection: reported as a change (changed, appeared or disappeared)."""
+    from ..model.status import ChangeStatus
+
+    changed_st = {ChangeStatus.CHANGED, ChangeStatus.APPEARED, ChangeStatus.DISAPPEARED}
+    pc0 = np.zeros(len(rd.keyframe), bool)
+    pc1 = np.zeros(len(rd.live), bool)
+    for ch in rd.changes:
+        if ch.status in changed_st:
+            if ch.keyframe_index >= 0:
+                pc0[ch.keyframe_index] = True
+            if ch.live_index >= 0:
+                pc1[ch.live_index] = True
+    return pc0, pc1
+
+
+def score_changes(meter: ChangeMeter, rd, assignment: tuple, kinds: tuple) -> None:
+    """Add one pair's object-level change decisions (``infer`` result ``rd``) to ``meter``;
+    ``assignment`` from ``detection_assignment``, ``kinds`` from ``gt_change_kinds``."""
+    pc0, pc1 = change_flags(rd)
+    meter.update(pc0, assignment[0], *kinds[0])
+    meter.update(pc1, assignment[1], *kinds[1])
+
+
 def _F(s) -> Optional[np.ndarray]:
     from ..geometry import fundamental_from_poses
 
@@ -114,14 +154,11 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     (``gt_only``: only the ground-truth-box figures; the detection ones are NaN)."""
     from tqdm import tqdm
 
-    from ..model.status import ChangeStatus
-
     cfg = model.cfg
     rh = model.detector.rcnn.roi_heads
     per: Dict[Any, Dict[str, Any]] = defaultdict(lambda: {
         "acc_gt": [0, 0], "acc_det": [0, 0], "ap": APMeter(cfg.classes), "miou_gt": MaskIoUMeter(),
         "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": []})
-    changed_st = {ChangeStatus.CHANGED, ChangeStatus.APPEARED, ChangeStatus.DISAPPEARED}
     for idx in tqdm(indices, desc=label or cfg.method, unit="pair", disable=not progress, file=sys.stderr):
         s = ds[idx]
         rec = ds.records[idx]
@@ -158,22 +195,9 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
         kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
         ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
         rd = model.infer(ld, kd, F, H)
-        a0 = assign_detections(rd.keyframe.boxes, rd.keyframe.scores, s.boxes0)
-        a1 = assign_detections(rd.live.boxes, rd.live.scores, s.boxes1)
-        cd, td = detected_matching_counts(rd.matches, a0, a1, s.matches, n, m)
-        un0, un1 = s.unmatched()
-        um0, um1 = np.zeros(n, bool), np.zeros(m, bool)
-        um0[un0], um1[un1] = True, True
-        ch0, oov0 = _unmatched_kinds(rec, 0, um0)
-        ch1, oov1 = _unmatched_kinds(rec, 1, um1)
-        pc0 = np.zeros(len(rd.keyframe), bool)
-        pc1 = np.zeros(len(rd.live), bool)
-        for ch in rd.changes:
-            if ch.status in changed_st:
-                if ch.keyframe_index >= 0:
-                    pc0[ch.keyframe_index] = True
-                if ch.live_index >= 0:
-                    pc1[ch.live_index] = True
+        assignment = detection_assignment(rd, s)
+        cd, td = detected_matching_counts(rd.matches, *assignment, s.matches, n, m)
+        kinds = gt_change_kinds(s, rec)
         for key in (s.set_id, "all"):
             d = per[key]
             d["acc_det"][0] += cd
@@ -183,8 +207,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             d["ap"].update(l_all.boxes.numpy(), l_all.labels.numpy(), l_all.scores.numpy(), s.boxes1, s.labels1,
                            getattr(s, "ignore1", None))
             _masks_update(d["miou_det"], rd, s)
-            d["change"].update(pc0, a0, ch0, oov0)
-            d["change"].update(pc1, a1, ch1, oov1)
+            score_changes(d["change"], rd, assignment, kinds)
         if len(per[s.set_id]["lat"]) < LATENCY_PAIRS:
             t0 = time.perf_counter()
             model.infer(s.image1, s.image0, F, H)
@@ -226,6 +249,19 @@ def load_for_method(weights: Path, method: str, overrides: Optional[Dict[str, An
     return load(weights, dataclasses.replace(cfg, method=method, **(overrides or {})))
 
 
+def select_pairs(ds, limit: Optional[int] = None, sets: Optional[Sequence[int]] = None) -> List[int]:
+    """The pairs ``objcd eval --limit N --sets ...`` evaluates: the first ``N // number of sets``
+    of each viewpoint set (all pairs of the chosen sets without a limit)."""
+    idx = ds.select(sets)
+    if limit is not None:
+        per_set: Dict[Any, List[int]] = defaultdict(list)
+        for i in idx:
+            per_set[ds.records[i].get("set")].append(i)
+        k = max(1, limit // max(len(per_set), 1))
+        idx = sorted(i for v in per_set.values() for i in v[:k])
+    return idx
+
+
 def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit: Optional[int] = None,
              sets: Optional[Sequence[int]] = None, progress: bool = True,
              overrides: Optional[Dict[str, Any]] = None, gt_only: bool = False) -> List[Dict[str, Any]]:
@@ -235,13 +271,7 @@ def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit:
     if len(weights) not in (1, len(methods)):
         raise ValueError(f"give one weights file or one per method ({len(methods)}), got {len(weights)}")
     ds = load_dataset(data, load_depth=False)
-    idx = ds.select(sets)
-    if limit is not None:
-        per_set: Dict[Any, List[int]] = defaultdict(list)
-        for i in idx:
-            per_set[ds.records[i].get("set")].append(i)
-        k = max(1, limit // max(len(per_set), 1))
-        idx = sorted(i for v in per_set.values() for i in v[:k])
+    idx = select_pairs(ds, limit, sets)
     if not idx:
         raise ValueError(f"no pairs to evaluate in {data} (sets {sets})")
     rows = []

@@ -153,6 +153,15 @@ class ChangeMeter:
                 self.fp += 1
         self.fn += int((np.asarray(gt_changed, bool) & ~hit).sum())
 
+    def merge(self, other: "ChangeMeter") -> "ChangeMeter":
+        """Add another meter's counts (e.g. per-pair meters pooled over a fold); returns self."""
+        self.tp += other.tp
+        self.fp += other.fp
+        self.fn += other.fn
+        self.oov_flagged += other.oov_flagged
+        self.oov_seen += other.oov_seen
+        return self
+
     def prf(self) -> Tuple[float, float, float]:
         p = self.tp / (self.tp + self.fp) if self.tp + self.fp else float("nan")
         r = self.tp / (self.tp + self.fn) if self.tp + self.fn else float("nan")
