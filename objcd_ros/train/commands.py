@@ -47,8 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
-                                   "a checkpoint file or a run folder (its latest checkpoint).")
-    p.add_argument("checkpoint", help="checkpoint .safetensors or run folder")
+                                   "a checkpoint file or a run folder (its latest checkpoint), or re-export "
+                                   "an exported model file with other inference settings (--set).")
+    p.add_argument("checkpoint", help="checkpoint .safetensors, run folder, or exported model .safetensors")
     p.add_argument("--out", required=True, help="output folder (e.g. objcd_ros/models/) or .safetensors path")
     p.add_argument("--name", default="default", help="file stem in the output folder (default 'default')")
     p.add_argument("--calibrate", help="dataset folder to refit the match gate on first (validation split)")
@@ -134,7 +135,13 @@ def _export(args: argparse.Namespace) -> int:
     bad = sorted(set(settings) - set(EXPORT_SETTINGS))
     if bad:
         raise ValueError(f"--set: {', '.join(bad)} cannot be set at export; choose from {', '.join(EXPORT_SETTINGS)}")
-    model, _, meta = model_from_checkpoint(args.checkpoint)
+    if _is_exported_model(Path(args.checkpoint)):
+        from ..model.weights import load
+
+        model, what = load(args.checkpoint), f"model {args.checkpoint}"
+    else:
+        model, _, meta = model_from_checkpoint(args.checkpoint)
+        what = f"step {meta['step']}"
     if settings:
         import dataclasses
 
@@ -152,5 +159,20 @@ def _export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     path = save(model.eval(), out if out.suffix == ".safetensors" else out / f"{args.name}.safetensors")
     mb = path.stat().st_size / 1e6
-    print(f"exported step {meta['step']} to {path} ({mb:.1f} MB) and {path.with_suffix('.yaml')}")
+    print(f"exported {what} to {path} ({mb:.1f} MB) and {path.with_suffix('.yaml')}")
     return 0
+
+
+def _is_exported_model(path: Path) -> bool:
+    """Whether ``path`` is an exported model file (``objcd_ros.model.weights``), not a checkpoint."""
+    if not path.is_file():
+        return False
+    from safetensors import SafetensorError, safe_open
+
+    from ..model.weights import FORMAT
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return (f.metadata() or {}).get("format") == FORMAT
+    except (SafetensorError, OSError, ValueError):
+        return False
