@@ -248,3 +248,107 @@ def test_export_sets_inference_settings_only(run, tmp_path, capsys):
     assert "cannot be set at export" in capsys.readouterr().err
     assert main(["export-model", str(run), "--out", str(tmp_path / "x"), "--set", "class_agnostic_nms=2"]) == 1
     assert "class_agnostic_nms" in capsys.readouterr().err
+
+
+def test_export_re_exports_a_model_file_with_new_settings(run, tmp_path):
+    from objcd_ros.model import load_default
+
+    src = tmp_path / "src"
+    assert main(["export-model", str(run), "--out", str(src)]) == 0
+    dst = tmp_path / "dst"
+    assert main(["export-model", str(src / "default.safetensors"), "--out", str(dst), "--set", "gamma=0.7"]) == 0
+    a, b = load_default(src), load_default(dst)
+    assert b.cfg.gamma == 0.7 and a.cfg.gamma != 0.7
+    assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
+
+
+def _csv_rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_tune_picks_from_the_grid_and_scores_like_eval(run, tmp_path, capsys):
+    """objcd tune on the CI val split with a tiny grid: report written, chosen setting in the grid,
+    folds adding up to the pooled counts, and the change P/R/F1 of a setting equal to a direct
+    `objcd eval --override` of it on the same pairs (the tuner scores with the eval's code)."""
+    import itertools
+
+    from objcd_ros.model import load_default
+
+    models = tmp_path / "m"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    w = models / "default.safetensors"
+    val = run / "data" / "val"
+    rep = tmp_path / "tune"
+    grid = {"score_threshold": [0.05, 0.3], "class_agnostic_nms": [0.0, 0.5], "gamma": [0.5, 0.9],
+            "change_threshold": [0.05, 0.5]}
+    capsys.readouterr()
+    assert main(["tune", "--data", str(val), "--weights", str(w), "--limit", "8", "--folds", "2",
+                 "--score", "0.05,0.3", "--nms", "0,0.5", "--gamma", "0.9,0.5", "--change-threshold", "0.05,0.5",
+                 "--out", str(rep), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    for name in ("results.md", "results.csv", "results.json"):
+        assert (rep / name).is_file() and (rep / name).stat().st_size > 100
+    res = json.loads((rep / "results.json").read_text())
+    assert res["pairs"] == 8 and sum(res["fold_sizes"]) == 8 and len(res["fold_sizes"]) == 2
+    assert res["grid"] == grid
+    keys = ("score_threshold", "class_agnostic_nms", "gamma", "change_threshold")
+    candidates = set(itertools.product(*grid.values()))
+    chosen = tuple(res["chosen"][k] for k in keys)
+    assert chosen in candidates and res["chosen"]["rank"] == 1
+    assert len([r for r in res["rows"] if r["in_grid"]]) == len(candidates)
+    cfg = load_default(models).cfg
+    assert tuple(res["current"][k] for k in keys) == (cfg.score_threshold, cfg.class_agnostic_nms, cfg.gamma,
+                                                     cfg.change_threshold)
+    best = max(r["fold_f1_mean"] for r in res["rows"] if r["in_grid"] and r["fold_f1_mean"] is not None)
+    assert res["chosen"]["fold_f1_mean"] == best
+    for r in res["rows"]:
+        for c in ("tp", "fp", "fn"):
+            assert sum(f[c] for f in r["folds"]) == r["pooled"][c]
+    rule = "best mean F1 over the 2 folds"
+    assert rule in out and rule in (rep / "results.md").read_text()
+    assert res["export_command"] in out and "--set change_threshold=" in res["export_command"]
+    # the same setting through objcd eval: equal change figures (the chosen one, and one that re-thresholds)
+    rows = _csv_rows(rep / "results.csv")
+    other = next(r for r in rows if (r["score_threshold"], r["class_agnostic_nms"], r["match_threshold"],
+                                     r["change_threshold"]) == ("0.05", "0.5", "0.9", "0.5"))
+    for row in (next(r for r in rows if r["chosen"] == "1"), other):
+        ev = tmp_path / f"eval{row['rank']}"
+        assert main(["eval", "--data", str(val), "--weights", str(w), "--limit", "8", "--out", str(ev), "--no-progress",
+                     "--override", f"score_threshold={row['score_threshold']}",
+                     "--override", f"class_agnostic_nms={row['class_agnostic_nms']}",
+                     "--override", f"gamma={row['match_threshold']}",
+                     "--override", f"change_threshold={row['change_threshold']}"]) == 0
+        e = next(r for r in _csv_rows(ev / "results.csv") if r["set"] == "all")
+        assert int(e["pairs"]) == res["pairs"]
+        assert (e["change_p"], e["change_r"], e["change_f1"]) == (row["change_p"], row["change_r"], row["change_f1"])
+        assert (e["oov_flagged"], e["oov_seen"]) == (row["oov_flagged"], row["oov_seen"])
+    # the printed line ships it
+    shipped = tmp_path / "ship"
+    shipped.mkdir()
+    for name in ("default.safetensors", "default.yaml"):
+        (shipped / name).write_bytes((models / name).read_bytes())
+    line = res["export_command"].replace(str(w), str(shipped / "default.safetensors")).split()
+    assert line[0] == "objcd" and main(line[1:]) == 0
+    got = load_default(shipped).cfg
+    assert tuple(getattr(got, k) for k in keys) == chosen
+
+
+def test_tune_bad_input_is_one_clear_line(run, tmp_path, capsys):
+    models = tmp_path / "m"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    w = str(models / "default.safetensors")
+    val = str(run / "data" / "val")
+    capsys.readouterr()
+    for argv, needle in (
+            (["--data", str(tmp_path / "nope"), "--weights", w], "data folder not found"),
+            (["--data", val, "--weights", str(tmp_path / "none.safetensors")], "weights file not found"),
+            (["--data", val, "--weights", w, "--score", "0.3,abc"], "--score: 'abc' is not a number"),
+            (["--data", val, "--weights", w, "--nms", "1.5"], "--nms: 1.5 is outside [0, 1]"),
+            (["--data", val, "--weights", w, "--gamma", ","], "--gamma: give at least one value"),
+            (["--data", val, "--weights", w, "--change-threshold", "-1"], "--change-threshold: -1 is outside"),
+            (["--data", val, "--weights", w, "--folds", "1"], "--folds must be at least 2"),
+            (["--data", val, "--weights", w, "--limit", "8", "--folds", "5"], "cannot be split into 5 folds")):
+        assert main(["tune", *argv, "--out", str(tmp_path / "t"), "--no-progress"]) == 1, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("objcd tune: error: ") and needle in err[0], (argv, err)

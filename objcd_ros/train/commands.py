@@ -1,4 +1,4 @@
-"""CLI: ``objcd train``, ``objcd eval`` and ``objcd export-model``."""
+"""CLI: ``objcd train``, ``objcd eval``, ``objcd tune`` and ``objcd export-model``."""
 from __future__ import annotations
 
 import argparse
@@ -44,6 +44,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("tune", help="choose the inference thresholds on a validation split (k-fold CV)",
+                       description="Detect once per pair, then score every setting of a grid of score "
+                                   "threshold x class-agnostic NMS x gamma x change threshold like objcd eval "
+                                   "(object-level change P/R/F1); pick the best mean F1 over k folds of pairs "
+                                   "and print the export-model line that ships it. Writes results.md, "
+                                   "results.csv and results.json.")
+    p.add_argument("--data", required=True, help="validation dataset folder in our format")
+    p.add_argument("--weights", required=True, help="model .safetensors (its .yaml beside it)")
+    p.add_argument("--limit", type=int, help="about this many pairs, spread over the sets (as in objcd eval)")
+    p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
+    p.add_argument("--score", help="score thresholds, comma list (default 0.3,0.4,0.5,0.6,0.7)")
+    p.add_argument("--nms", help="class-agnostic NMS IoUs, 0 = off (default 0,0.3,0.5)")
+    p.add_argument("--gamma", help="match thresholds: gamma, or sinkhorn_threshold for dustbin models "
+                                   "(default 0.5,0.7,0.9)")
+    p.add_argument("--change-threshold", help="change distance thresholds (default 0.05,0.2,0.5)")
+    p.add_argument("--out", default="tune", help="report folder (default ./tune)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_tune)
 
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
@@ -124,6 +144,23 @@ def _eval(args: argparse.Namespace) -> int:
             print(f"{r['method']}: acc gt {r['acc_gt']:.3f}, acc det {r['acc_det']:.3f}, AP50 {r['ap50']:.3f}, "
                   f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    import torch
+
+    from .tune import parse_values, summary, tune, write_report
+
+    grid = {axis: parse_values(text, flag, axis) for axis, flag, text in (
+        ("score_threshold", "--score", args.score), ("class_agnostic_nms", "--nms", args.nms),
+        ("gamma", "--gamma", args.gamma), ("change_threshold", "--change-threshold", args.change_threshold))
+        if text is not None}
+    torch.set_num_threads(max(1, args.threads))
+    result = tune(Path(args.data), Path(args.weights), grid, args.limit, args.folds, progress=not args.no_progress)
+    paths = write_report(result, Path(args.out))
+    print(summary(result))
+    print(f"wrote {paths['md']}, {paths['csv']}, {paths['json']}")
     return 0
 
 
