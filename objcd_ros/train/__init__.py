@@ -1,10 +1,12 @@
-"""Training and evaluation of OBJ-CDNet: ``objcd train``, ``objcd eval``, ``objcd export-model``.
+"""Training and evaluation of OBJ-CDNet: ``objcd train``, ``objcd eval``, ``objcd tune``,
+``objcd export-model``.
 
 ``config`` (TrainConfig from YAML), ``data`` (datasets on disk -> DataLoader),
 ``checkpoint`` (safetensors checkpoints with optimizer state, exact resume),
 ``loop`` (the training loop), ``metrics`` (AP50, box assignment, mask IoU,
 change P/R/F1), ``evaluate`` (per viewpoint set), ``report`` (results.md / .csv /
-PNG plot), ``commands`` (the CLI). Names are imported on first use.
+PNG plot), ``tune`` (inference thresholds by k-fold cross-validation), ``commands``
+(the CLI). Names are imported on first use.
 """
 from __future__ import annotations
 
