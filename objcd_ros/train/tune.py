@@ -346,7 +346,8 @@ def markdown(result: Dict[str, Any]) -> str:
         f"**Out-of-sample check of the rule** (choose on {_folds_text(result['folds'] - 1)}, score the held-out "
         f"one): pooled held-out F1 {_f(oos['tuned']['f1'])} (P {_f(oos['tuned']['p'])}, R "
         f"{_f(oos['tuned']['r'])}) against {_f(oos['current']['f1'])} for the current setting on the same "
-        "folds. A gap much smaller than the in-sample one means the grid is fitting noise.", "",
+        "folds. If this gain over the current setting is much smaller than the in-sample one (pooled F1 of "
+        "the chosen and the current setting above), the grid is fitting noise.", "",
         "| held-out fold | chosen on the others (score, NMS, match, change) | their mean F1 | held-out F1 "
         "| current's held-out F1 |", "|---|---|---|---|---|"]
     for f in oos["folds"]:
