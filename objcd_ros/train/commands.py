@@ -1,4 +1,4 @@
-"""CLI: ``objcd train``, ``objcd eval`` and ``objcd export-model``."""
+"""CLI: ``objcd train``, ``objcd eval``, ``objcd tune`` and ``objcd export-model``."""
 from __future__ import annotations
 
 import argparse
@@ -45,10 +45,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
 
+    p = sub.add_parser("tune", help="choose the inference thresholds on a validation split (k-fold CV)",
+                       description="Detect once per pair, then score every setting of a grid of score "
+                                   "threshold x class-agnostic NMS x gamma x change threshold like objcd eval "
+                                   "(object-level change P/R/F1); pick the best mean F1 over k folds of pairs "
+                                   "and print the export-model line that ships it. Writes results.md, "
+                                   "results.csv and results.json.")
+    p.add_argument("--data", required=True, help="validation dataset folder in our format")
+    p.add_argument("--weights", required=True, help="model .safetensors (its .yaml beside it)")
+    p.add_argument("--limit", type=int, help="about this many pairs, spread over the sets (as in objcd eval)")
+    p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
+    p.add_argument("--score", help="score thresholds, comma list (default 0.3,0.4,0.5,0.6,0.7)")
+    p.add_argument("--nms", help="class-agnostic NMS IoUs, 0 = off (default 0,0.3,0.5)")
+    p.add_argument("--gamma", help="match thresholds: gamma, or sinkhorn_threshold for dustbin models "
+                                   "(default 0.5,0.7,0.9)")
+    p.add_argument("--change-threshold", help="change distance thresholds (default 0.05,0.2,0.5)")
+    p.add_argument("--out", default="tune", help="report folder (default ./tune)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_tune)
+
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
-                                   "a checkpoint file or a run folder (its latest checkpoint).")
-    p.add_argument("checkpoint", help="checkpoint .safetensors or run folder")
+                                   "a checkpoint file or a run folder (its latest checkpoint), or re-export "
+                                   "an exported model file with other inference settings (--set).")
+    p.add_argument("checkpoint", help="checkpoint .safetensors, run folder, or exported model .safetensors")
     p.add_argument("--out", required=True, help="output folder (e.g. objcd_ros/models/) or .safetensors path")
     p.add_argument("--name", default="default", help="file stem in the output folder (default 'default')")
     p.add_argument("--calibrate", help="dataset folder to refit the match gate on first (validation split)")
@@ -126,6 +147,23 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tune(args: argparse.Namespace) -> int:
+    import torch
+
+    from .tune import parse_values, summary, tune, write_report
+
+    grid = {axis: parse_values(text, flag, axis) for axis, flag, text in (
+        ("score_threshold", "--score", args.score), ("class_agnostic_nms", "--nms", args.nms),
+        ("gamma", "--gamma", args.gamma), ("change_threshold", "--change-threshold", args.change_threshold))
+        if text is not None}
+    torch.set_num_threads(max(1, args.threads))
+    result = tune(Path(args.data), Path(args.weights), grid, args.limit, args.folds, progress=not args.no_progress)
+    paths = write_report(result, Path(args.out))
+    print(summary(result))
+    print(f"wrote {paths['md']}, {paths['csv']}, {paths['json']}")
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from ..model.weights import save
     from .checkpoint import model_from_checkpoint
@@ -134,7 +172,13 @@ def _export(args: argparse.Namespace) -> int:
     bad = sorted(set(settings) - set(EXPORT_SETTINGS))
     if bad:
         raise ValueError(f"--set: {', '.join(bad)} cannot be set at export; choose from {', '.join(EXPORT_SETTINGS)}")
-    model, _, meta = model_from_checkpoint(args.checkpoint)
+    if _is_exported_model(Path(args.checkpoint)):
+        from ..model.weights import load
+
+        model, what = load(args.checkpoint), f"model {args.checkpoint}"
+    else:
+        model, _, meta = model_from_checkpoint(args.checkpoint)
+        what = f"step {meta['step']}"
     if settings:
         import dataclasses
 
@@ -152,5 +196,20 @@ def _export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     path = save(model.eval(), out if out.suffix == ".safetensors" else out / f"{args.name}.safetensors")
     mb = path.stat().st_size / 1e6
-    print(f"exported step {meta['step']} to {path} ({mb:.1f} MB) and {path.with_suffix('.yaml')}")
+    print(f"exported {what} to {path} ({mb:.1f} MB) and {path.with_suffix('.yaml')}")
     return 0
+
+
+def _is_exported_model(path: Path) -> bool:
+    """Whether ``path`` is an exported model file (``objcd_ros.model.weights``), not a checkpoint."""
+    if not path.is_file():
+        return False
+    from safetensors import SafetensorError, safe_open
+
+    from ..model.weights import FORMAT
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return (f.metadata() or {}).get("format") == FORMAT
+    except (SafetensorError, OSError, ValueError):
+        return False
