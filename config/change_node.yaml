@@ -4,15 +4,15 @@
 change_node:
   ros__parameters:
     autostart: true
-    model_path: ""              # "" = the shipped default model (untrained seeded stand-in until one ships)
+    model_path: ""              # "" = the shipped default model (objcd_ros/models/default.*)
     model_config: ""
     threads: 0                  # torch CPU threads, 0 = torch default
     device: cpu
     method: ""                  # "" = the model's own; nn | enn | gmn | egmnet_fc | egmnet_dt
-    gamma: 0.5
-    change_threshold: 0.05
+    gamma: -1.0                 # -1 = the model's own (chosen on validation data by objcd tune)
+    change_threshold: -1.0      # -1 = the model's own
     epipolar_mu: 2.0            # 0 = std of D
-    score_threshold: 0.5
+    score_threshold: -1.0       # -1 = the model's own
     max_objects: 50
     detection_source: model     # model | external
     map_bag: ""

@@ -247,15 +247,20 @@ def test_class_agnostic_nms_drops_cross_class_duplicates():
     assert len(suppress_across_classes(det, 0.99)["boxes"]) == 3  # the pair's IoU is below 0.99
     with pytest.raises(ValueError, match="class_agnostic_nms"):
         ModelConfig(class_agnostic_nms=1.5)
-    # wired into the detector's inference output
-    cfg = ModelConfig(classes=["a", "b"], score_threshold=0.0, class_agnostic_nms=0.3, min_size=128, max_size=256,
-                      tiny_channels=[8, 16, 24, 32, 48], tiny_fpn_channels=32)
-    d = ObjectDetector(cfg, load_pretrained=False).eval()
-    with torch.no_grad():
-        dets = d([torch.rand(3, 128, 256)]).detections[0]
-    b = dets["boxes"]
-    if len(b) > 1:
-        from torchvision.ops import box_iou
+    # wired into the detector's inference output: an untrained detector at score 0 gives many
+    # overlapping boxes of different classes; with the option none overlaps by more than 0.3
+    from torchvision.ops import box_iou
 
-        iou = box_iou(b, b).fill_diagonal_(0)
-        assert float(iou.max()) <= 0.3 + 1e-6
+    cfg = ModelConfig(classes=["a", "b"], score_threshold=0.0, min_size=128, max_size=256,
+                      tiny_channels=[8, 16, 24, 32, 48], tiny_fpn_channels=32)
+    torch.manual_seed(0)
+    d = ObjectDetector(cfg, load_pretrained=False).eval()
+    img = torch.rand(3, 128, 256)
+    with torch.no_grad():
+        off = d([img]).detections[0]
+        d.cfg = dataclasses.replace(cfg, class_agnostic_nms=0.3)
+        on = d([img]).detections[0]
+    iou_off = box_iou(off["boxes"], off["boxes"]).fill_diagonal_(0)
+    assert len(off["boxes"]) > 2 and float(iou_off.max()) > 0.3  # the case exists without the option
+    iou_on = box_iou(on["boxes"], on["boxes"]).fill_diagonal_(0)
+    assert 0 < len(on["boxes"]) < len(off["boxes"]) and float(iou_on.max()) <= 0.3 + 1e-6

@@ -221,7 +221,20 @@ def test_skips_and_runtime_thresholds(model, images):
     assert model.cfg.change_threshold == 0.2
     out = p.process(_frame(4, img, None, BOXES, NAMES))
     assert kf.encoded is not before and len(out.change.keyframe) == 2 and len(out.change.live) == 2
-    p.set_thresholds(max_objects=50, change_threshold=0.05)
+    own = dict(p.model_thresholds)  # the model file's values, kept at construction
+    p.set_thresholds(max_objects=50, change_threshold=-1.0, gamma=0.7, score_threshold=0.9)
+    assert model.cfg.change_threshold == own["change_threshold"] and model.cfg.gamma == 0.7
+    assert model.detector.rcnn.roi_heads.score_thresh == 0.9
+    p.set_thresholds(gamma=-1.0, score_threshold=-1.0)  # back to the model's own (-1: the parameter default)
+    assert (model.cfg.gamma, model.cfg.score_threshold) == (own["gamma"], own["score_threshold"])
+    assert model.detector.rcnn.roi_heads.score_thresh == own["score_threshold"]
+    model.cfg.gamma = 0.77  # as if the model file said so (objcd tune / export-model --set)
+    q = _pipeline(model)
+    from objcd_ros.pipeline import params
+
+    q.set_thresholds(**params.threshold_kwargs(params.defaults()))  # what the node and replay do at configure
+    assert model.cfg.gamma == 0.77 and model.cfg.change_threshold == own["change_threshold"]
+    model.cfg.gamma = own["gamma"]
     with pytest.raises(ValueError):
         p.set_thresholds(near_m=90.0)
 
@@ -257,7 +270,9 @@ def test_parameter_file_and_validation(tmp_path):
     cfg = params.pipeline_config(values)
     assert cfg.far_m == 80.0 and cfg.estimation.scale == 0.5
     assert params.threshold_kwargs({"epipolar_mu": 0.0, "gamma": 0.3}) == {"mu": "std", "gamma": 0.3}
-    assert params.validate("gamma", 1.5) == "gamma must be in [0.0, 1.0], got 1.5"
+    assert params.validate("gamma", 1.5) == "gamma must be in [0.0, 1.0] or -1 (the model's own), got 1.5"
+    assert params.validate("gamma", -1.0) is None and params.validate("gamma", -0.5) is not None
+    assert params.validate("epipolar_mu", -1.0) is not None  # only the thresholds have a model's own
     assert "must be one of" in params.validate("method", "hungarian")
     assert params.validate("method", "egmnet-fc") is None
     assert "must be a int" in params.validate("max_objects", 2.5)

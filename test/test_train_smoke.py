@@ -80,21 +80,30 @@ def test_export_and_eval_write_sane_reports(run, tmp_path, capsys):
     assert cv2.imread(str(rep / "results.png")).shape[:2] == (400, 640)
 
 
-def test_resume_continues_exactly(run, tmp_path):
+def test_resume_continues_exactly(run, tmp_path, capsys):
+    import dataclasses
+
     from objcd_ros.train.checkpoint import read_checkpoint
     from objcd_ros.train.config import TrainConfig
     from objcd_ros.train.loop import train
 
     cfg = TrainConfig.from_file(CI)
     cfg.train_data, cfg.val_data = str(run / "data" / "train"), None
-    cfg.steps, cfg.checkpoint_every = 6, 3
+    cfg.steps, cfg.checkpoint_every, cfg.lr_schedule, cfg.lr_min_factor = 6, 3, "cosine", 0.1
     a = train(cfg, tmp_path / "a", progress=False)
     train(cfg, tmp_path / "b", progress=False, max_steps=4)  # "interrupted" after step 4
+    capsys.readouterr()
     b = train(cfg, tmp_path / "b", resume=True, progress=False)
+    assert "warning" not in capsys.readouterr().err
     ta, _ = read_checkpoint(a["checkpoint"])
     tb, _ = read_checkpoint(b["checkpoint"])
     assert ta.keys() == tb.keys() and any(k.startswith("optim.") for k in ta)
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    # resuming with another schedule works but says that the LR curve changed
+    train(cfg, tmp_path / "c", progress=False, max_steps=3)
+    train(dataclasses.replace(cfg, steps=8), tmp_path / "c", resume=True, progress=False, max_steps=1)
+    err = capsys.readouterr().err
+    assert "another schedule" in err and "steps 6 -> 8" in err
 
 
 def test_load_default_fails_clearly_without_shipped_files(tmp_path):
@@ -220,6 +229,8 @@ def test_frozen_detector_trains_only_the_heads(run, tmp_path):
     assert det and all(torch.equal(got[k], src[k]) for k in det)
     heads = [k for k in src if k.startswith("matcher.") and src[k].is_floating_point()]
     assert any(not torch.equal(got[k], src[k]) for k in heads)
+    att = [k for k in src if k.startswith("attention.") and src[k].is_floating_point()]
+    assert att and any(not torch.equal(got[k], src[k]) for k in att)  # object attention still learns
     with open(out / "log.csv") as f:
         row = next(csv.DictReader(f))
     total = sum(float(row[k]) for k in ("loss_gm", "loss_gate", "loss_cd"))
@@ -248,6 +259,11 @@ def test_export_sets_inference_settings_only(run, tmp_path, capsys):
     assert "cannot be set at export" in capsys.readouterr().err
     assert main(["export-model", str(run), "--out", str(tmp_path / "x"), "--set", "class_agnostic_nms=2"]) == 1
     assert "class_agnostic_nms" in capsys.readouterr().err
+    for bad in ("class_agnostic_nms=null", "gamma=5", "detections_per_image=0", "gamma=abc"):
+        assert main(["export-model", str(run), "--out", str(tmp_path / "x"), "--set", bad]) == 1, bad
+        assert bad.split("=")[0] in capsys.readouterr().err
+    assert main(["export-model", str(run), "--out", str(tmp_path / "y"), "--set", "change_threshold=1e-3"]) == 0
+    assert yaml.safe_load((tmp_path / "y" / "default.yaml").read_text())["change_threshold"] == 0.001
 
 
 def test_export_re_exports_a_model_file_with_new_settings(run, tmp_path):
@@ -323,6 +339,7 @@ def test_tune_picks_from_the_grid_and_scores_like_eval(run, tmp_path, capsys):
         assert int(e["pairs"]) == res["pairs"]
         assert (e["change_p"], e["change_r"], e["change_f1"]) == (row["change_p"], row["change_r"], row["change_f1"])
         assert (e["oov_flagged"], e["oov_seen"]) == (row["oov_flagged"], row["oov_seen"])
+        assert int(row["tp"]) + int(row["fp"]) > 0  # something was flagged: the equality is not of empty figures
     # the printed line ships it
     shipped = tmp_path / "ship"
     shipped.mkdir()

@@ -16,7 +16,7 @@ model_overrides:
 train_data: ../../runs/v2/train
 val_data: ../../runs/v2/val
 steps: 800
-max_minutes: 11
+max_minutes: 11            # both runs side by side in one session; --resume continues past it
 lr_detector: 0.0002       # object attention only (the detector is frozen)
 batch_size: 2
 warmup_steps: 100
@@ -33,5 +33,5 @@ log_every: 10
 val_every: 0
 val_pairs: 48
 calibrate_gate: true
-seed: 3                   # another data order than stages 1-2
+seed: 3
 threads: 1               # the two head runs go side by side

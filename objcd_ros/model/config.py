@@ -96,6 +96,13 @@ class ModelConfig:
                 raise ValueError(f"mu must be a positive number or 'std', got {self.mu!r}")
         elif not float(self.mu) > 0:
             raise ValueError(f"mu must be positive, got {self.mu}")
+        for name in ("score_threshold", "gamma", "sinkhorn_threshold", "mask_threshold"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not float(self.change_threshold) >= 0.0:
+            raise ValueError(f"change_threshold must be >= 0, got {self.change_threshold}")
+        if int(self.detections_per_image) < 1:
+            raise ValueError(f"detections_per_image must be >= 1, got {self.detections_per_image}")
         if not 0.0 <= float(self.class_agnostic_nms) <= 1.0:
             raise ValueError(f"class_agnostic_nms must be an IoU in [0, 1] (0 = off), got {self.class_agnostic_nms}")
         if len(self.tiny_channels) != 5:

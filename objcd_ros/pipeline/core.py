@@ -102,6 +102,9 @@ class ChangePipeline:
         self._version = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
         self.unknown_class_detections = 0  # external detections (live + new keyframes) of a class the model lacks
+        cfg = model.cfg  # the model file's own thresholds: what a negative value in set_thresholds restores
+        self.model_thresholds = {"gamma": float(cfg.gamma), "change_threshold": float(cfg.change_threshold),
+                                 "score_threshold": float(cfg.score_threshold)}
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -114,7 +117,14 @@ class ChangePipeline:
                        assoc_max_angle_deg: Optional[float] = None, near_m: Optional[float] = None,
                        far_m: Optional[float] = None) -> None:
         """Run-time changes. Detection settings (score threshold, max objects) make the
-        keyframes be re-encoded on their next use."""
+        keyframes be re-encoded on their next use. A negative gamma, change_threshold or
+        score_threshold means the model file's own value (``model_thresholds``)."""
+        own = self.model_thresholds
+        gamma = own["gamma"] if gamma is not None and gamma < 0 else gamma
+        change_threshold = own["change_threshold"] if change_threshold is not None and change_threshold < 0 \
+            else change_threshold
+        score_threshold = own["score_threshold"] if score_threshold is not None and score_threshold < 0 \
+            else score_threshold
         with self._lock:
             m = self.model
             if gamma is not None:

@@ -30,6 +30,11 @@ class Param:
     choices: Optional[Sequence[str]] = None
     runtime: bool = False  # may change while the node runs (set_parameters)
     pattern: Optional[str] = None  # str values must match (re.fullmatch)
+    model_own: bool = False  # MODEL_OWN (-1) is accepted and means the value in the model file
+
+
+#: a threshold parameter at this value uses the model file's own (what objcd tune / export-model --set chose)
+MODEL_OWN = -1.0
 
 
 def _p(*a: Any, **k: Any) -> Param:
@@ -48,13 +53,14 @@ PARAMS: Dict[str, Param] = {
                  pattern=r"cpu|cuda(:\d+)?"),
     "method": _p(str, "", "matching method nn | enn | gmn | egmnet_fc | egmnet_dt (hyphens accepted); "
                           "empty = the model's own", choices=("",) + METHODS),
-    "gamma": _p(float, 0.5, "matching confidence threshold (matched when confidence > gamma)", (0.0, 1.0),
-                runtime=True),
-    "change_threshold": _p(float, 0.05, "change distance above which a matched pair is CHANGED", (0.0, 100.0),
-                           runtime=True),
+    "gamma": _p(float, MODEL_OWN, "matching confidence threshold (matched when confidence > gamma); "
+                                  "-1 = the model's own", (0.0, 1.0), runtime=True, model_own=True),
+    "change_threshold": _p(float, MODEL_OWN, "change distance above which a matched pair is CHANGED; "
+                                             "-1 = the model's own", (0.0, 100.0), runtime=True, model_own=True),
     "epipolar_mu": _p(float, 2.0, "epipolar weight spread mu_D in box sizes; 0 = the std of D", (0.0, 1000.0),
                       runtime=True),
-    "score_threshold": _p(float, 0.5, "detector score threshold (model detections)", (0.0, 1.0), runtime=True),
+    "score_threshold": _p(float, MODEL_OWN, "detector score threshold (model detections); -1 = the model's own",
+                          (0.0, 1.0), runtime=True, model_own=True),
     "max_objects": _p(int, 50, "objects per image kept (highest scores)", (1, 500), runtime=True),
     "detection_source": _p(str, "model", "model = our detector; external = boxes from external_detections",
                            choices=("model", "external")),
@@ -117,10 +123,11 @@ def validate(name: str, value: Any) -> Optional[str]:
         value = float(value)
     if not isinstance(value, p.type) or (p.type is not bool and isinstance(value, bool)):
         return f"{name} must be a {p.type.__name__}, got {value!r}"
-    if p.range is not None:
+    if p.range is not None and not (p.model_own and value == MODEL_OWN):
         lo, hi = p.range
         if not (lo <= value <= hi):  # also refuses NaN
-            return f"{name} must be in [{lo}, {hi}], got {value!r}"
+            own = f" or {MODEL_OWN:g} (the model's own)" if p.model_own else ""
+            return f"{name} must be in [{lo}, {hi}]{own}, got {value!r}"
     if p.choices is not None and value not in p.choices:
         return f"{name} must be one of {[c for c in p.choices if c] or list(p.choices)}, got {value!r}"
     if p.pattern is not None and not re.fullmatch(p.pattern, value):

@@ -57,9 +57,9 @@ def _qos(reliability: str, depth: int, latched: bool = False) -> QoSProfile:
 
 def _descriptor(name: str, p: P.Param) -> ParameterDescriptor:
     d = ParameterDescriptor(name=name, description=p.description, read_only=not p.runtime)
-    if p.range is not None and p.type is float:
-        d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]), to_value=float(p.range[1]),
-                                                     step=0.0)]
+    if p.range is not None and p.type is float:  # a model_own parameter also takes -1 (checked by P.validate)
+        lo = min(float(p.range[0]), P.MODEL_OWN) if p.model_own else float(p.range[0])
+        d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=float(p.range[1]), step=0.0)]
     elif p.range is not None and p.type is int:
         d.integer_range = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
     if p.choices is not None:

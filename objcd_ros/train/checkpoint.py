@@ -107,6 +107,14 @@ def _load_state(model, state: Dict[str, torch.Tensor], path) -> None:
                          f"{' '.join(line.strip() for line in first[1:3])}") from exc
 
 
+def checkpoint_train_config(path: Union[str, Path]) -> Dict[str, Any]:
+    """The training config a checkpoint was written with (its metadata only; no tensors read)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        return json.loads((f.metadata() or {}).get("train_config", "{}"))
+
+
 def load_checkpoint(path: Union[str, Path], model, optimizer: torch.optim.Optimizer) -> int:
     """Restore model, optimizer and torch RNG state in place; returns the step."""
     tensors, meta = read_checkpoint(path)

@@ -184,6 +184,14 @@ def _export(args: argparse.Namespace) -> int:
 
         from ..model.objcdnet import OBJCDNet
 
+        for k, v in settings.items():  # the field's own type: YAML reads '1e-3' as a string
+            kind = type(getattr(model.cfg, k))
+            try:
+                if isinstance(v, bool) or v is None:
+                    raise TypeError
+                settings[k] = kind(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"--set {k}: needs a {kind.__name__}, got {v!r}") from None
         state = model.state_dict()
         model = OBJCDNet(dataclasses.replace(model.cfg, **settings), load_pretrained=False)
         model.load_state_dict(state)

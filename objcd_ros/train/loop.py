@@ -13,10 +13,13 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 import torch
 
-from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from .checkpoint import checkpoint_train_config, latest_checkpoint, load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .data import EpochSampler, PairDataset, collate, prepare_dataset
 
+#: training-config keys that shape the LR / gradient schedule: a resume with other values is warned about
+SCHEDULE_KEYS = ("steps", "warmup_steps", "lr_schedule", "lr_min_factor", "lr_detector", "lr_matching", "lr_change",
+                 "detector_warmup_steps", "ramp_steps", "batch_size", "train_detector")
 LOSS_KEYS = ("loss", "loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_reg", "loss_mask",
              "loss_gm", "loss_gate", "loss_cd")
 
@@ -49,8 +52,10 @@ def _freeze_bn(model: torch.nn.Module) -> None:
 
 
 @torch.no_grad()
-def validation_losses(model, dataset: PairDataset, pairs: int, batch_size: int, seed: int) -> Dict[str, float]:
-    """Mean losses on the first ``pairs`` validation pairs (train-mode heads, BN frozen, RNG untouched)."""
+def validation_losses(model, dataset: PairDataset, pairs: int, batch_size: int, seed: int,
+                      heads_only: bool = False) -> Dict[str, float]:
+    """Mean losses on the first ``pairs`` validation pairs (train-mode heads, BN frozen, RNG untouched);
+    ``heads_only``: ``loss`` sums the matching / change losses only, as training with a frozen detector does."""
     was = model.training
     sums: Dict[str, float] = {}
     count = 0
@@ -66,7 +71,10 @@ def validation_losses(model, dataset: PairDataset, pairs: int, batch_size: int, 
                 sums[k] = sums.get(k, 0.0) + float(v) * len(batch)
             count += len(batch)
     model.train(was)
-    return {k: v / max(count, 1) for k, v in sums.items()}
+    out = {k: v / max(count, 1) for k, v in sums.items()}
+    if heads_only and out:
+        out["loss"] = out["loss_gm"] + out["loss_gate"] + out["loss_cd"]
+    return out
 
 
 class _Log:
@@ -141,10 +149,19 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
     if existing is None and init:
         _init_from(model, init)
     if existing is not None:
+        before = checkpoint_train_config(existing)
+        changed = [f"{k} {before[k]!r} -> {getattr(cfg, k)!r}" for k in SCHEDULE_KEYS
+                   if k in before and before[k] != getattr(cfg, k)]
+        if changed:  # allowed (e.g. more steps), but the LR curve then differs from an uninterrupted run
+            print(f"warning: resuming {existing.name} with another schedule: {', '.join(changed)}; the run is no "
+                  f"longer the same as one that was never stopped", file=sys.stderr)
         step = load_checkpoint(existing, model, opt)
         for g, lr in zip(opt.param_groups, base_lrs):
             g["lr"] = lr  # the schedule sets it per step below
     if not cfg.train_detector:
+        if mcfg.segnet:
+            raise ValueError("train_detector: false with OBJ-CDSegNet would freeze its attention (the detector's "
+                             "mask branch) too; train it with the detector")
         for p in model.detector.parameters():
             p.requires_grad_(False)
     (run_dir / "train_config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
@@ -194,7 +211,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in log.ema.items()
                              if k in ("loss", "loss_classifier", "loss_gm", "loss_gate", "loss_cd")}, refresh=False)
             if val_ds is not None and cfg.val_every and step % cfg.val_every == 0:
-                v = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed)
+                v = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
+                                                 not cfg.train_detector)
                 log.write({"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": "val",
                            **{k: v[k] for k in v}})
             now = time.perf_counter()
@@ -211,7 +229,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
                                "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
                                "last_loss_ema": log.ema.get("loss", float("nan")), "ema": dict(log.ema)}
     if step >= cfg.steps and val_ds is not None:
-        summary["val"] = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed)
+        summary["val"] = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
+                                                 not cfg.train_detector)
         if cfg.calibrate_gate and mcfg.normalization == "none" and mcfg.confidence == "gate":
             from .calibrate import calibrate_gate
 

@@ -285,7 +285,7 @@ def export_line(result: Dict[str, Any], setting: Optional[Dict[str, Any]] = None
     s = setting or result["chosen"]
     w = result["weights"]
     keys = ("score_threshold", "class_agnostic_nms", result["match_key"], "change_threshold")
-    sets = " ".join(f"--set {k}={s[a]:g}" for k, a in zip(keys, AXES))
+    sets = " ".join(f"--set {k}={float(s[a])!r}" for k, a in zip(keys, AXES))  # repr: YAML reads it as a float
     return f"objcd export-model {w} --out {w} {sets}"
 
 
