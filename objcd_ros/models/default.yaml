@@ -14,8 +14,9 @@ backbone: mobilenet_v2_imagenet
 segnet: false
 min_size: 256
 max_size: 512
-score_threshold: 0.3
+score_threshold: 0.6
 detections_per_image: 50
+class_agnostic_nms: 0.5
 proposals: 300
 tiny_channels:
 - 16
@@ -30,7 +31,7 @@ feature_norm: l2
 edge_balance: true
 power_iterations: 50
 tau: 50.0
-gamma: 0.5
+gamma: 0.9
 confidence: gate
 gate_negatives: 3
 position_prior: homography
@@ -42,6 +43,6 @@ sinkhorn_threshold: 0.5
 train_box_jitter: 0.05
 train_false_positives: 1.0
 change_hidden: 64
-change_threshold: 0.05
+change_threshold: 0.5
 margin: 0.1
 mask_threshold: 0.5

@@ -110,7 +110,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         source = "model" if trained else "external"
     extra = []
     if trained and source == "model":
-        _say("the shipped model's detector is still weakly trained (class-agnostic AP50 about 0.39 on the "
+        _say("the shipped model's detector is below the paper's (class-agnostic AP50 about 0.6 on the "
              "held-out town, docs/results.md), so expect missed and spurious objects; `scripts/demo "
              "--detections external` feeds the bag's ground-truth boxes instead and shows the matching and "
              "change network on their own")
