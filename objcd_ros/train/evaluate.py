@@ -10,11 +10,12 @@ apart), and the latency of ``infer`` on detections.
 """
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -90,6 +91,18 @@ def score_changes(meter: ChangeMeter, rd, assignment: tuple, kinds: tuple) -> No
     meter.update(pc1, assignment[1], *kinds[1])
 
 
+@contextlib.contextmanager
+def detection_score_threshold(model, threshold: float) -> Iterator[None]:
+    """The detector keeps detections down to ``threshold`` inside the block (then its own again)."""
+    rh = model.detector.rcnn.roi_heads
+    old = rh.score_thresh
+    rh.score_thresh = threshold
+    try:
+        yield
+    finally:
+        rh.score_thresh = old
+
+
 def _F(s) -> Optional[np.ndarray]:
     from ..geometry import fundamental_from_poses
 
@@ -155,7 +168,6 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     from tqdm import tqdm
 
     cfg = model.cfg
-    rh = model.detector.rcnn.roi_heads
     per: Dict[Any, Dict[str, Any]] = defaultdict(lambda: {
         "acc_gt": [0, 0], "acc_det": [0, 0], "ap": APMeter(cfg.classes), "miou_gt": MaskIoUMeter(),
         "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": []})
@@ -185,13 +197,9 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
         if gt_only:
             continue
         # detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold for the rest)
-        old = rh.score_thresh
-        rh.score_thresh = min(AP_SCORE_THRESHOLD, cfg.score_threshold)
-        try:
+        with detection_score_threshold(model, min(AP_SCORE_THRESHOLD, cfg.score_threshold)):
             k_all = model.encode(s.image0)
             l_all = model.encode(s.image1)
-        finally:
-            rh.score_thresh = old
         kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
         ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
         rd = model.infer(ld, kd, F, H)

@@ -31,8 +31,8 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .evaluate import (AP_SCORE_THRESHOLD, _F, _H, detection_assignment, gt_change_kinds, load_for_method,
-                       score_changes, select_pairs)
+from .evaluate import (AP_SCORE_THRESHOLD, _F, _H, detection_assignment, detection_score_threshold,
+                       gt_change_kinds, load_for_method, score_changes, select_pairs)
 from .metrics import ChangeMeter
 
 #: the grid axes (model config keys; the match threshold is ``gamma`` or ``sinkhorn_threshold``)
@@ -46,15 +46,15 @@ DEFAULT_GRID: Dict[str, Tuple[float, ...]] = {
 #: (lowest, highest) allowed value per axis; the change distance of unit-length features is in [0, 4]
 BOUNDS = {"score_threshold": (0.0, 1.0), "class_agnostic_nms": (0.0, 1.0), "gamma": (0.0, 1.0),
           "change_threshold": (0.0, 4.0)}
-def _folds_text(k: int) -> str:
-    return f"{k} fold" + ("" if k == 1 else "s")
-
-
 RULE = ("the grid setting with the best mean F1 over the {k} folds (ties: the better weakest fold, "
         "then the better pooled F1)")
 TOP_ROWS = 15  # settings listed in results.md (results.csv has them all)
 
 Setting = Tuple[float, float, float, float]
+
+
+def _folds_text(k: int) -> str:
+    return f"{k} fold" + ("" if k == 1 else "s")
 
 
 def parse_values(text: str, flag: str, axis: str) -> Tuple[float, ...]:
@@ -108,13 +108,8 @@ def _detect(model, image, threshold: float):
     """(detector pass, detections with their index) of one image at score ``threshold``."""
     from ..model.objcdnet import image_to_tensor
 
-    rh = model.detector.rcnn.roi_heads
-    old = rh.score_thresh
-    rh.score_thresh = threshold
-    try:
+    with detection_score_threshold(model, threshold):
         dpass = model.detector([image_to_tensor(image)])
-    finally:
-        rh.score_thresh = old
     det = dict(dpass.detections[0])
     det["index"] = torch.arange(len(det["scores"]))
     return dpass, det
