@@ -15,6 +15,7 @@ change_node:
     score_threshold: -1.0       # -1 = the model's own
     max_objects: 50
     detection_source: model     # model | external
+    class_map: ""               # external: their class_id -> ours, file or "2=car,9=traffic_light" (docs/real-data.md)
     map_bag: ""
     map_image_topic: /map/camera/image_raw
     map_camera_info_topic: /map/camera/camera_info
@@ -40,5 +41,6 @@ change_node:
     output_reliability: reliable
     output_depth: 5
     queue_size: 1
-    publish_debug_image: true
+    publish_debug_image: true   # debug_image (rgb8) and debug_image/compressed (JPEG), rendered only while subscribed
+    debug_jpeg_quality: 80
     diagnostics_period_s: 1.0

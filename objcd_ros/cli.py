@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 COMMAND_MODULES = [
     "objcd_ros.geometry.commands",
     "objcd_ros.data.commands",
+    "objcd_ros.data.import_commands",
     "objcd_ros.model.commands",
     "objcd_ros.replay.commands",
     "objcd_ros.train.commands",

@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fundamental", help="JSON file with F; default: estimate it from the two images")
     p.add_argument("--live-mask", help="write the live change mask (PNG) here")
     p.add_argument("--keyframe-mask", help="write the keyframe change mask (PNG) here")
+    p.add_argument("--debug", metavar="OUT.png",
+                   help="write the debug view here (keyframe left, live right, boxes by status): the node's "
+                        "debug_image for these two files")
     p.set_defaults(func=_detect_changes)
 
 
@@ -73,7 +76,8 @@ def _check_paths(args: argparse.Namespace) -> None:
                                 + ("" if args.config else " (expected beside the weights; or pass --config)"))
     import cv2
 
-    for flag, out in (("--live-mask", args.live_mask), ("--keyframe-mask", args.keyframe_mask)):
+    for flag, out in (("--live-mask", args.live_mask), ("--keyframe-mask", args.keyframe_mask),
+                      ("--debug", getattr(args, "debug", None))):
         if out and not Path(out).resolve().parent.is_dir():
             raise ValueError(f"{flag} {out}: folder {Path(out).resolve().parent} does not exist")
         if out and not cv2.haveImageWriter(out):
@@ -103,5 +107,21 @@ def _detect_changes(args: argparse.Namespace) -> int:
     for path, mask in ((args.live_mask, r.live_mask), (args.keyframe_mask, r.keyframe_mask)):
         if path and not cv2.imwrite(path, mask):
             raise ValueError(f"cannot write mask {path!r}")
+    if getattr(args, "debug", None):
+        _write_debug(args.debug, r, live, key, source)
     print(json.dumps(out, indent=2))
     return 0
+
+
+def _write_debug(path: str, result, live: np.ndarray, key: np.ndarray, f_source: str) -> None:
+    """The node's debug view of one result, written as an image file (PNG: lossless)."""
+    from pathlib import Path
+
+    from ..pipeline.debug import encode_debug, render_debug_bgr
+
+    ext = Path(path).suffix.lower() or ".png"
+    data = encode_debug(render_debug_bgr(result, live, key, f_source.split(" ")[0]), ext)
+    try:
+        Path(path).write_bytes(data)
+    except OSError as exc:
+        raise ValueError(f"cannot write --debug {path}: {exc.strerror or exc}") from None

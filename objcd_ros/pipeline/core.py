@@ -20,6 +20,7 @@ import numpy as np
 
 from .fundamental import (EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features,
                           rotation_homography_from_poses)
+from .class_map import ClassMap
 from .frame import ExternalDetections, Frame
 from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
 from .skip import Skip, SkipReason
@@ -41,6 +42,7 @@ class PipelineConfig:
     far_m: float = 80.0
     estimation: EstimationSettings = field(default_factory=EstimationSettings)
     concurrent_estimation: bool = True
+    class_map: Optional[ClassMap] = None  # external detectors: their class ids -> our category names
 
     def __post_init__(self) -> None:
         if self.detection_source not in DETECTION_SOURCES:
@@ -162,6 +164,8 @@ class ChangePipeline:
             dets = frame.detections
             if dets is None:
                 raise LookupError("detection source is 'external' but the frame has no detections")
+            if self.config.class_map is not None:
+                dets = self.config.class_map.apply(dets, count=count_unknown)
             dets = dets.top(self.model.cfg.detections_per_image)
             classes = self.model.cfg.classes
             labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)

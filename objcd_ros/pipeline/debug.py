@@ -27,6 +27,20 @@ def _box(img: np.ndarray, b: Any, colour: Tuple[int, int, int], dx: int) -> None
 
 def render_debug(result: Any, live_bgr: np.ndarray, keyframe_bgr: np.ndarray, f_source: str = "") -> np.ndarray:
     """RGB uint8 (max(h0, h1) + legend, w0 + w1, 3) image of a ``ChangeResult``."""
+    return np.ascontiguousarray(render_debug_bgr(result, live_bgr, keyframe_bgr, f_source)[:, :, ::-1])
+
+
+def encode_debug(bgr: np.ndarray, ext: str = ".jpg", jpeg_quality: int = 80) -> bytes:
+    """The debug view encoded as JPEG (``jpeg_quality`` 1..100) or PNG (``ext=".png"``)."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext.lower() in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(ext, bgr, params)
+    if not ok:
+        raise ValueError(f"OpenCV cannot encode the debug view as {ext}")
+    return buf.tobytes()
+
+
+def render_debug_bgr(result: Any, live_bgr: np.ndarray, keyframe_bgr: np.ndarray, f_source: str = "") -> np.ndarray:
+    """BGR uint8 debug view: keyframe left, live right, boxes by status, match lines, legend."""
     h0, w0 = keyframe_bgr.shape[:2]
     h1, w1 = live_bgr.shape[:2]
     legend_h = 22
@@ -55,4 +69,4 @@ def render_debug(result: Any, live_bgr: np.ndarray, keyframe_bgr: np.ndarray, f_
     if f_source:
         cv2.putText(canvas, f"F: {f_source}", (x, H + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
                     cv2.LINE_AA)
-    return np.ascontiguousarray(canvas[:, :, ::-1])
+    return canvas

@@ -64,6 +64,9 @@ PARAMS: Dict[str, Param] = {
     "max_objects": _p(int, 50, "objects per image kept (highest scores)", (1, 500), runtime=True),
     "detection_source": _p(str, "model", "model = our detector; external = boxes from external_detections",
                            choices=("model", "external")),
+    "class_map": _p(str, "", "external detections: their class_id -> our category, a .yaml/.json file or "
+                             "inline \"2=car,9=traffic_light\"; unmapped ids are dropped and counted; empty = "
+                             "use class_id as it is"),
     # keyframes
     "map_bag": _p(str, "", "rosbag2 folder (MCAP or sqlite3) with map keyframes loaded at configure; empty = none"),
     "map_image_topic": _p(str, "/map/camera/image_raw", "map bag: keyframe image topic (Image or CompressedImage)"),
@@ -101,7 +104,9 @@ PARAMS: Dict[str, Param] = {
     "output_depth": _p(int, 5, "QoS depth of outputs", (1, 1000)),
     "queue_size": _p(int, 1, "frames waiting for the worker; older ones are dropped (latest frame wins)",
                      (1, 100)),
-    "publish_debug_image": _p(bool, True, "publish `debug_image` (rgb8, both views side by side)", runtime=True),
+    "publish_debug_image": _p(bool, True, "publish `debug_image` (rgb8, both views side by side) and "
+                                          "`debug_image/compressed` (JPEG), each only while subscribed", runtime=True),
+    "debug_jpeg_quality": _p(int, 80, "JPEG quality of `debug_image/compressed`", (1, 100), runtime=True),
     "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0)),
 }
 
@@ -132,6 +137,13 @@ def validate(name: str, value: Any) -> Optional[str]:
         return f"{name} must be one of {[c for c in p.choices if c] or list(p.choices)}, got {value!r}"
     if p.pattern is not None and not re.fullmatch(p.pattern, value):
         return f"{name} {value!r} is not valid ({p.description})"
+    if name == "class_map":
+        from .class_map import parse_class_map
+
+        try:
+            parse_class_map(value)
+        except (OSError, ValueError) as exc:
+            return f"class_map: {exc}"
     return None
 
 
@@ -181,7 +193,10 @@ def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[st
 
 
 def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
+    from .class_map import parse_class_map
+
     return PipelineConfig(
+        class_map=parse_class_map(values.get("class_map", "")),
         detection_source=values["detection_source"], keyframe_capacity=int(values["keyframe_capacity"]),
         assoc_max_distance_m=float(values["keyframe_max_distance_m"]),
         assoc_max_angle_deg=float(values["keyframe_max_angle_deg"]), visibility=bool(values["visibility"]),

@@ -40,7 +40,7 @@ from .sync import Emission, LatestQueue, StampSynchronizer, Stream
 NODE_NAME = "change_node"
 OUTPUT_TYPES = {"detections": Detection2DArray, "keyframe_detections": Detection2DArray,
                 "changes": ObjectChangeArray, "change_mask": Image, "keyframe_change_mask": Image,
-                "debug_image": Image}
+                "debug_image": Image, "debug_image/compressed": CompressedImage}
 KEYFRAME_WAIT_NS = 2_000_000_000  # keyframe companions (latched) are waited for this long at least
 
 
@@ -160,6 +160,10 @@ class ChangeNode(LifecycleNode):
             self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
             self._evict_warned = False
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
+            cmap = self.pipeline.config.class_map
+            warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None
+            if warn:
+                log.warn(warn)
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
         except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
@@ -418,9 +422,9 @@ class ChangeNode(LifecycleNode):
             self._skip(out.reason, out.detail, em.stamp_ns)
             return
         kf = pipe.store.get(out.keyframe.keyframe_id)
-        want_debug = (self.values["publish_debug_image"] and kf is not None
-                      and self._pubs["debug_image"].get_subscription_count() > 0)
-        msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=want_debug)
+        raw, jpeg = self._debug_wanted() if kf is not None else (False, False)
+        msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=raw or jpeg,
+                                   debug_raw=raw, debug_jpeg_quality=self.values["debug_jpeg_quality"] if jpeg else 0)
         for name, msg in msgs.items():
             self._pubs[name].publish(msg)
         t_done = time.monotonic_ns()
@@ -433,6 +437,18 @@ class ChangeNode(LifecycleNode):
             self.stats.parts_ms["work"].append((t_done - t_pick) / 1e6)
             self.stats.last_f_source = out.f_source.name
             self.stats.last_inliers = out.inliers
+
+    def _unmapped_total(self) -> int:
+        """External detections whose class id the class_map does not name (see pipeline.class_map)."""
+        cm = self.pipeline.config.class_map if self.pipeline is not None else None
+        return cm.unmapped_total if cm is not None else 0
+
+    def _debug_wanted(self) -> tuple:
+        """(raw, jpeg): which debug views someone subscribes to (rendered only then)."""
+        if not self.values["publish_debug_image"]:
+            return False, False
+        return (self._pubs["debug_image"].get_subscription_count() > 0,
+                self._pubs["debug_image/compressed"].get_subscription_count() > 0)
 
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
@@ -456,6 +472,7 @@ class ChangeNode(LifecycleNode):
                   "keyframes_rejected": str(self.keyframes_rejected),
                   "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
                   "unknown_class_detections": str(pipe.unknown_class_detections if pipe else 0),
+                  "unmapped_class_detections": str(self._unmapped_total()),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
         for r in SkipReason:

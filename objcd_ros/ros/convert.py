@@ -301,6 +301,27 @@ def debug_image_msg(result: Any, live_bgr: np.ndarray, keyframe_bgr: np.ndarray,
     return rgb_image_msg(render_debug(result.change, live_bgr, keyframe_bgr, result.f_source.name), header)
 
 
+def debug_msgs(result: Any, live_bgr: np.ndarray, keyframe_bgr: np.ndarray, header: Any, raw: bool = True,
+               jpeg_quality: int = 0) -> Dict[str, Any]:
+    """The debug view rendered once: ``debug_image`` (rgb8) when ``raw``, and
+    ``debug_image/compressed`` (sensor_msgs/CompressedImage, JPEG) when ``jpeg_quality`` > 0."""
+    from sensor_msgs.msg import CompressedImage
+
+    from ..pipeline.debug import encode_debug, render_debug_bgr
+
+    bgr = render_debug_bgr(result.change, live_bgr, keyframe_bgr, result.f_source.name)
+    out: Dict[str, Any] = {}
+    if raw:
+        out["debug_image"] = rgb_image_msg(bgr[:, :, ::-1], header)
+    if jpeg_quality > 0:
+        msg = CompressedImage()
+        msg.header = header
+        msg.format = "jpeg"  # image_transport's compressed format name for a colour JPEG
+        msg.data = encode_debug(bgr, ".jpg", jpeg_quality)
+        out["debug_image/compressed"] = msg
+    return out
+
+
 def label_info_msg(class_names: Sequence[str], header: Any, threshold: float) -> Any:
     """vision_msgs/LabelInfo: class_id i <-> class_names[i] (the model's classes)."""
     from vision_msgs.msg import LabelInfo, VisionClass
@@ -313,11 +334,11 @@ def label_info_msg(class_names: Sequence[str], header: Any, threshold: float) ->
 
 
 def result_msgs(result: Any, live_bgr: Optional[np.ndarray] = None, keyframe_bgr: Optional[np.ndarray] = None,
-                debug: bool = True) -> Dict[str, Any]:
+                debug: bool = True, debug_raw: bool = True, debug_jpeg_quality: int = 0) -> Dict[str, Any]:
     """Every per-frame output of a ``PipelineResult``, keyed by the node's topic names
     (``detections``, ``keyframe_detections``, ``changes``, ``change_mask``,
-    ``keyframe_change_mask``, and ``debug_image`` when both images are given), all with
-    the live image's header."""
+    ``keyframe_change_mask``, and with ``debug`` and both images ``debug_image`` (``debug_raw``)
+    and ``debug_image/compressed`` (``debug_jpeg_quality`` > 0)), all with the live image's header."""
     header = header_msg(result.stamp_ns, result.frame_id)
     ch = result.change
     out = {"detections": detections_msg(ch.live, header),
@@ -327,12 +348,12 @@ def result_msgs(result: Any, live_bgr: Optional[np.ndarray] = None, keyframe_bgr
            "change_mask": mask_msg(ch.live_mask, header),
            "keyframe_change_mask": mask_msg(ch.keyframe_mask, header)}
     if debug and live_bgr is not None and keyframe_bgr is not None:
-        out["debug_image"] = debug_image_msg(result, live_bgr, keyframe_bgr, header)
+        out.update(debug_msgs(result, live_bgr, keyframe_bgr, header, debug_raw, debug_jpeg_quality))
     return out
 
 
 __all__: List[str] = [
     "ENCODINGS", "InputError", "SkipReason", "any_image_to_bgr", "camera_info_to_K", "changes_msg",
-    "compressed_to_bgr", "debug_image_msg", "detections_from_msg", "detections_msg", "frame_from_msgs",
+    "compressed_to_bgr", "debug_image_msg", "debug_msgs", "detections_from_msg", "detections_msg", "frame_from_msgs",
     "header_msg", "image_to_bgr", "label_info_msg", "mask_msg", "pose_to_matrix", "result_msgs",
     "rgb_image_msg", "stamp_ns"]

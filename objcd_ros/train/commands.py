@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="model config setting for this evaluation (not architecture), e.g. epipolar_norm=box_i")
     p.add_argument("--gt-only", action="store_true",
                    help="only the figures on ground-truth boxes (matching accuracy, mIoU): no detection passes")
+    p.add_argument("--export-socd", metavar="OUT.json",
+                   help="also write the predicted changed objects in the COCO results format of the SOCD "
+                        "authors' evaluator (and OUT.gt.json, their ground truth); see docs/real-data.md")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
@@ -136,13 +139,19 @@ def _eval(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"weights file not found: {w}")
     sets = None if not args.sets else parse_sets(args.sets)
     overrides = _key_values(args.override, "--override")
+    export = Path(args.export_socd) if getattr(args, "export_socd", None) else None
+    if export is not None and args.gt_only:
+        raise ValueError("--export-socd needs the detection pass (drop --gt-only)")
+    if export is not None and not export.resolve().parent.is_dir():
+        raise ValueError(f"--export-socd {export}: folder {export.resolve().parent} does not exist")
     rows = evaluate(Path(args.data), weights, methods, args.limit, sets, progress=not args.no_progress,
-                    overrides=overrides, gt_only=args.gt_only)
+                    overrides=overrides, gt_only=args.gt_only, export_socd=export)
     paths = write_report(rows, Path(args.out), f"objcd eval: {args.data}")
     for r in rows:
         if r["set"] == "all":
             print(f"{r['method']}: acc gt {r['acc_gt']:.3f}, acc det {r['acc_det']:.3f}, AP50 {r['ap50']:.3f}, "
-                  f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}")
+                  f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}, "
+                  f"COCO-style change P/R/F1@0.5 {r['coco_p50']:.3f}/{r['coco_r50']:.3f}/{r['coco_f1_50']:.3f}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
     return 0
 

@@ -162,15 +162,19 @@ def _filtered_view(model, image, ev, threshold: float):
 
 
 def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, label: str = "",
-                    gt_only: bool = False) -> List[Dict[str, Any]]:
+                    gt_only: bool = False, export: Any = None) -> List[Dict[str, Any]]:
     """Rows (one per viewpoint set, plus 'all') of every figure for one model
-    (``gt_only``: only the ground-truth-box figures; the detection ones are NaN)."""
+    (``gt_only``: only the ground-truth-box figures; the detection ones are NaN).
+    ``export``: a ``data.socd.SocdResultsWriter`` that gets every pair's changed objects."""
     from tqdm import tqdm
+
+    from .coco_metrics import ChangeCocoMeter, changed_objects, gt_changed
 
     cfg = model.cfg
     per: Dict[Any, Dict[str, Any]] = defaultdict(lambda: {
         "acc_gt": [0, 0], "acc_det": [0, 0], "ap": APMeter(cfg.classes), "miou_gt": MaskIoUMeter(),
-        "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": []})
+        "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": [],
+        "coco": ChangeCocoMeter(ds.categories)})
     for idx in tqdm(indices, desc=label or cfg.method, unit="pair", disable=not progress, file=sys.stderr):
         s = ds[idx]
         rec = ds.records[idx]
@@ -206,6 +210,10 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
         assignment = detection_assignment(rd, s)
         cd, td = detected_matching_counts(rd.matches, *assignment, s.matches, n, m)
         kinds = gt_change_kinds(s, rec)
+        dets = [changed_objects(rd, v) for v in (0, 1)]
+        gts = [gt_changed(s, v) for v in (0, 1)]
+        if export is not None:
+            export.add(rec, [(s.image0.shape[1], s.image0.shape[0]), (s.image1.shape[1], s.image1.shape[0])], dets, gts)
         for key in (s.set_id, "all"):
             d = per[key]
             d["acc_det"][0] += cd
@@ -216,6 +224,8 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
                            getattr(s, "ignore1", None))
             _masks_update(d["miou_det"], rd, s)
             score_changes(d["change"], rd, assignment, kinds)
+            for v in (0, 1):
+                d["coco"].update(*dets[v], *gts[v])
         if len(per[s.set_id]["lat"]) < LATENCY_PAIRS:
             t0 = time.perf_counter()
             model.infer(s.image1, s.image0, F, H)
@@ -226,6 +236,8 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     for key in sorted((k for k in per if k != "all"), key=lambda k: (k is None, k)) + ["all"]:
         d = per[key]
         p, rcl, f1 = d["change"].prf()
+        coco = d["coco"].table() if not gt_only else None
+        cp, cr, cf = coco["all"]["mean"] if coco else (float("nan"),) * 3
         rows.append({
             "method": label or cfg.method, "set": key, "pairs": d["pairs"],
             "acc_gt": d["acc_gt"][0] / d["acc_gt"][1] if d["acc_gt"][1] else float("nan"),
@@ -237,6 +249,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             "gate_p_true": float(np.mean(d["gate_pos"])) if d["gate_pos"] else float("nan"),
             "gate_p_wrong": float(np.mean(d["gate_neg"])) if d["gate_neg"] else float("nan"),
             "latency_ms": float(np.median(d["lat"])) if d["lat"] else float("nan"),
+            "coco_p50": cp, "coco_r50": cr, "coco_f1_50": cf, "coco": coco,
         })
     return rows
 
@@ -272,8 +285,10 @@ def select_pairs(ds, limit: Optional[int] = None, sets: Optional[Sequence[int]] 
 
 def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit: Optional[int] = None,
              sets: Optional[Sequence[int]] = None, progress: bool = True,
-             overrides: Optional[Dict[str, Any]] = None, gt_only: bool = False) -> List[Dict[str, Any]]:
-    """Rows for every method (weights: one file for all methods, or one per method)."""
+             overrides: Optional[Dict[str, Any]] = None, gt_only: bool = False,
+             export_socd: Optional[Path] = None) -> List[Dict[str, Any]]:
+    """Rows for every method (weights: one file for all methods, or one per method);
+    ``export_socd``: write the first method's changed objects there (``SocdResultsWriter``)."""
     from ..data.dataset import load_dataset
 
     if len(weights) not in (1, len(methods)):
@@ -286,6 +301,17 @@ def evaluate(data: Path, weights: Sequence[Path], methods: Sequence[str], limit:
     for k, method in enumerate(methods):
         w = Path(weights[0] if len(weights) == 1 else weights[k])
         model = load_for_method(w, method, overrides)
+        export = None
+        if export_socd is not None and k == 0:
+            from ..data.socd import SocdResultsWriter
+
+            export = SocdResultsWriter(ds.categories)
         with torch.no_grad():
-            rows += evaluate_method(model, ds, idx, progress, method, gt_only)
+            rows += evaluate_method(model, ds, idx, progress, method, gt_only, export)
+        if export is not None:
+            for path in export.write(export_socd):
+                print(f"wrote {path}", file=sys.stderr)
+            if export.dropped:
+                print("export: predicted classes without a category id in the dataset (not written): "
+                      + ", ".join(f"{n} {c}" for n, c in sorted(export.dropped.items())), file=sys.stderr)
     return rows

@@ -15,7 +15,8 @@ PAPER_ACC = {"nn": [0.770, 0.645, 0.644, 0.581], "gmn": [0.756, 0.665, 0.666, 0.
 PAPER_MIOU = {"nn": [0.552, 0.539, 0.539, 0.535], "enn": [0.534, 0.518, 0.520, 0.518],
               "gmn": [0.566, 0.546, 0.554, 0.542], "egmnet_dt": [0.577, 0.531, 0.584, 0.533]}
 CSV_FIELDS = ["method", "set", "pairs", "acc_gt", "acc_det", "ap50", "map50", "miou_det", "miou_gt", "change_p",
-              "change_r", "change_f1", "oov_flagged", "oov_seen", "gate_p_true", "gate_p_wrong", "latency_ms"]
+              "change_r", "change_f1", "oov_flagged", "oov_seen", "gate_p_true", "gate_p_wrong", "latency_ms",
+              "coco_p50", "coco_r50", "coco_f1_50"]
 
 
 def _f(v: Any, nd: int = 3) -> str:
@@ -36,7 +37,7 @@ def write_csv(rows: Sequence[Dict[str, Any]], path: Path) -> None:
         w = csv.writer(f)
         w.writerow(CSV_FIELDS + [f"ap50_{c}" for c in classes])
         for r in rows:
-            w.writerow([_f(r[k], 4) for k in CSV_FIELDS] + [_f(r["ap50_per_class"].get(c, float("nan")), 4)
+            w.writerow([_f(r.get(k, float("nan")), 4) for k in CSV_FIELDS] + [_f(r["ap50_per_class"].get(c, float("nan")), 4)
                                                             for c in classes])
 
 
@@ -67,6 +68,9 @@ def markdown(rows: Sequence[Dict[str, Any]], title: str = "objcd eval") -> str:
         for r in alls:
             out.append(f"| {r['method']} | " + " | ".join(_f(r["ap50_per_class"].get(c, float("nan")))
                                                       for c in classes) + " |")
+    from .coco_metrics import markdown_section
+
+    out += markdown_section(rows)
     return "\n".join(out) + "\n"
 
 
