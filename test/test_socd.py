@@ -82,7 +82,14 @@ def test_import_statistics_and_bad_input(imported, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "4 read, 3 kept, 1 without objects" in text and "unknown_category 4" in text
     assert "inconsistent 1" in text and "absent 2" in text
-    # bad input: one line naming the file, exit 1, nothing half-written judged valid
+    # a train split keeps only pairs with objects in both views (their loader): pair 102 goes too
+    make_socd(tmp_path / "tr", split="train")
+    assert main(["import", "socd", str(tmp_path / "tr"), "--split", "train", "--viewpoint", "1",
+                 "--out", str(tmp_path / "tro"), "--no-estimate-f"]) == 0
+    assert "4 read, 2 kept" in capsys.readouterr().out
+    assert [r["socd"]["pair_id"] for r in _records(tmp_path / "tro")] == [100, 103]
+    assert all(r["F"] is None for r in _records(tmp_path / "tro"))
+    # bad input: one line naming the file, exit 1
     bad = tmp_path / "bad"
     make_socd(bad)
     f = bad / "annotations" / "test1.json"

@@ -76,8 +76,8 @@ class ChangeCocoMeter:
 
     def __init__(self, classes: Sequence[str]) -> None:
         self.classes = list(classes)
-        # (area, class) -> [tp, fp, n_gt, seen]
-        self.counts: Dict[Tuple[str, str], List[int]] = defaultdict(lambda: [0, 0, 0, 0])
+        # (area, class) -> [true positives, false positives, ground truth in range]
+        self.counts: Dict[Tuple[str, str], List[int]] = defaultdict(lambda: [0, 0, 0])
         self.images = 0
         self.dropped_detections = 0  # predicted classes the ground truth's category list lacks
 
@@ -99,10 +99,9 @@ class ChangeCocoMeter:
                 cnt[0] += tp
                 cnt[1] += fp
                 cnt[2] += n
-                cnt[3] += 1
 
     def prf(self, area: str, cls: str) -> Tuple[float, float, float]:
-        tp, fp, n, seen = self.counts.get((area, cls), [0, 0, 0, 0])
+        tp, fp, n = self.counts.get((area, cls), [0, 0, 0])
         if n == 0:
             return float("nan"), float("nan"), float("nan")
         p = tp / (tp + fp) if tp + fp else 0.0
@@ -131,9 +130,9 @@ def changed_objects(rd, view: int) -> Tuple[np.ndarray, List[str], np.ndarray]:
 
     flags = change_flags(rd)[view]
     d = rd.keyframe if view == 0 else rd.live
-    boxes = np.asarray(d.boxes.cpu().numpy() if hasattr(d.boxes, "cpu") else d.boxes, np.float64).reshape(-1, 4)
-    labels = np.asarray(d.labels.cpu().numpy() if hasattr(d.labels, "cpu") else d.labels, np.int64).reshape(-1)
-    scores = np.asarray(d.scores.cpu().numpy() if hasattr(d.scores, "cpu") else d.scores, np.float64).reshape(-1)
+    boxes = np.asarray(d.boxes, np.float64).reshape(-1, 4)
+    labels = np.asarray(d.labels, np.int64).reshape(-1)
+    scores = np.asarray(d.scores, np.float64).reshape(-1)
     names = [str(d.class_names[int(lab)]) if int(lab) < len(d.class_names) else str(int(lab)) for lab in labels]
     keep = np.flatnonzero(flags)
     return boxes[keep], [names[i] for i in keep], scores[keep]
