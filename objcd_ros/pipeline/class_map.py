@@ -37,6 +37,7 @@ class ClassMap:
     unmapped: str = "drop"
     unmapped_counts: Counter = field(default_factory=Counter)
     source: str = ""
+    unmapped_total: int = 0  # an int beside the Counter: read from another thread (diagnostics) safely
 
     def __post_init__(self) -> None:
         if self.unmapped not in UNMAPPED_CHOICES:
@@ -46,10 +47,6 @@ class ClassMap:
         bad = [k for k, v in self.mapping.items() if not k or not v]
         if bad:
             raise ValueError(f"class map {self.source}: empty class id or name in entry {bad[0]!r}")
-
-    @property
-    def unmapped_total(self) -> int:
-        return int(sum(self.unmapped_counts.values()))
 
     def check_targets(self, classes: Sequence[str]) -> Optional[str]:
         """A warning naming the mapped-to names that are not model classes (None if all are)."""
@@ -67,6 +64,7 @@ class ClassMap:
             if ours is None:
                 if count:
                     self.unmapped_counts[cid] += 1
+                    self.unmapped_total += 1
                 if self.unmapped == "drop":
                     continue
                 ours = cid

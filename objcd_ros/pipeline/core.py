@@ -18,9 +18,9 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
+from .class_map import ClassMap
 from .fundamental import (EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features,
                           rotation_homography_from_poses)
-from .class_map import ClassMap
 from .frame import ExternalDetections, Frame
 from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
 from .skip import Skip, SkipReason
