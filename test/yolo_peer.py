@@ -4,7 +4,7 @@
 
 Publishes, like a COCO-80 detector would, ``vision_msgs/Detection2DArray`` whose
 ``hypothesis.class_id`` is a COCO index ("2", "0", ...) or a COCO name ("car"), beside a
-640x360 camera image with the same stamp: a latched keyframe on keyframe/* once, then a
+640x360 camera image with the same stamp: a latched keyframe on keyframe/* (again every 5 s), and a
 live frame every 0.5 s (stamps START_SEC + 0.5 k) for up to 90 s. The keyframe and the
 live frame are the same rendered street; the boxes are in ``KEYFRAME`` and ``LIVE``.
 """
@@ -68,12 +68,13 @@ def main(ns: str, start_sec: int) -> None:
     img, det = pub(Image, f"{ns}/image", rel), pub(Detection2DArray, f"{ns}/external_detections", rel)
     bgr = image()
     kf_ns = (start_sec - 10) * 10**9
-    kf_det.publish(dets_msg(KEYFRAME, kf_ns, "map_cam"))
-    time.sleep(0.1)
-    kf_img.publish(image_msg(bgr, kf_ns, "map_cam"))
     end = time.monotonic() + 90
     k = 0
     while rclpy.ok() and time.monotonic() < end:
+        if k % 10 == 0:  # the latched keyframe again every 5 s (same stamp: the node replaces it), in case
+            kf_det.publish(dets_msg(KEYFRAME, kf_ns, "map_cam"))  # a late subscriber got one half only
+            time.sleep(0.1)
+            kf_img.publish(image_msg(bgr, kf_ns, "map_cam"))
         ns_k = start_sec * 10**9 + k * 500_000_000
         det.publish(dets_msg(LIVE, ns_k, "cam"))
         time.sleep(0.05)
