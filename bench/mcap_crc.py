@@ -1,4 +1,4 @@
-"""Cost of checking MCAP chunk CRCs in the replay bag reader (``objcd_ros.replay.reader``).
+"""Cost of checking MCAP chunk CRCs in the replay bag reader (``objcd_ros.bags.reader``).
 
 A bag of N 640x360 bgr8 images + poses is written with rosbags (which stores no chunk
 CRC), then given the CRCs ros2 bag stores; the same bag with CRC 0 is the baseline.
@@ -61,7 +61,7 @@ def _write(path: Path, frames: int, zstd: bool) -> None:
     import numpy as np
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-    from objcd_ros.data.bag import _Msgs
+    from objcd_ros.data.synth_bag import _Msgs
 
     msgs = _Msgs()
     base = np.random.default_rng(0).integers(0, 255, (360, 640, 3), dtype=np.uint8)
@@ -90,7 +90,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     args = ap.parse_args()
-    from objcd_ros.replay.reader import BagReader, scan_mcap
+    from objcd_ros.bags.reader import BagReader, scan_mcap
 
     def read(path):
         r = BagReader(path)

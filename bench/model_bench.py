@@ -134,7 +134,7 @@ def train_step_bench(repeats: int) -> int:
     from objcd_ros.data import CATEGORIES
     from objcd_ros.data.generator import SynthConfig, generate_pairs
     from objcd_ros.model import ModelConfig, OBJCDNet
-    from objcd_ros.model.batch import training_pair
+    from objcd_ros.train.batch import training_pair
 
     pairs = [training_pair(s) for s in generate_pairs(0, 2, (2,), SynthConfig(width=512, height=256))]
     rows = []

@@ -104,6 +104,7 @@ def in_process(args, K, kf_img, T_kf, lives):
     import torch
 
     from objcd_ros.pipeline import ChangePipeline, Frame, load_model
+    from objcd_ros.pipeline import messages
     from objcd_ros.ros import convert
 
     torch.set_num_threads(args.threads)
@@ -126,7 +127,7 @@ def in_process(args, K, kf_img, T_kf, lives):
             # the whole in-process path: messages in, messages out
             msgs = (image_msg(10 + i, img), info_msg(10 + i, K), pose_msg(10 + i, T) if pose is not None else None)
             t2 = time.perf_counter()
-            frame = convert.frame_from_msgs(*msgs)
+            frame = messages.frame_from_msgs(*msgs)
             res2 = pipe.process(frame)
             convert.result_msgs(res2)
             t3 = time.perf_counter()

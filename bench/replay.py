@@ -31,7 +31,7 @@ def main() -> None:
 
     cv2.setNumThreads(a.threads)
     from objcd_ros.pipeline import load_model
-    from objcd_ros.replay.demo_bags import DEMO_BAG, ensure_demo_bags
+    from objcd_ros.demo.bags import DEMO_BAG, ensure_demo_bags
     from objcd_ros.replay.offline import ReplayOptions, replay
 
     cfg = replace(DEMO_BAG, live_frames=a.frames)

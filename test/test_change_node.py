@@ -287,7 +287,7 @@ def nodes(tmp_path_factory, scene_images):
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_map_bag_keyframes_are_read_with_rosbags(tmp_path, scene_images, storage):
     """The node's map-bag reader alone (no node): both storages, companions paired by stamp."""
-    from objcd_ros.ros.map_bag import read_keyframes
+    from objcd_ros.pipeline.map_bag import read_keyframes
 
     write_map_bag(tmp_path / "bag", scene_images, storage)
     (frame, err), = list(read_keyframes(str(tmp_path / "bag"), "/map/camera/image_raw", "/map/camera/camera_info",

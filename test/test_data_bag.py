@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from objcd_ros.cli import main
-from objcd_ros.data.bag import LIVE_PERIOD_NS, BagConfig, write_demo_bag
+from objcd_ros.data.synth_bag import LIVE_PERIOD_NS, BagConfig, write_demo_bag
 
 CFG = dict(width=128, height=64, live_frames=4, keyframe_spacing=2.0, speed=6.0, seed=3)
 TOPICS = {"/map/camera/image_raw": "sensor_msgs/msg/Image", "/map/camera/camera_info": "sensor_msgs/msg/CameraInfo",
@@ -109,7 +109,7 @@ def test_independent_mcap_reader(tmp_path_factory):
 
 def test_split_bags_with_bad_frames(tmp_path):
     """DIR/map holds only keyframes, DIR/drive only live frames (no day-long gap), bad frames listed apart."""
-    from objcd_ros.data.bag import BAD_KINDS, write_demo_bags
+    from objcd_ros.data.synth_bag import BAD_KINDS, write_demo_bags
 
     info = write_demo_bags(tmp_path / "d", BagConfig(storage="mcap", bad_frames=True, **CFG))
     gt = json.loads(open(info["sidecar"]).read())
@@ -145,7 +145,7 @@ def _read_rosbags_any(path):
 
 
 def test_typestore_has_our_messages():
-    from objcd_ros.data.bag import typestore
+    from objcd_ros.bags.typestore import typestore
 
     ts = typestore()
     assert {"objcd_msgs/msg/ObjectChangeArray", "vision_msgs/msg/Detection2DArray"} <= set(ts.types)

@@ -290,7 +290,7 @@ def test_cli_detect_changes(tmp_path, pair, capsys):
 def test_training_pair_from_a_dataset_sample(pair):
     from types import SimpleNamespace
 
-    from objcd_ros.model.batch import training_pair
+    from objcd_ros.train.batch import training_pair
 
     T = np.eye(4)
     T[:3, 3] = [-0.5, 0, 0]

@@ -9,15 +9,15 @@ import subprocess
 import sys
 from pathlib import Path
 
-from objcd_ros.data.bag import BagConfig
-from objcd_ros.replay.demo_bags import ensure_demo_bags
+from objcd_ros.data.synth_bag import BagConfig
+from objcd_ros.demo.bags import ensure_demo_bags
 
 
 def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
     small = BagConfig(width=192, height=96, live_frames=10, keyframe_spacing=3.0, seed=1, detections=True)
     bags = ensure_demo_bags(tmp_path / "bags", small)  # the demo keeps bags that exist
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(1, 100)), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "-m", "objcd_ros.replay.demo", "--dir", str(tmp_path), "--rate", "0.5",
+    r = subprocess.run([sys.executable, "-m", "objcd_ros.demo.demo", "--dir", str(tmp_path), "--rate", "0.5",
                         "--threads", "1", "--vote", "2/3"], env=env, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
@@ -25,7 +25,7 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
     for line in ("output bag:", "change report:", "contact sheets:"):
         assert line in out
     run = tmp_path / "run"
-    from objcd_ros.replay.report import frames_from_bag, read_report
+    from objcd_ros.report.changes import frames_from_bag, read_report
 
     frames, problem = frames_from_bag(run / "changes_bag")
     gt = json.loads(bags["ground_truth"].read_text())

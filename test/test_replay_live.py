@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from objcd_ros.data.bag import BagConfig, write_demo_bags
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 from objcd_ros.replay.offline import ReplayOptions, replay
-from objcd_ros.replay.report import frames_from_bag
+from objcd_ros.report.changes import frames_from_bag
 
 BIN = Path(sys.executable).parent
 CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=6, detections=True)

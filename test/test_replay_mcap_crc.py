@@ -7,7 +7,7 @@ import zlib
 import numpy as np
 import pytest
 
-from objcd_ros.replay.reader import BagMessage, BagReader, LostMessage
+from objcd_ros.bags.reader import BagMessage, BagReader, LostMessage
 
 IMAGE, POSE = "/camera/image_raw", "/camera/pose"
 FRAMES = 9  # 480x280 bgr8 images (403 kB): rosbags closes a chunk past 1 MiB, so 3 frames a chunk
@@ -17,7 +17,7 @@ T0, DT = 1_700_000_000_000_000_000, 100_000_000
 def _write_bag(path, zstd: bool) -> None:
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-    from objcd_ros.data.bag import _Msgs
+    from objcd_ros.data.synth_bag import _Msgs
 
     msgs = _Msgs()
     base = (np.arange(280 * 480 * 3, dtype=np.int64) % 251).astype(np.uint8).reshape(280, 480, 3)

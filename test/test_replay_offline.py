@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from objcd_ros.data.bag import BagConfig, write_demo_bags
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 from objcd_ros.replay.offline import OUTPUT_TOPICS, ReplayOptions, replay
 
 CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=4, detections=True, bad_frames=True)
@@ -160,7 +160,7 @@ def test_deterministic(bags, model, run, tmp_path):
 def test_report_written_and_voted(bags, run):
     _, _, gt = bags
     out, summ, _ = run
-    from objcd_ros.replay.report import build_report, evaluate, frames_from_bag, read_report
+    from objcd_ros.report.changes import build_report, evaluate, frames_from_bag, read_report
 
     header, recs = read_report(summ.report)
     # against the sidecar (enn + ground-truth boxes, 2-of-3 voting): measured precision 0.45, recall 0.83
@@ -199,7 +199,7 @@ def test_truncated_drive_gives_clear_error_and_valid_bag(bags, tmp_path):
 
 
 def test_single_bag_and_sqlite(model, tmp_path):
-    from objcd_ros.data.bag import write_demo_bag
+    from objcd_ros.data.synth_bag import write_demo_bag
 
     info = write_demo_bag(tmp_path / "one", BagConfig(**{**CFG, "storage": "sqlite3", "bad_frames": False,
                                                          "live_frames": 3}))
@@ -213,7 +213,7 @@ def test_single_bag_and_sqlite(model, tmp_path):
 
 
 def test_keyframes_beyond_capacity_are_counted_as_evicted(model, tmp_path):
-    from objcd_ros.data.bag import write_demo_bag
+    from objcd_ros.data.synth_bag import write_demo_bag
 
     info = write_demo_bag(tmp_path / "one", BagConfig(**{**CFG, "bad_frames": False, "live_frames": 2}))
     assert info["keyframes"] >= 3
@@ -233,7 +233,8 @@ def test_compressed_frame_claiming_a_huge_size_is_a_counted_bad_image(model, tmp
     the frames after it are still processed (frames read = processed + skipped)."""
     from rosbags.rosbag2 import Reader, Writer
 
-    from objcd_ros.data.bag import _plugin, typestore, write_demo_bag
+    from objcd_ros.bags.typestore import typestore
+    from objcd_ros.data.synth_bag import _plugin, write_demo_bag
     from test_ros_convert import huge_png
 
     write_demo_bag(tmp_path / "raw", BagConfig(**{**CFG, "bad_frames": False, "live_frames": 3}))
@@ -272,7 +273,7 @@ def test_cli_report_from_a_bag(bags, run, tmp_path, capsys):
     import shutil
 
     from objcd_ros.cli import main
-    from objcd_ros.replay.report import read_report
+    from objcd_ros.report.changes import read_report
 
     d, info, _ = bags
     out, summ, _ = run

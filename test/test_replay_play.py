@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from objcd_ros.data.bag import BagConfig, write_demo_bags
-from objcd_ros.replay.reader import BagReader
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+from objcd_ros.bags.reader import BagReader
 
 CFG = dict(width=96, height=48, live_frames=5, keyframe_spacing=3.0, seed=2)
 DRIVE_TOPICS = ["/camera/image_raw", "/camera/camera_info", "/camera/pose"]
@@ -88,7 +88,7 @@ def test_keyframe_topics_are_latched(bags):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image, CameraInfo
 
-    from objcd_ros.replay.rosio import play
+    from objcd_ros.ros.rosio import play
 
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=random.randint(201, 230))

@@ -3,8 +3,8 @@ import shutil
 
 import pytest
 
-from objcd_ros.data.bag import BagConfig, write_demo_bags
-from objcd_ros.replay.reader import BagReader
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+from objcd_ros.bags.reader import BagReader
 
 CFG = dict(width=96, height=48, live_frames=6, keyframe_spacing=3.0, seed=1)
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from objcd_ros.cli import main
-from objcd_ros.replay.report import (ChangeEntry, FrameChanges, ReportBuilder, build_report, evaluate,
+from objcd_ros.report.changes import (ChangeEntry, FrameChanges, ReportBuilder, build_report, evaluate,
                                      read_report, vote, write_report)
 
 CFG = dict(width=160, height=96, live_frames=12, keyframe_spacing=3.0, speed=6.0, seed=5)
@@ -93,7 +93,7 @@ def _oracle_frames(gt, flip_every=0):
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory):
-    from objcd_ros.data.bag import BagConfig, write_demo_bags
+    from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 
     out = tmp_path_factory.mktemp("rep") / "demo"
     info = write_demo_bags(out, BagConfig(**CFG))

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from objcd_ros.pipeline import InputError, SkipReason
+from objcd_ros.pipeline import messages as pm
 from objcd_ros.ros import convert as cv
 
 RNG = np.random.default_rng(5)
@@ -36,7 +37,7 @@ def _rclpy_image(enc: str, pad: int = 0, bgr: np.ndarray = BGR):
 @pytest.mark.parametrize("pad", [0, 3])
 def test_image_encodings(enc, pad):
     m = _rclpy_image(enc, pad)
-    out = cv.image_to_bgr(m)
+    out = pm.image_to_bgr(m)
     expect = BGR if enc != "mono8" else np.repeat(cv2.cvtColor(BGR, cv2.COLOR_BGR2GRAY)[:, :, None], 3, 2)
     assert out.shape == (6, 7, 3) and out.dtype == np.uint8
     assert np.array_equal(out, expect)
@@ -45,7 +46,7 @@ def test_image_encodings(enc, pad):
 
 
 def test_rosbags_messages_convert_like_rclpy_ones():
-    from objcd_ros.data.bag import _Msgs
+    from objcd_ros.data.synth_bag import _Msgs
 
     msgs = _Msgs()
     K = np.array([[100.0, 0, 3.5], [0, 100.0, 3.0], [0, 0, 1]])
@@ -57,7 +58,7 @@ def test_rosbags_messages_convert_like_rclpy_ones():
     info = msgs.ts.deserialize_cdr(msgs.info(ns, "cam", K, 7, 6), msgs.Info.__msgtype__)
     pose = msgs.ts.deserialize_cdr(msgs.pose(ns, T), msgs.PoseStamped.__msgtype__)
     assert isinstance(img.data, np.ndarray)  # rosbags gives numpy where rclpy gives array.array
-    f = cv.frame_from_msgs(img, info, pose)
+    f = pm.frame_from_msgs(img, info, pose)
     assert f.stamp_ns == ns and f.frame_id == "cam"
     assert np.array_equal(f.image, BGR) and np.allclose(f.K, K) and np.allclose(f.pose, T, atol=1e-9)
 
@@ -69,14 +70,14 @@ def test_compressed_images():
     for fmt, ext in (("png", ".png"), ("rgb8; jpeg compressed bgr8", ".jpg")):
         m = CompressedImage(format=fmt)
         m.data = cv2.imencode(ext, big)[1].tobytes()
-        out = cv.any_image_to_bgr(m)
+        out = pm.any_image_to_bgr(m)
         assert out.shape == (48, 64, 3)
         assert np.abs(out.astype(int) - big).mean() < (0.5 if ext == ".png" else 20)
     with pytest.raises(InputError, match="unsupported compressed format") as e:
-        cv.compressed_to_bgr(CompressedImage(format="tiff", data=b"1234"))
+        pm.compressed_to_bgr(CompressedImage(format="tiff", data=b"1234"))
     assert e.value.reason == SkipReason.BAD_IMAGE
     with pytest.raises(InputError, match="cannot be decoded"):
-        cv.compressed_to_bgr(CompressedImage(format="jpeg", data=b"not a jpeg at all"))
+        pm.compressed_to_bgr(CompressedImage(format="jpeg", data=b"not a jpeg at all"))
 
 
 def huge_png(w: int = 100000, h: int = 100000) -> bytes:
@@ -97,7 +98,7 @@ def test_compressed_image_claiming_a_huge_size_is_a_bad_image():
     from sensor_msgs.msg import CompressedImage
 
     with pytest.raises(InputError, match="too large") as e:
-        cv.compressed_to_bgr(CompressedImage(format="png", data=huge_png()))
+        pm.compressed_to_bgr(CompressedImage(format="png", data=huge_png()))
     assert e.value.reason == SkipReason.BAD_IMAGE
 
 
@@ -112,16 +113,16 @@ def test_bad_images_are_refused_with_a_reason():
 
     m = _rclpy_image("bgr8")
     m.step = 20
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "step 20 < width 7", m)
+    _bad(pm.image_to_bgr, SkipReason.BAD_IMAGE, "step 20 < width 7", m)
     m = _rclpy_image("bgr8")
     m.data = array.array("B", bytes(50))
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "truncated", m)
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "zero size", Image(height=0, width=5, encoding="bgr8", step=15))
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "too large",
+    _bad(pm.image_to_bgr, SkipReason.BAD_IMAGE, "truncated", m)
+    _bad(pm.image_to_bgr, SkipReason.BAD_IMAGE, "zero size", Image(height=0, width=5, encoding="bgr8", step=15))
+    _bad(pm.image_to_bgr, SkipReason.BAD_IMAGE, "too large",
          Image(height=100000, width=100000, encoding="bgr8", step=300000))
     m = _rclpy_image("bgr8")
     m.encoding = "32FC1"
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "unsupported image encoding '32FC1'", m)
+    _bad(pm.image_to_bgr, SkipReason.BAD_IMAGE, "unsupported image encoding '32FC1'", m)
 
 
 def test_camera_info_and_pose_validation():
@@ -130,27 +131,27 @@ def test_camera_info_and_pose_validation():
 
     info = CameraInfo(height=6, width=7)
     info.k = [100.0, 0.0, 3.5, 0.0, 90.0, 3.0, 0.0, 0.0, 1.0]
-    assert np.allclose(cv.camera_info_to_K(info, (6, 7)), np.reshape(info.k, (3, 3)))
-    _bad(cv.camera_info_to_K, SkipReason.CAMERA_INFO_MISMATCH, "camera_info is 7x6 but the image is 8x6",
+    assert np.allclose(pm.camera_info_to_K(info, (6, 7)), np.reshape(info.k, (3, 3)))
+    _bad(pm.camera_info_to_K, SkipReason.CAMERA_INFO_MISMATCH, "camera_info is 7x6 but the image is 8x6",
          info, (6, 8))
     nan = CameraInfo(height=6, width=7)
     nan.k = [math.nan, 0.0, 3.5, 0.0, 90.0, 3.0, 0.0, 0.0, 1.0]
-    _bad(cv.camera_info_to_K, SkipReason.BAD_CAMERA_INFO, "NaN", nan)
-    _bad(cv.camera_info_to_K, SkipReason.BAD_CAMERA_INFO, "not a pinhole", CameraInfo(height=6, width=7))
+    _bad(pm.camera_info_to_K, SkipReason.BAD_CAMERA_INFO, "NaN", nan)
+    _bad(pm.camera_info_to_K, SkipReason.BAD_CAMERA_INFO, "not a pinhole", CameraInfo(height=6, width=7))
     p = PoseStamped()
     p.pose.orientation.w = 1.0
     p.pose.position.x = 2.0
-    assert np.allclose(cv.pose_to_matrix(p)[:3, 3], [2, 0, 0])
+    assert np.allclose(pm.pose_to_matrix(p)[:3, 3], [2, 0, 0])
     from scipy.spatial.transform import Rotation
 
     q = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_quat()
     p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w = (2 * q).tolist()
-    assert np.allclose(cv.pose_to_matrix(p)[:3, :3], Rotation.from_quat(q).as_matrix())  # normalised
+    assert np.allclose(pm.pose_to_matrix(p)[:3, :3], Rotation.from_quat(q).as_matrix())  # normalised
     p.pose.position.y = math.nan
-    _bad(cv.pose_to_matrix, SkipReason.BAD_POSE, "NaN", p)
+    _bad(pm.pose_to_matrix, SkipReason.BAD_POSE, "NaN", p)
     zero = PoseStamped()
     zero.pose.orientation.w = 0.0
-    _bad(cv.pose_to_matrix, SkipReason.BAD_POSE, "zero quaternion", zero)
+    _bad(pm.pose_to_matrix, SkipReason.BAD_POSE, "zero quaternion", zero)
 
 
 def test_external_detections_in():
@@ -163,10 +164,10 @@ def test_external_detections_in():
         h.hypothesis.class_id, h.hypothesis.score = cls, score
         d.results.append(h)
     msg = Detection2DArray(detections=[d])
-    ext = cv.detections_from_msg(msg)
+    ext = pm.detections_from_msg(msg)
     assert ext.class_names == ["bus"] and np.allclose(ext.boxes, [[40, 35, 60, 45]]) and np.isclose(ext.scores[0], 0.8)
     d.bbox.size_x = -1.0
-    _bad(cv.detections_from_msg, SkipReason.BAD_DETECTIONS, "finite, positive", msg)
+    _bad(pm.detections_from_msg, SkipReason.BAD_DETECTIONS, "finite, positive", msg)
 
 
 def test_result_messages_out():

@@ -112,7 +112,7 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _synth_bag(args: argparse.Namespace) -> int:
-    from .bag import BagConfig, write_demo_bag, write_demo_bags
+    from .synth_bag import BagConfig, write_demo_bag, write_demo_bags
     from .camera import parse_size
 
     w, h = parse_size(args.size)

@@ -1,3 +1,3 @@
-"""Bag replay (no rclpy in the offline parts): a damage-tolerant rosbag2 reader, offline
-replay through the change pipeline, the change report with temporal voting, and the
-rclpy bag player / recorder used to feed and watch a live change_node."""
+"""Offline bag replay (no rclpy): ``offline`` runs a recorded drive through the change
+pipeline into a bag of the node's outputs and a change report; ``commands`` registers
+``objcd replay``, ``report``, ``play`` and ``record`` (play / record are ``ros.rosio``)."""

@@ -88,12 +88,12 @@ def _report(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from .report import evaluate, read_report
-    from .sheets import format_summary, write_contact_sheets
+    from ..report.changes import evaluate, read_report
+    from ..report.sheets import format_summary, write_contact_sheets
 
     src = Path(args.report)
     if src.is_dir() or src.suffix in (".mcap", ".db3"):
-        from .report import build_report, frames_from_bag, write_report
+        from ..report.changes import build_report, frames_from_bag, write_report
 
         k, n = _vote(args.vote)
         frames, problem = frames_from_bag(src, args.changes_topic)
@@ -193,7 +193,7 @@ def _ros_node(name: str):
 def _play(args: argparse.Namespace) -> int:
     import rclpy
 
-    from .rosio import StopFlag, parse_remaps, play
+    from ..ros.rosio import StopFlag, parse_remaps, play
 
     remap = parse_remaps(args.remap)
     stop = StopFlag()
@@ -215,7 +215,7 @@ def _play(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace) -> int:
     import rclpy
 
-    from .rosio import StopFlag, record
+    from ..ros.rosio import StopFlag, record
 
     stop = StopFlag()
     node = _ros_node("objcd_record")

@@ -3,7 +3,7 @@
 Keyframes come from the map bag (or the drive bag itself), live frames from the drive
 bag's image / camera_info / pose (/ external detections) topics, paired by header
 stamp like the node (exact, or nearest within ``sync_tolerance_s``). Frames become
-``Frame``s with ``objcd_ros.ros.convert``, run through ``ChangePipeline.process``,
+``Frame``s with ``objcd_ros.pipeline.messages``, run through ``ChangePipeline.process``,
 and the node's output messages (built by the same converters, serialized with
 ``rclpy.serialization``) are written with the live image's stamp as bag time into an
 MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
@@ -26,8 +26,8 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from .reader import BagReader, LostMessage
-from .report import ReportBuilder, frame_from_msg, write_report
+from ..bags.reader import BagReader, LostMessage
+from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
     "/detections": "vision_msgs/msg/Detection2DArray",
@@ -183,7 +183,7 @@ class _FrameSource:
     def frames(self):
         """(stamp_ns, Frame or (SkipReason, detail), image message or None) per image message."""
         from ..pipeline.skip import InputError, SkipReason
-        from ..ros.convert import frame_from_msgs
+        from ..pipeline.messages import frame_from_msgs
 
         for m in self.reader.messages(lost=True):
             if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
@@ -226,7 +226,7 @@ class _Out:
     def __init__(self, path: str, storage: str) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
-        from ..data.bag import typestore
+        from ..bags.typestore import typestore
 
         p = Path(path)
         if p.exists():

@@ -1,5 +1,7 @@
-"""ROS 2 layer: change_node (rclpy), message conversion, stamp synchroniser, map-bag reader.
+"""ROS 2 layer: change_node (rclpy), results -> messages (``convert``), stamp
+synchroniser (``sync``), node statistics, bag play / record over rclpy (``rosio``).
 
-Only ``change_node`` imports rclpy; ``convert`` (input side), ``sync``, ``stats`` and
-``map_bag`` work without it (offline replay uses them).
+``change_node`` and ``rosio`` import rclpy; ``convert`` imports the message packages
+when called; ``sync`` and ``stats`` work without either. Messages -> ``Frame`` and the
+map-bag reader are in ``objcd_ros.pipeline`` (``messages``, ``map_bag``).
 """

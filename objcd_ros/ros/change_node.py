@@ -31,6 +31,7 @@ from vision_msgs.msg import Detection2DArray, LabelInfo
 
 from objcd_msgs.msg import ObjectChangeArray
 
+from ..pipeline import messages
 from ..pipeline import params as P
 from ..pipeline.skip import InputError, SkipReason
 from . import convert
@@ -176,7 +177,7 @@ class ChangeNode(LifecycleNode):
         return super().on_configure(state)
 
     def _load_map_bag(self, path: str) -> None:
-        from .map_bag import read_keyframes
+        from ..pipeline.map_bag import read_keyframes
 
         v = self.values
         n = 0
@@ -296,18 +297,18 @@ class ChangeNode(LifecycleNode):
         self.stats.inputs.tick()
         sync = self._live_sync
         if sync is not None:
-            self._enqueue(sync.add_master(convert.stamp_ns(msg.header), msg, time.monotonic_ns()))
+            self._enqueue(sync.add_master(messages.stamp_ns(msg.header), msg, time.monotonic_ns()))
 
     def _on_kf_image(self, msg: Any) -> None:
         sync = self._kf_sync
         if sync is not None:
-            self._enqueue_keyframes(sync.add_master(convert.stamp_ns(msg.header), msg, time.monotonic_ns()))
+            self._enqueue_keyframes(sync.add_master(messages.stamp_ns(msg.header), msg, time.monotonic_ns()))
 
     def _companion(self, sync: StampSynchronizer, name: str):
         live = sync is self._live_sync
 
         def cb(msg: Any) -> None:
-            em = sync.add(name, convert.stamp_ns(msg.header), msg, time.monotonic_ns())
+            em = sync.add(name, messages.stamp_ns(msg.header), msg, time.monotonic_ns())
             self._enqueue(em) if live else self._enqueue_keyframes(em)
         return cb
 
@@ -362,7 +363,7 @@ class ChangeNode(LifecycleNode):
                 info = self._last_info  # K rarely changes: the latest one rather than none
                 with self.stats.lock:
                     self.stats.missing_companions["camera_info_reused"] += 1
-        return convert.frame_from_msgs(em.master, info, c.get("pose"), c.get("detections"))
+        return messages.frame_from_msgs(em.master, info, c.get("pose"), c.get("detections"))
 
     def _keyframe(self, em: Emission) -> None:
         pipe = self.pipeline

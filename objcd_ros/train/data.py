@@ -54,7 +54,7 @@ class PairDataset(torch.utils.data.Dataset):
         return len(self.ds)
 
     def __getitem__(self, i: int) -> Dict[str, Any]:
-        from ..model.batch import training_pair
+        from .batch import training_pair
 
         s = self.ds[i]
         if not self.masks:

@@ -252,7 +252,7 @@ class BagReader:
         if self._typestore is None:
             from rosbags.typesys import get_types_from_msg
 
-            from ..data.bag import typestore
+            from .typestore import typestore
 
             ts = typestore()
             add: dict = {}

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
+from ..bags.typestore import typestore
 from .camera import camera_pose, intrinsics
 from .categories import APPEARED, CHANGED, DISAPPEARED, UNCHANGED
 from .generator import annotate_view
@@ -48,7 +48,6 @@ LIVE_PERIOD_NS = 100_000_000  # 10 Hz
 GROUND_TRUTH = "ground_truth.json"
 BAD_KINDS = ("unknown_encoding", "truncated_data", "no_keyframe")
 _STATUS = {ADDED: APPEARED, REMOVED: DISAPPEARED, REPLACED: CHANGED, "unchanged": UNCHANGED}
-_OUR_PACKAGES = ("vision_msgs", "objcd_msgs")
 
 
 @dataclass
@@ -72,32 +71,6 @@ class BagConfig:
             raise ValueError("live frames, keyframe spacing and speed must be positive")
         if self.width < 16 or self.height < 16:
             raise ValueError(f"image size must be at least 16x16, got {self.width}x{self.height}")
-
-
-def _msg_dirs(package: str) -> list[Path]:
-    """Where ``package``'s .msg files are: installed share dirs first (what rclpy uses), then the source tree."""
-    dirs = [Path(p) / "share" / package / "msg" for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    import sys
-
-    dirs.append(Path(sys.prefix) / "share" / package / "msg")
-    dirs.append(Path(__file__).resolve().parents[2] / "interfaces" / package / "msg")
-    return [d for d in dirs if d.is_dir() and any(d.glob("*.msg"))]
-
-
-def typestore():
-    """A rosbags Jazzy typestore with vision_msgs and objcd_msgs registered from their .msg files."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    add: dict = {}
-    for pkg in _OUR_PACKAGES:
-        dirs = _msg_dirs(pkg)
-        if not dirs:
-            continue
-        for f in sorted(dirs[0].glob("*.msg")):
-            add.update(get_types_from_msg(f.read_text(), f"{pkg}/msg/{f.stem}"))
-    ts.register(add)
-    return ts
 
 
 def _quat(R: np.ndarray) -> tuple[float, float, float, float]:

@@ -364,7 +364,7 @@ def evaluate(records: list[dict[str, Any]], gt: dict[str, Any], min_iou: float =
 def frames_from_bag(bag: str | Path, topic: str = "/changes") -> tuple[list[FrameChanges], Optional[str]]:
     """FrameChanges of every ObjectChangeArray on ``topic`` of a bag (rosbags, no rclpy), in stamp order,
     and the reader's problem line (None for an intact bag)."""
-    from .reader import BagReader
+    from ..bags.reader import BagReader
 
     out = []
     with BagReader(bag, [topic]) as r:

@@ -1,6 +1,6 @@
 """The main job (``scripts/demo``): change_node live over the demo drive, recorded, reported.
 
-1. builds the demo map and drive bags if missing (``objcd_ros.replay.demo_bags``);
+1. builds the demo map and drive bags if missing (``objcd_ros.demo.bags``);
 2. starts ``change_node`` as its own process with config/change_node.yaml, the default
    model and the map bag; an ``objcd record`` process records its outputs to MCAP;
 3. plays the drive bag into it with ``objcd play`` (waiting until the node subscribes);
@@ -67,7 +67,7 @@ def _stop(proc: Optional[subprocess.Popen], name: str, timeout: float = 20.0) ->
 
 
 def _last_diagnostics(bag: Path) -> dict:
-    from .reader import BagReader
+    from ..bags.reader import BagReader
 
     last = {}
     with BagReader(bag, ["/diagnostics"]) as r:
@@ -95,7 +95,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="extra change_node --ros-args argument, e.g. --node-arg=-p --node-arg=gamma:=0.4")
     a = ap.parse_args(argv)
     t_start = time.monotonic()
-    from .demo_bags import ensure_demo_bags
+    from .bags import ensure_demo_bags
 
     base = Path(a.dir)
     _say(f"demo bags in {base / 'bags'} (built if missing)")
@@ -185,8 +185,8 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 def _report(a, bags, out_bag: Path, run: Path, source: str, t_start: float) -> int:
-    from .report import ReportBuilder, evaluate, frames_from_bag, write_report
-    from .sheets import format_summary, write_contact_sheets
+    from ..report.changes import ReportBuilder, evaluate, frames_from_bag, write_report
+    from ..report.sheets import format_summary, write_contact_sheets
 
     k, n = (int(v) for v in a.vote.split("/"))
     frames, problem = frames_from_bag(out_bag)

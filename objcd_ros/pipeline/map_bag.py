@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
-from ..pipeline.frame import Frame
-from ..pipeline.skip import InputError
-from .convert import frame_from_msgs, stamp_ns
+from .frame import Frame
+from .messages import frame_from_msgs, stamp_ns
+from .skip import InputError
 
 
 def _nearest(items: List[Tuple[int, Any]], stamp: int, tol: int) -> Optional[Any]:

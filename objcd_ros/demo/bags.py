@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..data.bag import GROUND_TRUTH, BagConfig, write_demo_bags
+from ..data.synth_bag import GROUND_TRUTH, BagConfig, write_demo_bags
 
 # 640x360 at 10 Hz, 4 s of drive at 6 m/s past map keyframes every 3 m; ground-truth
 # boxes included as Detection2DArray for the external-detections input.

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
 
-from .reader import BagReader
+from ..bags.reader import BagReader
 
 LATCH_DEPTH_MAX = 1000
 
@@ -144,7 +144,7 @@ class Recorder:
     def __init__(self, node, out: str | Path, topics: list[str], storage: str = "mcap") -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
-        from ..data.bag import typestore
+        from ..bags.typestore import typestore
 
         self.node, self.topics = node, list(topics)
         self.out = Path(out)

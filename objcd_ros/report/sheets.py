@@ -47,7 +47,7 @@ def _stamp_ns(msg: Any) -> int:
 
 def load_images(bag: str | Path, topic: str, stamps: set[int]) -> dict[int, np.ndarray]:
     """BGR images of ``topic`` whose header stamp is in ``stamps`` (missing ones are left out)."""
-    from .reader import BagReader
+    from ..bags.reader import BagReader
 
     out: dict[int, np.ndarray] = {}
     if not stamps or not bag or not Path(bag).exists():
