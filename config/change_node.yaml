@@ -40,5 +40,7 @@ change_node:
     output_reliability: reliable
     output_depth: 5
     queue_size: 1
+    max_image_pixels: 8294400   # 3840x2160; larger frames are refused (docs/robustness.md)
+    max_chunk_bytes: 67108864   # 64 MiB; larger MCAP chunks / messages of map_bag are skipped
     publish_debug_image: true
     diagnostics_period_s: 1.0

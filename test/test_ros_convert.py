@@ -98,7 +98,7 @@ def test_compressed_image_claiming_a_huge_size_is_a_bad_image():
 
     with pytest.raises(InputError, match="too large") as e:
         cv.compressed_to_bgr(CompressedImage(format="png", data=huge_png()))
-    assert e.value.reason == SkipReason.BAD_IMAGE
+    assert e.value.reason == SkipReason.IMAGE_TOO_LARGE
 
 
 def _bad(fn, reason, match, *args):
@@ -117,7 +117,7 @@ def test_bad_images_are_refused_with_a_reason():
     m.data = array.array("B", bytes(50))
     _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "truncated", m)
     _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "zero size", Image(height=0, width=5, encoding="bgr8", step=15))
-    _bad(cv.image_to_bgr, SkipReason.BAD_IMAGE, "too large",
+    _bad(cv.image_to_bgr, SkipReason.IMAGE_TOO_LARGE, "too large",
          Image(height=100000, width=100000, encoding="bgr8", step=300000))
     m = _rclpy_image("bgr8")
     m.encoding = "32FC1"

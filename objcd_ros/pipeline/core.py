@@ -41,6 +41,7 @@ class PipelineConfig:
     far_m: float = 80.0
     estimation: EstimationSettings = field(default_factory=EstimationSettings)
     concurrent_estimation: bool = True
+    max_image_pixels: int = 3840 * 2160  # frames above are refused (IMAGE_TOO_LARGE); the node's parameter
 
     def __post_init__(self) -> None:
         if self.detection_source not in DETECTION_SOURCES:
@@ -102,6 +103,7 @@ class ChangePipeline:
         self._version = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
         self.unknown_class_detections = 0  # external detections (live + new keyframes) of a class the model lacks
+        self.clipped_detections = 0  # external boxes cut to the image (or dropped: nothing left inside it)
         cfg = model.cfg  # the model file's own thresholds: what a negative value in set_thresholds restores
         self.model_thresholds = {"gamma": float(cfg.gamma), "change_threshold": float(cfg.change_threshold),
                                  "score_threshold": float(cfg.score_threshold)}
@@ -162,6 +164,9 @@ class ChangePipeline:
             dets = frame.detections
             if dets is None:
                 raise LookupError("detection source is 'external' but the frame has no detections")
+            dets, clipped = clip_to_image(dets, frame.size)
+            if count_unknown:
+                self.clipped_detections += clipped
             dets = dets.top(self.model.cfg.detections_per_image)
             classes = self.model.cfg.classes
             labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)
@@ -170,9 +175,20 @@ class ChangePipeline:
             return self.model.encode(frame.image, dets.boxes, labels, dets.scores), list(dets.class_names)
         return self.model.encode(frame.image), None
 
+    def _too_large(self, frame: Frame) -> Optional[Skip]:
+        h, w = frame.size
+        cap = self.config.max_image_pixels
+        if h * w <= cap:
+            return None
+        return Skip(frame.stamp_ns, frame.frame_id, SkipReason.IMAGE_TOO_LARGE,
+                    f"{w}x{h} pixels is more than max_image_pixels {cap}")
+
     def add_keyframe(self, frame: Frame, keyframe_id: Optional[str] = None) -> Union[Keyframe, Skip]:
         """Encode and store a map keyframe (replacing one with the same id)."""
         with self._lock:
+            big = self._too_large(frame)
+            if big is not None:
+                return big
             kid = keyframe_id or keyframe_id_for(frame)
             kf = Keyframe(kid, frame)
             skip = self._ensure_encoded(kf)
@@ -208,7 +224,8 @@ class ChangePipeline:
     def process(self, frame: Frame) -> PipelineOutput:
         """Compare one live frame with its keyframe; a ``Skip`` says why not."""
         with self._lock:
-            return self._process(frame)
+            big = self._too_large(frame)
+            return big if big is not None else self._process(frame)
 
     def _process(self, frame: Frame) -> PipelineOutput:
         t_all = time.perf_counter()
@@ -292,6 +309,23 @@ class ChangePipeline:
             _remove_from_mask(result, kf, oov, self.model.cfg.mask_threshold)
 
 
+def clip_to_image(dets: ExternalDetections, size: Tuple[int, int]) -> Tuple[ExternalDetections, int]:
+    """External boxes cut to the image (``size`` = (height, width)); boxes with less than a pixel left
+    inside are dropped. Returns the detections and how many were cut or dropped. Done before anything
+    is allocated by box size (mask pasting interpolates over the whole box)."""
+    h, w = size
+    b = dets.boxes
+    c = np.empty_like(b)
+    c[:, 0::2] = np.clip(b[:, 0::2], 0, w)
+    c[:, 1::2] = np.clip(b[:, 1::2], 0, h)
+    changed = np.any(c != b, axis=1)
+    if not changed.any():
+        return dets, 0
+    keep = np.flatnonzero((c[:, 2] - c[:, 0] >= 1) & (c[:, 3] - c[:, 1] >= 1))
+    return (ExternalDetections(c[keep], [dets.class_names[i] for i in keep], dets.scores[keep]),
+            int(changed.sum()))
+
+
 def _rename(result: Any, live_names: Optional[List[str]], key_names: Optional[List[str]]) -> None:
     """Use the external detector's class names in the result (detections and changes)."""
     from ..model.result import Detections
@@ -331,5 +365,5 @@ def _remove_from_mask(result: Any, kf: Keyframe, indices: List[int], thr: float)
     result.keyframe_mask[gone] = 0
 
 
-__all__ = ["ChangePipeline", "DETECTION_SOURCES", "ExternalDetections", "Frame", "KeyframeInfo",
+__all__ = ["ChangePipeline", "DETECTION_SOURCES", "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
            "PipelineConfig", "PipelineOutput", "PipelineResult"]

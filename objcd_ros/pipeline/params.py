@@ -101,6 +101,11 @@ PARAMS: Dict[str, Param] = {
     "output_depth": _p(int, 5, "QoS depth of outputs", (1, 1000)),
     "queue_size": _p(int, 1, "frames waiting for the worker; older ones are dropped (latest frame wins)",
                      (1, 100)),
+    # resource limits (docs/robustness.md)
+    "max_image_pixels": _p(int, 3840 * 2160, "frames and keyframes with more pixels are refused before decoding "
+                                             "(counted as image_too_large); default 4K UHD", (1, 1 << 28)),
+    "max_chunk_bytes": _p(int, 64 << 20, "bags (map_bag, replay): MCAP chunks and messages larger than this "
+                                         "are skipped and reported, not decompressed (bad_chunk)", (1 << 16, 1 << 34)),
     "publish_debug_image": _p(bool, True, "publish `debug_image` (rgb8, both views side by side)", runtime=True),
     "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0)),
 }
@@ -186,6 +191,7 @@ def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
         assoc_max_distance_m=float(values["keyframe_max_distance_m"]),
         assoc_max_angle_deg=float(values["keyframe_max_angle_deg"]), visibility=bool(values["visibility"]),
         near_m=float(values["visibility_near_m"]), far_m=float(values["visibility_far_m"]),
+        max_image_pixels=int(values.get("max_image_pixels", PARAMS["max_image_pixels"].default)),
         estimation=EstimationSettings(enabled=bool(values["f_estimation"]), feature=values["f_feature"],
                                       max_features=int(values["f_max_features"]), scale=float(values["f_scale"])))
 

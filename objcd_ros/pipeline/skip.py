@@ -3,7 +3,8 @@ pipeline, the message converters, the node and replay (diagnostics count them).
 
 | code | meaning |
 |---|---|
-| ``bad_image`` | image message unusable: unknown encoding, wrong step, truncated buffer, zero or huge size, undecodable compressed data |
+| ``bad_image`` | image message unusable: unknown encoding, wrong step, truncated buffer, zero size, undecodable compressed data or a compressed format whose size cannot be checked |
+| ``image_too_large`` | the image has (or its compressed header claims) more than ``max_image_pixels`` pixels: refused before decoding |
 | ``bad_camera_info`` | CameraInfo unusable: NaN / Inf / zero / non-positive focal lengths in K |
 | ``camera_info_mismatch`` | CameraInfo width/height disagree with the image |
 | ``bad_pose`` | PoseStamped with NaN / Inf, or a zero quaternion |
@@ -15,7 +16,7 @@ pipeline, the message converters, the node and replay (diagnostics count them).
 | ``queue_dropped`` | (node) replaced by a newer frame before the worker took it (latest frame wins) |
 | ``inactive`` | (node) frame arrived while the pipeline was not ready (e.g. no model) |
 | ``model_error`` | the model raised on this frame (the message says what) |
-| ``bad_chunk`` | (replay) the image is in an MCAP chunk of the bag that fails its CRC check or does not decompress |
+| ``bad_chunk`` | (replay) the image is in an MCAP chunk of the bag that fails its CRC check, does not decompress, is larger than ``max_chunk_bytes`` or has a damaged record (its message index knows the image) |
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from enum import Enum
 
 class SkipReason(str, Enum):
     BAD_IMAGE = "bad_image"
+    IMAGE_TOO_LARGE = "image_too_large"
     BAD_CAMERA_INFO = "bad_camera_info"
     CAMERA_INFO_MISMATCH = "camera_info_mismatch"
     BAD_POSE = "bad_pose"

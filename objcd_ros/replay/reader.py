@@ -32,6 +32,13 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Optional, Union
 
 
+DEFAULT_MAX_CHUNK_BYTES = 64 << 20
+"""Largest MCAP chunk (uncompressed or compressed) or message record read: 64 MiB (``max_chunk_bytes``).
+
+A chunk declaring more is not decompressed: it is a bad chunk (skipped and reported like a CRC
+failure). A 4K bgra8 raw image is 33 MB, so real chunks stay well below it."""
+
+
 @dataclass(frozen=True)
 class BagMessage:
     """One serialized message: topic, type name (``pkg/msg/Name``), bag time (ns), CDR bytes."""
@@ -79,20 +86,32 @@ def _storage_file(path: Path) -> Optional[Path]:
 
 
 class BagReader:
-    """Read a rosbag2 bag; on damage keep the readable part and describe the rest in ``problem``."""
+    """Read a rosbag2 bag; on damage keep the readable part and describe the rest in ``problem``.
 
-    def __init__(self, path: str | Path, topics: Optional[Iterable[str]] = None) -> None:
+    ``max_chunk_bytes`` caps MCAP chunks and messages (``DEFAULT_MAX_CHUNK_BYTES``): a larger one is a
+    bad chunk, never decompressed. MCAP files rosbags must not read (``mcap_gate``: a chunk above the
+    cap, a compressed frame declaring another size, channels missing from the summary) are read by the
+    record scanner; when rosbags delivers fewer messages than the bag declares (metadata.yaml or the
+    summary), the rest is read by the scanner and any shortfall left is named in ``problem``."""
+
+    def __init__(self, path: str | Path, topics: Optional[Iterable[str]] = None,
+                 max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"{self.path}: no such bag")
         self.wanted = set(topics) if topics else None
+        self.max_chunk_bytes = int(max_chunk_bytes)
         self.problem: Optional[str] = None
+        self.notes: list[str] = []  # what was worked around with nothing lost (not a problem)
         self.topics: dict[str, TopicInfo] = {}
         self.read_count = 0
         self.bad_chunks: list[BadChunk] = []  # MCAP chunks whose messages were not passed on
         self.lost_count = 0  # messages of the wanted topics in them (as far as their message index tells)
         self._reader = None
-        self._fallback: Optional[Path] = None  # MCAP file scanned record by record (scan_mcap)
+        self._fallback: list[Path] = []  # MCAP files scanned record by record (scan_mcap)
+        self._seen_bad: set = set()  # (file, offset) of the bad chunks recorded
+        self._per_topic: Counter = Counter()  # messages read by topic
+        self._damaged_open = False  # rosbags could not open the bag (vs. the gate chose the scanner)
         self._typestore = None
         self._open()
 
@@ -102,6 +121,11 @@ class BagReader:
             f = _storage_file(self.path)
             return f if f else self.path
         return self.path
+
+    def _mcap_files(self) -> list[Path]:
+        if self.path.is_dir():
+            return sorted(p for p in self.path.iterdir() if p.suffix == ".mcap")
+        return [self.path] if self.path.suffix == ".mcap" else []
 
     def _open(self) -> None:
         from rosbags.rosbag2 import Reader
@@ -113,14 +137,24 @@ class BagReader:
                 raise ValueError(f"{self.path}: not a rosbag2 bag (no metadata.yaml and no single .mcap/.db3 file)")
             self._note(f"{self.path / 'metadata.yaml'}: missing; reading {f.name} directly")
             target = f
+        files = self._mcap_files()
+        gates = [(f, mcap_gate(f, self.max_chunk_bytes)) for f in files]
+        if any(why for _f, why in gates):
+            for f, why in gates:
+                if why:  # not a problem by itself: the scanner reports what it cannot read
+                    self.notes.append(f"{f}: {why}: read record by record")
+            self._fallback = files
+            self._scan_schemas()
+            return
         try:
             reader = Reader(target)
             reader.open()
         except Exception as exc:  # rosbags ReaderError, sqlite3 errors, yaml errors, ...
             f = self._file() if target.is_dir() else target
-            if f.suffix == ".mcap":
+            if f.suffix == ".mcap" or files:
                 self._note(f"{f}: damaged bag ({_why(exc)})")
-                self._fallback = f
+                self._fallback = files or [f]
+                self._damaged_open = True
                 self._scan_schemas()
                 return
             raise ValueError(f"{f}: unreadable bag ({_why(exc)})") from None
@@ -133,11 +167,12 @@ class BagReader:
     def _scan_schemas(self) -> None:
         """Topics of a damaged MCAP from its channel records (stops at the damage; bad chunks are left to
         ``messages``, which reports them)."""
-        for kind, rec in self._stream():
-            if kind == "channel":
-                topic, msgtype, msgdef = rec[1:]
-                if self.wanted is None or topic in self.wanted:
-                    self.topics.setdefault(topic, TopicInfo(msgtype, msgdef, -1))
+        for f in self._fallback:
+            for kind, rec in self._stream(path=f):
+                if kind == "channel":
+                    topic, msgtype, msgdef = rec[1:]
+                    if self.wanted is None or topic in self.wanted:
+                        self.topics.setdefault(topic, TopicInfo(msgtype, msgdef, -1))
 
     def _note(self, line: str) -> None:
         self.problem = line if self.problem is None else f"{self.problem}; {line}"
@@ -148,50 +183,82 @@ class BagReader:
 
         A bad MCAP chunk is skipped (see the module docstring); with ``lost`` a LostMessage stands for
         each of its messages of the wanted topics, where the chunk is met (file order)."""
-        if self._fallback is not None:
-            yield from self._fallback_messages(lost=lost)
+        if self._fallback:
+            for f in self._fallback:
+                yield from self._fallback_messages(f, lost=lost)
             return
         assert self._reader is not None
         conns = [c for c in self._reader.connections if c.topic in self.topics]
         if not conns:
             return
-        last_ts, topics_at_last = -1, set()
+        got: Counter = Counter()  # (topic, log time) delivered, for the scanner to skip
+        last_ts, failed = -1, False
         gen = self._reader.messages(connections=conns)
         while True:
             try:
                 conn, ts, raw = next(gen)
             except StopIteration:
-                return
+                break
             except Exception as exc:  # noqa: BLE001 - any damage: say so, keep what was read
+                failed = True
                 f = self._file()
-                if f.suffix != ".mcap":
+                if f.suffix != ".mcap" and not self._mcap_files():
                     self._note(f"{f}: damaged bag after {self.read_count} messages ({_why(exc)}), the rest is lost")
                     return
-                # MCAP: continue past what rosbags delivered with the record-by-record reader (which
-                # skips the chunks rosbags delivered entirely and checks the others, bad ones included)
                 self._note(f"{f}: damaged bag after {self.read_count} messages ({_why(exc)})")
-                for m in self._fallback_messages(f, count=False, lost=lost, resume_after=last_ts):
-                    if isinstance(m, LostMessage):
-                        yield m
-                    elif m.timestamp > last_ts or (m.timestamp == last_ts and m.topic not in topics_at_last):
-                        self.read_count += 1
-                        yield m
-                return
-            if ts != last_ts:
-                last_ts, topics_at_last = ts, set()
-            topics_at_last.add(conn.topic)
+                break
+            last_ts = max(last_ts, ts)
+            got[(conn.topic, ts)] += 1
             self.read_count += 1
+            self._per_topic[conn.topic] += 1
             yield BagMessage(conn.topic, conn.msgtype, ts, bytes(raw))
+        if not self._mcap_files():
+            return
+        if failed:  # continue past what rosbags delivered (chunks it delivered entirely are not decompressed)
+            yield from self._rescan(got, lost, resume_after=last_ts)
+        short = self._shortfall()
+        if short:
+            note = f"{self.path}: rosbags read fewer messages than the bag declares ({short}); read record by record"
+            yield from self._rescan(got, lost)
+            left = self._shortfall()
+            if left:
+                self._note(f"{note}, still missing: {left}")
+            else:
+                self.notes.append(f"{note}: all found")
 
-    def _fallback_messages(self, f: Optional[Path] = None, count: bool = True, lost: bool = False,
+    def _shortfall(self) -> str:
+        """Declared (metadata.yaml / summary) minus read minus lost, by topic; "" when none is missing."""
+        lost = Counter(t for c in self.bad_chunks for t, _n, _ts in (c.messages or ()))
+        miss = {t: i.count - self._per_topic[t] - lost[t] for t, i in self.topics.items()
+                if i.count - self._per_topic[t] - lost[t] > 0}
+        return ", ".join(f"{t} {self._per_topic[t]} of {self.topics[t].count} read" for t in sorted(miss))
+
+    def _rescan(self, got: Counter, lost: bool, resume_after: Optional[int] = None
+                ) -> Iterator[Union[BagMessage, LostMessage]]:
+        """Messages of the MCAP files that rosbags did not deliver (``got``: its (topic, time) counts)."""
+        for f in self._mcap_files():
+            for m in self._fallback_messages(f, count=False, lost=lost, resume_after=resume_after):
+                key = (m.topic, m.timestamp)
+                if got[key] > 0:
+                    got[key] -= 1
+                    continue
+                if isinstance(m, BagMessage):
+                    self.read_count += 1
+                    self._per_topic[m.topic] += 1
+                yield m
+
+    def _fallback_messages(self, f: Path, count: bool = True, lost: bool = False,
                            resume_after: Optional[int] = None) -> Iterator[Union[BagMessage, LostMessage]]:
-        f = f or self._fallback
         for kind, rec in self._stream(messages=True, path=f, resume_after=resume_after):
             if kind == "message":
                 if rec.topic in self.topics:
                     self.read_count += count
+                    self._per_topic[rec.topic] += count
                     yield rec
             elif kind == "bad_chunk":
+                if (f, rec.offset) in self._seen_bad:
+                    continue
+                self._seen_bad.add((f, rec.offset))
                 gone = self._bad_chunk(f, rec)
                 if lost:
                     yield from gone
@@ -214,10 +281,10 @@ class BagReader:
     def _stream(self, messages: bool = False, path: Optional[Path] = None,
                 resume_after: Optional[int] = None) -> Iterator[tuple[str, Any]]:
         """(kind, record) pairs of an MCAP read sequentially; damage ends it with a note."""
-        f = path or self._fallback or self._file()
+        f = path or (self._fallback[0] if self._fallback else self._file())
         n = bad = orphans = 0
         try:
-            for kind, rec in scan_mcap(f, resume_after=resume_after):
+            for kind, rec in scan_mcap(f, resume_after=resume_after, max_chunk_bytes=self.max_chunk_bytes):
                 if kind == "message":
                     if messages:
                         n += 1
@@ -236,7 +303,7 @@ class BagReader:
                 self._note(f"read {n} messages before the damage ({exc}), the rest is lost")
             return
         self._orphans(orphans)
-        if messages and self._fallback is not None:
+        if messages and self._fallback and self._damaged_open:
             self._note(f"read all {n} messages (only the index was missing)" if not bad else
                        f"read the {n} messages of the intact chunks (the index was missing too)")
 
@@ -331,10 +398,11 @@ class _Buf:
 
 
 def _records(buf: _Buf, schemas: dict, channels: dict, partial_ok: bool,
-             skip_before: Optional[int] = None) -> Iterator[tuple[str, Any]]:
+             skip_before: Optional[int] = None, cap: int = DEFAULT_MAX_CHUNK_BYTES) -> Iterator[tuple[str, Any]]:
     """Channel / message / bad_chunk / orphan records of ``buf`` (a file body or a chunk); a chunk cut off
-    ends quietly. A chunk is checked (size, CRC when stored) before any of its records is used; one that
-    fails is a BadChunk and the scan goes on after it. Chunks that end before ``skip_before`` are skipped."""
+    ends quietly. A chunk is checked (size cap, size, CRC when stored, its records against its message
+    index) before any of its records is used; one that fails is a BadChunk (with the messages it lost)
+    and the scan goes on after it. Chunks that end before ``skip_before`` are skipped."""
     while buf.left() > 0:
         start = buf.i
         try:
@@ -362,54 +430,155 @@ def _records(buf: _Buf, schemas: dict, channels: dict, partial_ok: bool,
             yield "channel", (cid, topic, name, text)
         elif op == 0x05:  # message
             cid, _seq, log_time, _pub = body.u(2), body.u(4), body.u(8), body.u(8)
-            if cid in channels:
+            if cid not in channels:
+                yield "orphan", log_time
+            elif length > cap:
+                topic, name = channels[cid]
+                yield "bad_chunk", BadChunk(start, log_time, log_time, f"is a message record of {length} bytes, "
+                                            f"more than max_chunk_bytes {cap}", ((topic, name, log_time),))
+            else:
                 topic, name = channels[cid]
                 yield "message", BagMessage(topic, name, log_time, bytes(body.take(body.left())))
-            else:
-                yield "orphan", log_time
         elif op == 0x06:  # chunk
-            t0, t1, size, crc = body.u(8), body.u(8), body.u(8), body.u(4)
-            comp = body.s()
-            clen = body.u(8)
-            if skip_before is not None and t1 < skip_before:
-                continue  # all its messages were delivered already: not decompressed again
-            avail = min(clen, body.left())
-            data = body.take(avail)
-            if avail < clen and not cut:  # a whole record that cannot hold the data its header claims
-                yield "bad_chunk", BadChunk(start, t0, t1, f"claims {clen} bytes of data, its record holds {avail}",
-                                            _index_after(buf, channels))
-                continue
-            if avail < clen:  # cut off: the complete records of an uncompressed chunk (cannot be checked)
-                if comp:
-                    raise _Damage(f"compressed chunk at byte {start} cut off")
-                yield from _records(_Buf(data, f"chunk at byte {start}"), schemas, channels, partial_ok=True)
-                raise _Damage(f"chunk at byte {start} cut off after {avail} of {clen} bytes")
-            why = None
-            if comp:
-                try:
-                    data = _decompress(comp, bytes(data), size)
-                except _Damage as exc:
-                    why = str(exc)
-            if why is None and len(data) != size:
-                why = f"holds {len(data)} bytes where its header says {size}"
-            if why is None and crc:
-                got = zlib.crc32(data)
-                if got != crc:
-                    why = f"fails its CRC check (stored 0x{crc:08x}, computed 0x{got:08x})"
-            if why is not None:
-                yield "bad_chunk", BadChunk(start, t0, t1, why, _index_after(buf, channels))
-                continue
-            yield from _records(_Buf(data, f"chunk at byte {start}"), schemas, channels, partial_ok=True)
+            yield from _chunk(buf, body, start, cut, schemas, channels, skip_before, cap)
         elif op in (0x0F, 0x02):  # data end / footer: the data section is complete
             return
         # everything else (indexes, statistics, attachments, metadata) is not needed
 
 
-def _index_after(buf: _Buf, channels: dict) -> Optional[tuple[tuple[str, str, int], ...]]:
-    """(topic, type, log time) of a chunk's messages from the message index records that follow it (read
+def _chunk(buf: _Buf, body: _Buf, start: int, cut: bool, schemas: dict, channels: dict,
+           skip_before: Optional[int], cap: int) -> Iterator[tuple[str, Any]]:
+    """The records of one chunk record (``body``), checked; see ``_records``."""
+    t0, t1, size, crc = body.u(8), body.u(8), body.u(8), body.u(4)
+    comp = body.s()
+    clen = body.u(8)
+    if skip_before is not None and t1 < skip_before:
+        return  # all its messages were delivered already: not decompressed again
+    if size > cap or clen > cap:
+        yield "bad_chunk", BadChunk(start, t0, t1, f"declares {max(size, clen)} bytes, more than max_chunk_bytes "
+                                    f"{cap} (not decompressed)", _index_after(buf, channels))
+        return
+    avail = min(clen, body.left())
+    data = body.take(avail)
+    if avail < clen and not cut:  # a whole record that cannot hold the data its header claims
+        yield "bad_chunk", BadChunk(start, t0, t1, f"claims {clen} bytes of data, its record holds {avail}",
+                                    _index_after(buf, channels))
+        return
+    if avail < clen:  # cut off: the complete records of an uncompressed chunk (cannot be checked)
+        if comp:
+            raise _Damage(f"compressed chunk at byte {start} cut off")
+        yield from _records(_Buf(data, f"chunk at byte {start}"), schemas, channels, partial_ok=True, cap=cap)
+        raise _Damage(f"chunk at byte {start} cut off after {avail} of {clen} bytes")
+    why = None
+    if comp:
+        try:
+            data = _decompress(comp, bytes(data), size)
+        except _Damage as exc:
+            why = str(exc)
+    if why is None and len(data) != size:
+        why = f"holds {len(data)} bytes where its header says {size}"
+    if why is None and crc:
+        got = zlib.crc32(data)
+        if got != crc:
+            why = f"fails its CRC check (stored 0x{crc:08x}, computed 0x{got:08x})"
+    if why is not None:
+        yield "bad_chunk", BadChunk(start, t0, t1, why, _index_after(buf, channels))
+        return
+    yield from _checked_chunk(memoryview(data), start, t0, t1, _index_entries_after(buf), schemas, channels)
+
+
+def _inner(data: memoryview, schemas: dict, channels: dict) -> tuple[list, Optional[int]]:
+    """Records of an uncompressed chunk: ([(offset, kind, rec)], offset of a record cut off or None)."""
+    out = []
+    b = _Buf(data, "chunk")
+    while b.left() > 0:
+        at = b.i
+        if b.left() < 9:
+            return out, at
+        op, length = b.u(1), b.u(8)
+        if length > b.left():
+            return out, at
+        rec = _Buf(b.take(length), "record")
+        try:
+            if op == 0x03:
+                sid = rec.u(2)
+                name, _enc = rec.s(), rec.s()
+                schemas[sid] = (name, bytes(rec.take(rec.u(4))).decode("utf-8", "replace"))
+            elif op == 0x04:
+                cid, sid = rec.u(2), rec.u(2)
+                topic, _enc = rec.s(), rec.s()
+                name, text = schemas.get(sid, ("", ""))
+                channels[cid] = (topic, name)
+                out.append((at, "channel", (cid, topic, name, text)))
+            elif op == 0x05:
+                cid, _seq, log_time, _pub = rec.u(2), rec.u(4), rec.u(8), rec.u(8)
+                out.append((at, "message", (cid, log_time, at + 9 + length)))
+        except _Damage:
+            return out, at
+    return out, None
+
+
+def _message_at(data: memoryview, at: int, cid: int, ts: int, ends: set) -> Optional[bytes]:
+    """The payload of the message record the index puts at ``at`` if it is whole and ends where a record
+    starts (the next indexed one, a channel / schema record, or the chunk's end); else None."""
+    if at + 31 > len(data) or data[at] != 0x05:
+        return None
+    length = int.from_bytes(data[at + 1:at + 9], "little")
+    end = at + 9 + length
+    if length < 22 or end > len(data):
+        return None
+    if int.from_bytes(data[at + 9:at + 11], "little") != cid or int.from_bytes(data[at + 15:at + 23], "little") != ts:
+        return None
+    if not (end == len(data) or end in ends or data[end] in (0x03, 0x04)):
+        return None
+    return bytes(data[at + 31:end])
+
+
+def _checked_chunk(data: memoryview, start: int, t0: int, t1: int, index: Optional[list], schemas: dict,
+                   channels: dict) -> Iterator[tuple[str, Any]]:
+    """Messages of a decompressed, CRC-checked chunk, held against its message index: a record whose
+    length is damaged loses only what the index cannot recover (a BadChunk lists those)."""
+    recs, broken = _inner(data, schemas, channels)
+    for _at, kind, rec in recs:
+        if kind == "channel":
+            yield kind, rec
+    msgs = [(at, rec) for at, kind, rec in recs if kind == "message"]
+    parsed = {at: rec for at, rec in msgs}
+    if index is None or (broken is None and {(at, c, t) for at, (c, t, _e) in parsed.items()}
+                         == {(at, c, t) for c, t, at in index}):
+        for at, (cid, ts, end) in msgs:  # intact (or nothing to hold it against)
+            if cid in channels:
+                topic, name = channels[cid]
+                yield "message", BagMessage(topic, name, ts, bytes(data[at + 31:end]))
+            else:
+                yield "orphan", ts
+        if broken is not None:
+            yield "bad_chunk", BadChunk(start, t0, t1, f"has a damaged record at byte {broken} of its {len(data)} "
+                                        "bytes (the messages after it are lost; no message index counts them)",
+                                        None)
+        return
+    ends = {at for _c, _t, at in index}
+    lost = []
+    for cid, ts, at in sorted(index, key=lambda e: e[2]):
+        raw = _message_at(data, at, cid, ts, ends)
+        topic, name = channels.get(cid, (f"channel {cid}", ""))
+        if raw is None:
+            lost.append((topic, name, ts))
+        elif cid in channels:
+            yield "message", BagMessage(topic, name, ts, raw)
+        else:
+            yield "orphan", ts
+    where = f" at byte {broken} of its {len(data)} bytes" if broken is not None else ""
+    yield "bad_chunk", BadChunk(start, t0, t1, f"has a damaged record{where}: {len(index) - len(lost)} of the "
+                                f"{len(index)} messages its index lists were recovered",
+                                tuple(sorted(lost, key=lambda x: x[2])))
+
+
+def _index_entries_after(buf: _Buf) -> Optional[list[tuple[int, int, int]]]:
+    """(channel id, log time, offset in the chunk) of the message index records that follow a chunk (read
     ahead, ``buf`` is not moved); None when there are none."""
     peek = _Buf(buf.d[buf.i:], "message index")
-    out: list[tuple[str, str, int]] = []
+    out: list[tuple[int, int, int]] = []
     found = False
     try:
         while peek.left() > 0 and peek.d[peek.i] == 0x07:
@@ -418,26 +587,46 @@ def _index_after(buf: _Buf, channels: dict) -> Optional[tuple[tuple[str, str, in
             cid = rec.u(2)
             entries = rec.take(rec.u(4))
             found = True
-            topic, name = channels.get(cid, (f"channel {cid}", ""))
-            out += [(topic, name, int.from_bytes(entries[j:j + 8], "little")) for j in range(0, len(entries) - 15, 16)]
+            out += [(cid, int.from_bytes(entries[j:j + 8], "little"), int.from_bytes(entries[j + 8:j + 16], "little"))
+                    for j in range(0, len(entries) - 15, 16)]
     except _Damage:
-        pass  # a cut-off index: what it gave
-    return tuple(sorted(out, key=lambda x: x[2])) if found else None
+        return None  # a cut-off index cannot be held against the chunk
+    return out if found else None
+
+
+def _index_after(buf: _Buf, channels: dict) -> Optional[tuple[tuple[str, str, int], ...]]:
+    """(topic, type, log time) of a chunk's messages from the message index records that follow it (read
+    ahead, ``buf`` is not moved); None when there are none."""
+    entries = _index_entries_after(buf)
+    if entries is None:
+        return None
+    out = [(*channels.get(cid, (f"channel {cid}", "")), ts) for cid, ts, _at in entries]
+    return tuple(sorted(out, key=lambda x: x[2]))
 
 
 def _decompress(comp: str, data: bytes, size: int) -> bytes:
+    """Decompressed chunk data, never more than ``size`` + 1 bytes whatever the compressed frame claims."""
     try:
         if comp == "zstd":
+            import io
+
             import zstandard
 
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if comp == "lz4":
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as r:
+                out = r.read(size + 1)
+        elif comp == "lz4":
             import lz4.frame
 
-            return lz4.frame.decompress(data)
+            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+        else:
+            raise _Damage(f"uses unsupported compression {comp!r}")
+    except _Damage:
+        raise
     except Exception as exc:  # noqa: BLE001
         raise _Damage(f"does not decompress ({_why(exc)})") from None
-    raise _Damage(f"uses unsupported compression {comp!r}")
+    if len(out) > size:
+        raise _Damage(f"decompresses to more than the {size} bytes its header says")
+    return out
 
 
 def _summary_channels(view: memoryview, schemas: dict, channels: dict) -> list[tuple]:
@@ -465,10 +654,12 @@ def _summary_channels(view: memoryview, schemas: dict, channels: dict) -> list[t
     return found
 
 
-def scan_mcap(path: Path, resume_after: Optional[int] = None) -> Iterator[tuple[str, Any]]:
+def scan_mcap(path: Path, resume_after: Optional[int] = None,
+              max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Iterator[tuple[str, Any]]:
     """Records of an MCAP file in file order: ("channel", (id, topic, type, msgdef)), ("message",
     BagMessage), ("bad_chunk", BadChunk) for a chunk that fails its check (its messages are not yielded)
-    and ("orphan", log time) for a message of a channel without a channel record; the complete messages
+    and ("orphan", log time) for a message of a channel without a channel record (a chunk or message
+    larger than ``max_chunk_bytes`` is a bad chunk, never decompressed); the complete messages
     of a cut-off chunk are recovered; raises _Damage where reading had to stop. The channels of a
     readable summary come first; with them, ``resume_after`` (ns) skips, without decompressing, the
     chunks whose messages are all older (BagReader resuming after rosbags)."""
@@ -486,4 +677,72 @@ def scan_mcap(path: Path, resume_after: Optional[int] = None) -> Iterator[tuple[
     body = _Buf(view, "file")
     body.i = len(MCAP_MAGIC)  # offsets in messages are file offsets
     yield from _records(body, schemas, channels, partial_ok=False,
-                        skip_before=resume_after if channels else None)
+                        skip_before=resume_after if channels else None, cap=max_chunk_bytes)
+
+
+def _peek_frame_size(comp: str, data: memoryview) -> Optional[int]:
+    """The content size a zstd / lz4 frame header declares (None: not declared or not readable)."""
+    try:
+        if comp == "zstd":
+            import zstandard
+
+            n = zstandard.get_frame_parameters(bytes(data[:18])).content_size
+            return None if n >= (1 << 63) else int(n)
+        if comp == "lz4" and len(data) >= 15 and bytes(data[:4]) == b"\x04\x22\x4d\x18" and data[4] & 0x08:
+            return int.from_bytes(data[6:14], "little")
+    except Exception:  # noqa: BLE001
+        return None
+    return None
+
+
+def mcap_gate(path: Path, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Optional[str]:
+    """Why an MCAP file must be read by the record scanner instead of rosbags (None: rosbags may read it).
+
+    Walks the top-level records (chunk headers, never their data): a chunk or message above the cap,
+    a compressed frame that declares another size than its chunk (rosbags decompresses to what the frame
+    says, unbounded) or may expand beyond the cap, or a channel the data uses (message index, channel
+    record) that the summary does not list (rosbags then reads none of its messages)."""
+    import mmap
+
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return None
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        return None
+    view = memoryview(mm)
+    summary: dict = {}
+    _summary_channels(view, {}, summary)
+    used: set = set()
+    b = _Buf(view, "file")
+    b.i = len(MCAP_MAGIC)
+    try:
+        while b.left() >= 9:
+            at, op, length = b.i, b.u(1), b.u(8)
+            if length > b.left():
+                break  # cut off: rosbags fails, the scanner takes over
+            if op == 0x06:
+                h = _Buf(view[b.i:b.i + min(length, 4096)], "chunk")
+                _t0, _t1, size, _crc = h.u(8), h.u(8), h.u(8), h.u(4)
+                comp, clen = h.s(), h.u(8)
+                if size > max_chunk_bytes or clen > max_chunk_bytes:
+                    return f"its chunk at byte {at} declares {max(size, clen)} bytes, more than max_chunk_bytes " \
+                           f"{max_chunk_bytes}"
+                if comp:
+                    declared = _peek_frame_size(comp, view[b.i + h.i:b.i + h.i + min(clen, 32)])
+                    if declared != size and not (comp == "lz4" and declared is None and clen * 256 <= max_chunk_bytes):
+                        return f"its {comp} chunk at byte {at} does not declare the {size} bytes of its header"
+            elif op == 0x05 and length > max_chunk_bytes:
+                return f"its message at byte {at} is {length} bytes, more than max_chunk_bytes {max_chunk_bytes}"
+            elif op in (0x04, 0x07):
+                used.add(int.from_bytes(view[b.i:b.i + 2], "little"))
+            elif op in (0x0F, 0x02):
+                break
+            b.i += length
+    except _Damage:
+        pass
+    missing = sorted(used - set(summary))
+    if missing and summary:  # (no readable summary: rosbags cannot open the file, the scanner is used anyway)
+        return f"its data uses channel(s) {', '.join(map(str, missing))} that its summary does not list"
+    return None

@@ -32,7 +32,7 @@ from ..pipeline.skip import InputError, SkipReason
 
 ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}
 MAX_SIDE = 16384  # pixels per side
-MAX_PIXELS = 64 * 1024 * 1024
+MAX_PIXELS = 3840 * 2160  # the max_image_pixels default (4K UHD)
 
 # ---------------------------------------------------------------- input side
 
@@ -52,23 +52,24 @@ def _buffer(data: Any) -> np.ndarray:
         return np.asarray(list(data), np.uint8)
 
 
-def _check_size(h: int, w: int, what: str) -> None:
+def _check_size(h: int, w: int, what: str, max_pixels: int = MAX_PIXELS) -> None:
     if h <= 0 or w <= 0:
         raise InputError(SkipReason.BAD_IMAGE, f"{what} has zero size ({w}x{h})")
-    if h > MAX_SIDE or w > MAX_SIDE or h * w > MAX_PIXELS:
-        raise InputError(SkipReason.BAD_IMAGE, f"{what} is too large ({w}x{h}; at most {MAX_SIDE} per side "
-                                               f"and {MAX_PIXELS} pixels)")
+    if h > MAX_SIDE or w > MAX_SIDE or h * w > max_pixels:
+        raise InputError(SkipReason.IMAGE_TOO_LARGE, f"{what} is too large ({w}x{h}; at most {MAX_SIDE} per "
+                                                     f"side and {max_pixels} pixels: max_image_pixels)")
 
 
-def image_to_bgr(msg: Any) -> np.ndarray:
+def image_to_bgr(msg: Any, max_pixels: int = MAX_PIXELS) -> np.ndarray:
     """sensor_msgs/Image -> HxWx3 uint8 BGR (a view of the message buffer for bgr8 and
-    bgra8, a channel-reversed view for rgb8 / rgba8, a copy for mono8)."""
+    bgra8, a channel-reversed view for rgb8 / rgba8, a copy for mono8). The declared size is
+    checked against ``max_pixels`` and against the data length before anything is allocated."""
     enc = str(msg.encoding)
     if enc not in ENCODINGS:
         raise InputError(SkipReason.BAD_IMAGE, f"unsupported image encoding {enc!r} (accepted: "
                                                f"{', '.join(ENCODINGS)})")
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    _check_size(h, w, "image")
+    _check_size(h, w, "image", max_pixels)
     c = ENCODINGS[enc]
     if step < w * c:
         raise InputError(SkipReason.BAD_IMAGE, f"image step {step} < width {w} x {c} bytes for {enc}")
@@ -88,9 +89,10 @@ def image_to_bgr(msg: Any) -> np.ndarray:
     return np.repeat(rows, 3, axis=2)  # mono8
 
 
-def compressed_to_bgr(msg: Any) -> np.ndarray:
-    """sensor_msgs/CompressedImage (JPEG or PNG) -> HxWx3 uint8 BGR."""
-    import cv2
+def compressed_to_bgr(msg: Any, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """sensor_msgs/CompressedImage (JPEG or PNG) -> HxWx3 uint8 BGR; the size its bytes claim is
+    checked (``objcd_ros.imageio.decode_image``) before decoding, under ``max_pixels``."""
+    from ..imageio import ImageRefused, decode_image
 
     fmt = str(getattr(msg, "format", "")).lower()
     if not any(k in fmt for k in ("jpeg", "jpg", "png")):
@@ -98,26 +100,22 @@ def compressed_to_bgr(msg: Any) -> np.ndarray:
     buf = _buffer(msg.data)
     if buf.size == 0:
         raise InputError(SkipReason.BAD_IMAGE, "compressed image has no data")
-    from ..imageio import header_size
-
-    size = header_size(buf[:65536].tobytes())
-    if size is not None:  # refuse a huge claimed size before OpenCV allocates (or asserts on) it
-        _check_size(int(size[1]), int(size[0]), f"compressed image ({fmt}) header")
     try:
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    except cv2.error as exc:
-        detail = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
-        raise InputError(SkipReason.BAD_IMAGE, f"compressed image ({fmt}, {buf.size} bytes) cannot be "
-                                               f"decoded: {detail}") from None
-    if img is None:
-        raise InputError(SkipReason.BAD_IMAGE, f"compressed image ({fmt}, {buf.size} bytes) cannot be decoded")
-    _check_size(img.shape[0], img.shape[1], "decoded image")
+        img = decode_image(memoryview(buf), min(max_pixels, MAX_SIDE * MAX_SIDE))
+    except ImageRefused as exc:
+        if exc.too_large:
+            raise InputError(SkipReason.IMAGE_TOO_LARGE, f"compressed image ({fmt}, {buf.size} bytes) is too "
+                                                         f"large: {exc} (max_image_pixels)") from None
+        raise InputError(SkipReason.BAD_IMAGE, f"compressed image ({fmt}, {buf.size} bytes) cannot be decoded: "
+                                               f"{exc}") from None
+    _check_size(img.shape[0], img.shape[1], "decoded image", max_pixels)
     return img
 
 
-def any_image_to_bgr(msg: Any) -> np.ndarray:
-    """Image or CompressedImage (told apart by the ``format`` attribute)."""
-    return compressed_to_bgr(msg) if hasattr(msg, "format") and not hasattr(msg, "encoding") else image_to_bgr(msg)
+def any_image_to_bgr(msg: Any, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Image or CompressedImage (told apart by the ``format`` attribute), at most ``max_pixels``."""
+    compressed = hasattr(msg, "format") and not hasattr(msg, "encoding")
+    return compressed_to_bgr(msg, max_pixels) if compressed else image_to_bgr(msg, max_pixels)
 
 
 def camera_info_to_K(msg: Any, image_size: Optional[Tuple[int, int]] = None) -> np.ndarray:
@@ -181,10 +179,11 @@ def detections_from_msg(msg: Any) -> ExternalDetections:
     return ExternalDetections(np.asarray(boxes, np.float32).reshape(-1, 4), names, np.asarray(scores, np.float32))
 
 
-def frame_from_msgs(image: Any, camera_info: Any = None, pose: Any = None, detections: Any = None) -> Frame:
+def frame_from_msgs(image: Any, camera_info: Any = None, pose: Any = None, detections: Any = None,
+                    max_pixels: int = MAX_PIXELS) -> Frame:
     """One Frame from an Image or CompressedImage and its optional companions (stamp and
-    frame_id from the image header)."""
-    bgr = any_image_to_bgr(image)
+    frame_id from the image header); an image above ``max_pixels`` is refused (IMAGE_TOO_LARGE)."""
+    bgr = any_image_to_bgr(image, max_pixels)
     K = None if camera_info is None else camera_info_to_K(camera_info, bgr.shape[:2])
     T = None if pose is None else pose_to_matrix(pose)
     dets = None if detections is None else detections_from_msg(detections)
