@@ -383,7 +383,7 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
     bad.append(("bad_image", m, info_msg(base + 4), pose_msg(base + 4, T_KF1)))
     m = image_msg(base + 5, scene_images)
     m.height, m.width, m.step = 100000, 100000, 300000
-    bad.append(("bad_image", m, info_msg(base + 5), pose_msg(base + 5, T_KF1)))
+    bad.append(("image_too_large", m, info_msg(base + 5), pose_msg(base + 5, T_KF1)))
     nan_k = K.copy()
     nan_k[0, 0] = float("nan")
     bad.append(("bad_camera_info", image_msg(base + 6, scene_images), info_msg(base + 6, nan_k), pose_msg(base + 6, T_KF1)))
@@ -410,7 +410,11 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
     assert procs["a"].poll() is None
     for stamp in range(base + 1, base + 11):
         assert not a.by_stamp("changes", stamp)  # no output for any bad frame
-    want = {"bad_image": 5, "bad_camera_info": 2, "camera_info_mismatch": 1, "bad_pose": 1, "bad_detections": 1}
+    ns = base + 101  # a 20000 x 20000 box (issue 17): clipped to the image before any mask is pasted
+    huge = np.vstack([BOXES, [[-9990, -9990, 10010, 10010]]]).astype(np.float32)
+    a.send(ns, image_msg(ns, scene_images), info_msg(ns), pose_msg(ns, T_KF1), dets_msg(ns, huge, NAMES + ["bin"]))
+    assert a.outputs(ns)["changes"].changes
+    want = {"bad_image": 4, "image_too_large": 1, "bad_camera_info": 2, "camera_info_mismatch": 1, "bad_pose": 1, "bad_detections": 1}
 
     def counted():
         dg = a.diagnostics("/a")
@@ -418,6 +422,7 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
             int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None
     dg = a.wait(counted, 15, f"diagnostics counting {want}")
     assert dg["state"] == "active" and int(dg["frames_out"]) >= 2 and float(dg["latency_p95_ms"]) > 0
+    assert int(dg["clipped_detections"]) >= 1
 
 
 def test_node_a_parameters_at_run_time_latched_keyframe_and_out_of_view(nodes, scene_images):

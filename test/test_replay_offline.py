@@ -228,8 +228,8 @@ def test_keyframes_beyond_capacity_are_counted_as_evicted(model, tmp_path):
     assert len([s for s in said if "keyframe_capacity 2 reached" in s]) == 1  # warned once
 
 
-def test_compressed_frame_claiming_a_huge_size_is_a_counted_bad_image(model, tmp_path):
-    """A PNG CompressedImage whose header claims 100000 x 100000 pixels is one bad_image skip;
+def test_compressed_frame_claiming_a_huge_size_is_a_counted_image_too_large(model, tmp_path):
+    """A PNG CompressedImage whose header claims 100000 x 100000 pixels is one image_too_large skip;
     the frames after it are still processed (frames read = processed + skipped)."""
     from rosbags.rosbag2 import Reader, Writer
 
@@ -264,7 +264,7 @@ def test_compressed_frame_claiming_a_huge_size_is_a_counted_bad_image(model, tmp
                                 detections_topic="/camera/detections",
                                 overrides={**EXTERNAL, "input_transport": "compressed",
                                            "map_image_topic": "/map/camera/image_raw"}), progress=False)
-    assert summ.frames_read == 3 and summ.processed == 2 and dict(summ.skipped) == {"bad_image": 1}
+    assert summ.frames_read == 3 and summ.processed == 2 and dict(summ.skipped) == {"image_too_large": 1}
 
 
 def test_cli_report_from_a_bag(bags, run, tmp_path, capsys):

@@ -61,6 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ground-truth", default=None, help="synth-bag ground truth to name in the report header")
     p.add_argument("--vote", default="3/5", metavar="K/N",
                    help="a change is confirmed when K of the last N observations agree (default 3/5)")
+    p.add_argument("--max-chunk-bytes", type=int, default=None, metavar="N",
+                   help="MCAP chunks / messages larger than N bytes are skipped as bad_chunk, never decompressed "
+                        "(default: the max_chunk_bytes parameter, 64 MiB; docs/robustness.md)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_replay)
@@ -166,15 +169,28 @@ def _replay(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "0")) or torch.get_num_threads())
+    if args.max_chunk_bytes is not None:
+        overrides["max_chunk_bytes"] = args.max_chunk_bytes
+    from .rosio import StopFlag
+
+    stop = StopFlag()  # SIGINT / SIGTERM: finish the frame, write the partial report, exit 130
     opts = ReplayOptions(drive=args.drive, out=args.out, map=args.map, params=args.params, image_topic=topics[0],
                          camera_info_topic=topics[1], pose_topic=topics[2], detections_topic=args.detections_topic,
                          storage=args.storage, report=args.report, ground_truth=args.ground_truth, vote_k=k,
-                         vote_n=n, overrides=overrides)
+                         vote_n=n, overrides=overrides, should_stop=stop)
     summ = replay(opts, progress=not args.no_progress)
     print(summ.format())
     if args.summary_json:
         with open(args.summary_json, "w") as fh:
             json.dump(summ.as_dict(), fh, indent=1)
+    if summ.output_error:
+        print(f"objcd replay: error: {summ.output_error}" + (f"; report: {summ.report}" if summ.report else ""),
+              file=sys.stderr)
+        return 1
+    if summ.stopped:
+        print(f"objcd replay: interrupted after {summ.frames_read} frames; partial report: {summ.report}",
+              file=sys.stderr)
+        return 130
     if summ.problems:
         print(f"objcd replay: error: {summ.problems[0]}" + (f" (and {len(summ.problems) - 1} more problems)"
                                                            if len(summ.problems) > 1 else ""), file=sys.stderr)

@@ -59,6 +59,7 @@ class ReplayOptions:
     vote_n: int = 5
     overrides: Dict[str, Any] = field(default_factory=dict)  # parameter values over the YAML's
     model: Any = None  # a ready model (tests); None: load as the node does (model_path / default)
+    should_stop: Callable[[], bool] = lambda: False  # e.g. SIGINT: stop, keep what was done (a partial report)
 
 
 @dataclass
@@ -80,6 +81,10 @@ class ReplaySummary:
     out: str = ""
     report: str = ""
     drive_span_s: float = 0.0  # recorded duration of the live frames
+    detections_clipped: int = 0  # external boxes cut to the image (or dropped: nothing inside it)
+    notes: List[str] = field(default_factory=list)  # worked around, nothing lost
+    stopped: bool = False  # interrupted (SIGINT): the report is partial
+    output_error: str = ""  # writing the output failed (disk full): what was kept
 
     @property
     def accounted(self) -> bool:
@@ -95,7 +100,9 @@ class ReplaySummary:
                 "ms_per_frame_mean": float(ms.mean()) if ms.size else None,
                 "ms_per_frame_p50": float(np.median(ms)) if ms.size else None,
                 "wall_s": self.wall_s, "loop_s": self.loop_s, "messages_written": self.messages_written, "problems": self.problems,
-                "model": self.model, "out": self.out, "report": self.report, "drive_span_s": self.drive_span_s}
+                "model": self.model, "out": self.out, "report": self.report, "drive_span_s": self.drive_span_s,
+                "detections_clipped": self.detections_clipped, "notes": self.notes, "partial": self.stopped,
+                "output_error": self.output_error}
 
     def format(self) -> str:
         d = self.as_dict()
@@ -114,6 +121,11 @@ class ReplaySummary:
                  f"time: {per}; {wall:.0f} ms/frame with reading and writing ({self.frames_read / max(self.loop_s, 1e-9):.1f}"
                  f" frames/s; the drive spans {self.drive_span_s:.1f} s); {self.wall_s:.1f} s in all",
                  f"output: {self.out} ({self.messages_written} messages); report: {self.report}"]
+        if self.detections_clipped:
+            lines.append(f"external detections clipped to the image: {self.detections_clipped}")
+        if self.stopped:
+            lines.append("interrupted: the output and the report hold the frames before the stop (partial)")
+        lines += [f"note: {n}" for n in self.notes]
         if self.problems:
             lines += [f"problem: {p}" for p in self.problems]
         return "\n".join(lines)
@@ -146,13 +158,14 @@ class _Companions:
         return best
 
 
-def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) -> Dict[str, _Companions]:
+def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str],
+                max_chunk_bytes: int) -> Dict[str, _Companions]:
     """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
     topics = [t for t in topics if t]
     out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
     if not topics:
         return {}
-    with BagReader(path, topics) as r:
+    with BagReader(path, topics, max_chunk_bytes) as r:
         for m in r.messages():
             try:
                 msg = r.deserialize(m)
@@ -168,15 +181,17 @@ class _FrameSource:
     """Frames of one camera in a bag: images streamed, companions paired by stamp."""
 
     def __init__(self, path: str, image: str, info: str, pose: str, dets: str, values: Dict[str, Any],
-                 problems: List[str], required: tuple = ()) -> None:
+                 problems: List[str], required: tuple = (), notes: Optional[List[str]] = None) -> None:
         self.path, self.image_topic, self.problems, self.required = path, image, problems, set(required)
+        self.notes = notes if notes is not None else []
+        self.max_pixels, cap = int(values["max_image_pixels"]), int(values["max_chunk_bytes"])
         tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
         wanted = [info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets]
         self.info_t, self.pose_t, self.dets_t = wanted
-        self.comp = _companions(path, wanted, tol, problems)
-        self.reader = BagReader(path, [image])
+        self.comp = _companions(path, wanted, tol, problems, cap)
+        self.reader = BagReader(path, [image], cap)
         if image not in self.reader.topics:
-            have = ", ".join(sorted(BagReader(path).topics)) or "none"
+            have = ", ".join(sorted(BagReader(path, None, cap).topics)) or "none"
             raise ValueError(f"{path}: no image topic {image} (topics: {have})")
         self.count = self.reader.topics[image].count
 
@@ -210,18 +225,25 @@ class _FrameSource:
                 continue
             try:
                 yield ns, frame_from_msgs(img, parts.get("camera_info"), parts.get("pose"),
-                                          parts.get("detections")), img
+                                          parts.get("detections"), self.max_pixels), img
             except InputError as exc:
                 yield ns, (exc.reason, str(exc)), img
             except ValueError as exc:  # Frame checks
                 yield ns, (SkipReason.BAD_IMAGE, str(exc)), img
         if self.reader.problem:
             self.problems.append(self.reader.problem)
+        self.notes.extend(n for n in self.reader.notes if n not in self.notes)
         self.reader.close()
 
 
+class OutputError(Exception):
+    """Writing the output bag failed (disk full, file size limit, I/O error); the message names the bag."""
+
+
 class _Out:
-    """The output bag: rclpy messages serialized with rclpy, written with rosbags."""
+    """The output bag: rclpy messages serialized with rclpy, written with rosbags. A write that fails
+    raises OutputError; ``close`` then keeps what can be kept (an MCAP is cut after its last whole chunk
+    and finished with a summary and metadata.yaml, see ``mcap_finish``)."""
 
     def __init__(self, path: str, storage: str) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
@@ -233,26 +255,71 @@ class _Out:
             raise ValueError(f"{p} exists already; rosbag2 output must be a new folder")
         if storage not in ("mcap", "sqlite3"):
             raise ValueError(f"storage must be mcap or sqlite3, got {storage!r}")
+        self.path, self.storage = p, storage
         self.ts = typestore()
         self.writer = Writer(p, version=9,
                              storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
         self.writer.open()
         self.conns: Dict[str, Any] = {}
         self.count = 0
+        self.failed: Optional[str] = None  # why writing stopped
+        self.kept = ""  # what close() kept after a failure
 
     def write(self, topic: str, ns: int, msg: Any) -> None:
+        import sqlite3
+
         from rclpy.serialization import serialize_message
 
-        c = self.conns.get(topic)
-        if c is None:
-            c = self.conns[topic] = self.writer.add_connection(topic, OUTPUT_TOPICS[topic], typestore=self.ts)
-        self.writer.write(c, ns, serialize_message(msg))
+        if self.failed:
+            raise OutputError(self.failed)
+        try:
+            c = self.conns.get(topic)
+            if c is None:
+                c = self.conns[topic] = self.writer.add_connection(topic, OUTPUT_TOPICS[topic], typestore=self.ts)
+            self.writer.write(c, ns, serialize_message(msg))
+        except (OSError, sqlite3.Error) as exc:
+            self.failed = f"output bag {self.path}: writing failed ({_oserror(exc)})"
+            raise OutputError(self.failed) from None
         self.count += 1
 
     def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
+        import sqlite3
+
+        if self.writer is None:
+            return
+        writer, self.writer = self.writer, None
+        if not self.failed:
+            try:
+                writer.close()
+                return
+            except (OSError, sqlite3.Error) as exc:
+                self.failed = f"output bag {self.path}: closing failed ({_oserror(exc)})"
+        try:
+            writer.abort()
+        except (OSError, sqlite3.Error):
+            pass  # the file is closed all the same
+        self.kept = self._salvage()
+
+    def _salvage(self) -> str:
+        """What is left of a failed output: an MCAP is finished in place; sqlite3 keeps nothing."""
+        if self.storage != "mcap":
+            return "nothing of the sqlite3 bag could be kept (rosbags commits it only when it is closed)"
+        from .mcap_finish import finish_mcap, write_metadata
+
+        mcap = self.path / f"{self.path.name}.mcap"
+        try:
+            info = finish_mcap(mcap)
+            write_metadata(self.path, mcap, info)
+        except (OSError, ValueError) as exc:
+            return f"it could not be finished ({_oserror(exc)})"
+        return (f"it is closed after its last whole chunk with {info.message_count} messages "
+                f"(summary and metadata.yaml written)")
+
+
+def _oserror(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror}" + (f": {exc.filename}" if exc.filename else "")
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
 def _skip_msg(ns: int, frame_id: str, reason: str, detail: str) -> Any:
@@ -289,10 +356,12 @@ def load_values(opts: ReplayOptions) -> Dict[str, Any]:
 
 def replay(opts: ReplayOptions, progress: bool = True,
            log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ReplaySummary:
-    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always closed)."""
+    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always closed).
+
+    A failed write (disk full) stops the run: ``output_error`` says what was kept; ``opts.should_stop``
+    (SIGINT) stops it with ``stopped`` set. Either way the report of what was done is written."""
     from ..pipeline import ChangePipeline, load_model
     from ..pipeline import params as P
-    from ..ros.convert import header_msg, label_info_msg, result_msgs
 
     values = load_values(opts)
     for p in (opts.drive, opts.map):
@@ -309,6 +378,8 @@ def replay(opts: ReplayOptions, progress: bool = True,
     t_wall = time.perf_counter()
     out = _Out(opts.out, opts.storage)  # first: whatever happens next, a valid bag is left behind
     pipe = None
+    rb = ReportBuilder(opts.vote_k, opts.vote_n)
+    map_bag = opts.map or opts.drive
     try:
         if opts.model is not None:  # a ready model (tests, benchmarks): the method parameter still applies
             model, summ.model = opts.model, "given model"
@@ -320,44 +391,78 @@ def replay(opts: ReplayOptions, progress: bool = True,
             model, summ.model = lm.model, lm.source
         pipe = ChangePipeline(model, P.pipeline_config(values))
         pipe.set_thresholds(**P.threshold_kwargs(values))
-        # keyframes
-        map_bag = opts.map or opts.drive
+        _load_keyframes(opts, values, pipe, summ, log)
         try:
-            ksrc = _FrameSource(map_bag, values["map_image_topic"], values["map_camera_info_topic"],
-                                values["map_pose_topic"], values["map_detections_topic"] if external else "",
-                                values, summ.problems)
-        except ValueError as exc:
-            if opts.map or "no image topic" not in str(exc):
-                raise
-            raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
-        for ns, fr, _ in ksrc.frames():
-            if isinstance(fr, tuple):
-                summ.keyframes_skipped[fr[0].value] += 1
-                continue
-            kf = pipe.add_keyframe(fr)
-            if kf.ok:
-                summ.keyframes += 1
-                if pipe.store.evicted and not summ.keyframes_evicted:
-                    log(f"warning: keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
-                        f"evicted and live frames cannot use them (raise keyframe_capacity to keep them all)")
-                summ.keyframes_evicted = pipe.store.evicted
-            else:
-                summ.keyframes_skipped[kf.reason.value] += 1
-        cfg = model.cfg
-        # live frames
-        src = _FrameSource(opts.drive, opts.image_topic, opts.camera_info_topic, opts.pose_topic,
-                           opts.detections_topic if external else "", values, summ.problems,
-                           required=("detections",))
-        rb = ReportBuilder(opts.vote_k, opts.vote_n)
-        bar = None
-        if progress:
-            from tqdm import tqdm
+            _live_frames(opts, values, pipe, out, rb, summ, progress)
+        except OutputError as exc:
+            summ.output_error = str(exc)
+        summ.detections_clipped = pipe.clipped_detections
+    finally:
+        out.close()
+        if pipe is not None:
+            pipe.close()
+        summ.messages_written = out.count
+        summ.wall_s = time.perf_counter() - t_wall
+    if out.failed:
+        summ.output_error = f"{out.failed}; {out.kept}"
+    _write_report(opts, values, summ, rb, map_bag, report_path)
+    return summ
 
-            bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
-        first_ns = last_ns = None
-        debug = bool(values["publish_debug_image"])
-        t_loop = time.perf_counter()
+
+def _load_keyframes(opts: ReplayOptions, values: Dict[str, Any], pipe: Any, summ: ReplaySummary,
+                    log: Callable[[str], None]) -> None:
+    external = values["detection_source"] == "external"
+    try:
+        ksrc = _FrameSource(opts.map or opts.drive, values["map_image_topic"], values["map_camera_info_topic"],
+                            values["map_pose_topic"], values["map_detections_topic"] if external else "",
+                            values, summ.problems, notes=summ.notes)
+    except ValueError as exc:
+        if opts.map or "no image topic" not in str(exc):
+            raise
+        raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
+    for ns, fr, _ in ksrc.frames():
+        if opts.should_stop():
+            summ.stopped = True
+            return
+        if isinstance(fr, tuple):
+            summ.keyframes_skipped[fr[0].value] += 1
+            continue
+        kf = pipe.add_keyframe(fr)
+        if kf.ok:
+            summ.keyframes += 1
+            if pipe.store.evicted and not summ.keyframes_evicted:
+                log(f"warning: keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
+                    f"evicted and live frames cannot use them (raise keyframe_capacity to keep them all)")
+            summ.keyframes_evicted = pipe.store.evicted
+        else:
+            summ.keyframes_skipped[kf.reason.value] += 1
+
+
+def _live_frames(opts: ReplayOptions, values: Dict[str, Any], pipe: Any, out: _Out, rb: ReportBuilder,
+                 summ: ReplaySummary, progress: bool) -> None:
+    """Every live frame through the pipeline into ``out`` (stops early on ``opts.should_stop``)."""
+    from ..ros.convert import header_msg, label_info_msg, result_msgs
+
+    if summ.stopped:
+        return
+    external = values["detection_source"] == "external"
+    cfg = pipe.model.cfg
+    src = _FrameSource(opts.drive, opts.image_topic, opts.camera_info_topic, opts.pose_topic,
+                       opts.detections_topic if external else "", values, summ.problems,
+                       required=("detections",), notes=summ.notes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
+    first_ns = last_ns = None
+    debug = bool(values["publish_debug_image"])
+    t_loop = time.perf_counter()
+    try:
         for ns, fr, img in src.frames():
+            if opts.should_stop():
+                summ.stopped = True
+                break
             summ.frames_read += 1
             first_ns = ns if first_ns is None else min(first_ns, ns)
             last_ns = ns if last_ns is None else max(last_ns, ns)
@@ -369,6 +474,7 @@ def replay(opts: ReplayOptions, progress: bool = True,
                 reason, detail = fr[0].value, fr[1]
             else:
                 res = pipe.process(fr)
+                reason, detail = (None, "") if res.ok else (res.reason.value, res.detail)
                 if res.ok:
                     kf = pipe.store.get(res.keyframe.keyframe_id)
                     msgs = result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug)
@@ -379,33 +485,36 @@ def replay(opts: ReplayOptions, progress: bool = True,
                     summ.f_sources[res.f_source.name] += 1
                     summ.statuses.update(c.status.name for c in res.change.changes)
                     rb.add(frame_from_msg(msgs["changes"]))
-                    reason = None
-                else:
-                    reason, detail = res.reason.value, res.detail
             if reason is not None:
                 summ.skipped[reason] += 1
                 out.write("/diagnostics", ns, _skip_msg(ns, frame_id, reason, detail))
             if bar is not None:
                 bar.update(1)
+    finally:
         summ.loop_s = time.perf_counter() - t_loop
         if bar is not None:
             bar.close()
         summ.drive_span_s = (last_ns - first_ns) / 1e9 if first_ns is not None else 0.0
-        gt = opts.ground_truth
-        if gt is None and (Path(opts.drive).parent / "ground_truth.json").is_file():
-            gt = str(Path(opts.drive).parent / "ground_truth.json")
-        header = {"frames": summ.processed, "k": opts.vote_k, "n": opts.vote_n,
-                  "drive_bag": str(Path(opts.drive).resolve()), "map_bag": str(Path(map_bag).resolve()),
-                  "output_bag": str(Path(opts.out).resolve()), "model": summ.model,
-                  "ground_truth": str(Path(gt).resolve()) if gt else "",
-                  "topics": {"live_image": opts.image_topic, "keyframe_image": values["map_image_topic"],
-                             "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
-                             "changes": "/changes"}}
+
+
+def _write_report(opts: ReplayOptions, values: Dict[str, Any], summ: ReplaySummary, rb: ReportBuilder,
+                  map_bag: str, report_path: Path) -> None:
+    """The change report of what was done (``partial`` when stopped or when the output failed)."""
+    gt = opts.ground_truth
+    if gt is None and (Path(opts.drive).parent / "ground_truth.json").is_file():
+        gt = str(Path(opts.drive).parent / "ground_truth.json")
+    header = {"frames": summ.processed, "k": opts.vote_k, "n": opts.vote_n,
+              "drive_bag": str(Path(opts.drive).resolve()), "map_bag": str(Path(map_bag).resolve()),
+              "output_bag": str(Path(opts.out).resolve()), "model": summ.model,
+              "ground_truth": str(Path(gt).resolve()) if gt else "",
+              "topics": {"live_image": opts.image_topic, "keyframe_image": values["map_image_topic"],
+                         "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
+                         "changes": "/changes"}}
+    if summ.stopped or summ.output_error:
+        header["partial"] = True
+        header["partial_why"] = "interrupted" if summ.stopped else summ.output_error
+    try:
         write_report(report_path, rb.records(), header)
-    finally:
-        out.close()
-        if pipe is not None:
-            pipe.close()
-        summ.messages_written = out.count
-        summ.wall_s = time.perf_counter() - t_wall
-    return summ
+    except OSError as exc:
+        summ.problems.append(f"report {report_path}: not written ({_oserror(exc)})")
+        summ.report = ""

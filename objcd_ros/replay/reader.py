@@ -695,6 +695,32 @@ def _peek_frame_size(comp: str, data: memoryview) -> Optional[int]:
     return None
 
 
+def _chunk_consistent(view: memoryview, start: int, size: int, after: int) -> bool:
+    """Whether the records of an uncompressed chunk (data at ``start``, ``size`` bytes) chain exactly to its
+    end and their message offsets are those of the message index records at ``after`` (rosbags writes no
+    CRC, and trusts each length it reads: one damaged length shifts every record after it)."""
+    offsets = []
+    i = 0
+    while i < size:
+        if i + 9 > size:
+            return False
+        op = view[start + i]
+        length = int.from_bytes(view[start + i + 1:start + i + 9], "little")
+        if op not in (0x03, 0x04, 0x05) or i + 9 + length > size:
+            return False
+        if op == 0x05:
+            offsets.append(i)
+        i += 9 + length
+    index = _index_entries_after(_at(view, after))
+    return index is None or sorted(o for _c, _t, o in index) == offsets
+
+
+def _at(view: memoryview, i: int) -> _Buf:
+    b = _Buf(view, "file")
+    b.i = i
+    return b
+
+
 def mcap_gate(path: Path, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Optional[str]:
     """Why an MCAP file must be read by the record scanner instead of rosbags (None: rosbags may read it).
 
@@ -729,6 +755,8 @@ def mcap_gate(path: Path, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Opt
                 if size > max_chunk_bytes or clen > max_chunk_bytes:
                     return f"its chunk at byte {at} declares {max(size, clen)} bytes, more than max_chunk_bytes " \
                            f"{max_chunk_bytes}"
+                if not comp and not _chunk_consistent(view, b.i + h.i, size, b.i + length):
+                    return f"its chunk at byte {at} has records that disagree with their lengths or its index"
                 if comp:
                     declared = _peek_frame_size(comp, view[b.i + h.i:b.i + h.i + min(clen, 32)])
                     if declared != size and not (comp == "lz4" and declared is None and clen * 256 <= max_chunk_bytes):
@@ -743,6 +771,8 @@ def mcap_gate(path: Path, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Opt
     except _Damage:
         pass
     missing = sorted(used - set(summary))
-    if missing and summary:  # (no readable summary: rosbags cannot open the file, the scanner is used anyway)
+    n = len(view)
+    footer = n >= 45 and bytes(view[n - 8:]) == MCAP_MAGIC and view[n - 37] == 0x02
+    if missing and footer:  # (no footer: rosbags cannot open the file, the scanner is used anyway)
         return f"its data uses channel(s) {', '.join(map(str, missing))} that its summary does not list"
     return None

@@ -12,6 +12,7 @@ and writes what arrives, with the receive time, into a rosbag2 bag with rosbags.
 from __future__ import annotations
 
 import importlib
+import re
 import signal
 import time
 from dataclasses import dataclass, field
@@ -23,12 +24,33 @@ from .reader import BagReader
 LATCH_DEPTH_MAX = 1000
 
 
+_TYPE_NAME = re.compile(r"[a-z][a-z0-9_]*/msg/[A-Z][A-Za-z0-9_]*")
+
+
+def known_types() -> frozenset:
+    """Message types ``play`` may publish: those of the project's typestore (ROS 2 Jazzy and our own
+    interface packages), never one that only a bag defines."""
+    global _KNOWN
+    if _KNOWN is None:
+        from ..data.bag import typestore
+
+        _KNOWN = frozenset(t for t in typestore().types if "/msg/" in t)
+    return _KNOWN
+
+
+_KNOWN: Optional[frozenset] = None
+
+
 def msg_class(msgtype: str):
-    """The rclpy message class of ``pkg/msg/Name`` (ValueError when it is not installed)."""
+    """The rclpy message class of ``pkg/msg/Name``; ValueError when it is not a known message type (the
+    typestore's) or is not installed. A bag's type string never names a module to import by itself."""
+    if not _TYPE_NAME.fullmatch(msgtype) or msgtype not in known_types():
+        raise ValueError(f"message type {msgtype!r} is not a known ROS 2 message type (ROS 2 Jazzy or "
+                         "objcd_msgs / vision_msgs); refusing to play it")
+    pkg, kind, name = msgtype.split("/")
     try:
-        pkg, kind, name = msgtype.split("/")
         return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-    except (ValueError, ImportError, AttributeError):
+    except (ImportError, AttributeError):
         raise ValueError(f"message type {msgtype!r} is not installed in this ROS environment") from None
 
 
@@ -88,7 +110,11 @@ def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: 
         out = remap.get(topic, topic)
         latched = "keyframe" in out or out in latch or topic in latch
         depth = min(LATCH_DEPTH_MAX, info.count if info.count > 0 else LATCH_DEPTH_MAX) if latched else 10
-        pubs[topic] = node.create_publisher(msg_class(info.msgtype), out, _qos(latched, depth))
+        try:
+            cls = msg_class(info.msgtype)
+        except ValueError as exc:
+            raise ValueError(f"{bag}: topic {topic}: {exc}") from None
+        pubs[topic] = node.create_publisher(cls, out, _qos(latched, depth))
     clock_pub = None
     if clock:
         from rosgraph_msgs.msg import Clock

@@ -176,25 +176,37 @@ class ChangeNode(LifecycleNode):
         return super().on_configure(state)
 
     def _load_map_bag(self, path: str) -> None:
+        """Keyframes of the map bag, read as far as it can be (a damaged bag gives what is readable; the
+        log names the file, what was used and what was lost)."""
         from .map_bag import read_keyframes
 
         v = self.values
-        n = 0
+        n = seen = 0
+        skipped: Dict[str, int] = {}
+        problems: List[str] = []
         for frame, err in read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
                                          else "", v["map_pose_topic"] if v["use_pose"] else "",
-                                         v["map_detections_topic"], int(v["sync_tolerance_s"] * 1e9)):
-            if err is not None:
-                self.keyframes_rejected += 1
-                self.get_logger().warn(f"map bag keyframe skipped: {err.reason.value}: {err}")
-                continue
-            res = self.pipeline.add_keyframe(frame)
-            if res.ok:
+                                         v["map_detections_topic"], int(v["sync_tolerance_s"] * 1e9),
+                                         v["max_image_pixels"], v["max_chunk_bytes"], problems):
+            seen += 1
+            res = err if err is not None else self.pipeline.add_keyframe(frame)
+            if err is None and res.ok:
                 n += 1
                 self._warn_evictions()
-            else:
-                self.keyframes_rejected += 1
-                self.get_logger().warn(f"map bag keyframe skipped: {res}")
-        self.get_logger().info(f"map bag {path}: {n} keyframes loaded ({len(self.pipeline.store)} held)")
+                continue
+            self.keyframes_rejected += 1
+            reason = res.reason.value
+            skipped[reason] = skipped.get(reason, 0) + 1
+            detail = res.detail if hasattr(res, "detail") else str(res)
+            self.get_logger().warn(f"map bag {path}: keyframe skipped: {reason}: {detail}")
+        log = self.get_logger()
+        what = f"map bag {path}: {n} of {seen} keyframe images used ({len(self.pipeline.store)} held)"
+        if skipped:
+            what += "; skipped: " + ", ".join(f"{k} {c}" for k, c in sorted(skipped.items()))
+        if problems:
+            log.warn(f"{what}; the bag is damaged: {'; '.join(problems)}")
+        else:
+            log.info(what)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         v = self.values
@@ -362,7 +374,8 @@ class ChangeNode(LifecycleNode):
                 info = self._last_info  # K rarely changes: the latest one rather than none
                 with self.stats.lock:
                     self.stats.missing_companions["camera_info_reused"] += 1
-        return convert.frame_from_msgs(em.master, info, c.get("pose"), c.get("detections"))
+        return convert.frame_from_msgs(em.master, info, c.get("pose"), c.get("detections"),
+                                       self.values["max_image_pixels"])
 
     def _keyframe(self, em: Emission) -> None:
         pipe = self.pipeline
@@ -456,6 +469,7 @@ class ChangeNode(LifecycleNode):
                   "keyframes_rejected": str(self.keyframes_rejected),
                   "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
                   "unknown_class_detections": str(pipe.unknown_class_detections if pipe else 0),
+                  "clipped_detections": str(pipe.clipped_detections if pipe else 0),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
         for r in SkipReason:
