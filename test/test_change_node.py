@@ -597,3 +597,29 @@ def test_a_map_bag_that_cannot_be_read_leaves_the_node_unconfigured_and_answerin
             assert "no_such_bag does not exist" in (tmp_path / "c.log").read_text()
         finally:
             _stop(c)
+
+
+def test_a_truncated_map_bag_gives_the_keyframes_it_could_read(nodes, tmp_path):
+    """Issue 17 item 10: the node's map-bag loader is the damage-tolerant reader; the log names the file
+    and says what was used."""
+    from objcd_ros.data.bag import BagConfig, write_demo_bags
+
+    peers, procs, tmp = nodes
+    a = peers["a"]
+    info = write_demo_bags(tmp_path / "demo", BagConfig(width=96, height=64, live_frames=12, seed=1,
+                                                        keyframe_spacing=1.0))
+    (f,) = Path(info["map"]).glob("*.mcap")
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 2])
+    with open(tmp_path / "d.log", "w") as log:
+        d = _start(["-r", "__ns:=/d", "-p", f"map_bag:={info['map']}"], log)
+        try:
+            dg = a.wait(lambda: (lambda g: g if g.get("state") == "active" else None)(a.diagnostics("/d")), 120,
+                        "node d active on a truncated map bag")
+            held = int(dg["keyframes_held"])
+            assert 0 < held < info["keyframes"]
+            text = (tmp_path / "d.log").read_text()
+            assert f"map bag {info['map']}: {held} of {held} keyframe images used" in text, text[-2000:]
+            assert "the bag is damaged" in text and str(f) in text
+        finally:
+            _stop(d)
