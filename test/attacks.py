@@ -158,10 +158,9 @@ def corrupt_record_length(f: Path, message_number: int, delta: int = 7) -> Tuple
     raise ValueError(f"{f} has fewer than {message_number + 1} messages in chunks")
 
 
-def drive_bag(path: Path, frames: int, size: Tuple[int, int] = (64, 48), big_jpeg_at: Optional[int] = None,
-              big: Tuple[int, int] = (8000, 8000), chunk_frames: int = 0) -> List[int]:
-    """A drive bag of ``frames`` bgr8 images (+ identity poses) on /camera/image_raw; ``big_jpeg_at``: that
-    frame is a CompressedImage on /camera/image_raw/compressed claiming ``big`` instead. Returns the stamps."""
+def drive_bag(path: Path, frames: int, size: Tuple[int, int] = (64, 48)) -> List[int]:
+    """A bag of ``frames`` distinct bgr8 images on /camera/image_raw (rosbags, uncompressed chunks, no chunk
+    CRC); returns their stamps."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     from objcd_ros.data.bag import _Msgs

@@ -4,9 +4,7 @@ refusing types it does not know."""
 from __future__ import annotations
 
 import itertools
-import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path

@@ -15,6 +15,7 @@ from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, Pipeli
 from objcd_ros.pipeline.core import clip_to_image
 from objcd_ros.pipeline.skip import InputError
 from objcd_ros.ros import convert as cv
+from test_pipeline import model  # noqa: F401 - the untrained 3-class model fixture
 
 IMG = (np.arange(37 * 53 * 3) % 251).astype(np.uint8).reshape(37, 53, 3)
 
@@ -129,20 +130,6 @@ def test_max_image_pixels_is_a_documented_parameter():
 
 
 # ---------------------------------------------------------------- item 1 and 5 in the pipeline
-@pytest.fixture(scope="module")
-def model():
-    import torch
-
-    from objcd_ros.model import ModelConfig, OBJCDNet
-
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    cfg = ModelConfig.from_file("config/model_default.yaml")
-    cfg.classes = ["bin", "pole", "sign"]
-    cfg.method = "nn"
-    return OBJCDNet(cfg, load_pretrained=False).eval()
-
-
 def test_clip_to_image_cuts_and_drops():
     d = ExternalDetections(np.array([[-10000, -10000, 10000, 10000], [5, 5, 20, 20], [500, 500, 600, 600],
                                      [10, 10, 30, 1e9]], np.float32), ["a", "b", "c", "d"], [0.9, 0.8, 0.7, 0.6])

@@ -45,7 +45,6 @@ def _walk_chunk(data: bytes, schemas: Dict[int, bytes], names: Dict[int, str], c
 
     b = _Buf(data, "chunk")
     while b.left() >= 9:
-        start = b.i
         op, length = b.u(1), b.u(8)
         body = bytes(b.take(length))
         if op == 0x03:
@@ -72,7 +71,6 @@ def _walk_chunk(data: bytes, schemas: Dict[int, bytes], names: Dict[int, str], c
             counts[cid] = counts.get(cid, 0) + 1
             info.start = ts if not info.start else min(info.start, ts)
             info.end = max(info.end, ts)
-        del start
 
 
 def finish_mcap(path: Path) -> Finished:

@@ -19,26 +19,11 @@ _COLOURS = {"CHANGED": (0, 165, 255), "DISAPPEARED": (0, 0, 255), "APPEARED": (0
 
 
 def image_to_bgr(msg: Any) -> np.ndarray:
-    """sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) or CompressedImage -> BGR uint8 (ValueError otherwise)."""
-    import cv2
+    """sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) or CompressedImage -> BGR uint8 (ValueError otherwise);
+    the message converters' own checks (sizes before decoding, ``max_image_pixels``)."""
+    from ..ros.convert import any_image_to_bgr
 
-    if hasattr(msg, "format"):  # CompressedImage
-        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise ValueError("undecodable compressed image")
-        return img
-    ch = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}.get(msg.encoding)
-    if ch is None:
-        raise ValueError(f"unsupported encoding {msg.encoding!r}")
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    buf = np.frombuffer(bytes(msg.data), np.uint8)
-    if step < w * ch or buf.size < step * h:
-        raise ValueError("image data shorter than height * step")
-    img = buf[: step * h].reshape(h, step)[:, : w * ch].reshape(h, w, ch)
-    if ch == 1:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    code = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(msg.encoding)
-    return cv2.cvtColor(img, code) if code is not None else img.copy()
+    return np.ascontiguousarray(any_image_to_bgr(msg))
 
 
 def _stamp_ns(msg: Any) -> int:
