@@ -4,7 +4,7 @@
 
 Crafts the inputs here (test/attacks.py), then runs each attack in a fresh Python process importing
 ``objcd_ros`` from ``--tree`` (default: this checkout) and prints the child's peak RSS
-(``resource.getrusage(RUSAGE_SELF).ru_maxrss``), its wall time and what it returned. Only API that
+(``VmHWM`` of /proc/self/status), its wall time and what it returned. Only API that
 exists on main and here is used, so the same command measures both.
 """
 from __future__ import annotations
@@ -21,11 +21,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "test"))
 
 PRELUDE = """
-import json, resource, sys, time
+import json, re, sys, time
 t0 = time.perf_counter()
 import numpy as np
-def done(what):
-    print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+def done(what):  # VmHWM: the peak RSS of this process image (ru_maxrss would include the parent's before exec)
+    hwm = int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read()).group(1))
+    print(json.dumps({"peak_rss_mb": round(hwm / 1024, 1),
                       "seconds": round(time.perf_counter() - t0, 2), "result": what}))
 """
 

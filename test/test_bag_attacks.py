@@ -55,9 +55,10 @@ def test_a_zstd_chunk_declaring_a_1_gib_message_is_a_bad_chunk_never_decompresse
 
 
 def test_the_chunk_bomb_costs_bounded_memory_in_a_subprocess(bomb):
-    code = ("import resource, sys; from objcd_ros.replay.reader import BagReader; "
+    # VmHWM (this process image's peak RSS): ru_maxrss would include the forking pytest process's
+    code = ("import re, sys; from objcd_ros.replay.reader import BagReader; "
             "r = BagReader(sys.argv[1]); n = sum(1 for _ in r.messages(lost=True)); "
-            "print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print(n, re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1))")
     out = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, env=_env(),
                          timeout=120)
     assert out.returncode == 0, out.stderr

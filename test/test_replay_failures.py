@@ -230,3 +230,21 @@ def test_sigint_writes_the_partial_report_and_the_summary_and_exits_130(long_dri
     with open(f, "rb") as fh:
         r = make_reader(fh)
         assert r.get_summary() is not None and sum(1 for _ in r.iter_messages()) > 0
+
+
+# ---------------------------------------------------------------- item 3 through the command
+def test_replay_of_a_chunk_bomb_counts_a_bad_chunk_and_exits_1(tmp_path):
+    from attacks import zstd_chunk_bomb
+
+    write_demo_bag(tmp_path / "map", BagConfig(**CFG, live_frames=2))
+    bomb = zstd_chunk_bomb(tmp_path / "bomb.mcap")
+    out = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "replay", str(bomb), "--map", str(tmp_path / "map"),
+                          "-o", str(tmp_path / "o"), "--no-progress", "--max-chunk-bytes", str(100 << 20),
+                          "--summary-json", str(tmp_path / "s.json")], env=_env(), capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["frames_read"] == 1 and s["skipped"] == {"bad_chunk": 1} and s["processed"] == 0
+    assert any("more than max_chunk_bytes 104857600" in p for p in s["problems"])
+    (d,) = _diagnostics(tmp_path / "o")
+    assert "bad_chunk" in d.status[0].message and str(bomb) in d.status[0].message
