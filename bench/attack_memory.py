@@ -61,7 +61,10 @@ done(f"ok={out.ok}, clipped={getattr(p, 'clipped_detections', 'n/a')}")
     # item 2: a 66 kB JPEG whose SOF (20000 x 20000) sits after a 64 KiB APP1 segment, as a CompressedImage
     "jpeg": """
 from types import SimpleNamespace
-from objcd_ros.ros.convert import compressed_to_bgr
+try:
+    from objcd_ros.pipeline.messages import compressed_to_bgr  # after the house refactor
+except ImportError:
+    from objcd_ros.ros.convert import compressed_to_bgr
 data = open(sys.argv[1], "rb").read()
 try:
     img = compressed_to_bgr(SimpleNamespace(format="jpeg", data=data))
@@ -71,7 +74,7 @@ except Exception as exc:
 """,
     # item 3: a 33 kB MCAP whose zstd chunk declares one 1 GiB message
     "bomb": """
-from objcd_ros.replay.reader import BagReader
+from objcd_ros.bags.reader import BagReader
 try:
     r = BagReader(sys.argv[1])
     n = sum(1 for _ in r.messages(lost=True))

@@ -163,7 +163,7 @@ def drive_bag(path: Path, frames: int, size: Tuple[int, int] = (64, 48)) -> List
     CRC); returns their stamps."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from objcd_ros.data.bag import _Msgs
+    from objcd_ros.data.synth_bag import _Msgs
 
     msgs = _Msgs()
     w, h = size

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from attacks import T0, corrupt_record_length, drive_bag, zstd_chunk_bomb
-from objcd_ros.replay.reader import BagMessage, BagReader, LostMessage
+from objcd_ros.bags.reader import BagMessage, BagReader, LostMessage
 
 HERE = Path(__file__).parent
 PEER = HERE / "data" / "peer-bags"
@@ -56,7 +56,7 @@ def test_a_zstd_chunk_declaring_a_1_gib_message_is_a_bad_chunk_never_decompresse
 
 def test_the_chunk_bomb_costs_bounded_memory_in_a_subprocess(bomb):
     # VmHWM (this process image's peak RSS): ru_maxrss would include the forking pytest process's
-    code = ("import re, sys; from objcd_ros.replay.reader import BagReader; "
+    code = ("import re, sys; from objcd_ros.bags.reader import BagReader; "
             "r = BagReader(sys.argv[1]); n = sum(1 for _ in r.messages(lost=True)); "
             "print(n, re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1))")
     out = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, env=_env(),
@@ -93,7 +93,7 @@ def test_a_corrupted_record_length_loses_only_that_message(tmp_path, delta):
 
 # ---------------------------------------------------------------- item 6: mcap Writer sweep
 def _ros_messages():
-    from objcd_ros.data.bag import _Msgs
+    from objcd_ros.data.synth_bag import _Msgs
 
     m = _Msgs()
     out = []
@@ -172,8 +172,8 @@ def test_rosbag2_test_bags_read_every_message_as_a_folder_and_as_a_file(name, co
 
 # ---------------------------------------------------------------- item 10: the node's map-bag loader
 def test_the_map_bag_loader_reads_a_truncated_bag_as_far_as_it_can(tmp_path):
-    from objcd_ros.data.bag import BagConfig, write_demo_bags
-    from objcd_ros.ros.map_bag import read_keyframes
+    from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+    from objcd_ros.pipeline.map_bag import read_keyframes
 
     info = write_demo_bags(tmp_path / "demo", BagConfig(width=96, height=64, live_frames=12, seed=1,
                                                                   keyframe_spacing=1.0))
@@ -197,7 +197,7 @@ def test_play_refuses_a_type_it_does_not_know_and_imports_nothing(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_types_from_msg
 
-    from objcd_ros.data.bag import typestore
+    from objcd_ros.bags.typestore import typestore
 
     pkg = tmp_path / "site" / "evilpkg" / "msg"
     pkg.mkdir(parents=True)

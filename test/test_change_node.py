@@ -287,7 +287,7 @@ def nodes(tmp_path_factory, scene_images):
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_map_bag_keyframes_are_read_with_rosbags(tmp_path, scene_images, storage):
     """The node's map-bag reader alone (no node): both storages, companions paired by stamp."""
-    from objcd_ros.ros.map_bag import read_keyframes
+    from objcd_ros.pipeline.map_bag import read_keyframes
 
     write_map_bag(tmp_path / "bag", scene_images, storage)
     (frame, err), = list(read_keyframes(str(tmp_path / "bag"), "/map/camera/image_raw", "/map/camera/camera_info",
@@ -602,7 +602,7 @@ def test_a_map_bag_that_cannot_be_read_leaves_the_node_unconfigured_and_answerin
 def test_a_truncated_map_bag_gives_the_keyframes_it_could_read(nodes, tmp_path):
     """Issue 17 item 10: the node's map-bag loader is the damage-tolerant reader; the log names the file
     and says what was used."""
-    from objcd_ros.data.bag import BagConfig, write_demo_bags
+    from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 
     peers, procs, tmp = nodes
     a = peers["a"]

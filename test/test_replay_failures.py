@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from attacks import corrupt_record_length, jpeg_late_sof
-from objcd_ros.data.bag import BagConfig, write_demo_bag
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bag
 from objcd_ros.replay.offline import ReplayOptions, replay
 
 HERE = Path(__file__).parent
@@ -50,7 +50,8 @@ def _compressed_drive(tmp_path: Path, frames: int, late_sof_at: int, huge_box_at
     import cv2
     from rosbags.rosbag2 import Reader, Writer
 
-    from objcd_ros.data.bag import _plugin, typestore
+    from objcd_ros.bags.typestore import typestore
+    from objcd_ros.data.synth_bag import _plugin
 
     write_demo_bag(tmp_path / "raw", BagConfig(**CFG, live_frames=frames))
     ts = typestore()

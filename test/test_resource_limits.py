@@ -14,7 +14,7 @@ from objcd_ros.imageio import ImageRefused, check_encoded, decode_image, encoded
 from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, PipelineConfig, SkipReason
 from objcd_ros.pipeline.core import clip_to_image
 from objcd_ros.pipeline.skip import InputError
-from objcd_ros.ros import convert as cv
+from objcd_ros.pipeline import messages as cv
 from test_pipeline import model  # noqa: F401 - the untrained 3-class model fixture
 
 IMG = (np.arange(37 * 53 * 3) % 251).astype(np.uint8).reshape(37, 53, 3)

@@ -91,12 +91,12 @@ def _report(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from .report import evaluate, read_report
-    from .sheets import format_summary, write_contact_sheets
+    from ..report.changes import evaluate, read_report
+    from ..report.sheets import format_summary, write_contact_sheets
 
     src = Path(args.report)
     if src.is_dir() or src.suffix in (".mcap", ".db3"):
-        from .report import build_report, frames_from_bag, write_report
+        from ..report.changes import build_report, frames_from_bag, write_report
 
         k, n = _vote(args.vote)
         frames, problem = frames_from_bag(src, args.changes_topic)
@@ -171,7 +171,7 @@ def _replay(args: argparse.Namespace) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "0")) or torch.get_num_threads())
     if args.max_chunk_bytes is not None:
         overrides["max_chunk_bytes"] = args.max_chunk_bytes
-    from .rosio import StopFlag
+    from ..ros.rosio import StopFlag
 
     stop = StopFlag()  # SIGINT / SIGTERM: finish the frame, write the partial report, exit 130
     opts = ReplayOptions(drive=args.drive, out=args.out, map=args.map, params=args.params, image_topic=topics[0],
@@ -209,7 +209,7 @@ def _ros_node(name: str):
 def _play(args: argparse.Namespace) -> int:
     import rclpy
 
-    from .rosio import StopFlag, parse_remaps, play
+    from ..ros.rosio import StopFlag, parse_remaps, play
 
     remap = parse_remaps(args.remap)
     stop = StopFlag()
@@ -231,7 +231,7 @@ def _play(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace) -> int:
     import rclpy
 
-    from .rosio import StopFlag, record
+    from ..ros.rosio import StopFlag, record
 
     stop = StopFlag()
     node = _ros_node("objcd_record")

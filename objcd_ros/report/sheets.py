@@ -21,7 +21,7 @@ _COLOURS = {"CHANGED": (0, 165, 255), "DISAPPEARED": (0, 0, 255), "APPEARED": (0
 def image_to_bgr(msg: Any) -> np.ndarray:
     """sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) or CompressedImage -> BGR uint8 (ValueError otherwise);
     the message converters' own checks (sizes before decoding, ``max_image_pixels``)."""
-    from ..ros.convert import any_image_to_bgr
+    from ..pipeline.messages import any_image_to_bgr
 
     return np.ascontiguousarray(any_image_to_bgr(msg))
 
@@ -32,7 +32,7 @@ def _stamp_ns(msg: Any) -> int:
 
 def load_images(bag: str | Path, topic: str, stamps: set[int]) -> dict[int, np.ndarray]:
     """BGR images of ``topic`` whose header stamp is in ``stamps`` (missing ones are left out)."""
-    from .reader import BagReader
+    from ..bags.reader import BagReader
 
     out: dict[int, np.ndarray] = {}
     if not stamps or not bag or not Path(bag).exists():

@@ -14,10 +14,10 @@ import bisect
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
-from ..pipeline.frame import Frame
-from ..pipeline.skip import InputError, SkipReason
-from ..replay.reader import DEFAULT_MAX_CHUNK_BYTES, BagReader, LostMessage
-from .convert import MAX_PIXELS, frame_from_msgs, stamp_ns
+from ..bags.reader import DEFAULT_MAX_CHUNK_BYTES, BagReader, LostMessage
+from .frame import Frame
+from .messages import MAX_PIXELS, frame_from_msgs, stamp_ns
+from .skip import InputError, SkipReason
 
 
 def _nearest(stamps: List[int], items: List[Any], stamp: int, tol: int) -> Optional[Any]:
