@@ -43,4 +43,6 @@ change_node:
     queue_size: 1
     publish_debug_image: true   # debug_image (rgb8) and debug_image/compressed (JPEG), rendered only while subscribed
     debug_jpeg_quality: 80
+    max_image_pixels: 8294400   # 3840x2160; larger frames are refused (docs/robustness.md)
+    max_chunk_bytes: 67108864   # 64 MiB; larger MCAP chunks / messages of map_bag are skipped
     diagnostics_period_s: 1.0
