@@ -65,8 +65,39 @@ def test_gate_lone_unrelated_pair_unmatched_identical_matched(normalization, ext
 
 
 def test_dustbin_parameters_move_at_adam_scale():
-    m = GraphMatcher(4, normalization="sinkhorn_dustbin")
-    assert abs(float(m.bin_score.detach())) < 5.0  # O(1), not the former 0.5 * tau = 25 that Adam barely moved
+    """The bin score starts at O(1) (not the former 0.5 * tau = 25) and Adam moves it: 60
+    steps at lr 0.05 learn a partial assignment (three true pairs, a fourth live object in
+    the dustbin). From 25 the same steps leave every object in the dustbin."""
+    from objcd_ros.model.losses import dustbin_matching_loss
+
+    m = GraphMatcher(4, method="gmn", normalization="sinkhorn_dustbin").double()
+    assert abs(float(m.bin_score.detach())) < 5.0
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(3, 16))
+    boxes = [[10.0, 10, 30, 30], [50.0, 10, 70, 30], [90.0, 10, 110, 30]]
+    g1 = _graph(base, boxes)
+    g2 = _graph(np.vstack([base + 0.3 * rng.normal(size=base.shape), rng.normal(size=(1, 16))]),
+                boxes + [[130.0, 10, 150, 30]])
+    truth = torch.tensor([[0, 0], [1, 1], [2, 2]])
+    start = float(m.bin_score.detach())
+    opt = torch.optim.Adam(m.parameters(), lr=0.05)
+    first = None
+    for _ in range(60):
+        opt.zero_grad()
+        loss = dustbin_matching_loss(m(g1, g2).log_assignment, truth)
+        first = float(loss.detach()) if first is None else first
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        out = m(g1, g2)
+        P = out.log_assignment.exp()
+        final = float(dustbin_matching_loss(out.log_assignment, truth))
+    assert final < 0.5 * first, (first, final)
+    assert abs(float(m.bin_score.detach()) - start) > 0.5  # it learns, at Adam's step scale
+    assert mutual_matches(out.S, 0.5)[0].tolist() == truth.tolist()
+    assert float(P[3, 3]) > 0.9  # the dustbin row takes the new live object
+    assert float(P[:3, 4].max()) < 0.05  # and none of the matched keyframe objects
 
 
 def test_gate_targets_and_loss_train_a_calibrated_gate():
