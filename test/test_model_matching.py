@@ -254,18 +254,45 @@ def test_feature_norm_l2_makes_affinity_scale_free():
         GraphMatcher(4, feature_norm="l1")
 
 
+def _perron_S(Mp, Me, e1, e2):
+    """Independent reference: the explicit nm x nm affinity (M[(i,a),(i,a)] = Mp[i,a],
+    M[(i,a),(j,b)] += Me[p,q] for edges p = i->j, q = a->b) and numpy's leading
+    eigenvector, max-normalised (no code of objcd_ros.model involved)."""
+    n, m = Mp.shape
+    M = np.zeros((n * m, n * m))
+    M[np.arange(n * m), np.arange(n * m)] = Mp.reshape(-1)
+    for p, (i, j) in enumerate(e1):
+        for q, (a, b) in enumerate(e2):
+            M[i * m + a, j * m + b] += Me[p, q]
+    vals, vecs = np.linalg.eig(M)
+    v = np.abs(vecs[:, np.argmax(vals.real)].real).reshape(n, m)
+    return v / v.max()
+
+
 def test_edge_balance_scales_the_edge_term():
-    torch.manual_seed(0)
-    c1, c2 = np.random.default_rng(5).random((6, 2)) * 100, np.random.default_rng(6).random((5, 2)) * 100
-    e1, e2 = (torch.as_tensor(build_graph(c)[1]) for c in (c1, c2))
-    g1 = ObjectGraph(torch.rand(6, 4), torch.rand(6, 6), e1, torch.rand(len(e1), 4))
-    g2 = ObjectGraph(torch.rand(5, 4), torch.rand(5, 6), e2, torch.rand(len(e2), 4))
-    on, off = GraphMatcher(4, method="gmn", edge_balance=True), GraphMatcher(4, method="gmn", edge_balance=False)
-    Mp = node_affinity(on._norm(g1.node_feat), on._norm(g2.node_feat))
-    Me = on.edge_affinity(on._norm(g1.edge_feat), on._norm(g2.edge_feat)) * (6 * 5 / (len(e1) * len(e2)))
-    v = spectral_matching(Mp, Me, e1, e2, iterations=50)
-    assert torch.allclose(on(g1, g2).S, v / v.max(), atol=1e-6)
-    assert not torch.allclose(off(g1, g2).S, on(g1, g2).S, atol=1e-3)
+    """S of GMN equals the leading eigenvector of the affinity built here from the
+    paper's formulas, with Me scaled by n m / (p q) when edge_balance is on and unscaled
+    when off (features l2-normalised, affinities rectified, Lambda = [[A, B], [B, A]])."""
+    rng = np.random.default_rng(5)
+    c1, c2 = rng.random((6, 2)) * 100, rng.random((5, 2)) * 100
+    e1, e2 = (build_graph(c)[1] for c in (c1, c2))
+    X1, X2 = rng.normal(size=(6, 6)), rng.normal(size=(5, 6))
+    H1, H2 = rng.normal(size=(len(e1), 4)), rng.normal(size=(len(e2), 4))
+    A, B = np.eye(2) + 0.3 * rng.normal(size=(2, 2)), 0.3 * rng.normal(size=(2, 2))
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    Mp = np.maximum(unit(X1) @ unit(X2).T, 0)
+    Me = np.maximum(unit(H1) @ np.block([[A, B], [B, A]]) @ unit(H2).T, 0)
+    g1 = ObjectGraph(torch.rand(6, 4), torch.tensor(X1), torch.as_tensor(e1), torch.tensor(H1))
+    g2 = ObjectGraph(torch.rand(5, 4), torch.tensor(X2), torch.as_tensor(e2), torch.tensor(H2))
+    out = {}
+    for balance, scale in ((True, 6 * 5 / (len(e1) * len(e2))), (False, 1.0)):
+        m = GraphMatcher(4, method="gmn", edge_balance=balance, power_iterations=3000).double()
+        with torch.no_grad():
+            m.edge_affinity.A.copy_(torch.tensor(A))
+            m.edge_affinity.B.copy_(torch.tensor(B))
+            out[balance] = m(g1, g2).S.numpy()
+        np.testing.assert_allclose(out[balance], _perron_S(Mp, scale * Me, e1, e2), atol=2e-4)
+    assert np.abs(out[True] - out[False]).max() > 1e-2  # the two settings differ on this graph
 
 
 def test_masks_of_boxes_cut_by_the_border_keep_their_geometry():
