@@ -120,12 +120,36 @@ def test_empty_detections_give_valid_result(pair, side):
     assert (r.live_mask.max() > 0) == (len(lb) > 0) and (r.keyframe_mask.max() > 0) == (len(kb) > 0)
 
 
+def _encoded(method, pair):
+    torch.manual_seed(0)
+    model = OBJCDNet(small_cfg(method=method, confidence="raw", gamma=0.0)).eval()
+    kv = model.encode(pair["key_np"], boxes=pair["keyframe_boxes"].numpy(), labels=[0, 1, 0])
+    lv = model.encode(pair["live_np"], boxes=pair["live_boxes"].numpy(), labels=[0, 1, 1])
+    return model, kv, lv
+
+
 @pytest.mark.parametrize("method", sorted(METHODS))
-def test_every_method_runs(pair, method):
-    model = OBJCDNet(small_cfg(method=method))
-    r = model.infer(model.encode(pair["live_np"], boxes=pair["live_boxes"].numpy()),
-                    model.encode(pair["key_np"], boxes=pair["keyframe_boxes"].numpy()), pair["F"].numpy())
-    assert r.S.shape == (3, 3) and np.all(np.isfinite(r.S)) and r.method == method
+def test_every_method_matches_and_uses_its_own_terms(pair, method):
+    """Each method (untrained weights, seed 0): identical views match every object to
+    itself, UNCHANGED. On the pair, live object 1 is re-textured and looks more like live
+    object 2, so appearance alone pairs keyframe 1 with live 2; the true F puts live 2 off
+    keyframe 1's epipolar line, so exactly the epipolar methods recover the true pairs,
+    and only they depend on F. The graph methods' S is not their node-only counterpart's."""
+    uses_f = method in ("enn", "egmnet_fc", "egmnet_dt")  # the paper's methods, not METHODS' own table
+    uses_graph = method in ("gmn", "egmnet_fc", "egmnet_dt")
+    model, kv, lv = _encoded(method, pair)
+    same = model.infer(kv, kv, None)
+    assert same.method == method
+    assert same.matches.tolist() == [[0, 0], [1, 1], [2, 2]]
+    assert [c.status for c in same.changes] == [ChangeStatus.UNCHANGED] * 3
+    with_f, without_f = model.infer(lv, kv, pair["F"].numpy()), model.infer(lv, kv, None)
+    assert np.all(np.isfinite(with_f.S)) and with_f.S.shape == (3, 3)
+    assert (np.abs(with_f.S - without_f.S).max() > 1e-3) == uses_f
+    assert without_f.matches.tolist() == [[0, 0], [1, 2]]  # appearance alone: the wrong partner
+    assert with_f.matches.tolist() == ([[0, 0], [1, 1]] if uses_f else [[0, 0], [1, 2]])
+    if uses_graph:
+        node_only, kv0, lv0 = _encoded("enn" if uses_f else "nn", pair)
+        assert np.abs(node_only.infer(lv0, kv0, pair["F"].numpy()).S - with_f.S).max() > 1e-3
 
 
 @pytest.mark.parametrize("normalization", ["none", "sinkhorn_dustbin"])
