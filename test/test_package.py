@@ -7,14 +7,46 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
-def test_objcd_help_lists_subcommands():
+def test_objcd_help_lists_every_subcommand_and_each_has_its_own_help(capsys):
+    """Every ``*/commands.py`` module of the package is registered in the CLI, the installed
+    ``objcd`` lists exactly the parser's subcommands, and each one's --help is its own
+    usage line (exit 0); no subcommand or an unknown one is a usage error (exit 2)."""
+    import argparse
+    import importlib
+    import re
+
+    from objcd_ros import cli
+
+    modules = sorted("objcd_ros." + ".".join(p.relative_to(ROOT / "objcd_ros").with_suffix("").parts)
+                     for p in (ROOT / "objcd_ros").rglob("commands.py"))
+    unregistered = [m for m in modules if hasattr(importlib.import_module(m), "register")
+                    and m not in cli.COMMAND_MODULES]
+    assert not unregistered, f"add to objcd_ros.cli.COMMAND_MODULES: {unregistered}"
+    action = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    subs = set(action.choices)
+    assert len(subs) >= 14, sorted(subs)
     out = subprocess.run([str(BIN / "objcd"), "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert "fundamental" in out.stdout
+    listed = set(re.findall(r"^    ([a-z][a-z0-9-]*)", out.stdout, re.M))
+    assert listed == subs, (sorted(listed ^ subs), out.stdout)
+    capsys.readouterr()
+    for sub in sorted(subs):
+        with pytest.raises(SystemExit) as done:
+            cli.main([sub, "--help"])
+        assert done.value.code == 0
+        text = capsys.readouterr().out
+        assert text.startswith(f"usage: objcd {sub} "), text[:200]
+        assert len(text.splitlines()) >= 4  # a usage line, a description and options
+    assert cli.main([]) == 2 and "usage: objcd" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as done:
+        cli.main(["no-such-command"])
+    assert done.value.code == 2 and "invalid choice: 'no-such-command'" in capsys.readouterr().err
 
 
 def test_objcd_fundamental_reports_unreadable_file_without_traceback(tmp_path):
