@@ -158,13 +158,36 @@ def test_failure_results(case):
     assert expected in res.reason, res.reason
 
 
-def test_grey_uint16_and_float_images_work():
+def _median_true_error(F, scene, K, T, seed=2):
+    X = sample_plane_points(scene, np.random.default_rng(seed), 2000)
+    x0, z0 = project(K, np.eye(4), X)
+    x1, z1 = project(K, T, X)
+    keep = (z0 > 0) & (z1 > 0) & np.all((x0 >= 0) & (x0 < [W, H]) & (x1 >= 0) & (x1 < [W, H]), 1)
+    return float(np.median(symmetric_epipolar_distance(F, x0[keep], x1[keep])))
+
+
+def test_grey_uint16_and_float_images_give_a_correct_F():
+    """Not just ok: the F from a uint16 grey and a float [0, 1] colour image fits the true
+    correspondences, and the conversion keeps the grey levels (min-max scaled, not
+    wrapped or truncated to 0)."""
+    from objcd_ros.geometry.features import to_gray
+
     T = pose(yaw_deg=10, t=(0.6, 0, 0.3))
-    _, _, img0, img1 = _two_views(4, T)
-    g0 = (img0.mean(axis=2) * 257).astype(np.uint16)
+    scene, K, img0, img1 = _two_views(4, T)
+    grey0 = img0.mean(axis=2)
+    g0 = (grey0 * 257).astype(np.uint16)
     g1 = img1.astype(np.float32) / 255.0
-    res = estimate_fundamental(g0, g1)
-    assert res.ok, res.reason
+    for a, b in ((g0, g1), (g0, img1), (img0, g1)):
+        res = estimate_fundamental(a, b)
+        assert res.ok, res.reason
+        assert res.num_inliers >= 50, res.num_inliers
+        assert _median_true_error(res.F, scene, K, T) < 1.0
+    span = grey0.max() - grey0.min()
+    expected = (grey0 - grey0.min()) * 255.0 / span
+    assert np.abs(to_gray(g0).astype(float) - expected).max() <= 1.0
+    lo, hi = float(img1.min()), float(img1.max())  # float colour: one min-max over all channels
+    expected1 = (to_gray(img1).astype(float) - lo) * 255.0 / (hi - lo)
+    assert np.abs(to_gray(g1).astype(float) - expected1).max() <= 2.0
 
 
 def _loop_D(F, b0, b1):
