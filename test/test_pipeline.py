@@ -239,17 +239,61 @@ def test_skips_and_runtime_thresholds(model, images):
         p.set_thresholds(near_m=90.0)
 
 
-def test_model_detector_source_and_debug_view(model, images):
-    """The model's own detector (untrained: any number of boxes) - structure only."""
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=2)
+    area = lambda c: np.prod(c[:, 2:] - c[:, :2], axis=1)  # noqa: E731
+    return inter / (area(a)[:, None] + area(b)[None, :] - inter)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    import torch
+
+    from objcd_ros.model import load_default
+
+    torch.set_num_threads(1)
+    return load_default()
+
+
+def test_model_detector_source_with_the_shipped_model(shipped):
+    """The pipeline's own-detector path with the shipped model on held-out benchmark pairs
+    (town 2, never trained on), floors measured 2026-12-18 with margin: identical views
+    give every detection UNCHANGED; on real pairs with poses the detections find the
+    ground-truth objects (pooled recall 0.40, precision 0.91 measured), detected unchanged
+    objects are mostly UNCHANGED (0.55) and detected changed ones are flagged (9 of 9)."""
+    from objcd_ros.data import SynthConfig, generate_pair
     from objcd_ros.pipeline.debug import render_debug
 
-    _, img = images
-    p = ChangePipeline(model, PipelineConfig())
-    p.add_keyframe(_frame(1, img))
-    out = p.process(_frame(2, img))
-    assert out.ok and len(out.change.changes) >= len(out.change.live)
-    rgb = render_debug(out.change, img, img, "NONE")
-    assert rgb.shape[1] == 2 * W and rgb.shape[0] > H and rgb.dtype == np.uint8
+    s = generate_pair(seed=2, location=100001, set_id=2, cfg=SynthConfig(town=2))
+    p = ChangePipeline(shipped, PipelineConfig())
+    p.add_keyframe(Frame(1, "map", s.image0, s.K0, np.eye(4)))
+    same = p.process(Frame(2, "cam", s.image0, s.K0, np.eye(4)))
+    assert same.ok and len(same.change.live) >= 5
+    assert [c.status for c in same.change.changes] == [ChangeStatus.UNCHANGED] * len(same.change.live)
+    rgb = render_debug(same.change, s.image0, s.image0, "NONE")
+    assert rgb.shape[1] == 2 * s.image0.shape[1] and rgb.shape[0] > s.image0.shape[0] and rgb.dtype == np.uint8
+
+    found = hits = n_gt = n_det = 0
+    unchanged, changed = [], []
+    for location, set_id in ((100001, 2), (100001, 4), (100003, 2), (100003, 3)):
+        s = generate_pair(seed=2, location=location, set_id=set_id, cfg=SynthConfig(town=2))
+        p = ChangePipeline(shipped, PipelineConfig())
+        p.add_keyframe(Frame(1, "map", s.image0, s.K0, np.eye(4)))
+        out = p.process(Frame(2, "cam", s.image1, s.K1, np.linalg.inv(s.T_0to1)))  # T_map_cam of the live view
+        assert out.ok and out.f_source == FSource.POSES
+        det = out.change.live.boxes
+        n_gt, n_det = n_gt + len(s.boxes1), n_det + len(det)
+        if not len(det):
+            continue
+        iou = _iou(s.boxes1, det)
+        found, hits = found + int((iou.max(1) >= 0.5).sum()), hits + int((iou.max(0) >= 0.5).sum())
+        status = {c.live_index: c.status for c in out.change.changes if c.live_index >= 0}
+        for g in np.flatnonzero(iou.max(1) >= 0.5):
+            (changed if s.changed1[g] else unchanged).append(status[int(iou[g].argmax())])
+    assert found / n_gt >= 0.3 and hits / max(n_det, 1) >= 0.7, (found, n_gt, hits, n_det)
+    assert np.mean([st == ChangeStatus.UNCHANGED for st in unchanged]) >= 0.4, unchanged
+    assert len(changed) >= 5 and np.mean([st != ChangeStatus.UNCHANGED for st in changed]) >= 0.7, changed
 
 
 def test_pipeline_imports_no_rclpy():
