@@ -31,7 +31,7 @@
   <!-- Python packages with rosdep keys. The others (torch, torchvision, poselib,
        safetensors, rosbags, lz4 and zstandard for MCAP chunks; for tests mcap, mcap-ros2-support, pygmtools) have no
        rosdep key and come from requirements.txt / requirements-test.txt with pip,
-       see README "Inside a ROS 2 Jazzy colcon workspace". -->
+       see docs/setup.md "Inside a ROS 2 Jazzy colcon workspace". -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>

@@ -1,15 +1,16 @@
 """Benchmark: change_node latency and throughput at 640x360, against the same pipeline in-process.
 
 Default model (``load_model("")``: the shipped one, or the seeded untrained stand-in),
-one cached keyframe, live frames with F from poses and with F estimated. Random
-weights detect arbitrary boxes, so the score threshold is 0 and ``--objects``
-(default 20, a street scene's count) caps each view, as bench/model_bench.py does.
+one cached keyframe, live frames with F from poses and with F estimated. The score
+threshold is 0 and ``--objects`` (default 20, a street scene's count) caps each view,
+so the object count does not depend on what the detector happens to find (with the
+shipped model: 17 live / 15 keyframe objects on this scene). Figures: docs/node.md.
 
   in-process: ``ChangePipeline.process(frame)`` on numpy frames (the baseline);
               also the whole path: message -> Frame -> process -> output messages
   node:       change_node in its own process (entry point, Fast DDS, localhost, reliable
               input QoS; --dds tuned (default): LARGE_DATA transports + a 50 ms writer
-              heartbeat, see README "Large images over Fast DDS"); the
+              heartbeat, see docs/node.md "Large images over Fast DDS"); the
               bench publishes camera_info (+ pose) + image and waits for `changes` of
               that stamp: latency = receive time - publish time, closed loop (one frame
               in flight), throughput = frames / elapsed. debug_image is not subscribed.

@@ -1,5 +1,5 @@
 # Parameters of change_node (objcd_ros). Every parameter, its range and whether it
-# can change at run time: README "change_node" table, or objcd_ros/pipeline/params.py.
+# can change at run time: the table in docs/node.md, or objcd_ros/pipeline/params.py.
 #   ros2 run objcd_ros change_node --ros-args --params-file config/change_node.yaml
 change_node:
   ros__parameters:

@@ -1,6 +1,6 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- Fast DDS profile for image pipelines on one machine (README "change_node": large images
-     over Fast DDS; README "Bag replay": the demo).
+<!-- Fast DDS profile for image pipelines on one machine (docs/node.md: large images
+     over Fast DDS; docs/replay.md: the demo).
      1. Shared memory: the default segment (about 0.5 MB) is smaller than one 640x360 bgr8
         image (0.7 MB), so such images fall back to UDP, where best-effort (sensor data)
         subscribers lose most of them. 16 MB segments keep them in shared memory (UDP stays

@@ -1,12 +1,13 @@
 """change_node end to end: the node in its own process (entry point), real rclpy over Fast DDS.
 
-Node A (namespace /a): external detections, method nn, a map keyframe from a bag
-and a second one latched on keyframe/*; checks statuses, headers, sizes, bad
-inputs, run-time parameters, OUT_OF_VIEW, diagnostics. Node B (/b): autostart
-off, driven through the lifecycle services, compressed input, the model's own
-(untrained) detector: structure only. Node C: a bad parameter file is refused.
+Both nodes run the shipped model. Node A (namespace /a): external detections, method
+nn, a map keyframe from a bag and a second one latched on keyframe/*; checks
+statuses, headers, sizes, bad inputs, run-time parameters, OUT_OF_VIEW, diagnostics.
+Node B (/b): autostart off, driven through the lifecycle services, compressed input,
+the model's own detector on a geometry test scene it was not trained for (whatever it
+finds): the structure of the outputs. Node C: a bad parameter file is refused.
 
-Why the statuses are deterministic with an untrained model: with method nn, live
+Why node A's statuses are deterministic whatever the weights: with method nn, live
 and keyframe crops that are pixel-identical (same image, same boxes) have
 identical node features, so each object's best partner both ways is itself
 (cosine 1), gamma 0 leaves the decision to that mutual argmax, and the change
@@ -538,7 +539,7 @@ def test_node_b_lifecycle_services_compressed_input_and_latched_keyframe(nodes, 
     assert (out["change_mask"].height, out["change_mask"].width) == (H, W)
     ch = out["changes"]
     assert ch.map_keyframe_id == "map_cam@1000.000000000"
-    # the untrained detector finds whatever it finds: one change row per live object, then
+    # the detector finds whatever it finds on this scene: one change row per live object, then
     # one per unmatched keyframe object, indices into the two detection arrays
     n_live, n_key = len(out["detections"].detections), len(out["keyframe_detections"].detections)
     assert [c.live_index for c in ch.changes[:n_live]] == list(range(n_live))

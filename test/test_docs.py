@@ -5,7 +5,8 @@
   parser's); the same for ``scripts/demo`` options against the module scripts/demo runs;
 - the parameter table equals the one generated from ``objcd_ros.pipeline.params``; every
   ``-p NAME:=`` written in the docs is a real parameter;
-- status codes, skip reasons and links written in the docs are the code's / exist.
+- status codes, skip reasons, links, module names (``objcd_ros.x.y``) and repository paths
+  written in the docs are the code's / exist (so a moved module shows up here).
 Each failure says what to add or change, and where.
 """
 from __future__ import annotations
@@ -207,3 +208,34 @@ def test_links_and_named_pages_exist(page):
     missing = [t for t in targets if not (page.parent / t).exists()]
     missing += [t for t in re.findall(r"\bdocs/[\w-]+\.md", text) if not (ROOT / t).exists()]
     assert not missing, f"{_rel(page)} links to missing files: {missing}"
+
+
+def _resolve(name: str) -> str:
+    """'' when ``objcd_ros.a.b.c`` is an importable module or an attribute of one, else why not."""
+    import importlib
+
+    parts = name.split(".")
+    for k in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ModuleNotFoundError:
+            continue
+        for attr in parts[k:]:
+            if not hasattr(obj, attr):
+                return f"{'.'.join(parts[:k])} has no {attr}"
+            obj = getattr(obj, attr)
+        return ""
+    return "no such module"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=_rel)
+def test_module_names_and_paths_in_the_docs_exist(page):
+    text = page.read_text()
+    problems = [f"{name}: {why}" for name in sorted(set(re.findall(r"\bobjcd_ros(?:\.[A-Za-z_]\w*)+", text)))
+                for why in [_resolve(name)] if why]
+    for path in sorted(set(re.findall(r"(?<![\w./-])((?:objcd_ros|bench|config|test|scripts|launch|interfaces)"
+                                      r"/[\w./*{},<>-]*[\w/*}>])", text))):
+        placeholder = any(c in path for c in "*{<") or re.search(r"/[A-Z_]+(?:\.|/|$)", path)
+        if not placeholder and not (ROOT / path).exists():
+            problems.append(f"{path}: no such file or folder")
+    assert not problems, f"{_rel(page)} names what does not exist (moved?):\n" + "\n".join(problems)

@@ -7,9 +7,11 @@
 4. builds the change report from the recorded ``/changes`` (temporal voting), prints
    the summary and the confirmed changes against the ground truth (precision and
    recall), writes contact sheets, and says where everything is.
-While no trained model is shipped, the node runs the seeded untrained stand-in, whose
-own detections mean nothing; the demo then feeds it the bag's ground-truth boxes as
-external detections (change_node's bring-your-own-detector input) and says so.
+The node runs the shipped model with its own detector (``--detections model``, what
+``auto`` picks); ``--detections external`` feeds it the bag's ground-truth boxes as
+external detections (change_node's bring-your-own-detector input) instead. Only a
+checkout without ``objcd_ros/models/default.*`` falls back to the seeded untrained
+stand-in (with ground-truth boxes and method enn), and says so. Figures: docs/replay.md.
 """
 from __future__ import annotations
 

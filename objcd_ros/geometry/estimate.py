@@ -1,6 +1,6 @@
 """Fundamental matrix estimated from two images: features, matching, robust fit.
 
-Default: RootSIFT + PoseLib LO-RANSAC (see README "Geometry" for the measurement
+Default: RootSIFT + PoseLib LO-RANSAC (see docs/geometry.md for the measurement
 behind this choice). OpenCV's USAC_MAGSAC is selectable. Never raises on a valid
 image: every failure is an ``FundamentalEstimate`` with ``ok=False`` and a reason.
 """

@@ -34,7 +34,7 @@ class EstimationSettings:
     enabled: bool = True
     feature: str = "rootsift"
     max_features: int = 2000
-    scale: float = 0.5  # README Geometry: 0.5 keeps 0.026 px median error at 0.4x the time
+    scale: float = 0.5  # docs/geometry.md: 0.5 keeps 0.026 px median error at 0.4x the time
     threshold: float = 1.0
 
 

@@ -10,7 +10,7 @@ drive it instead through the standard ``~/change_state`` / ``~/get_state`` servi
 Callbacks only pair messages (``StampSynchronizer``) and hand the bundle to a
 latest-frame-wins queue; one worker thread converts, runs the pipeline and
 publishes. Bad input is a counted, logged skip (``SkipReason``); the node keeps
-running. Topics and parameters: README "change_node".
+running. Topics and parameters: docs/node.md.
 """
 from __future__ import annotations
 
