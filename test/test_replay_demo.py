@@ -14,14 +14,24 @@ from objcd_ros.demo.bags import ensure_demo_bags
 
 
 def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
-    small = BagConfig(width=192, height=96, live_frames=10, keyframe_spacing=3.0, seed=1, detections=True)
+    """The shipped model's own detector on a 10-frame drive at 384x192 (the model was trained
+    at 512x256; at 192x96 it finds little). A queue of 20 keeps every frame however loaded
+    the machine is, so the report is the same on every run: measured 2026-12-18 precision
+    17 %, recall 40 % of the 5 changed objects (12 confirmed changes); floors below that."""
+    small = BagConfig(width=384, height=192, live_frames=10, keyframe_spacing=3.0, seed=1, detections=True)
     bags = ensure_demo_bags(tmp_path / "bags", small)  # the demo keeps bags that exist
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(1, 100)), OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "objcd_ros.demo.demo", "--dir", str(tmp_path), "--rate", "0.5",
-                        "--threads", "1", "--vote", "2/3"], env=env, capture_output=True, text=True, timeout=400)
+                        "--threads", "1", "--vote", "2/3", "--node-arg=-p", "--node-arg=queue_size:=20"],
+                       env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
-    assert "against the ground truth: precision" in out and "recall" in out
+    assert "change_node (the shipped default model, detections: model)" in out, out[-3000:]
+    m = re.search(r"against the ground truth: precision (\d+) %, recall (\d+) % \((\d+) confirmed changes, "
+                  r"(\d+) truly changed", out)
+    assert m, out[-3000:]
+    precision, recall, confirmed, truly = map(int, m.groups())
+    assert truly == 5 and confirmed >= 3 and precision >= 10 and recall >= 20, m.group(0)
     for line in ("output bag:", "change report:", "contact sheets:"):
         assert line in out
     run = tmp_path / "run"
@@ -29,13 +39,13 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
 
     frames, problem = frames_from_bag(run / "changes_bag")
     gt = json.loads(bags["ground_truth"].read_text())
-    # every played frame is recorded or counted as a skip (latest-frame-wins may drop one on a loaded machine)
+    # every played frame is recorded (the queue of 20 holds them all, in order)
     recorded, played = [f.stamp_ns for f in frames], [f["stamp_ns"] for f in gt["frames"]]
-    assert problem is None and recorded == [t for t in played if t in set(recorded)] and len(recorded) >= 8
+    assert problem is None and recorded == played
     m = re.search(r"(\d+) drive frames played .*?, (\d+) received, (\d+) processed .*?, skipped (\d+)", out)
     assert m, out
     n_played, n_in, n_processed, n_skipped = map(int, m.groups())
-    assert n_played == n_in == 10 and n_processed == len(recorded) and n_processed + n_skipped == n_in
+    assert n_played == n_in == n_processed == len(recorded) == 10 and n_skipped == 0
     header, recs = read_report(run / "report.jsonl")
     assert header["k"] == 2 and header["n"] == 3 and len(recs) > 0
     assert (run / "sheets" / "contact_sheet.png").exists() == any(r["change"] for r in recs)
