@@ -211,21 +211,30 @@ def test_links_and_named_pages_exist(page):
 
 
 def _resolve(name: str) -> str:
-    """'' when ``objcd_ros.a.b.c`` is an importable module or an attribute of one, else why not."""
+    """'' when ``objcd_ros.a.b.c`` is a module of this tree or an attribute of one, else why not.
+    Modules are found as files; attributes by importing (a module whose third-party
+    imports are missing here, e.g. rclpy, is taken as it is)."""
     import importlib
 
     parts = name.split(".")
-    for k in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:k]))
-        except ModuleNotFoundError:
-            continue
-        for attr in parts[k:]:
-            if not hasattr(obj, attr):
-                return f"{'.'.join(parts[:k])} has no {attr}"
-            obj = getattr(obj, attr)
+    k = max((k for k in range(1, len(parts) + 1)
+             if ROOT.joinpath(*parts[:k]).with_suffix(".py").is_file()
+             or (ROOT.joinpath(*parts[:k]) / "__init__.py").is_file()), default=0)
+    if k == 0:
+        return "no such module"
+    if k == len(parts):
         return ""
-    return "no such module"
+    try:
+        obj = importlib.import_module(".".join(parts[:k]))
+    except ImportError as exc:
+        if (getattr(exc, "name", "") or "").startswith("objcd_ros"):
+            raise
+        return ""
+    for attr in parts[k:]:
+        if not hasattr(obj, attr):
+            return f"{'.'.join(parts[:k])} has no {attr}"
+        obj = getattr(obj, attr)
+    return ""
 
 
 @pytest.mark.parametrize("page", PAGES, ids=_rel)
