@@ -70,6 +70,11 @@ def _subparsers() -> Dict[str, argparse.ArgumentParser]:
     return dict(action.choices)
 
 
+def _nested(parser: argparse.ArgumentParser) -> Dict[str, argparse.ArgumentParser]:
+    """A subcommand's own subcommands (``objcd import socd``), else {}."""
+    return next((dict(a.choices) for a in parser._actions if isinstance(a, argparse._SubParsersAction)), {})
+
+
 def _options(parser: argparse.ArgumentParser) -> Dict[str, argparse.Action]:
     return {s: a for a in parser._actions for s in a.option_strings}
 
@@ -92,8 +97,9 @@ def _check_line(where: str, prog: str, rest: str, options: Dict[str, argparse.Ac
 def test_cli_page_documents_every_subcommand():
     subs = _subparsers()
     blocks = "\n".join(FENCE.findall(CLI_PAGE.read_text()))
-    documented = {m.group(1) for m in re.finditer(r"^objcd ([a-z][a-z0-9-]*)", blocks, re.M)}
-    missing = sorted(set(subs) - documented)
+    documented = {m.group(1) for m in re.finditer(r"^objcd ([a-z][a-z0-9-]*(?: [a-z][a-z0-9-]*)?)", blocks, re.M)}
+    names = {f"{s} {n}" if n else s for s, p in subs.items() for n in (sorted(_nested(p)) or [""])}
+    missing = sorted(n for n in names if not any(d == n or (" " not in n and d.split()[0] == n) for d in documented))
     assert not missing, ("docs/cli.md's command block lacks " + ", ".join(f"`objcd {s}`" for s in missing)
                          + ": add a line for each (its usage: `objcd NAME --help`)")
 
@@ -113,8 +119,12 @@ def test_every_documented_objcd_command_and_option_exists():
             if sub not in subs:
                 problems.append(f"{_rel(page)}: `objcd {sub}` is not a subcommand (real: {', '.join(sorted(subs))})")
                 continue
-            problems += _check_line(_rel(page), f"objcd {sub}", rest[rest.index(sub) + len(sub):],
-                                    _options(subs[sub]))
+            parser, prog, tail = subs[sub], f"objcd {sub}", rest[rest.index(sub) + len(sub):]
+            nested = _nested(parser)
+            if nested and tail.split() and tail.split()[0] in nested:  # e.g. objcd import socd ...
+                inner = tail.split()[0]
+                parser, prog, tail = nested[inner], f"{prog} {inner}", tail[tail.index(inner) + len(inner):]
+            problems += _check_line(_rel(page), prog, tail, _options(parser))
     assert seen > 20, seen  # the parser of this test found the documented commands
     assert not problems, "\n".join(problems)
 
@@ -245,6 +255,7 @@ def test_module_names_and_paths_in_the_docs_exist(page):
     for path in sorted(set(re.findall(r"(?<![\w./-])((?:objcd_ros|bench|config|test|scripts|launch|interfaces)"
                                       r"/[\w./*{},<>-]*[\w/*}>])", text))):
         placeholder = any(c in path for c in "*{<") or re.search(r"/[A-Z_]+(?:\.|/|$)", path)
-        if not placeholder and not (ROOT / path).exists():
+        looks_like_a_path = path.startswith("scripts/") or path.endswith("/") or re.search(r"\.\w+$", path)
+        if looks_like_a_path and not placeholder and not (ROOT / path).exists():
             problems.append(f"{path}: no such file or folder")
     assert not problems, f"{_rel(page)} names what does not exist (moved?):\n" + "\n".join(problems)
