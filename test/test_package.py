@@ -14,7 +14,7 @@ BIN = Path(sys.executable).parent
 
 
 def test_objcd_help_lists_every_subcommand_and_each_has_its_own_help(capsys):
-    """Every ``*/commands.py`` module of the package is registered in the CLI, the installed
+    """Every ``*commands.py`` module of the package with a ``register`` is in the CLI, the installed
     ``objcd`` lists exactly the parser's subcommands, and each one's --help is its own
     usage line (exit 0); no subcommand or an unknown one is a usage error (exit 2)."""
     import argparse
@@ -24,7 +24,7 @@ def test_objcd_help_lists_every_subcommand_and_each_has_its_own_help(capsys):
     from objcd_ros import cli
 
     modules = sorted("objcd_ros." + ".".join(p.relative_to(ROOT / "objcd_ros").with_suffix("").parts)
-                     for p in (ROOT / "objcd_ros").rglob("commands.py"))
+                     for p in (ROOT / "objcd_ros").rglob("*commands.py"))
     unregistered = [m for m in modules if hasattr(importlib.import_module(m), "register")
                     and m not in cli.COMMAND_MODULES]
     assert not unregistered, f"add to objcd_ros.cli.COMMAND_MODULES: {unregistered}"
