@@ -179,8 +179,10 @@ def node(args, K, kf_img, T_kf, lives, mode):
     rel = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
     latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                          durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
-    pubs = {k: n.create_publisher(t, k, rel) for k, t in (("image", Image), ("camera_info", CameraInfo),
-                                                          ("pose", PoseStamped))}
+    from objcd_ros.ros.topics import LIVE_TOPICS
+
+    pubs = {k: n.create_publisher(t, LIVE_TOPICS[k], rel) for k, t in (("image", Image), ("camera_info", CameraInfo),
+                                                                       ("pose", PoseStamped))}
     kf_pubs = {k: n.create_publisher(t, "keyframe/" + k, latched)
                for k, t in (("image", Image), ("camera_info", CameraInfo), ("pose", PoseStamped))}
     got, diag = {}, {}

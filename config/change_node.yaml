@@ -21,6 +21,7 @@ change_node:
     map_pose_topic: /map/camera/pose
     map_detections_topic: ""
     keyframe_capacity: 200
+    keyframe_memory_mb: 2048     # about 2 MiB per 640x360 keyframe
     keyframe_max_distance_m: 10.0
     keyframe_max_angle_deg: 45.0
     f_estimation: true
@@ -42,3 +43,4 @@ change_node:
     queue_size: 1
     publish_debug_image: true
     diagnostics_period_s: 1.0
+    no_image_warn_s: 5.0        # 0 = never warn about a silent camera

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -30,6 +31,17 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
+
+
+def quiet_broken_pipe() -> int:
+    """The reader of stdout went away (``objcd ... | head``): no "Broken pipe" message at exit;
+    returns 141 (128 + SIGPIPE), what a shell reports for a tool ended by SIGPIPE."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 141
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

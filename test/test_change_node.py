@@ -147,9 +147,10 @@ class Peer:
                              durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
         img_t, sfx = (CompressedImage, "/compressed") if compressed else (Image, "")
         pub = self.node.create_publisher
-        self.pub = {"image": pub(img_t, f"{ns}/image{sfx}", rel), "camera_info": pub(CameraInfo, f"{ns}/camera_info", rel),
-                    "pose": pub(PoseStamped, f"{ns}/pose", rel),
-                    "detections": pub(Detection2DArray, f"{ns}/external_detections", rel),
+        self.pub = {"image": pub(img_t, f"{ns}/camera/image_raw{sfx}", rel),
+                    "camera_info": pub(CameraInfo, f"{ns}/camera/camera_info", rel),
+                    "pose": pub(PoseStamped, f"{ns}/camera/pose", rel),
+                    "detections": pub(Detection2DArray, f"{ns}/camera/detections", rel),
                     "kf_image": pub(img_t, f"{ns}/keyframe/image{sfx}", latched),
                     "kf_camera_info": pub(CameraInfo, f"{ns}/keyframe/camera_info", latched),
                     "kf_pose": pub(PoseStamped, f"{ns}/keyframe/pose", latched),
@@ -438,8 +439,8 @@ def test_node_a_parameters_at_run_time_latched_keyframe_and_out_of_view(nodes, s
 
     r = set_params(gamma=2.0)
     assert not r[0].successful and "gamma" in r[0].reason and "1.0" in r[0].reason
-    r = set_params(method="gmn")
-    assert not r[0].successful and "read-only" in r[0].reason.lower()
+    r = set_params(method="gmn")  # a configure-time parameter: not while active
+    assert not r[0].successful and "read at configure" in r[0].reason and "inactive" in r[0].reason
     r = set_params(visibility_near_m=500.0)
     assert not r[0].successful and "must be below" in r[0].reason
     # a second keyframe, latched on keyframe/* with its own external detections

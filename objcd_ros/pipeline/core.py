@@ -21,7 +21,7 @@ import numpy as np
 from .fundamental import (EstimationSettings, FSource, FundamentalChoice, estimated, from_poses, keyframe_features,
                           rotation_homography_from_poses)
 from .frame import ExternalDetections, Frame
-from .keyframes import Keyframe, KeyframeStore, keyframe_id_for
+from .keyframes import Keyframe, KeyframeStore, content_digest, keyframe_id_for
 from .skip import Skip, SkipReason
 from .visibility import rays_visible
 
@@ -34,6 +34,7 @@ class PipelineConfig:
 
     detection_source: str = "model"  # model | external (boxes from Frame.detections)
     keyframe_capacity: int = 50
+    keyframe_max_bytes: int = 0  # memory bound of the keyframe store (0 = none)
     assoc_max_distance_m: float = 10.0
     assoc_max_angle_deg: float = 45.0
     visibility: bool = True
@@ -97,10 +98,12 @@ class ChangePipeline:
         self.model = model
         self.config = config or PipelineConfig()
         c = self.config
-        self.store = KeyframeStore(c.keyframe_capacity, c.assoc_max_distance_m, c.assoc_max_angle_deg)
+        self.store = KeyframeStore(c.keyframe_capacity, c.assoc_max_distance_m, c.assoc_max_angle_deg,
+                                   c.keyframe_max_bytes)
         self._lock = threading.RLock()
         self._version = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
+        self.keyframes_encoded = 0  # keyframe encodings made (a re-sent identical keyframe makes none)
         self.unknown_class_detections = 0  # external detections (live + new keyframes) of a class the model lacks
         cfg = model.cfg  # the model file's own thresholds: what a negative value in set_thresholds restores
         self.model_thresholds = {"gamma": float(cfg.gamma), "change_threshold": float(cfg.change_threshold),
@@ -171,10 +174,17 @@ class ChangePipeline:
         return self.model.encode(frame.image), None
 
     def add_keyframe(self, frame: Frame, keyframe_id: Optional[str] = None) -> Union[Keyframe, Skip]:
-        """Encode and store a map keyframe (replacing one with the same id)."""
+        """Encode and store a map keyframe (replacing one with the same id). A keyframe
+        already stored with the same id and content (``content_digest``, e.g. a latched
+        keyframe received again after re-activation) is returned as it is, ``reused``."""
         with self._lock:
             kid = keyframe_id or keyframe_id_for(frame)
-            kf = Keyframe(kid, frame)
+            digest = content_digest(frame)
+            old = self.store.get(kid)
+            if old is not None and old.digest == digest and old.encoded_version == self._version:
+                old.reused = True
+                return old
+            kf = Keyframe(kid, frame, digest=digest)
             skip = self._ensure_encoded(kf)
             if skip is not None:
                 return skip
@@ -191,6 +201,7 @@ class ChangePipeline:
         except (ValueError, RuntimeError) as exc:
             return Skip(kf.frame.stamp_ns, kf.frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
         kf.encoded_version = self._version
+        self.keyframes_encoded += 1
         kf.object_ids = [f"{kf.keyframe_id}/{i}" for i in range(int(kf.encoded.boxes.shape[0]))]
         return None
 
@@ -202,6 +213,7 @@ class ChangePipeline:
         if kf.features is None or kf.features_key != key:
             kf.features = keyframe_features(kf.frame.image, s)
             kf.features_key = key
+            self.store.recount(kf)
         return estimated(kf.frame.image, kf.features, frame.image, s)
 
     # ------------------------------------------------------------------ processing

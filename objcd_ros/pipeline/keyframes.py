@@ -1,6 +1,7 @@
 """A bounded store of map keyframes, each encoded once, and live-frame association."""
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 from collections import OrderedDict
@@ -36,10 +37,47 @@ class Keyframe:
     class_names: Optional[List[str]] = None  # per detection (external detections) or None
     object_ids: List[str] = field(default_factory=list)
     ok: bool = True  # like PipelineResult, so add_keyframe's outputs are told apart by .ok
+    digest: str = ""  # content_digest(frame): a re-sent identical keyframe is not encoded again
+    reused: bool = False  # add_keyframe returned the stored, already encoded keyframe
 
     @property
     def has_pose(self) -> bool:
         return self.frame.pose is not None
+
+
+def content_digest(frame: Frame) -> str:
+    """A hash of everything a keyframe's encoding depends on (image, K, pose, detections)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr((frame.image.shape, frame.frame_id, frame.stamp_ns)).encode())
+    h.update(np.ascontiguousarray(frame.image).data)
+    for a in (frame.K, frame.pose):
+        h.update(b"-" if a is None else np.ascontiguousarray(a, np.float64).tobytes())
+    d = frame.detections
+    if d is not None:
+        h.update(d.boxes.tobytes() + d.scores.tobytes() + "\x00".join(d.class_names).encode())
+    return h.hexdigest()
+
+
+def _nbytes(obj: Any, depth: int = 0) -> int:
+    """Bytes of the arrays / tensors held by ``obj`` (dataclasses, lists, dicts walked 3 deep)."""
+    if obj is None or depth > 3:
+        return 0
+    if isinstance(obj, np.ndarray):
+        return int(obj.nbytes)
+    if hasattr(obj, "element_size") and hasattr(obj, "nelement"):  # a torch tensor
+        return int(obj.element_size() * obj.nelement())
+    if isinstance(obj, dict):
+        return sum(_nbytes(v, depth + 1) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_nbytes(v, depth + 1) for v in obj)
+    if hasattr(obj, "__dict__"):
+        return sum(_nbytes(v, depth + 1) for v in vars(obj).values())
+    return 0
+
+
+def keyframe_nbytes(kf: Keyframe) -> int:
+    """Memory a stored keyframe holds: its image, its encoding, its F-estimation features."""
+    return _nbytes(kf.frame.image) + _nbytes(kf.encoded) + _nbytes(kf.features)
 
 
 def view_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
@@ -52,13 +90,18 @@ def view_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
 class KeyframeStore:
     """Bounded keyframe store (oldest evicted first), thread-safe.
 
+    Bounded twice: at most ``capacity`` keyframes and at most ``max_bytes`` of
+    memory (``keyframe_nbytes``: image + encoding + features; 0 = no byte limit),
+    whichever is reached first; ``nbytes`` is what the store holds now.
+
     ``associate(frame)``: when the frame and some keyframes have poses, the
     keyframe with the smallest ``distance / max_distance + angle / max_angle``
     among those within both thresholds (None when none is); otherwise the most
     recently added keyframe. Adding a keyframe with an existing id replaces it.
     """
 
-    def __init__(self, capacity: int = 50, max_distance_m: float = 10.0, max_angle_deg: float = 45.0) -> None:
+    def __init__(self, capacity: int = 50, max_distance_m: float = 10.0, max_angle_deg: float = 45.0,
+                 max_bytes: int = 0) -> None:
         if capacity < 1:
             raise ValueError(f"keyframe capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
@@ -67,6 +110,9 @@ class KeyframeStore:
         self._kfs: "OrderedDict[str, Keyframe]" = OrderedDict()
         self._lock = threading.Lock()
         self.evicted = 0
+        self.max_bytes = int(max_bytes)
+        self._sizes: dict = {}  # keyframe_id -> bytes counted
+        self.nbytes = 0
 
     def __len__(self) -> int:
         return len(self._kfs)
@@ -80,15 +126,34 @@ class KeyframeStore:
 
     def add(self, kf: Keyframe) -> None:
         with self._lock:
-            self._kfs.pop(kf.keyframe_id, None)
+            if self._kfs.pop(kf.keyframe_id, None) is not None:
+                self.nbytes -= self._sizes.pop(kf.keyframe_id, 0)
             self._kfs[kf.keyframe_id] = kf
-            while len(self._kfs) > self.capacity:
-                self._kfs.popitem(last=False)
-                self.evicted += 1
+            self._sizes[kf.keyframe_id] = size = keyframe_nbytes(kf)
+            self.nbytes += size
+            self._evict()
+
+    def recount(self, kf: Keyframe) -> None:
+        """Count a stored keyframe's memory again (its features were computed later)."""
+        with self._lock:
+            if kf.keyframe_id in self._kfs:
+                size = keyframe_nbytes(kf)
+                self.nbytes += size - self._sizes.get(kf.keyframe_id, 0)
+                self._sizes[kf.keyframe_id] = size
+                self._evict()
+
+    def _evict(self) -> None:
+        while len(self._kfs) > self.capacity or (self.max_bytes and self.nbytes > self.max_bytes
+                                                 and len(self._kfs) > 1):
+            kid, _ = self._kfs.popitem(last=False)
+            self.nbytes -= self._sizes.pop(kid, 0)
+            self.evicted += 1
 
     def clear(self) -> None:
         with self._lock:
             self._kfs.clear()
+            self._sizes.clear()
+            self.nbytes = 0
 
     def associate(self, frame: Frame) -> Tuple[Optional[Keyframe], str]:
         """(keyframe, how) with how in "pose", "latest"; (None, reason text) when none fits."""

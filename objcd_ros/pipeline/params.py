@@ -70,7 +70,11 @@ PARAMS: Dict[str, Param] = {
     "map_camera_info_topic": _p(str, "/map/camera/camera_info", "map bag: keyframe CameraInfo topic"),
     "map_pose_topic": _p(str, "/map/camera/pose", "map bag: keyframe PoseStamped topic (T_map_cam)"),
     "map_detections_topic": _p(str, "", "map bag: keyframe Detection2DArray topic (external detections)"),
-    "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first)", (1, 100000)),
+    "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first; also bounded by keyframe_memory_mb)",
+                            (1, 20000)),
+    "keyframe_memory_mb": _p(int, 2048, "memory the held keyframes may use, MiB (image + encoding + F features: "
+                                        "about 2 MiB per 640x360 keyframe); the oldest are dropped beyond it",
+                             (16, 262144)),
     "keyframe_max_distance_m": _p(float, 10.0, "association: max camera distance to a keyframe, m",
                                   (0.0, 100000.0), runtime=True),
     "keyframe_max_angle_deg": _p(float, 45.0, "association: max angle between optical axes, deg", (0.0, 180.0),
@@ -102,7 +106,9 @@ PARAMS: Dict[str, Param] = {
     "queue_size": _p(int, 1, "frames waiting for the worker; older ones are dropped (latest frame wins)",
                      (1, 100)),
     "publish_debug_image": _p(bool, True, "publish `debug_image` (rgb8, both views side by side)", runtime=True),
-    "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0)),
+    "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0), runtime=True),
+    "no_image_warn_s": _p(float, 5.0, "warn (log + /diagnostics) when active and no image arrived for this long, s; "
+                                      "0 = never", (0.0, 3600.0), runtime=True),
 }
 
 
@@ -183,6 +189,7 @@ def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[st
 def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
     return PipelineConfig(
         detection_source=values["detection_source"], keyframe_capacity=int(values["keyframe_capacity"]),
+        keyframe_max_bytes=int(values["keyframe_memory_mb"]) << 20,
         assoc_max_distance_m=float(values["keyframe_max_distance_m"]),
         assoc_max_angle_deg=float(values["keyframe_max_angle_deg"]), visibility=bool(values["visibility"]),
         near_m=float(values["visibility_near_m"]), far_m=float(values["visibility_far_m"]),

@@ -10,13 +10,17 @@ drive it instead through the standard ``~/change_state`` / ``~/get_state`` servi
 Callbacks only pair messages (``StampSynchronizer``) and hand the bundle to a
 latest-frame-wins queue; one worker thread converts, runs the pipeline and
 publishes. Bad input is a counted, logged skip (``SkipReason``); the node keeps
-running. Topics and parameters: README "change_node".
+running. An invalid lifecycle request is refused with a logged reason; SIGINT /
+SIGTERM and the ``shutdown`` transition end the process with exit code 0.
+Topics, parameters, lifecycle, remaps, security: docs/node.md.
 """
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 import time
+from collections import Counter
 from typing import Any, Dict, List, Optional
 
 import rclpy
@@ -24,7 +28,9 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from vision_msgs.msg import Detection2DArray, LabelInfo
@@ -36,12 +42,17 @@ from ..pipeline.skip import InputError, SkipReason
 from . import convert
 from .stats import NodeStats
 from .sync import Emission, LatestQueue, StampSynchronizer, Stream
+from .topics import COMPRESSED_SUFFIX, KEYFRAME_TOPICS, LIVE_TOPICS, usage_text, wants_help
+
+RCLError = _rclpy.RCLError
 
 NODE_NAME = "change_node"
 OUTPUT_TYPES = {"detections": Detection2DArray, "keyframe_detections": Detection2DArray,
                 "changes": ObjectChangeArray, "change_mask": Image, "keyframe_change_mask": Image,
                 "debug_image": Image}
 KEYFRAME_WAIT_NS = 2_000_000_000  # keyframe companions (latched) are waited for this long at least
+COMPANION_GRACE_NS = 5_000_000_000  # the first live frames wait this long for a first camera_info / pose
+SKIP_SUMMARY_S = 10.0  # every skip is in a per-reason log summary at most this often (the warnings are throttled)
 
 
 class ParameterError(ValueError):
@@ -56,7 +67,7 @@ def _qos(reliability: str, depth: int, latched: bool = False) -> QoSProfile:
 
 
 def _descriptor(name: str, p: P.Param) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=name, description=p.description, read_only=not p.runtime)
+    d = ParameterDescriptor(name=name, description=p.description, read_only=False)
     if p.range is not None and p.type is float:  # a model_own parameter also takes -1 (checked by P.validate)
         lo = min(float(p.range[0]), P.MODEL_OWN) if p.model_own else float(p.range[0])
         d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=float(p.range[1]), step=0.0)]
@@ -66,7 +77,7 @@ def _descriptor(name: str, p: P.Param) -> ParameterDescriptor:
         d.additional_constraints = "one of: " + ", ".join(repr(c) for c in p.choices)
     if not p.runtime:
         d.additional_constraints = (d.additional_constraints + "; " if d.additional_constraints else "") + \
-            "read at configure (reconfigure: cleanup + configure)"
+            "read at configure: set it while unconfigured or inactive, applied at the next configure"
     return d
 
 
@@ -78,23 +89,30 @@ class ChangeNode(LifecycleNode):
         self.values = self._declare_parameters()
         self.stats = NodeStats()
         self.state_name = "unconfigured"
+        self.finalized = threading.Event()  # set by the shutdown transition: main() then ends the process
         self.loaded = None
         self.pipeline = None
         self.keyframes_rejected = 0
+        self.keyframe_counts: Counter = Counter()  # without_camera_info, without_pose, reused, queue_dropped
         self._evict_warned = False
         self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
-        self.queue = LatestQueue(self.values["queue_size"])
+        self.queue = LatestQueue(self.values["queue_size"], self.values["keyframe_capacity"])
         self._stop = threading.Event()
         self._worker: Optional[threading.Thread] = None
         self._subs: List[Any] = []
         self._pubs: Dict[str, Any] = {}
+        self._pub_lock = threading.Lock()  # publishing vs deactivating: frames_out counts what was published
         self._label_pub = None
         self._sync_timer = None
         self._live_sync: Optional[StampSynchronizer] = None
         self._kf_sync: Optional[StampSynchronizer] = None
+        self._last_image_mono = time.monotonic()
+        self._silence_warned = False
+        self._summary_t, self._summary_seen = time.monotonic(), Counter()
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diag_timer = self.create_timer(self.values["diagnostics_period_s"], self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._guard_change_state()
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> Dict[str, Any]:
@@ -113,6 +131,10 @@ class ChangeNode(LifecycleNode):
             raise ParameterError(err)
         return values
 
+    def _refuse(self, reason: str) -> SetParametersResult:
+        self.get_logger().warn(f"refused: {reason}")
+        return SetParametersResult(successful=False, reason=reason)
+
     def _on_set_parameters(self, parameters: List[Any]) -> SetParametersResult:
         new = dict(self.values)
         for prm in parameters:
@@ -120,28 +142,71 @@ class ChangeNode(LifecycleNode):
                 continue
             err = P.validate(prm.name, prm.value)
             if err:
-                self.get_logger().warn(f"refused: {err}")
-                return SetParametersResult(successful=False, reason=err)
+                return self._refuse(err)
+            if not P.PARAMS[prm.name].runtime and self.state_name == "active" and prm.value != self.values[prm.name]:
+                return self._refuse(f"{prm.name} is read at configure: set it while the node is unconfigured or "
+                                    f"inactive (deactivate first); it is applied at the next configure")
             new[prm.name] = P.normalize(prm.name, prm.value)
         err = P.check_all(new)
         if err:
-            self.get_logger().warn(f"refused: {err}")
-            return SetParametersResult(successful=False, reason=err)
+            return self._refuse(err)
         changed = {k: v for k, v in new.items() if v != self.values.get(k)}
-        pipe = self.pipeline
-        if pipe is not None and changed:
-            try:
-                pipe.set_thresholds(**P.threshold_kwargs(changed))
-                if "f_estimation" in changed:
-                    pipe.config.estimation.enabled = bool(changed["f_estimation"])
-                if "visibility" in changed:
-                    pipe.config.visibility = bool(changed["visibility"])
-            except ValueError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
+        try:
+            self._apply_runtime(changed)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
         self.values = new
         if changed:
-            self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v!r}" for k, v in changed.items()))
+            later = [k for k in changed if not P.PARAMS[k].runtime]
+            note = f" ({', '.join(later)}: applied at the next configure)" if later else ""
+            self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v!r}" for k, v in changed.items())
+                                   + note)
         return SetParametersResult(successful=True)
+
+    def _apply_runtime(self, changed: Dict[str, Any]) -> None:
+        """Apply the run-time parameters in ``changed`` to the pipeline (ValueError: refused)."""
+        pipe = self.pipeline
+        if pipe is not None and changed:
+            pipe.set_thresholds(**P.threshold_kwargs({k: v for k, v in changed.items() if P.PARAMS[k].runtime}))
+            if "f_estimation" in changed:
+                pipe.config.estimation.enabled = bool(changed["f_estimation"])
+            if "visibility" in changed:
+                pipe.config.visibility = bool(changed["visibility"])
+        if "diagnostics_period_s" in changed:
+            self._restart_diagnostics(float(changed["diagnostics_period_s"]))
+
+    def _restart_diagnostics(self, period_s: float) -> None:
+        self.destroy_timer(self._diag_timer)
+        self._diag_timer = self.create_timer(period_s, self._publish_diagnostics)
+
+    def _guard_change_state(self) -> None:
+        """Refuse a lifecycle transition the current state does not have (rclpy would raise in the
+        service callback and end the process), logging why; note when the node is finalized."""
+        srv = getattr(self, "_service_change_state", None)
+        if srv is None:
+            return
+        inner = srv.callback
+
+        def guarded(req: Any, resp: Any) -> Any:
+            t = req.transition
+            allowed = {tid: label for tid, label, *_ in self._state_machine.available_transitions}
+            if (t.label not in allowed.values()) if t.label else (t.id not in allowed):
+                self.get_logger().warn(f"refused lifecycle request: transition {t.label or t.id} is not possible in "
+                                       f"state "
+                                       f"{self._state_machine.current_state[1]} (possible: "
+                                       f"{', '.join(allowed.values()) or 'none'})")
+                resp.success = False
+                return resp
+            try:
+                return inner(req, resp)
+            except RCLError as exc:
+                self.get_logger().warn(f"refused lifecycle request {t.label or t.id}: {exc}")
+                resp.success = False
+                return resp
+            finally:
+                if self._state_machine.current_state[1] == "finalized":
+                    self.finalized.set()
+        srv.callback = guarded
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -169,6 +234,7 @@ class ChangeNode(LifecycleNode):
         out_qos = _qos(v["output_reliability"], v["output_depth"])
         self._pubs = {name: self.create_lifecycle_publisher(t, name, out_qos) for name, t in OUTPUT_TYPES.items()}
         self._label_pub = self.create_lifecycle_publisher(LabelInfo, "label_info", _qos("reliable", 1, True))
+        self.queue = LatestQueue(v["queue_size"], v["keyframe_capacity"])
         self._stop.clear()
         self._worker = threading.Thread(target=self._work, name="objcd-worker", daemon=True)
         self._worker.start()
@@ -187,6 +253,7 @@ class ChangeNode(LifecycleNode):
                 self.keyframes_rejected += 1
                 self.get_logger().warn(f"map bag keyframe skipped: {err.reason.value}: {err}")
                 continue
+            self._note_keyframe_gaps(frame, f"map bag {path}")
             res = self.pipeline.add_keyframe(frame)
             if res.ok:
                 n += 1
@@ -204,26 +271,28 @@ class ChangeNode(LifecycleNode):
         external = v["detection_source"] == "external"
         live = {}
         kf = {}
-        if v["use_camera_info"]:
-            live["camera_info"], kf["camera_info"] = Stream(), Stream(wait_if_unseen=True)
+        if v["use_camera_info"]:  # the first live frames wait for a first camera_info / pose (grace)
+            live["camera_info"], kf["camera_info"] = Stream(grace=True), Stream(wait_if_unseen=True)
         if v["use_pose"]:
-            live["pose"], kf["pose"] = Stream(), Stream(wait_if_unseen=True)
+            live["pose"], kf["pose"] = Stream(grace=True), Stream(wait_if_unseen=True)
         if external:
             live["detections"], kf["detections"] = Stream(required=True), Stream(required=True)
-        self._live_sync = StampSynchronizer(live, tol, timeout, max_pending=max(4, 4 * v["queue_size"]))
+        self._live_sync = StampSynchronizer(live, tol, timeout, max_pending=max(4, 4 * v["queue_size"]),
+                                            grace_ns=max(COMPANION_GRACE_NS, 2 * timeout))
         self._kf_sync = StampSynchronizer(kf, tol, max(timeout, KEYFRAME_WAIT_NS), max_pending=1000)
         compressed = v["input_transport"] == "compressed"
-        img_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        img_type, suffix = (CompressedImage, COMPRESSED_SUFFIX) if compressed else (Image, "")
         sub = self.create_subscription
         self._subs = [
-            sub(img_type, "image" + suffix, self._on_live_image, in_qos, event_callbacks=self._lost_events()),
-            sub(img_type, "keyframe/image" + suffix, self._on_kf_image, kf_qos),
+            sub(img_type, LIVE_TOPICS["image"] + suffix, self._on_live_image, in_qos,
+                event_callbacks=self._lost_events()),
+            sub(img_type, KEYFRAME_TOPICS["image"] + suffix, self._on_kf_image, kf_qos),
         ]
-        for name, typ, topic in (("camera_info", CameraInfo, "camera_info"), ("pose", PoseStamped, "pose"),
-                                 ("detections", Detection2DArray, "external_detections")):
+        for name, typ in (("camera_info", CameraInfo), ("pose", PoseStamped), ("detections", Detection2DArray)):
             if name in live:
-                self._subs.append(sub(typ, topic, self._companion(self._live_sync, name), in_qos))
-                self._subs.append(sub(typ, "keyframe/" + topic, self._companion(self._kf_sync, name), kf_qos))
+                self._subs.append(sub(typ, LIVE_TOPICS[name], self._companion(self._live_sync, name), in_qos))
+                self._subs.append(sub(typ, KEYFRAME_TOPICS[name], self._companion(self._kf_sync, name), kf_qos))
+        self._last_image_mono, self._silence_warned = time.monotonic(), False
         self._sync_timer = self.create_timer(0.05, self._poll_sync)
         ret = super().on_activate(state)
         self.state_name = "active"
@@ -263,8 +332,9 @@ class ChangeNode(LifecycleNode):
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_subscriptions()
-        self.state_name = "inactive"
-        return super().on_deactivate(state)
+        with self._pub_lock:  # no frame is between "publisher active?" and publish() while they deactivate
+            self.state_name = "inactive"
+            return super().on_deactivate(state)
 
     def _free(self) -> None:
         self._stop.set()
@@ -289,11 +359,19 @@ class ChangeNode(LifecycleNode):
         self._drop_subscriptions()
         self._free()
         self.state_name = "finalized"
+        self.get_logger().info("shutdown: the process ends")
         return super().on_shutdown(state)
+
+    def close(self) -> None:
+        """Before the process ends: stop the inputs and the worker, log the skip totals."""
+        self._drop_subscriptions()
+        self._free()
+        self._log_skip_summary(final=True)
 
     # ------------------------------------------------------------------ callbacks
     def _on_live_image(self, msg: Any) -> None:
         self.stats.inputs.tick()
+        self._last_image_mono = time.monotonic()
         sync = self._live_sync
         if sync is not None:
             self._enqueue(sync.add_master(convert.stamp_ns(msg.header), msg, time.monotonic_ns()))
@@ -325,7 +403,13 @@ class ChangeNode(LifecycleNode):
 
     def _enqueue_keyframes(self, emissions: List[Emission]) -> None:
         for em in emissions:
-            self.queue.put_priority(("keyframe", em))
+            for _ in self.queue.put_priority(("keyframe", em)):
+                self.keyframes_rejected += 1
+                self.keyframe_counts["queue_dropped"] += 1
+                self.get_logger().warn(f"keyframe skipped: more than keyframe_capacity "
+                                       f"({self.queue.priority_max}) keyframes waiting to be encoded; the oldest "
+                                       f"waiting one is dropped (counted in keyframes_queue_dropped)",
+                                       throttle_duration_sec=2.0)
 
     # ------------------------------------------------------------------ worker
     def _skip(self, reason: SkipReason, detail: str, stamp: Optional[int] = None, log: bool = True) -> None:
@@ -378,14 +462,29 @@ class ChangeNode(LifecycleNode):
             self.keyframes_rejected += 1
             self.get_logger().warn(f"keyframe skipped: {exc.reason.value}: {exc}")
             return
+        self._note_keyframe_gaps(frame, "keyframe topics")
         res = pipe.add_keyframe(frame)
         if not res.ok:
             self.keyframes_rejected += 1
             self.get_logger().warn(f"keyframe skipped: {res}")
+        elif res.reused:  # e.g. latched keyframes delivered again after re-activation: not encoded again
+            self.keyframe_counts["reused"] += 1
         else:
             self.get_logger().info(f"keyframe {res.keyframe_id}: {len(res.object_ids)} objects "
                                    f"({len(pipe.store)} held)")
             self._warn_evictions()
+
+    def _note_keyframe_gaps(self, frame: Any, where: str) -> None:
+        """Count and log a keyframe accepted without the camera_info / pose the node is configured to use."""
+        v = self.values
+        gaps = [n for n, used, have in (("camera_info", v["use_camera_info"], frame.K is not None),
+                                        ("pose", v["use_pose"], frame.pose is not None)) if used and not have]
+        for n in gaps:
+            self.keyframe_counts[f"without_{n}"] += 1
+        if gaps:
+            self.get_logger().warn(f"keyframe {frame.frame_id}@{frame.stamp_ns} ({where}) has no {' and no '.join(gaps)}:"
+                                   f" kept, but live frames compared with it get no pose-based F / visibility "
+                                   f"(counted in keyframes_without_*)", throttle_duration_sec=2.0)
 
     def _warn_evictions(self) -> None:
         """Once per pipeline: say that keyframe_capacity is reached and old keyframes are dropped."""
@@ -406,7 +505,7 @@ class ChangeNode(LifecycleNode):
             self._skip(SkipReason.UNPAIRED, f"no {', '.join(em.missing_required)} with this stamp", em.stamp_ns)
             return
         with self.stats.lock:
-            for name in em.missing:
+            for name in em.missing + em.unseen:  # waited for in vain, or never received at all
                 self.stats.missing_companions[name] += 1
         try:
             frame = self._frame(em, live=True)
@@ -421,8 +520,9 @@ class ChangeNode(LifecycleNode):
         want_debug = (self.values["publish_debug_image"] and kf is not None
                       and self._pubs["debug_image"].get_subscription_count() > 0)
         msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=want_debug)
-        for name, msg in msgs.items():
-            self._pubs[name].publish(msg)
+        if not self._publish(msgs):
+            self._skip(SkipReason.INACTIVE, "deactivated while it was processed", em.stamp_ns, log=False)
+            return
         t_done = time.monotonic_ns()
         latency = (t_done - em.received_ns) / 1e6
         with self.stats.lock:
@@ -434,8 +534,54 @@ class ChangeNode(LifecycleNode):
             self.stats.last_f_source = out.f_source.name
             self.stats.last_inliers = out.inliers
 
+    def _publish(self, msgs: Dict[str, Any]) -> bool:
+        """Publish one frame's outputs, unless the publishers are (being) deactivated."""
+        with self._pub_lock:
+            if self.state_name != "active" or not all(self._pubs[n].is_activated for n in msgs):
+                return False
+            for name, msg in msgs.items():
+                self._pubs[name].publish(msg)
+            return True
+
     # ------------------------------------------------------------------ diagnostics
+    def _check_input_silence(self) -> str:
+        """'' or, when active and no image arrived for no_image_warn_s, what to warn about (logged once)."""
+        limit = float(self.values["no_image_warn_s"])
+        if self.state_name != "active" or limit <= 0 or not self._subs:
+            return ""
+        idle = time.monotonic() - self._last_image_mono
+        if idle < limit:
+            self._silence_warned = False
+            return ""
+        text = f"no image on {self._subs[0].topic_name} for {idle:.0f} s"
+        if not self._silence_warned:
+            self._silence_warned = True
+            self.get_logger().warn(f"{text}: is the camera running, and on this topic? (a camera driver's topic is "
+                                   f"mapped with -r {LIVE_TOPICS['image']}:=/its/image_raw; docs/node.md)")
+        return text
+
+    def _log_skip_summary(self, final: bool = False) -> None:
+        """Log every skip counted since the last summary, by reason (the per-frame warnings are throttled)."""
+        now = time.monotonic()
+        if not final and now - self._summary_t < SKIP_SUMMARY_S:
+            return
+        with self.stats.lock:
+            total = Counter(self.stats.skipped)
+        new = total - self._summary_seen
+        span = now - self._summary_t
+        self._summary_t, self._summary_seen = now, total
+        if new:
+            self.get_logger().warn(f"frames skipped in the last {span:.0f} s: "
+                                   + ", ".join(f"{k} {n}" for k, n in sorted(new.items()))
+                                   + f" (since start: {sum(total.values())})")
+        if final:
+            self.get_logger().info("frames in total: in %d, out %d, skipped %d (%s)" % (
+                self.stats.inputs.total, self.stats.outputs.total, sum(total.values()),
+                ", ".join(f"{k} {n}" for k, n in sorted(total.items())) or "none"))
+
     def _publish_diagnostics(self) -> None:
+        self._log_skip_summary()
+        silence = self._check_input_silence()
         s = self.stats
         lat = s.latency_percentiles()
         parts = {k: s.latency_percentiles(k)["p50"] for k in ("sync", "queue", "work")}
@@ -455,6 +601,9 @@ class ChangeNode(LifecycleNode):
                   "keyframes_held": str(len(pipe.store) if pipe else 0),
                   "keyframes_rejected": str(self.keyframes_rejected),
                   "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
+                  "keyframes_encoded": str(pipe.keyframes_encoded if pipe else 0),
+                  "keyframes_memory_mb": f"{(pipe.store.nbytes if pipe else 0) / 2**20:.1f}",
+                  "no_image_for_s": silence.rsplit(" for ", 1)[-1][:-2] if silence else "0",
                   "unknown_class_detections": str(pipe.unknown_class_detections if pipe else 0),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
@@ -462,11 +611,16 @@ class ChangeNode(LifecycleNode):
             kv[f"skipped_{r.value}"] = str(skipped.get(r.value, 0))
         for name, n in missing.items():
             kv[f"missing_{name}"] = str(n)
+        for name in ("without_camera_info", "without_pose", "reused", "queue_dropped"):
+            kv[f"keyframes_{name}"] = str(self.keyframe_counts[name])
         st = DiagnosticStatus(name=f"{self.get_name()}: change detection", hardware_id=self.get_fully_qualified_name())
-        if self.state_name == "active" and self.loaded is not None and self.loaded.trained and not skipped:
+        if self.state_name == "active" and self.loaded is not None and self.loaded.trained and not skipped \
+                and not silence:
             st.level, st.message = DiagnosticStatus.OK, "running"
         elif self.state_name != "active":
             st.level, st.message = DiagnosticStatus.WARN, f"not active ({self.state_name})"
+        elif silence:
+            st.level, st.message = DiagnosticStatus.WARN, silence
         elif self.loaded is not None and not self.loaded.trained:
             st.level, st.message = DiagnosticStatus.WARN, "running an UNTRAINED model (wiring only)"
         else:
@@ -478,31 +632,55 @@ class ChangeNode(LifecycleNode):
         self._diag_pub.publish(arr)
 
 
+def _autostart(node: ChangeNode) -> None:
+    if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+        node.trigger_activate()
+    else:
+        node.get_logger().error("autostart: configure failed; the node stays unconfigured "
+                                "(fix the parameters, then configure through ~/change_state)")
+
+
+def _spin(node: ChangeNode, stop: threading.Event) -> None:
+    """Run the node until SIGINT / SIGTERM (``stop``) or the shutdown transition; then close it
+    while the ROS context is still valid (so no publisher or timer sees it torn down)."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while not stop.is_set() and not node.finalized.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.close()
+        executor.remove_node(node)
+        node.destroy_node()
+
+
 def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``ros2 run objcd_ros change_node`` (exit 2 on refused parameters)."""
-    rclpy.init(args=argv)
+    """Entry point of ``ros2 run objcd_ros change_node``: exit 0 on SIGINT / SIGTERM and after the
+    shutdown transition, 2 on refused parameters; ``--help`` prints the usage and starts nothing."""
+    argv = list(sys.argv if argv is None else argv)
+    if wants_help(argv[1:]):
+        try:
+            print(usage_text(), flush=True)
+        except BrokenPipeError:
+            from ..cli import quiet_broken_pipe
+
+            return quiet_broken_pipe()
+        return 0
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # ours, not rclpy's: the node is closed before the context
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     try:
         try:
             node = ChangeNode()
         except ParameterError as exc:
             print(f"change_node: {exc}", file=sys.stderr)
             return 2
-        if node.values["autostart"]:
-            if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-                node.trigger_activate()
-            else:
-                node.get_logger().error("autostart: configure failed; the node stays unconfigured "
-                                        "(fix the parameters, then configure through ~/change_state)")
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            node._drop_subscriptions()
-            node._free()
-            node.destroy_node()
+        if node.values["autostart"] and not stop.is_set():
+            _autostart(node)
+        _spin(node, stop)
         return 0
     finally:
         rclpy.try_shutdown()

@@ -5,9 +5,12 @@
 waits for has a message with the same stamp (``tolerance_ns`` 0) or the nearest
 one within ``tolerance_ns``. A companion stream is waited for when it is
 ``required``, or ``wait_if_unseen``, or has delivered at least one message
-(so an unused optional pose topic does not hold images back). A master still
-waiting after ``timeout_ns`` (receive time) is emitted with what it has and the
-names of the missing streams; the caller decides (missing required -> unpaired).
+(so an unused optional pose topic does not hold images back), or is a ``grace``
+stream not seen yet while the first master is younger than ``grace_ns`` (the
+first frames of a drive wait for their first pose / camera_info instead of racing
+them). A master still waiting after ``timeout_ns`` (receive time) is emitted with
+what it has and the names of the missing streams; streams never seen are named in
+``unseen``; the caller decides (missing required -> unpaired).
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ from typing import Any, Deque, Dict, List, Optional, Tuple
 class Stream:
     required: bool = False
     wait_if_unseen: bool = False
+    grace: bool = False  # waited while unseen during the synchroniser's grace_ns after the first master
     seen: bool = False
     buffer: Deque[Tuple[int, Any]] = field(default_factory=lambda: deque(maxlen=100))
 
@@ -34,6 +38,7 @@ class Emission:
     missing_required: List[str]
     received_ns: int  # when the master arrived
     emitted_ns: int = 0  # when it left the synchroniser
+    unseen: List[str] = field(default_factory=list)  # streams that never delivered a message (not waited for)
 
     @property
     def complete(self) -> bool:
@@ -42,8 +47,10 @@ class Emission:
 
 class StampSynchronizer:
     def __init__(self, streams: Dict[str, Stream], tolerance_ns: int = 0, timeout_ns: int = 500_000_000,
-                 max_pending: int = 20) -> None:
+                 max_pending: int = 20, grace_ns: int = 0) -> None:
         self.streams = streams
+        self.grace_ns = int(grace_ns)
+        self._first_master_ns: Optional[int] = None
         self.tolerance_ns = int(tolerance_ns)
         self.timeout_ns = int(timeout_ns)
         self.max_pending = int(max_pending)
@@ -51,8 +58,10 @@ class StampSynchronizer:
         self._lock = threading.Lock()
         self.overflow = 0  # masters pushed out of the pending list (emitted as missing)
 
-    def _waited(self) -> List[str]:
-        return [n for n, s in self.streams.items() if s.required or s.wait_if_unseen or s.seen]
+    def _waited(self, now: int) -> List[str]:
+        in_grace = self._first_master_ns is not None and now - self._first_master_ns < self.grace_ns
+        return [n for n, s in self.streams.items()
+                if s.required or s.wait_if_unseen or s.seen or (s.grace and in_grace)]
 
     def _find(self, name: str, stamp: int) -> Optional[Any]:
         best, best_dt = None, None
@@ -64,7 +73,7 @@ class StampSynchronizer:
 
     def _try(self, stamp: int, master: Any, received: int, now: int, force: bool) -> Optional[Emission]:
         found, missing = {}, []
-        for name in self._waited():
+        for name in self._waited(now):
             m = self._find(name, stamp)
             if m is None:
                 missing.append(name)
@@ -78,7 +87,8 @@ class StampSynchronizer:
         if missing and not force and now - received < self.timeout_ns:
             return None
         req = [n for n in missing if self.streams[n].required]
-        return Emission(stamp, master, found, missing, req, received, now)
+        unseen = [n for n, s in self.streams.items() if not s.seen and n not in missing]
+        return Emission(stamp, master, found, missing, req, received, now, unseen)
 
     def _drain(self, now: int) -> List[Emission]:
         out, keep = [], deque()
@@ -98,6 +108,8 @@ class StampSynchronizer:
 
     def add_master(self, stamp_ns: int, msg: Any, now_ns: int) -> List[Emission]:
         with self._lock:
+            if self._first_master_ns is None:
+                self._first_master_ns = int(now_ns)
             self._pending.append((int(stamp_ns), msg, int(now_ns)))
             return self._drain(now_ns)
 
@@ -128,14 +140,20 @@ class LatestQueue:
     """Bounded queue where a put beyond ``maxsize`` drops the oldest item (latest wins).
 
     ``put`` returns the dropped items so the caller can count and report them.
-    ``put_priority`` items (e.g. keyframes) are never dropped and are served first."""
+    ``put_priority`` items (keyframes) wait in their own queue, bounded by
+    ``priority_max`` (oldest dropped and returned, like ``put``). The worker is shared
+    fairly: while both queues hold items, ``get`` alternates between them, so a flood
+    of keyframes cannot stop live output (and live frames cannot starve keyframes)."""
 
-    def __init__(self, maxsize: int = 1) -> None:
+    def __init__(self, maxsize: int = 1, priority_max: int = 1000) -> None:
         self.maxsize = max(1, int(maxsize))
+        self.priority_max = max(1, int(priority_max))
         self._items: Deque[Any] = deque()
         self._priority: Deque[Any] = deque()
         self._cv = threading.Condition()
         self.dropped = 0
+        self.priority_dropped = 0
+        self._last_was_priority = False
         self._closed = False
 
     def put(self, item: Any) -> List[Any]:
@@ -148,18 +166,28 @@ class LatestQueue:
             self._cv.notify()
             return dropped
 
-    def put_priority(self, item: Any) -> None:
+    def put_priority(self, item: Any) -> List[Any]:
+        """Queue a keyframe; returns the oldest ones pushed out beyond ``priority_max``."""
         with self._cv:
             self._priority.append(item)
+            dropped = []
+            while len(self._priority) > self.priority_max:
+                dropped.append(self._priority.popleft())
+            self.priority_dropped += len(dropped)
             self._cv.notify()
+            return dropped
 
     def get(self, timeout: Optional[float] = None) -> Optional[Any]:
-        """A priority item, else the oldest waiting item; None after ``timeout`` s / when closed."""
+        """The next item (alternating between the two queues while both hold some);
+        None after ``timeout`` s / when closed."""
         with self._cv:
             if not self._items and not self._priority and not self._closed:
                 self._cv.wait(timeout)
-            if self._priority:
+            take_priority = bool(self._priority) and (not self._items or not self._last_was_priority)
+            if take_priority:
+                self._last_was_priority = True
                 return self._priority.popleft()
+            self._last_was_priority = False
             return self._items.popleft() if self._items else None
 
     def clear(self) -> List[Any]:
@@ -176,3 +204,6 @@ class LatestQueue:
 
     def __len__(self) -> int:
         return len(self._items)
+
+    def priority_len(self) -> int:
+        return len(self._priority)
