@@ -21,7 +21,7 @@ change_node:
     map_pose_topic: /map/camera/pose
     map_detections_topic: ""
     keyframe_capacity: 200
-    keyframe_memory_mb: 2048     # about 2 MiB per 640x360 keyframe
+    keyframe_memory_mb: 2048     # about 1 MiB per 640x360 keyframe + 20 kB per object
     keyframe_max_distance_m: 10.0
     keyframe_max_angle_deg: 45.0
     f_estimation: true

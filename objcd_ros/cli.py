@@ -27,6 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="objcd",
         description="Object-level scene change detection (OBJ-CDNet / EGMNet) tools.",
     )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"objcd {__version__}")
+    parser.add_argument("--config-dir", action="store_true",
+                        help="print the folder of the shipped config files (change_node.yaml, "
+                             "fastdds_large_images.xml) and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -46,13 +52,40 @@ def quiet_broken_pipe() -> int:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of ``objcd``; returns the process exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.config_dir:
+            print(config_dir())
+            return 0
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        return _run(args)
+    except BrokenPipeError:
+        return quiet_broken_pipe()
+
+
+def config_dir() -> str:
+    """``<prefix>/share/objcd_ros/config`` of an installed package, else the source checkout's ``config/``."""
+    from pathlib import Path
+
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory("objcd_ros")) / "config"
+        if share.is_dir():
+            return str(share)
+    except Exception:  # not installed through ament (an editable / source install)
+        pass
+    return str(Path(__file__).resolve().parents[1] / "config")
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # an OSError, but not the user's error: main() ends quietly
+        raise
     except KeyboardInterrupt:
         return 130
     except (OSError, ValueError) as exc:  # user errors: one clear line, no traceback

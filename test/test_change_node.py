@@ -27,7 +27,12 @@ import cv2
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+try:
+    import rclpy
+except ImportError:  # the ros marker skips the module's tests (test/conftest.py)
+    rclpy = None
+
+pytestmark = pytest.mark.ros
 
 from objcd_ros.data.camera import camera_pose  # noqa: E402
 from objcd_ros.geometry.synthetic import intrinsics, render, street_scene  # noqa: E402

@@ -273,7 +273,7 @@ def test_cli_detect_changes(tmp_path, pair, capsys):
     cv2.imwrite(str(tmp_path / "live.png"), pair["live_np"])
     cv2.imwrite(str(tmp_path / "key.png"), pair["key_np"])
     (tmp_path / "F.json").write_text(json.dumps({"F": pair["F"].tolist()}))
-    rc = main(["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"),
+    rc = main(["detect-changes", str(tmp_path / "key.png"), str(tmp_path / "live.png"),
                "--weights", str(tmp_path / "m.safetensors"), "--fundamental", str(tmp_path / "F.json"),
                "--live-mask", str(tmp_path / "lm.png")])
     out = json.loads(capsys.readouterr().out)
@@ -282,7 +282,7 @@ def test_cli_detect_changes(tmp_path, pair, capsys):
     assert {c["status"] for c in out["changes"]} <= {s.name for s in ChangeStatus}
     (tmp_path / "bad.safetensors").write_bytes(b"garbage")
     (tmp_path / "bad.yaml").write_text((tmp_path / "m.yaml").read_text())
-    rc = main(["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"),
+    rc = main(["detect-changes", str(tmp_path / "key.png"), str(tmp_path / "live.png"),
                "--weights", str(tmp_path / "bad.safetensors"), "--fundamental", str(tmp_path / "F.json")])
     assert rc == 1 and "not a readable safetensors" in capsys.readouterr().err
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import os
 import subprocess
+
+import pytest
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -43,6 +45,7 @@ def test_objcd_fundamental_on_image_files(tmp_path):
     assert res["ok"] and len(res["F"]) == 3 and res["num_inliers"] > 50
 
 
+@pytest.mark.ros
 def test_change_node_entry_point_refuses_a_bad_parameter_in_one_line():
     """The entry point runs the node (full behaviour: test_change_node.py); a refused
     parameter exits 2 before any model is loaded."""
@@ -67,6 +70,7 @@ def test_setup_cfg_installs_scripts_for_ros2_run():
     assert "install_scripts=$base/lib/objcd_ros" in text
 
 
+@pytest.mark.ros
 def test_ament_prefix_path_includes_the_venv():
     assert sys.prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
     from ament_index_python.packages import get_package_share_directory

@@ -9,8 +9,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from objcd_ros.data.bag import BagConfig
 from objcd_ros.replay.demo_bags import ensure_demo_bags
+
+pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
 
 
 def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):

@@ -16,6 +16,8 @@ from objcd_ros.data.bag import BagConfig, write_demo_bags
 from objcd_ros.replay.offline import ReplayOptions, replay
 from objcd_ros.replay.report import frames_from_bag
 
+pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
+
 BIN = Path(sys.executable).parent
 CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=6, detections=True)
 PARAMS = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "gamma": 0.0,

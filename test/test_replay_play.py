@@ -12,6 +12,8 @@ import pytest
 from objcd_ros.data.bag import BagConfig, write_demo_bags
 from objcd_ros.replay.reader import BagReader
 
+pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
+
 CFG = dict(width=96, height=48, live_frames=5, keyframe_spacing=3.0, seed=2)
 DRIVE_TOPICS = ["/camera/image_raw", "/camera/camera_info", "/camera/pose"]
 

@@ -14,6 +14,8 @@ import pytest
 from objcd_ros.pipeline import InputError, SkipReason
 from objcd_ros.ros import convert as cv
 
+pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
+
 RNG = np.random.default_rng(5)
 BGR = RNG.integers(0, 256, (6, 7, 3), dtype=np.uint8)
 

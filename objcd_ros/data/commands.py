@@ -12,10 +12,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="generate a synthetic OBJCD pair dataset",
                        description="Render CARLA-OBJCD-like street-scene pairs (map t0 / live t1) "
                                    "into the on-disk format of docs/dataset.md.")
-    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("-o", "--out", required=True, help="output dataset folder")
     p.add_argument("--pairs", type=int, default=100, help="number of pairs (default 100)")
     p.add_argument("--sets", default="1,2,3,4", help="viewpoint sets, e.g. 1,2,3,4 (default)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--size", default="512x256", help="image size WxH (default 512x256)")
     p.add_argument("--start", type=int, default=0, help="first location index (for splits)")
     p.add_argument("--depth", action="store_true", help="also write 16-bit depth maps (mm)")
@@ -29,17 +29,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="share of objects that are catalogue models (look-alikes): low, paper (default), "
                         "high or a number in [0, 1]; 0 makes every object unique (benchmark v1)")
     p.add_argument("--no-clutter", action="store_true", help="no trees, hedges, pillars or awnings")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("synth-bag", help="write rosbag2 bags of a map run and a later drive with changes",
                        description="Render a drive along a synthetic street: a map run (keyframes) in "
                                    "DIR/map and a drive a day later at 10 Hz in DIR/drive, plus the ground "
                                    "truth DIR/ground_truth.json. --single writes both runs into one bag DIR.")
-    p.add_argument("--out", required=True, help="output folder (its map/ and drive/ must not exist)")
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--out", required=True, help="output folder (its map/ and drive/ must not exist)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--size", default="384x192", help="image size WxH (default 384x192)")
     p.add_argument("--live-frames", type=int, default=20, help="drive frames at 10 Hz (default 20)")
     p.add_argument("--keyframe-spacing", type=float, default=3.0, help="map keyframe spacing, m")

@@ -17,10 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fundamental", help="estimate the fundamental matrix between two images",
                        description="Estimate F with x1^T F x0 = 0 between IMAGE0 and IMAGE1 "
                                    "and print it as JSON.")
-    p.add_argument("image0")
-    p.add_argument("image1")
-    p.add_argument("--feature", choices=FEATURE_KINDS, default="rootsift")
-    p.add_argument("--estimator", choices=ESTIMATORS, default="poselib")
+    p.add_argument("image0", help="first image (the keyframe, keyframe first as in every objcd command)")
+    p.add_argument("image1", help="second image (the live frame)")
+    p.add_argument("--feature", choices=FEATURE_KINDS, default="rootsift", help="local features (default rootsift)")
+    p.add_argument("--estimator", choices=ESTIMATORS, default="poselib", help="robust estimator (default poselib)")
     p.add_argument("--threshold", type=float, default=1.0, help="inlier epipolar error, px (> 0)")
     p.add_argument("--max-features", type=int, default=2000,
                    help=f"features per image, {MIN_FEATURES}..{MAX_FEATURES} (default 2000)")

@@ -10,13 +10,15 @@ import numpy as np
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the model subcommands."""
-    p = sub.add_parser("detect-changes", help="object-level changes between a live frame and a keyframe",
-                       description="Run OBJ-CDNet on LIVE and KEYFRAME and print per-object changes as JSON. "
+    p = sub.add_parser("detect-changes", help="object-level changes between a keyframe and a live frame",
+                       description="Run OBJ-CDNet on KEYFRAME and LIVE (keyframe first, as everywhere in objcd) "
+                                   "and print per-object changes as JSON. "
                                    "F (x_live^T F x_keyframe = 0) comes from --fundamental (a JSON file "
                                    "holding a 3x3 list or {\"F\": ...}) or is estimated from the images.")
-    p.add_argument("live")
-    p.add_argument("keyframe")
-    p.add_argument("--weights", required=True, help="model .safetensors (config: the .yaml beside it)")
+    p.add_argument("keyframe", help="the map keyframe image (PNG / JPEG)")
+    p.add_argument("live", help="the live image (PNG / JPEG)")
+    p.add_argument("--weights", default=None,
+                   help="model .safetensors, config .yaml beside it (default: the shipped model)")
     p.add_argument("--config", help="model config YAML overriding the one beside the weights")
     p.add_argument("--fundamental", help="JSON file with F; default: estimate it from the two images")
     p.add_argument("--live-mask", help="write the live change mask (PNG) here")
@@ -64,8 +66,12 @@ def _check_paths(args: argparse.Namespace) -> None:
     """Fail on missing inputs and unwritable outputs before the slow imports (torch)."""
     from pathlib import Path
 
-    weights = Path(args.weights) if args.weights else None
-    if weights is not None and not weights.is_file():
+    if not args.weights:
+        from .shipped import default_weights_path
+
+        args.weights = str(default_weights_path())
+    weights = Path(args.weights)
+    if not weights.is_file():
         raise FileNotFoundError(f"weights file not found: {weights}")
     config = Path(args.config) if args.config else (weights.with_suffix(".yaml") if weights else None)
     if config is not None and not config.is_file():

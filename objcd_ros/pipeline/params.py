@@ -73,7 +73,8 @@ PARAMS: Dict[str, Param] = {
     "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first; also bounded by keyframe_memory_mb)",
                             (1, 20000)),
     "keyframe_memory_mb": _p(int, 2048, "memory the held keyframes may use, MiB (image + encoding + F features: "
-                                        "about 2 MiB per 640x360 keyframe); the oldest are dropped beyond it",
+                                        "about 1 MiB per 640x360 keyframe + 20 kB per object); the oldest are "
+                                        "dropped beyond it",
                              (16, 262144)),
     "keyframe_max_distance_m": _p(float, 10.0, "association: max camera distance to a keyframe, m",
                                   (0.0, 100000.0), runtime=True),

@@ -14,9 +14,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("bag", help="bag folder, .mcap or .db3")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0)")
     p.add_argument("--clock", action="store_true", help="publish /clock with the bag time")
-    p.add_argument("--topics", nargs="+", default=None, help="play only these topics")
-    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
-    p.add_argument("--latch", nargs="+", default=[], help="also latch these topics (transient-local)")
+    p.add_argument("--topics", action="extend", nargs="+", default=None, metavar="TOPIC",
+                   help="play only these topics")
+    p.add_argument("--remap", action="extend", nargs="+", default=[], metavar="FROM:=TO",
+                   help="publish topic FROM as TO")
+    p.add_argument("--latch", action="extend", nargs="+", default=[], metavar="TOPIC",
+                   help="also latch these topics (transient-local)")
     p.add_argument("--wait", type=float, default=0.0, metavar="SEC",
                    help="wait up to SEC for a subscriber on every topic before starting")
     p.add_argument("--hold", type=float, default=0.5, metavar="SEC",
@@ -27,12 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Subscribe to the given topics (each with its publishers' reliability and "
                                    "durability) and write every message, stamped with its receive time. "
                                    "Stops on SIGINT/SIGTERM, --duration or --idle.")
-    p.add_argument("out", help="output bag folder (must not exist)")
-    p.add_argument("--topics", nargs="+", required=True)
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("out", nargs="?", default=None, help="output bag folder (must not exist); or -o/--out")
+    p.add_argument("-o", "--out", dest="out_opt", default=None, metavar="OUT", help="the output bag folder")
+    p.add_argument("--topics", action="extend", nargs="+", required=True, metavar="TOPIC", help="topics to record")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after SEC (default: no limit)")
     p.add_argument("--idle", type=float, default=0.0, help="stop SEC after the last message (default: never)")
-    p.add_argument("--idle-topics", nargs="+", default=None,
+    p.add_argument("--idle-topics", action="extend", nargs="+", default=None, metavar="TOPIC",
                    help="only messages on these topics count for --idle (e.g. /changes, not /diagnostics)")
     p.add_argument("--ready-file", default=None, help="write this file once started (for scripts)")
     p.add_argument("--subscribed-file", default=None,
@@ -50,19 +54,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map", default=None, metavar="MAP_BAG", help="map bag (default: keyframes from DRIVE_BAG)")
     p.add_argument("-o", "--out", required=True, metavar="OUT_BAG", help="output bag folder (must not exist)")
     p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
-    p.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
-                   help="parameter overrides, e.g. detection_source=external gamma=0.3")
-    p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
+                   help="parameter overrides, e.g. --set detection_source=external gamma=0.3 (or --set repeated)")
+    p.add_argument("--topics", action="extend", nargs="+", default=None, metavar="TOPIC",
                    help="live topics: IMAGE [CAMERA_INFO [POSE]] ('' or none to go without one; "
                         "default /camera/image_raw /camera/camera_info /camera/pose)")
     p.add_argument("--detections-topic", default="", help="live external detections (detection_source external)")
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output bag storage (default mcap)")
     p.add_argument("--report", default=None, help="report path (default OUT_BAG.report.jsonl)")
     p.add_argument("--ground-truth", default=None, help="synth-bag ground truth to name in the report header")
     p.add_argument("--vote", default="3/5", metavar="K/N",
                    help="a change is confirmed when K of the last N observations agree (default 3/5)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_replay)
 
 
@@ -186,7 +190,8 @@ def _ros_node(name: str):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    # our own command line is not a ROS one: rclpy would otherwise parse sys.argv (and warn about --remap)
+    rclpy.init(args=[sys.argv[0]], signal_handler_options=SignalHandlerOptions.NO)
     return rclpy.create_node(name)
 
 
@@ -204,6 +209,10 @@ def _play(args: argparse.Namespace) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+    if args.wait > 0 and st.unsubscribed:
+        print(f"objcd play: warning: no subscriber on {', '.join(st.unsubscribed)} after waiting {args.wait:g} s "
+              f"(played anyway; is the node running, on this ROS_DOMAIN_ID, with these topic names?)",
+              file=sys.stderr)
     per = ", ".join(f"{t} {n}" for t, n in sorted(st.per_topic.items()))
     print(f"played {st.published} messages in {st.duration_s:.1f} s ({per})")
     if st.problem:
@@ -217,14 +226,17 @@ def _record(args: argparse.Namespace) -> int:
 
     from .rosio import StopFlag, record
 
+    if bool(args.out) == bool(args.out_opt):
+        raise ValueError("give the output bag folder once: OUT or -o/--out OUT")
+    out = args.out or args.out_opt
     stop = StopFlag()
     node = _ros_node("objcd_record")
     try:
-        counts = record(node, args.out, args.topics, args.storage, args.duration, args.idle, stop,
+        counts = record(node, out, args.topics, args.storage, args.duration, args.idle, stop,
                         args.ready_file, args.idle_topics, args.subscribed_file)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
     per = ", ".join(f"{t} {n}" for t, n in sorted(counts.items())) or "nothing"
-    print(f"recorded {sum(counts.values())} messages to {args.out} ({per})")
+    print(f"recorded {sum(counts.values())} messages to {out} ({per})")
     return 0

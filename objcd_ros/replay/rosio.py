@@ -56,6 +56,7 @@ class PlayStats:
     per_topic: dict = field(default_factory=dict)
     duration_s: float = 0.0
     problem: Optional[str] = None
+    unsubscribed: list = field(default_factory=list)  # (output) topics nobody subscribed to within wait_s
 
 
 def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: Optional[list[str]] = None,
@@ -101,6 +102,7 @@ def play(node, bag: str | Path, rate: float = 1.0, clock: bool = False, topics: 
             if all(p.get_subscription_count() > 0 for p in pubs.values()):
                 break
             spin(timeout_sec=0.05)
+        stats.unsubscribed = sorted(p.topic_name for p in pubs.values() if p.get_subscription_count() == 0)
 
     def tick(ns: int) -> None:
         if clock_pub is not None:

@@ -602,6 +602,7 @@ class ChangeNode(LifecycleNode):
                   "keyframes_rejected": str(self.keyframes_rejected),
                   "keyframes_evicted": str(pipe.store.evicted if pipe else 0),
                   "keyframes_encoded": str(pipe.keyframes_encoded if pipe else 0),
+                  "keyframes_waiting": str(self.queue.priority_len()),
                   "keyframes_memory_mb": f"{(pipe.store.nbytes if pipe else 0) / 2**20:.1f}",
                   "no_image_for_s": silence.rsplit(" for ", 1)[-1][:-2] if silence else "0",
                   "unknown_class_detections": str(pipe.unknown_class_detections if pipe else 0),

@@ -16,14 +16,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "progress bar, periodic safetensors checkpoints; --resume continues "
                                    "exactly from the last checkpoint.")
     p.add_argument("--config", required=True, help="training config YAML (config/train/*.yaml)")
-    p.add_argument("--out", help="run folder (default runs/<config name>)")
+    p.add_argument("-o", "--out", help="run folder (default runs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--init", metavar="WEIGHTS",
                    help="start a new run from exported model weights (e.g. objcd_ros/models/default.safetensors): "
                         "step 0, fresh optimizer; for continuing when the run folder is gone")
     p.add_argument("--steps", type=int, help="override the config's total steps")
     p.add_argument("--threads", type=int, help="override the config's torch threads")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("eval", help="evaluate trained weights on a dataset, per viewpoint set",
@@ -31,18 +31,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "change-mask mIoU, object-level change P/R/F1, latency; writes "
                                    "results.md, results.csv and results.png.")
     p.add_argument("--data", required=True, help="dataset folder in our format")
-    p.add_argument("--weights", required=True,
-                   help="model .safetensors, or a comma list with one file per method")
+    p.add_argument("--weights", default=None,
+                   help="model .safetensors, or a comma list with one file per method (default: the shipped model)")
     p.add_argument("--methods", default="egmnet_dt", help=f"comma list of {METHOD_NAMES} (default egmnet_dt)")
-    p.add_argument("--out", default="eval", help="report folder (default ./eval)")
+    p.add_argument("-o", "--out", default="eval", help="report folder (default ./eval)")
     p.add_argument("--limit", type=int, help="evaluate about this many pairs, spread over the sets")
     p.add_argument("--sets", help="viewpoint sets, e.g. 2,4 (default all)")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", "--override", dest="override", action="extend", nargs="+", default=[],
+                   metavar="KEY=VALUE",
                    help="model config setting for this evaluation (not architecture), e.g. epipolar_norm=box_i")
     p.add_argument("--gt-only", action="store_true",
                    help="only the figures on ground-truth boxes (matching accuracy, mIoU): no detection passes")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("tune", help="choose the inference thresholds on a validation split (k-fold CV)",
@@ -52,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and print the export-model line that ships it. Writes results.md, "
                                    "results.csv and results.json.")
     p.add_argument("--data", required=True, help="validation dataset folder in our format")
-    p.add_argument("--weights", required=True, help="model .safetensors (its .yaml beside it)")
+    p.add_argument("--weights", default=None,
+                   help="model .safetensors, its .yaml beside it (default: the shipped model)")
     p.add_argument("--limit", type=int, help="about this many pairs, spread over the sets (as in objcd eval)")
     p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
     p.add_argument("--score", help="score thresholds, comma list (default 0.3,0.4,0.5,0.6,0.7)")
@@ -60,9 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gamma", help="match thresholds: gamma, or sinkhorn_threshold for dustbin models "
                                    "(default 0.5,0.7,0.9)")
     p.add_argument("--change-threshold", help="change distance thresholds (default 0.05,0.2,0.5)")
-    p.add_argument("--out", default="tune", help="report folder (default ./tune)")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("-o", "--out", default="tune", help="report folder (default ./tune)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_tune)
 
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
@@ -70,11 +72,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "a checkpoint file or a run folder (its latest checkpoint), or re-export "
                                    "an exported model file with other inference settings (--set).")
     p.add_argument("checkpoint", help="checkpoint .safetensors, run folder, or exported model .safetensors")
-    p.add_argument("--out", required=True, help="output folder (e.g. objcd_ros/models/) or .safetensors path")
+    p.add_argument("-o", "--out", required=True, help="output folder (e.g. objcd_ros/models/) or .safetensors path")
     p.add_argument("--name", default="default", help="file stem in the output folder (default 'default')")
     p.add_argument("--calibrate", help="dataset folder to refit the match gate on first (validation split)")
-    p.add_argument("--calibrate-pairs", type=int, default=64)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--calibrate-pairs", type=int, default=64, help="pairs used by --calibrate (default 64)")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                    help=f"an inference setting written into the model file ({', '.join(EXPORT_SETTINGS)})")
     p.set_defaults(func=_export)
 
@@ -118,6 +120,12 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shipped() -> Path:
+    from ..model.shipped import default_weights_path
+
+    return default_weights_path()
+
+
 def _eval(args: argparse.Namespace) -> int:
     import torch
 
@@ -130,7 +138,7 @@ def _eval(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in METHOD_NAMES.split(",")]
     if bad:
         raise ValueError(f"unknown methods {bad}; choose from {METHOD_NAMES}")
-    weights = [Path(w) for w in args.weights.split(",")]
+    weights = [Path(w) for w in (args.weights or str(_shipped())).split(",")]
     for w in weights:
         if not w.is_file():
             raise FileNotFoundError(f"weights file not found: {w}")
@@ -157,7 +165,7 @@ def _tune(args: argparse.Namespace) -> int:
         ("gamma", "--gamma", args.gamma), ("change_threshold", "--change-threshold", args.change_threshold))
         if text is not None}
     torch.set_num_threads(max(1, args.threads))
-    result = tune(Path(args.data), Path(args.weights), grid, args.limit, args.folds, progress=not args.no_progress)
+    result = tune(Path(args.data), Path(args.weights or _shipped()), grid, args.limit, args.folds, progress=not args.no_progress)
     paths = write_report(result, Path(args.out))
     print(summary(result))
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['json']}")
