@@ -91,12 +91,61 @@ def _crop(img: Optional[np.ndarray], box: Optional[list[float]], margin: float =
     return tile
 
 
-def _caption(text: str, width: int, colour=(255, 255, 255)) -> np.ndarray:
+def _placeholder(text: str) -> np.ndarray:
+    """A grey tile saying why there is no image (e.g. no keyframe object for APPEARED)."""
     import cv2
 
-    bar = np.zeros((22, width, 3), np.uint8)
-    cv2.putText(bar, text[: width // 7], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    tile = np.full((TILE, TILE, 3), 64, np.uint8)
+    for i, line in enumerate(_wrap(text, TILE // 7)):
+        cv2.putText(tile, line, (6, TILE // 2 - 8 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (220, 220, 220), 1,
+                    cv2.LINE_AA)
+    return tile
+
+
+def _wrap(text: str, chars: int) -> list[str]:
+    """``text`` in lines of at most ``chars`` characters (words kept whole where they fit)."""
+    import textwrap
+
+    return textwrap.wrap(text, max(8, chars), break_long_words=True) or [""]
+
+
+def _caption(text: str, width: int, colour=(255, 255, 255)) -> np.ndarray:
+    """A title bar with all of ``text``, wrapped onto as many 20 px lines as it needs."""
+    import cv2
+
+    lines = _wrap(text, width // 7)
+    bar = np.zeros((20 * len(lines) + 4, width, 3), np.uint8)
+    for i, line in enumerate(lines):
+        cv2.putText(bar, line, (4, 16 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
     return bar
+
+
+def row_tiles(rec: dict[str, Any], frame: dict[str, Any], key: Optional[np.ndarray], key_mask: Optional[np.ndarray],
+              live: Optional[np.ndarray], live_mask: Optional[np.ndarray]) -> list[np.ndarray]:
+    """The four tiles of one change: keyframe crop, keyframe mask, live crop, live mask.
+
+    An object with no counterpart shows the same region of the other view: a DISAPPEARED
+    object's keyframe box on the live frame (where it was), not the whole frame; an
+    APPEARED object (no keyframe object) gets labelled placeholders, not the whole mask."""
+    kbox, lbox = rec.get("keyframe_box"), frame.get("live_box")
+    if kbox is None and lbox is None:
+        return [_placeholder("no box")] * 4
+    if kbox is None:
+        key_tiles = [_placeholder("no keyframe object"), _placeholder("no keyframe object")]
+    else:
+        key_tiles = [_crop(key, kbox), _crop(key_mask, kbox)]
+    box = lbox if lbox is not None else kbox  # DISAPPEARED: where the keyframe object was
+    live_tiles = [_crop(live, box), _crop(live_mask, box)]
+    if lbox is None:
+        for t in live_tiles:
+            _label(t, "keyframe box")
+    return key_tiles + live_tiles
+
+
+def _label(tile: np.ndarray, text: str) -> None:
+    import cv2
+
+    cv2.putText(tile, text, (4, TILE - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1, cv2.LINE_AA)
 
 
 def _agreeing_frame(rec: dict[str, Any]) -> Optional[dict[str, Any]]:
@@ -123,9 +172,8 @@ def write_contact_sheets(header: dict[str, Any], records: list[dict[str, Any]], 
     rows, files = [], []
     for r in changes:
         f = _agreeing_frame(r) or r["frames"][-1]
-        ns, kns, lbox, kbox = f["stamp_ns"], r.get("keyframe_stamp_ns"), f.get("live_box"), r.get("keyframe_box")
-        tiles = [_crop(keys.get(kns), kbox), _crop(kmask.get(ns), kbox), _crop(live.get(ns), lbox),
-                 _crop(lmask.get(ns), lbox)]
+        ns, kns = f["stamp_ns"], r.get("keyframe_stamp_ns")
+        tiles = row_tiles(r, f, keys.get(kns), kmask.get(ns), live.get(ns), lmask.get(ns))
         row = np.concatenate(tiles, axis=1)
         text = (f"{r['status']} {r['category']} {r['agreements']}/{r['observations']} votes, live {ns / 1e9:.1f} s, "
                 f"{r['id']}")
