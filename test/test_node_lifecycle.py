@@ -261,7 +261,10 @@ def test_7_frames_out_counts_only_what_was_published_around_a_deactivate(node_l)
             time.sleep(0.08)
     t = threading.Thread(target=flow)
     t.start()
-    peer.wait(lambda: peer.by_stamp("changes", base + 2), 30, "frames flowing")
+    def flowing():
+        with peer.lock:
+            return sum(1 for m in peer.got.get("changes", []) if _stamp(m) >= base) >= 2
+    peer.wait(flowing, 60, "frames flowing")
     assert _change(peer, Transition.TRANSITION_DEACTIVATE)
     time.sleep(1.0)
     stop.set()

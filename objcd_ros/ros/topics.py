@@ -76,3 +76,20 @@ def wants_help(argv: List[str]) -> bool:
     """``-h`` / ``--help`` before any ``--ros-args``."""
     user = argv[: argv.index("--ros-args")] if "--ros-args" in argv else argv
     return any(a in ("-h", "--help") for a in user)
+
+
+def parameter_table_md() -> str:
+    """The parameter table of docs/node.md (kept in step by test/test_node_docs.py)."""
+    rows = ["| parameter | type | default | range | run time | what |", "|---|---|---|---|---|---|"]
+    for name, p in P.PARAMS.items():
+        what = p.description.replace("|", "\\|")
+        rows.append(f"| `{name}` | {p.type.__name__} | `{p.default!r}` | {_range_text(p).replace('|', '/')} | "
+                    f"{'yes' if p.runtime else ''} | {what} |")
+    return "\n".join(rows)
+
+
+def topic_table_md() -> str:
+    """The topic table of docs/node.md."""
+    rows = ["| topic | type | what |", "|---|---|---|"]
+    rows += [f"| `{t}` | {typ.replace('|', '/')} | {what} |" for t, typ, what in TOPIC_TABLE]
+    return "\n".join(rows)
