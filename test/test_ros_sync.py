@@ -75,3 +75,26 @@ def test_latest_queue_drops_oldest_and_serves_priority_first():
     q.close()
     assert q.get(5) is None
 
+
+
+def test_keyframe_queue_is_bounded_and_shares_the_worker_with_live_frames():
+    q = LatestQueue(4, priority_max=3)
+    dropped = [d for k in range(5) for d in q.put_priority(f"kf{k}")]
+    assert dropped == ["kf0", "kf1"] and q.priority_dropped == 2 and q.priority_len() == 3
+    q.put("live0")
+    q.put("live1")
+    # both waiting: they alternate, so the keyframe flood does not stop live output
+    assert [q.get(0) for _ in range(6)] == ["kf2", "live0", "kf3", "live1", "kf4", None]
+
+
+def test_first_frames_wait_for_a_grace_stream_then_name_it_unseen():
+    s = StampSynchronizer({"pose": Stream(grace=True)}, 0, 500 * MS, grace_ns=2000 * MS)
+    assert s.add_master(1, "a", 0) == []  # the first frame waits for its first pose
+    (e,) = s.add("pose", 1, "p1", 100 * MS)
+    assert e.companions == {"pose": "p1"} and e.missing == [] and e.unseen == []
+    s2 = StampSynchronizer({"pose": Stream(grace=True)}, 0, 500 * MS, grace_ns=2000 * MS)
+    assert s2.add_master(1, "a", 0) == []
+    (e,) = s2.poll(600 * MS)  # within the grace: waited, then counted missing
+    assert e.missing == ["pose"]
+    (e,) = s2.add_master(2, "b", 2500 * MS)  # after the grace, a never-seen pose is not waited for
+    assert e.missing == [] and e.unseen == ["pose"] and e.complete

@@ -181,7 +181,7 @@ class ChangePipeline:
             kid = keyframe_id or keyframe_id_for(frame)
             digest = content_digest(frame)
             old = self.store.get(kid)
-            if old is not None and old.digest == digest and old.encoded_version == self._version:
+            if old is not None and old.digest == digest:  # (re-encoded on its next use if settings changed)
                 old.reused = True
                 return old
             kf = Keyframe(kid, frame, digest=digest)

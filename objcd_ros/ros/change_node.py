@@ -462,7 +462,6 @@ class ChangeNode(LifecycleNode):
             self.keyframes_rejected += 1
             self.get_logger().warn(f"keyframe skipped: {exc.reason.value}: {exc}")
             return
-        self._note_keyframe_gaps(frame, "keyframe topics")
         res = pipe.add_keyframe(frame)
         if not res.ok:
             self.keyframes_rejected += 1
@@ -470,6 +469,7 @@ class ChangeNode(LifecycleNode):
         elif res.reused:  # e.g. latched keyframes delivered again after re-activation: not encoded again
             self.keyframe_counts["reused"] += 1
         else:
+            self._note_keyframe_gaps(frame, "keyframe topics")
             self.get_logger().info(f"keyframe {res.keyframe_id}: {len(res.object_ids)} objects "
                                    f"({len(pipe.store)} held)")
             self._warn_evictions()
