@@ -23,15 +23,10 @@ pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
 
 from objcd_ros.data.camera import camera_pose  # noqa: E402
 from objcd_ros.pipeline import params as P  # noqa: E402
-from test_change_node import (BIN, BOXES, ENV, KF1_NS, NAMES, T_KF1, Peer, _stamp, dets_msg,  # noqa: E402
+from test_change_node import (BIN, BOXES, ENV, KF1_NS, NAMES, T_KF1, Peer, _stamp, _start, dets_msg,  # noqa: E402
                               image_msg, info_msg, pose_msg, write_map_bag)
 
 NS = "/l"
-
-
-def _start(args, log):
-    return subprocess.Popen([str(BIN / "change_node"), "--ros-args", *args], env=ENV, stdout=log,
-                            stderr=subprocess.STDOUT, text=True)
 
 
 @pytest.fixture(scope="module")
