@@ -54,8 +54,7 @@ def test_live_node_matches_offline_replay(tmp_path):
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + ["--ros-args", "-p", f"map_bag:={info['map']}"]
     for k, v in PARAMS.items():
         node_cmd += ["-p", f"{k}:={_ros_value(v)}"]
-    node_cmd += ["-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r",
-                 "pose:=/camera/pose", "-r", "external_detections:=/camera/detections"]
+    # no remaps: the node's default inputs are the synth bag's /camera/{image_raw,camera_info,pose,detections}
     node = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         end = time.monotonic() + 180  # the recorder must hear every node output before the first frame goes in

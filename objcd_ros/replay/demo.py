@@ -133,12 +133,10 @@ def main(argv: Optional[list[str]] = None) -> int:
         _say(f"Fast DDS profile {profile} (16 MB shared-memory segments for camera images)")
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + [
         "--ros-args", "--params-file", str(ROOT / "config" / "change_node.yaml"),
-        "-p", f"map_bag:={bags['map']}", "-p", f"threads:={a.threads}",
-        "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
+        "-p", f"map_bag:={bags['map']}", "-p", f"threads:={a.threads}",  # the default topics are the bags'
         *extra, *a.node_arg]
     if source == "external":
-        node_cmd += ["-p", "detection_source:=external", "-p", "map_detections_topic:=/map/camera/detections",
-                     "-r", "external_detections:=/camera/detections"]
+        node_cmd += ["-p", "detection_source:=external", "-p", "map_detections_topic:=/map/camera/detections"]
     objcd = _tool("objcd", "objcd_ros.cli")
     out_bag = run / "changes_bag"
     node = rec = None
