@@ -98,7 +98,7 @@ def test_detect_changes_defaults_to_the_shipped_model_keyframe_first(tmp_path):
 
 @pytest.mark.ros
 def test_play_warns_when_nobody_subscribes_and_keeps_its_arguments_from_rclpy(tmp_path):
-    from objcd_ros.data.bag import BagConfig, write_demo_bags
+    from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 
     write_demo_bags(tmp_path / "b", BagConfig(width=96, height=48, live_frames=2, keyframe_spacing=3.0, seed=2))
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(201, 230)), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",

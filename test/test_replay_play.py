@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from objcd_ros.data.bag import BagConfig, write_demo_bags
-from objcd_ros.replay.reader import BagReader
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+from objcd_ros.bags.reader import BagReader
 
 pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
 
@@ -90,7 +90,7 @@ def test_keyframe_topics_are_latched(bags):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image, CameraInfo
 
-    from objcd_ros.replay.rosio import play
+    from objcd_ros.ros.rosio import play
 
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=random.randint(201, 230))

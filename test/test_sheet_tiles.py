@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from objcd_ros.replay.sheets import TILE, _caption, _crop, _placeholder, _wrap, row_tiles
+from objcd_ros.report.sheets import TILE, _caption, _crop, _placeholder, _wrap, row_tiles
 
 
 def _images():
