@@ -125,6 +125,32 @@ def _live(peer, ns, pose=T_KF1, boxes=BOXES, names=NAMES):
     peer.send(ns, image_msg(ns, _live.img), info_msg(ns), pose_msg(ns, pose), dets_msg(ns, boxes, names))
 
 
+class _Flow:
+    """Live frames from ``base`` on every ``period`` s in a thread, until stopped; ``outputs()``
+    counts the /changes received with stamps from ``base`` on."""
+
+    def __init__(self, peer, base: int, period: float) -> None:
+        self.peer, self.base, self.period = peer, base, period
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run)
+        self.thread.start()
+
+    def _run(self) -> None:
+        k = 0
+        while not self.stop.is_set():
+            _live(self.peer, self.base + k)
+            k += 1
+            time.sleep(self.period)
+
+    def outputs(self) -> int:
+        with self.peer.lock:
+            return sum(1 for m in self.peer.got.get("changes", []) if _stamp(m) >= self.base)
+
+    def end(self) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
 def _settled(d) -> bool:
     return int(d["frames_in"]) == int(d["frames_out"]) + int(d["skipped_total"])
 
@@ -245,25 +271,11 @@ def test_7_frames_out_counts_only_what_was_published_around_a_deactivate(node_l)
     from lifecycle_msgs.msg import Transition
 
     peer, proc, tmp = node_l
-    base = 12_000 * 10**9
-    stop = threading.Event()
-
-    def flow():
-        k = 0
-        while not stop.is_set():
-            _live(peer, base + k)
-            k += 1
-            time.sleep(0.08)
-    t = threading.Thread(target=flow)
-    t.start()
-    def flowing():
-        with peer.lock:
-            return sum(1 for m in peer.got.get("changes", []) if _stamp(m) >= base) >= 2
-    peer.wait(flowing, 60, "frames flowing")
+    flow = _Flow(peer, 12_000 * 10**9, 0.08)
+    peer.wait(lambda: flow.outputs() >= 2, 60, "frames flowing")
     assert _change(peer, Transition.TRANSITION_DEACTIVATE)
     time.sleep(1.0)
-    stop.set()
-    t.join()
+    flow.end()
     d = _wait_diag(peer, lambda d: d["state"] == "inactive" and _settled(d), 30, "settled after deactivate")
     time.sleep(1.0)  # anything still on its way has arrived
     with peer.lock:
@@ -302,27 +314,12 @@ def test_9_a_keyframe_flood_shares_the_worker_with_live_frames_and_its_queue_is_
         img[0, 0, 0] = k  # distinct content
         img_pub.publish(image_msg(ns, img, "flood"))
     peer.wait(lambda: int(_diag(peer).get("keyframes_waiting", 0)) > 0, 30, "keyframes waiting")
-    base = 13_000 * 10**9
-    stop = threading.Event()
-
-    def flow():
-        k = 0
-        while not stop.is_set():
-            _live(peer, base + k)
-            k += 1
-            time.sleep(0.3)
-    t = threading.Thread(target=flow)
-    t.start()
-
-    def live_out():
-        with peer.lock:
-            return any(_stamp(m) >= base for m in peer.got.get("changes", []))
+    flow = _Flow(peer, 13_000 * 10**9, 0.3)
     try:
-        peer.wait(live_out, 120, "a live output during the flood")
+        peer.wait(lambda: flow.outputs() >= 1, 120, "a live output during the flood")
         waiting_at_output = int(_diag(peer)["keyframes_waiting"])
     finally:
-        stop.set()
-        t.join()
+        flow.end()
     seen_max = [0]
 
     def drained():
@@ -383,6 +380,18 @@ def test_12_the_shutdown_transition_ends_the_process_with_exit_code_0(node_l):
 
 
 # ------------------------------------------------------------------ signals and --help
+def _answers(peer, srv, name, timeout=180.0):
+    """Call until answered: a response sent before the server matched the new client's reader is lost
+    (a known DDS service race that shows under load), so each try gets 15 s."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return peer.call(srv, name, srv.Request(), 15)
+        except AssertionError:
+            if time.monotonic() > end:
+                raise
+
+
 def test_20_sigterms_end_the_node_with_exit_code_0_every_time(tmp_path):
     from lifecycle_msgs.srv import GetState
 
@@ -398,7 +407,7 @@ def test_20_sigterms_end_the_node_with_exit_code_0_every_time(tmp_path):
                     args += ["-p", "autostart:=false"]
                 procs.append((_start(args, f), f, f"/sig{rnd}{i}", tmp_path / f"s{rnd}{i}.log"))
             for k, (p, f, ns, _) in enumerate(procs):
-                peer.call(GetState, f"{ns}/change_node/get_state", GetState.Request(), 120)  # up and spinning
+                _answers(peer, GetState, f"{ns}/change_node/get_state")  # up and spinning
                 if rnd == 0 and k % 2:
                     peer.wait(lambda ns=ns: peer.diagnostics(ns).get("state") == "active", 120, f"{ns} active")
                 time.sleep(0.1 * k)
@@ -416,7 +425,7 @@ def test_20_sigterms_end_the_node_with_exit_code_0_every_time(tmp_path):
 def test_help_prints_the_usage_and_starts_no_node():
     out = subprocess.run([str(BIN / "change_node"), "--help"], env=ENV, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stderr == ""
-    for name, p in P.PARAMS.items():
-        assert f" {name} " in out.stdout  # every parameter, with its default and range
+    for name, p in P.PARAMS.items():  # every parameter, with its default and range (* = run time)
+        assert f"{'*' if p.runtime else ' '}{name} " in out.stdout, name
     assert "[0.0, 1.0] or -1" in out.stdout and "camera/image_raw" in out.stdout and "/diagnostics" in out.stdout
     assert "[INFO]" not in out.stdout  # rclpy was never initialised: no node, no log
