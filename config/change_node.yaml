@@ -22,6 +22,7 @@ change_node:
     map_pose_topic: /map/camera/pose
     map_detections_topic: ""
     keyframe_capacity: 200
+    keyframe_memory_mb: 2048     # about 1 MiB per 640x360 keyframe + 20 kB per object
     keyframe_max_distance_m: 10.0
     keyframe_max_angle_deg: 45.0
     f_estimation: true
@@ -46,3 +47,4 @@ change_node:
     max_image_pixels: 8294400   # 3840x2160; larger frames are refused (docs/robustness.md)
     max_chunk_bytes: 67108864   # 64 MiB; larger MCAP chunks / messages of map_bag are skipped
     diagnostics_period_s: 1.0
+    no_image_warn_s: 5.0        # 0 = never warn about a silent camera

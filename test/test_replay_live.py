@@ -16,6 +16,8 @@ from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 from objcd_ros.replay.offline import ReplayOptions, replay
 from objcd_ros.report.changes import frames_from_bag
 
+pytestmark = pytest.mark.ros  # skipped when rclpy is missing: test/conftest.py
+
 BIN = Path(sys.executable).parent
 CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=6, detections=True)
 PARAMS = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "gamma": 0.0,
@@ -52,8 +54,7 @@ def test_live_node_matches_offline_replay(tmp_path):
     node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + ["--ros-args", "-p", f"map_bag:={info['map']}"]
     for k, v in PARAMS.items():
         node_cmd += ["-p", f"{k}:={_ros_value(v)}"]
-    node_cmd += ["-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r",
-                 "pose:=/camera/pose", "-r", "external_detections:=/camera/detections"]
+    # no remaps: the node's default inputs are the synth bag's /camera/{image_raw,camera_info,pose,detections}
     node = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         end = time.monotonic() + 180  # the recorder must hear every node output before the first frame goes in

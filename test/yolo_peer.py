@@ -65,7 +65,7 @@ def main(ns: str, start_sec: int) -> None:
                          durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
     pub = node.create_publisher
     kf_img, kf_det = pub(Image, f"{ns}/keyframe/image", latched), pub(Detection2DArray, f"{ns}/keyframe/external_detections", latched)
-    img, det = pub(Image, f"{ns}/image", rel), pub(Detection2DArray, f"{ns}/external_detections", rel)
+    img, det = pub(Image, f"{ns}/camera/image_raw", rel), pub(Detection2DArray, f"{ns}/camera/detections", rel)
     bgr = image()
     kf_ns = (start_sec - 10) * 10**9
     end = time.monotonic() + 90

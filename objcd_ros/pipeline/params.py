@@ -62,7 +62,7 @@ PARAMS: Dict[str, Param] = {
     "score_threshold": _p(float, MODEL_OWN, "detector score threshold (model detections); -1 = the model's own",
                           (0.0, 1.0), runtime=True, model_own=True),
     "max_objects": _p(int, 50, "objects per image kept (highest scores)", (1, 500), runtime=True),
-    "detection_source": _p(str, "model", "model = our detector; external = boxes from external_detections",
+    "detection_source": _p(str, "model", "model = our detector; external = boxes from camera/detections (vision_msgs/Detection2DArray)",
                            choices=("model", "external")),
     "class_map": _p(str, "", "external detections: their class_id -> our category, a .yaml/.json file or "
                              "inline \"2=car,9=traffic_light\"; unmapped ids are dropped and counted; empty = "
@@ -73,7 +73,12 @@ PARAMS: Dict[str, Param] = {
     "map_camera_info_topic": _p(str, "/map/camera/camera_info", "map bag: keyframe CameraInfo topic"),
     "map_pose_topic": _p(str, "/map/camera/pose", "map bag: keyframe PoseStamped topic (T_map_cam)"),
     "map_detections_topic": _p(str, "", "map bag: keyframe Detection2DArray topic (external detections)"),
-    "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first)", (1, 100000)),
+    "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first; also bounded by keyframe_memory_mb)",
+                            (1, 20000)),
+    "keyframe_memory_mb": _p(int, 2048, "memory the held keyframes may use, MiB (image + encoding + F features: "
+                                        "about 1 MiB per 640x360 keyframe + 20 kB per object); the oldest are "
+                                        "dropped beyond it",
+                             (16, 262144)),
     "keyframe_max_distance_m": _p(float, 10.0, "association: max camera distance to a keyframe, m",
                                   (0.0, 100000.0), runtime=True),
     "keyframe_max_angle_deg": _p(float, 45.0, "association: max angle between optical axes, deg", (0.0, 180.0),
@@ -112,7 +117,9 @@ PARAMS: Dict[str, Param] = {
                                              "(counted as image_too_large); default 4K UHD", (1, 1 << 28)),
     "max_chunk_bytes": _p(int, 64 << 20, "bags (map_bag, replay): MCAP chunks and messages larger than this "
                                          "are skipped and reported, not decompressed (bad_chunk)", (1 << 16, 1 << 34)),
-    "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0)),
+    "diagnostics_period_s": _p(float, 1.0, "period of /diagnostics, s", (0.05, 60.0), runtime=True),
+    "no_image_warn_s": _p(float, 5.0, "warn (log + /diagnostics) when active and no image arrived for this long, s; "
+                                      "0 = never", (0.0, 3600.0), runtime=True),
 }
 
 
@@ -203,6 +210,7 @@ def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
     return PipelineConfig(
         class_map=parse_class_map(values.get("class_map", "")),
         detection_source=values["detection_source"], keyframe_capacity=int(values["keyframe_capacity"]),
+        keyframe_max_bytes=int(values["keyframe_memory_mb"]) << 20,
         assoc_max_distance_m=float(values["keyframe_max_distance_m"]),
         assoc_max_angle_deg=float(values["keyframe_max_angle_deg"]), visibility=bool(values["visibility"]),
         near_m=float(values["visibility_near_m"]), far_m=float(values["visibility_far_m"]),
