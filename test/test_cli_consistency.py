@@ -30,9 +30,17 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict:
 def test_every_subcommand_and_every_option_has_help():
     subs, helps = _subparsers(build_parser())
     assert len(subs) >= 14
-    missing = [name for name in subs if not helps.get(name)]
-    for name, sp in subs.items():
-        missing += [f"{name} {a.option_strings or a.dest}" for a in sp._actions if not a.help and a.dest != "help"]
+    missing = []
+
+    def check(prefix: str, subs: dict, helps: dict) -> None:  # nested groups too (objcd import socd, ...)
+        for name, sp in subs.items():
+            if not helps.get(name):
+                missing.append(f"{prefix}{name}")
+            missing.extend(f"{prefix}{name} {a.option_strings or a.dest}" for a in sp._actions
+                           if not a.help and a.dest != "help")
+            check(f"{prefix}{name} ", *_subparsers(sp))
+
+    check("", subs, helps)
     assert missing == []
 
 

@@ -10,7 +10,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="convert another dataset format into ours (socd)",
                        description="Convert annotated pairs of another format into the OBJCD pair format "
                                    "(docs/dataset.md), ready for objcd validate / train / eval.")
-    fmt = p.add_subparsers(dest="format", metavar="FORMAT")
+    fmt = p.add_subparsers(dest="format", metavar="FORMAT", help="the source format")
     s = fmt.add_parser("socd", help="the authors' SOCD / CARLA-OBJCD annotations",
                        description="ROOT/annotations/{split}{viewpoint}.json, images and instmasks/ of the "
                                    "authors' dataset tools (old entry = map keyframe, new entry = live frame).")
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--link", action="store_true", help="symlink the images instead of copying them")
     s.add_argument("--no-estimate-f", action="store_true",
                    help="do not estimate F from the images (SOCD has no poses; objcd train needs F)")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     s.set_defaults(func=_socd)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
