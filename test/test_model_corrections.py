@@ -185,7 +185,8 @@ def test_rotation_homography_prior_disambiguates_a_standing_camera():
     yaw = np.deg2rad(5.0)
     T = np.eye(4)
     T[:3, :3] = [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]
-    from objcd_ros.model.matching import homography_distance, rotation_homography
+    from objcd_ros.geometry.homography import rotation_homography
+    from objcd_ros.model.matching import homography_distance
 
     H = torch.as_tensor(rotation_homography(K, K, T, max_baseline=0.1))
     assert rotation_homography(K, K, np.block([[T[:3, :3], np.ones((3, 1))], [np.zeros((1, 3)), 1]]), 0.1) is None

@@ -98,17 +98,6 @@ def epipolar_distance(F: Tensor, boxes1: Tensor, boxes2: Tensor, norm: str = "bo
     return torch.where((norm2 > 0)[None, :], D, torch.zeros_like(D))
 
 
-def rotation_homography(K0, K1, T_0to1, max_baseline: float = float("inf")):
-    """``H = K1 R K0^-1`` (numpy 3x3) mapping keyframe pixels to live pixels when the
-    camera only rotated; None when the baseline ``|t|`` exceeds ``max_baseline``."""
-    import numpy as np
-
-    T = np.asarray(T_0to1, np.float64)
-    if not np.linalg.norm(T[:3, 3]) <= max_baseline:
-        return None
-    return np.asarray(K1, np.float64) @ T[:3, :3] @ np.linalg.inv(np.asarray(K0, np.float64))
-
-
 def homography_distance(H: Tensor, boxes1: Tensor, boxes2: Tensor, norm: str = "box_j") -> Tensor:
     """(n, m) distance between keyframe box centres moved by H and live box centres,
     normalised per axis by box j's size (``box_j``) or box i's (``box_i``), like D."""

@@ -237,7 +237,7 @@ class OBJCDNet(nn.Module):
         F (3, 3) with ``x_live^T F x_keyframe = 0``; None disables the epipolar term.
         ``H`` (3, 3): the rotation homography keyframe -> live pixels, for the optional
         position prior (pass it when the poses are known and the baseline is small, see
-        ``matching.rotation_homography``); ignored unless ``position_prior: homography``.
+        ``objcd_ros.geometry.homography.rotation_homography``); ignored unless ``position_prior: homography``.
         """
         lv = live_image if isinstance(live_image, EncodedView) else self.encode(live_image)
         kv = keyframe if isinstance(keyframe, EncodedView) else self.encode(keyframe)

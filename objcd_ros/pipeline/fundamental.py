@@ -8,6 +8,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ..geometry import estimate_fundamental, extract_features, fundamental_from_poses, relative_pose
+from ..geometry.homography import rotation_homography
 from .frame import Frame
 
 
@@ -50,15 +51,12 @@ def from_poses(keyframe: Frame, live: Frame) -> Optional[FundamentalChoice]:
 
 
 def rotation_homography_from_poses(keyframe: Frame, live: Frame, max_baseline: float) -> Optional[np.ndarray]:
-    """``H = K_live R K_key^-1`` (keyframe pixels -> live pixels if the camera only rotated),
-    the model's position prior at small baselines; None without both poses and
-    intrinsics or when the baseline exceeds ``max_baseline`` metres."""
+    """``geometry.homography.rotation_homography`` of the pair (keyframe pixels -> live
+    pixels if the camera only rotated), the model's position prior at small baselines;
+    None without both poses and intrinsics or when the baseline exceeds ``max_baseline``."""
     if keyframe.pose is None or live.pose is None or keyframe.K is None or live.K is None:
         return None
-    T = relative_pose(keyframe.pose, live.pose)
-    if not np.linalg.norm(T[:3, 3]) <= max_baseline:
-        return None
-    return np.asarray(live.K, np.float64) @ T[:3, :3] @ np.linalg.inv(np.asarray(keyframe.K, np.float64))
+    return rotation_homography(keyframe.K, live.K, relative_pose(keyframe.pose, live.pose), max_baseline)
 
 
 def keyframe_features(image: np.ndarray, s: EstimationSettings) -> Any:

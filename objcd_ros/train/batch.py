@@ -40,7 +40,7 @@ def training_pair(sample: Any) -> Dict[str, Any]:
     }
     T = getattr(sample, "T_0to1", None)
     if T is not None:  # rotation homography and baseline, for the optional position prior
-        from ..model.matching import rotation_homography
+        from ..geometry.homography import rotation_homography
 
         out["H"] = torch.as_tensor(rotation_homography(sample.K0, sample.K1, T))
         out["baseline"] = float(np.linalg.norm(np.asarray(T, np.float64)[:3, 3]))

@@ -19,7 +19,7 @@ def gate_features(model, samples: Iterable) -> tuple:
     """(cos, log_w, position offset, pos, neg) flattened over the candidate pairs of every sample."""
     from ..geometry import fundamental_from_poses
 
-    from ..model.matching import rotation_homography
+    from ..geometry.homography import rotation_homography
 
     cos_l, lw_l, off_l, pos_l, neg_l = [], [], [], [], []
     k = model.cfg.gate_negatives

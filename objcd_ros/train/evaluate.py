@@ -113,7 +113,7 @@ def _F(s) -> Optional[np.ndarray]:
 
 def _H(s, cfg) -> Optional[np.ndarray]:
     """The rotation homography when the pose is known and the baseline small (position prior)."""
-    from ..model.matching import rotation_homography
+    from ..geometry.homography import rotation_homography
 
     if cfg.position_prior != "homography" or s.T_0to1 is None:
         return None
