@@ -217,24 +217,25 @@ def test_skips_and_runtime_thresholds(model, images):
     bad = p.add_keyframe(_frame(3, img))
     assert not bad.ok and bad.reason == SkipReason.MISSING_DETECTIONS
     before = kf.encoded
+    own, cfg_before = model.settings(), model.cfg.to_dict()
     p.set_thresholds(max_objects=2, change_threshold=0.2)
-    assert model.cfg.change_threshold == 0.2
+    assert (p.settings.max_objects, p.settings.change_threshold) == (2, 0.2)
     out = p.process(_frame(4, img, None, BOXES, NAMES))
     assert kf.encoded is not before and len(out.change.keyframe) == 2 and len(out.change.live) == 2
-    own = dict(p.model_thresholds)  # the model file's values, kept at construction
     p.set_thresholds(max_objects=50, change_threshold=-1.0, gamma=0.7, score_threshold=0.9)
-    assert model.cfg.change_threshold == own["change_threshold"] and model.cfg.gamma == 0.7
-    assert model.detector.rcnn.roi_heads.score_thresh == 0.9
-    p.set_thresholds(gamma=-1.0, score_threshold=-1.0)  # back to the model's own (-1: the parameter default)
-    assert (model.cfg.gamma, model.cfg.score_threshold) == (own["gamma"], own["score_threshold"])
-    assert model.detector.rcnn.roi_heads.score_thresh == own["score_threshold"]
-    model.cfg.gamma = 0.77  # as if the model file said so (objcd tune / export-model --set)
-    q = _pipeline(model)
+    assert p.settings.change_threshold == own.change_threshold  # -1: the model file's own, resolved here
+    assert (p.settings.gamma, p.settings.score_threshold) == (0.7, 0.9)
+    p.set_thresholds(gamma=-1.0, score_threshold=-1.0, method="")  # back to the model's own
+    assert p.settings == own
+    # the model is only read: its config and its detector's limits are as the file says
+    assert model.cfg.to_dict() == cfg_before and model.settings() == own
+    rh = model.detector.rcnn.roi_heads
+    assert (rh.score_thresh, rh.detections_per_img) == (own.score_threshold, own.max_objects)
     from objcd_ros.pipeline import params
 
+    q = _pipeline(model)
     q.set_thresholds(**params.threshold_kwargs(params.defaults()))  # what the node and replay do at configure
-    assert model.cfg.gamma == 0.77 and model.cfg.change_threshold == own["change_threshold"]
-    model.cfg.gamma = own["gamma"]
+    assert q.settings == own
     with pytest.raises(ValueError):
         p.set_thresholds(near_m=90.0)
 
@@ -292,11 +293,45 @@ def test_parameter_file_and_validation(tmp_path):
         params.load_yaml(bad)
 
 
+def test_two_pipelines_on_one_model_keep_their_own_thresholds(model, images):
+    """One model, two pipelines with other thresholds, calls interleaved: each gets its own
+    decisions, and the model's own settings stay the model file's."""
+    from objcd_ros.model.status import ChangeStatus
+
+    _, img = images
+    own = model.settings()
+    a, b = _pipeline(model), _pipeline(model)
+    a.set_thresholds(gamma=0.0, max_objects=2)  # mutual argmax alone decides, two objects
+    b.set_thresholds(gamma=1.0)  # no confidence exceeds 1: nothing is matched
+    for p in (a, b):
+        assert p.add_keyframe(_frame(1, img, None, BOXES, NAMES)).ok
+
+    def run(p):
+        out = p.process(_frame(2, img, None, BOXES, NAMES))
+        assert out.ok
+        return sorted(c.status for c in out.change.changes), len(out.change.live)
+
+    first_a, first_b = run(a), run(b)
+    assert first_a[1] == 2 and first_b[1] == len(BOXES)
+    assert ChangeStatus.APPEARED not in first_a[0]  # the same image: both objects matched
+    assert set(first_b[0]) == {ChangeStatus.APPEARED, ChangeStatus.DISAPPEARED}
+    assert (run(a), run(b)) == (first_a, first_b)  # unaffected by the other's calls
+    # the detector path: score threshold and max objects per pipeline too
+    lo, hi = ChangePipeline(model), ChangePipeline(model)
+    lo.set_thresholds(score_threshold=0.0, max_objects=3)
+    hi.set_thresholds(score_threshold=1.0)
+    for p in (lo, hi):
+        p.add_keyframe(_frame(1, img))
+    n_lo, n_hi = (len(p.process(_frame(2, img)).change.live) for p in (lo, hi))
+    assert n_lo == 3 and n_hi == 0 and len(lo.process(_frame(3, img)).change.live) == 3
+    assert model.settings() == own and ChangePipeline(model).settings == own
+
+
 def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
     from objcd_ros.pipeline import load_model
 
     said = []
-    a = load_model("", warn=said.append, method="enn")
+    a = load_model("", warn=said.append)
     b = load_model("", warn=said.append)
     import objcd_ros.model as M
 
@@ -304,7 +339,9 @@ def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
         assert not a.trained and "UNTRAINED" in said[0] and "seed" in a.source
         sa, sb = a.model.state_dict(), b.model.state_dict()
         assert all(np.array_equal(sa[k].numpy(), sb[k].numpy()) for k in sa)  # seeded: reproducible
-    assert a.model.cfg.method == "enn" and a.model.matcher.method == "enn"
+    p = ChangePipeline(a.model)
+    p.set_thresholds(method="enn")  # a run's method is the pipeline's, never written into the model
+    assert p.settings.method == "enn" and a.model.settings().method == a.model.cfg.method
 
 
 def test_vectorized_visibility_agrees_with_a_dense_ray_sample():

@@ -40,6 +40,15 @@ def _entries(frames):
                           for c in f.changes]) for f in frames}
 
 
+def _label_infos(bag):
+    """(class names, threshold) of every /label_info message in a bag."""
+    from objcd_ros.bags.reader import BagReader
+
+    with BagReader(bag, ["/label_info"]) as r:
+        msgs = [r.deserialize(m) for m in r.messages()]
+    return [([c.class_name for c in m.class_map], round(float(m.threshold), 6)) for m in msgs]
+
+
 def test_live_node_matches_offline_replay(tmp_path):
     info = write_demo_bags(tmp_path / "bags", BagConfig(**CFG))
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(1, 100)), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
@@ -90,6 +99,10 @@ def test_live_node_matches_offline_replay(tmp_path):
     assert set(a) == set(b)
     for ns in sorted(b):
         assert a[ns] == b[ns], f"frame {ns}"
+    # LabelInfo: the node and replay publish the same classes and the same effective score
+    # threshold (the parameter is -1, "the model's own": resolved by the pipeline, never sent as -1)
+    li_live, li_off = _label_infos(rec_bag), _label_infos(tmp_path / "offline")
+    assert li_live == li_off and len(li_off) == 1 and li_off[0][1] >= 0.0
     statuses = {c[0] for _, _, ch in b.values() for c in ch}
     assert len(statuses) >= 2  # a real mix of decisions was compared, not only one status
     gt = json.loads(Path(info["sidecar"]).read_text())

@@ -18,7 +18,7 @@ CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=4, de
 # change_threshold pinned: the floors below were measured at 0.05; the shipped model's own threshold
 # (0.5, chosen by objcd tune for its own detections) flags fewer matched pairs on ground-truth boxes
 EXTERNAL = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "gamma": 0.0,
-            "change_threshold": 0.05}
+            "change_threshold": 0.05, "method": "enn"}
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +40,9 @@ def bags(tmp_path_factory):
 
 def _run(bags, model, out, method="enn", **kw):
     d, _, _ = bags
-    model.cfg.method = model.matcher.method = method
     opts = ReplayOptions(drive=str(d / "drive"), map=str(d / "map"), out=str(out), model=model,
-                         detections_topic="/camera/detections", overrides=dict(EXTERNAL), vote_k=2, vote_n=3, **kw)
+                         detections_topic="/camera/detections", overrides=dict(EXTERNAL, method=method), vote_k=2,
+                         vote_n=3, **kw)
     return replay(opts, progress=False)
 
 
@@ -203,7 +203,6 @@ def test_single_bag_and_sqlite(model, tmp_path):
 
     info = write_demo_bag(tmp_path / "one", BagConfig(**{**CFG, "storage": "sqlite3", "bad_frames": False,
                                                          "live_frames": 3}))
-    model.cfg.method = model.matcher.method = "enn"
     summ = replay(ReplayOptions(drive=str(tmp_path / "one"), out=str(tmp_path / "o"), model=model,
                                 detections_topic="/camera/detections", overrides=dict(EXTERNAL)), progress=False)
     assert list(tmp_path.glob("one/*.db3")) and summ.keyframes == info["keyframes"] >= 2
@@ -217,7 +216,6 @@ def test_keyframes_beyond_capacity_are_counted_as_evicted(model, tmp_path):
 
     info = write_demo_bag(tmp_path / "one", BagConfig(**{**CFG, "bad_frames": False, "live_frames": 2}))
     assert info["keyframes"] >= 3
-    model.cfg.method = model.matcher.method = "enn"
     said = []
     summ = replay(ReplayOptions(drive=str(tmp_path / "one"), out=str(tmp_path / "o"), model=model,
                                 detections_topic="/camera/detections",
@@ -260,7 +258,6 @@ def test_compressed_frame_claiming_a_huge_size_is_a_counted_bad_image(model, tmp
             data = huge_png() if len(lives) == 2 else cv2.imencode(".png", img)[1].tobytes()
             w.write(conns[c.id], t, ts.serialize_cdr(C(header=m.header, format="bgr8; png compressed bgr8",
                                                         data=np.frombuffer(data, np.uint8)), ctype))
-    model.cfg.method = model.matcher.method = "enn"
     summ = replay(ReplayOptions(drive=str(tmp_path / "drive"), out=str(tmp_path / "o"), model=model,
                                 detections_topic="/camera/detections",
                                 overrides={**EXTERNAL, "input_transport": "compressed",

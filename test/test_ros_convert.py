@@ -170,17 +170,13 @@ def test_external_detections_in():
     _bad(pm.detections_from_msg, SkipReason.BAD_DETECTIONS, "finite, positive", msg)
 
 
-def test_result_messages_out():
-    """A real PipelineResult -> every output message, serialized and read back: live
-    header everywhere, image sizes, indices into the detection arrays, no NaN."""
+def _pipeline_result(poses: bool = False):
+    """A real PipelineResult (untrained seeded model, external boxes) and its two images;
+    ``poses``: both frames posed, so F comes from the poses."""
     import torch
-    from rclpy.serialization import deserialize_message, serialize_message
 
-    from objcd_msgs.msg import ObjectChange, ObjectChangeArray
     from objcd_ros.model import ModelConfig, OBJCDNet
     from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, PipelineConfig
-    from sensor_msgs.msg import Image
-    from vision_msgs.msg import Detection2DArray
 
     torch.manual_seed(0)
     cfg = ModelConfig.from_file("config/model_default.yaml")
@@ -190,11 +186,28 @@ def test_result_messages_out():
     img_k = RNG.integers(0, 256, (90, 120, 3), dtype=np.uint8)
     img_l = RNG.integers(0, 256, (100, 160, 3), dtype=np.uint8)
     boxes = np.array([[10, 10, 40, 50], [60, 20, 100, 80]], np.float32)
-    p.add_keyframe(Frame(5_000_000_001, "map_cam", img_k, None, None,
+    K = np.array([[100.0, 0, 60], [0, 100.0, 45], [0, 0, 1]])
+    T_live = np.eye(4)
+    T_live[:3, 3] = [0.5, 0.0, 0.2]
+    pk, pl = (np.eye(4), T_live) if poses else (None, None)
+    p.add_keyframe(Frame(5_000_000_001, "map_cam", img_k, K if poses else None, pk,
                          ExternalDetections(boxes, ["a", "b"], [0.9, 0.8])), "kf-7")
-    res = p.process(Frame(9_000_000_002, "cam", img_l, None, None,
+    res = p.process(Frame(9_000_000_002, "cam", img_l, K if poses else None, pl,
                           ExternalDetections(boxes[:1] + 30, ["a"], [0.7])))
     assert res.ok
+    return res, img_l, img_k
+
+
+def test_result_messages_out():
+    """A real PipelineResult -> every output message, serialized and read back: live
+    header everywhere, image sizes, indices into the detection arrays, no NaN."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from objcd_msgs.msg import ObjectChange, ObjectChangeArray
+    from sensor_msgs.msg import Image
+    from vision_msgs.msg import Detection2DArray
+
+    res, img_l, img_k = _pipeline_result()
     msgs = cv.result_msgs(res, img_l, img_k)
     assert set(msgs) == {"detections", "keyframe_detections", "changes", "change_mask", "keyframe_change_mask",
                          "debug_image"}
@@ -230,3 +243,26 @@ def test_result_messages_out():
     assert len(ch.changes) >= 2
     li = cv.label_info_msg(["a", "b"], cv.header_msg(0, "cam"), 0.5)
     assert [(v.class_id, v.class_name) for v in li.class_map] == [(0, "a"), (1, "b")]
+
+
+@pytest.mark.parametrize("poses", [False, True])
+def test_rclpy_and_rosbags_builds_decode_equal(poses):
+    """Offline replay builds the node's messages as rosbags typestore messages and serializes
+    them with the typestore: rclpy decodes them equal to the node's own rclpy messages
+    (compared decoded: rclpy leaves CDR padding bytes uninitialised)."""
+    from rclpy.serialization import deserialize_message
+
+    from objcd_ros.bags.typestore import typestore
+
+    rb = cv.RosbagsTypes(typestore())
+    res, img_l, img_k = _pipeline_result(poses)
+    a, b = cv.result_msgs(res, img_l, img_k), cv.result_msgs(res, img_l, img_k, types=rb)
+    assert set(a) == set(b) and len(a) == 6
+    if poses:
+        assert res.f_source.name == "POSES" and np.any(res.F)
+    for k in a:
+        assert deserialize_message(rb.serialize(b[k]), type(a[k])) == a[k], k
+    for build in (lambda t: cv.label_info_msg(["a", "b"], cv.header_msg(7, "cam", t), 0.25, t),
+                  lambda t: cv.skip_diagnostics_msg(9_000_000_002, "cam", "bad_image", "truncated", t)):
+        ours = build(cv.RCLPY)
+        assert deserialize_message(rb.serialize(build(rb)), type(ours)) == ours

@@ -12,7 +12,7 @@ from __future__ import annotations
 from .._lazy import lazy_exports
 
 _EXPORTS = {
-    "BACKBONES": "config", "ModelConfig": "config", "METHODS": "matching",
+    "BACKBONES": "config", "ModelConfig": "config", "METHODS": "matching", "InferenceSettings": "settings",
     "GraphMatcher": "matching", "ObjectGraph": "matching", "mutual_matches": "matching",
     "OBJCDNet": "objcdnet", "EncodedView": "objcdnet", "image_to_tensor": "objcdnet",
     "ChangeResult": "result", "Detections": "result", "ObjectChange": "result",

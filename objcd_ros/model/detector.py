@@ -7,9 +7,11 @@ at inference, ground-truth ones in training.
 """
 from __future__ import annotations
 
+import contextlib
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as Fn
@@ -91,15 +93,36 @@ class ObjectDetector(nn.Module):
         self.cfg = cfg
         self.rcnn = build_rcnn(cfg, load_pretrained)
         self.out_channels: int = self.rcnn.backbone.out_channels
+        self._lock = threading.RLock()
 
     def forward(self, images: Sequence[Tensor], targets: Optional[Sequence[Dict[str, Tensor]]] = None,
-                detect: bool = True) -> DetectorPass:
+                detect: bool = True, score_threshold: Optional[float] = None,
+                max_detections: Optional[int] = None) -> DetectorPass:
         """Run the detector on CHW float RGB images in [0, 1].
 
         ``targets`` (training): per image ``boxes`` (N, 4) xyxy pixels and ``labels``
         (N,) 0-based class indices. ``detect=False`` skips RPN and box heads
-        (features only, e.g. when boxes are given at inference).
+        (features only, e.g. when boxes are given at inference). ``score_threshold`` /
+        ``max_detections``: this call's detection limits (None: the config's).
         """
+        with self._limits(score_threshold, max_detections):
+            return self._forward(images, targets, detect)
+
+    @contextlib.contextmanager
+    def _limits(self, score_threshold: Optional[float], max_detections: Optional[int]) -> Iterator[None]:
+        """torchvision's RoIHeads read their limits from attributes: set them for one call
+        (under a lock, so concurrent callers with other limits wait), then the config's again."""
+        rh = self.rcnn.roi_heads
+        with self._lock:
+            rh.score_thresh = self.cfg.score_threshold if score_threshold is None else float(score_threshold)
+            rh.detections_per_img = self.cfg.detections_per_image if max_detections is None else int(max_detections)
+            try:
+                yield
+            finally:
+                rh.score_thresh, rh.detections_per_img = self.cfg.score_threshold, self.cfg.detections_per_image
+
+    def _forward(self, images: Sequence[Tensor], targets: Optional[Sequence[Dict[str, Tensor]]],
+                 detect: bool) -> DetectorPass:
         images = list(images)
         original = [(int(im.shape[-2]), int(im.shape[-1])) for im in images]
         tv_targets = None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Optional, Tuple
+from typing import Any, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -154,56 +154,65 @@ class GraphMatcher(nn.Module):
     def uses_epipolar(self) -> bool:
         return METHODS[self.method][0]
 
-    def epipolar(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor]) -> Tuple[Optional[Tensor], Optional[Tensor]]:
-        """(D, W) for the two graphs, or (None, None) when unused or F is None."""
-        if not self.uses_epipolar or F is None:
+    def epipolar(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor], method: Optional[str] = None,
+                 mu: Optional[Union[float, str]] = None) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+        """(D, W) for the two graphs, or (None, None) when unused or F is None
+        (``method`` / ``mu``: this call's, None = the matcher's own)."""
+        if not METHODS[method or self.method][0] or F is None:
             return None, None
         b1 = g1.boxes.detach().to(torch.float64)
         b2 = g2.boxes.detach().to(torch.float64)
         D = epipolar_distance(torch.as_tensor(F, dtype=torch.float64), b1, b2, self.cfg.epipolar_norm)
-        W = epipolar_weight(D, self.mu)
+        W = epipolar_weight(D, self.mu if mu is None else mu)
         return D.to(g1.node_feat.dtype), W.to(g1.node_feat.dtype)
 
     def _norm(self, x: Tensor) -> Tensor:
         return nn.functional.normalize(x, dim=1) if self.feature_norm == "l2" and x.shape[0] else x
 
-    def log_weight(self, D: Optional[Tensor], W: Optional[Tensor]) -> Optional[Tensor]:
+    def log_weight(self, D: Optional[Tensor], W: Optional[Tensor],
+                   mu: Optional[Union[float, str]] = None) -> Optional[Tensor]:
         """log W, computed from D (no underflow) when mu is a number."""
+        mu = self.mu if mu is None else mu
         if D is None:
             return None
-        if isinstance(self.mu, str):
+        if isinstance(mu, str):
             return torch.log(W.clamp_min(1e-30)).clamp_min(LOG_W_FLOOR)
-        return (-(D ** 2) / (2.0 * float(self.mu) ** 2)).clamp_min(LOG_W_FLOOR)
+        return (-(D ** 2) / (2.0 * float(mu) ** 2)).clamp_min(LOG_W_FLOOR)
 
-    def position_log_weight(self, g1: ObjectGraph, g2: ObjectGraph, H: Optional[Tensor]) -> Optional[Tensor]:
+    def position_log_weight(self, g1: ObjectGraph, g2: ObjectGraph, H: Optional[Tensor],
+                            mu: Optional[Union[float, str]] = None) -> Optional[Tensor]:
         """log W^H = -D_H^2 / 2 mu^2 of the rotation-homography prior, or None (off / no H)."""
         if H is None or self.cfg.position_prior != "homography" or g1.num_nodes == 0 or g2.num_nodes == 0:
             return None
-        mu = 2.0 if isinstance(self.mu, str) else float(self.mu)
+        mu = self.mu if mu is None else mu
+        mu = 2.0 if isinstance(mu, str) else float(mu)
         Dh = homography_distance(torch.as_tensor(H, dtype=torch.float64), g1.boxes.detach().double(),
                                  g2.boxes.detach().double(), self.cfg.epipolar_norm)
         return (-(Dh ** 2) / (2.0 * mu * mu)).clamp_min(LOG_W_FLOOR).to(g1.node_feat.dtype)
 
     def gate_logits(self, g1: ObjectGraph, g2: ObjectGraph, D: Optional[Tensor], W: Optional[Tensor],
-                    log_wh: Optional[Tensor] = None) -> Tensor:
+                    log_wh: Optional[Tensor] = None, mu: Optional[Union[float, str]] = None) -> Tensor:
         a1 = g1.node_feat if g1.appearance is None else g1.appearance
         a2 = g2.node_feat if g2.appearance is None else g2.appearance
         if a1.shape[0] == 0 or a2.shape[0] == 0:
             return a1.new_zeros((a1.shape[0], a2.shape[0])) + 0.0 * self.gate.b
         cos = nn.functional.normalize(a1, dim=1) @ nn.functional.normalize(a2, dim=1).t()
-        return self.gate.logits(cos, self.log_weight(D, W), log_wh)
+        return self.gate.logits(cos, self.log_weight(D, W, mu), log_wh)
 
     def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None,
-                H: Optional[Tensor] = None) -> MatchOutput:
-        """``H``: rotation homography keyframe -> live (small baselines, ``position_prior``)."""
-        D, W = self.epipolar(g1, g2, F)
-        log_wh = self.position_log_weight(g1, g2, H)
+                H: Optional[Tensor] = None, method: Optional[str] = None,
+                mu: Optional[Union[float, str]] = None) -> MatchOutput:
+        """``H``: rotation homography keyframe -> live (small baselines, ``position_prior``);
+        ``method`` / ``mu``: this call's (None: the matcher's own, from its config)."""
+        method = method or self.method
+        D, W = self.epipolar(g1, g2, F, method, mu)
+        log_wh = self.position_log_weight(g1, g2, H, mu)
         Wn = W
         if log_wh is not None:  # position prior: (W^H) ** w_p with a learned weight w_p
             wh = torch.exp(self.position_weight.clamp_min(0.0) * log_wh)
             Wn = wh if W is None else W * wh
         Mp = node_affinity(self._norm(g1.node_feat), self._norm(g2.node_feat), Wn)
-        if METHODS[self.method][1]:
+        if METHODS[method][1]:
             Me = self.edge_affinity(self._norm(g1.edge_feat), self._norm(g2.edge_feat))
             if self.edge_balance and Me.numel():
                 # each node pair (i, a) collects deg(i) * deg(a) edge terms but one node term:
@@ -213,7 +222,7 @@ class GraphMatcher(nn.Module):
         else:
             v = Mp
         S = _max_normalize(v)
-        z = self.gate_logits(g1, g2, D, W, log_wh)
+        z = self.gate_logits(g1, g2, D, W, log_wh, mu)
         out = MatchOutput(S=S, D=D, W=W, gate_logits=z, P=torch.sigmoid(z))
         if self.normalization == "sinkhorn_dustbin":
             out.log_assignment = log_sinkhorn_dustbin(z + self.dustbin_s_weight * S, self.bin_score,

@@ -24,8 +24,9 @@ from .graphs import build_graph
 from .gate import gate_loss, gate_targets
 from .losses import contrastive_loss, dustbin_matching_loss, graph_matching_loss
 from .masks import paste_masks
-from .matching import GraphMatcher, MatchOutput, ObjectGraph, match_confidence, mutual_matches
+from .matching import GraphMatcher, MatchOutput, ObjectGraph, match_confidence, method_graph_kind, mutual_matches
 from .result import ChangeResult, Detections, ObjectChange
+from .settings import InferenceSettings
 from .status import ChangeStatus
 
 ImageLike = Union[np.ndarray, Tensor]
@@ -81,7 +82,7 @@ class OBJCDNet(nn.Module):
 
     # ------------------------------------------------------------------ shared
     def _encode(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
-                scores: Tensor, backbone_grad: float = 1.0) -> EncodedView:
+                scores: Tensor, backbone_grad: float = 1.0, graph_kind: Optional[str] = None) -> EncodedView:
         boxes = boxes.float().reshape(-1, 4)
         H, W = dpass.original_sizes[index]
         O = _scale_grad(self.detector.roi_features(dpass, index, boxes), backbone_grad)
@@ -93,7 +94,7 @@ class OBJCDNet(nn.Module):
             alpha, attended = self.attention(O)
         centres = (boxes[:, :2] + boxes[:, 2:]) * 0.5
         node_feat = torch.cat([attended, centres / boxes.new_tensor([W, H])], 1)  # normalised coordinates
-        und, directed = build_graph(centres.detach().cpu().numpy(), self.cfg.graph_kind)  # pixel Delaunay
+        und, directed = build_graph(centres.detach().cpu().numpy(), graph_kind or self.cfg.graph_kind)
         und_t = torch.as_tensor(und, device=boxes.device)
         union = torch.cat([torch.minimum(boxes[und_t[:, 0], :2], boxes[und_t[:, 1], :2]),
                            torch.maximum(boxes[und_t[:, 0], 2:], boxes[und_t[:, 1], 2:])], 1)
@@ -211,12 +212,20 @@ class OBJCDNet(nn.Module):
         finally:
             self.train(was)
 
+    def settings(self) -> InferenceSettings:
+        """The model file's own inference settings (what ``settings=None`` means)."""
+        return InferenceSettings.of(self.cfg)
+
     def encode(self, image: ImageLike, boxes: Optional[np.ndarray] = None, labels: Optional[np.ndarray] = None,
-               scores: Optional[np.ndarray] = None) -> EncodedView:
-        """Detect (or take the given ``boxes``, (N, 4) xyxy pixels) and encode one image."""
+               scores: Optional[np.ndarray] = None, settings: Optional[InferenceSettings] = None) -> EncodedView:
+        """Detect (or take the given ``boxes``, (N, 4) xyxy pixels) and encode one image;
+        ``settings`` (None: the model's own) give the detector's score threshold and max objects and,
+        through the matching method, the kind of object graph."""
+        opts = settings or self.settings()
         with self._eval():
             x = image_to_tensor(image)
-            dpass = self.detector([x], detect=boxes is None)
+            dpass = self.detector([x], detect=boxes is None, score_threshold=opts.score_threshold,
+                                  max_detections=opts.max_objects)
             if boxes is None:
                 d = dpass.detections[0]
                 b, l, s = d["boxes"], d["labels"], d["scores"]
@@ -228,30 +237,33 @@ class OBJCDNet(nn.Module):
                     raise ValueError(f"{len(b)} boxes but {len(l)} labels and {len(s)} scores")
                 if len(l) and (l.min() < 0 or l.max() >= len(self.cfg.classes)):
                     raise ValueError(f"labels must index the {len(self.cfg.classes)} classes")
-            return self._encode(dpass, 0, b, l, s)
+            return self._encode(dpass, 0, b, l, s, graph_kind=method_graph_kind(opts.method))
 
     def infer(self, live_image: Union[ImageLike, EncodedView], keyframe: Union[ImageLike, EncodedView],
-              F: Optional[np.ndarray], H: Optional[np.ndarray] = None) -> ChangeResult:
+              F: Optional[np.ndarray], H: Optional[np.ndarray] = None,
+              settings: Optional[InferenceSettings] = None) -> ChangeResult:
         """Changes between a live frame and a map keyframe (image or its ``encode`` result).
 
         F (3, 3) with ``x_live^T F x_keyframe = 0``; None disables the epipolar term.
         ``H`` (3, 3): the rotation homography keyframe -> live pixels, for the optional
         position prior (pass it when the poses are known and the baseline is small, see
         ``objcd_ros.geometry.homography.rotation_homography``); ignored unless ``position_prior: homography``.
+        ``settings`` (None: the model's own): thresholds and matching method of this call.
         """
-        lv = live_image if isinstance(live_image, EncodedView) else self.encode(live_image)
-        kv = keyframe if isinstance(keyframe, EncodedView) else self.encode(keyframe)
+        s = settings or self.settings()
+        lv = live_image if isinstance(live_image, EncodedView) else self.encode(live_image, settings=s)
+        kv = keyframe if isinstance(keyframe, EncodedView) else self.encode(keyframe, settings=s)
         with self._eval():
-            return self._compare(kv, lv, F, H)
+            return self._compare(kv, lv, F, H, s)
 
     def _compare(self, kv: EncodedView, lv: EncodedView, F: Optional[np.ndarray],
-                 H: Optional[np.ndarray] = None) -> ChangeResult:
+                 H: Optional[np.ndarray], s: InferenceSettings) -> ChangeResult:
         Ft = None if F is None else torch.as_tensor(np.asarray(F, np.float64))
         Ht = None if H is None else torch.as_tensor(np.asarray(H, np.float64))
-        out = self.matcher(kv.graph, lv.graph, Ft, Ht)
-        pairs, conf = self._match(out)
+        out = self.matcher(kv.graph, lv.graph, Ft, Ht, method=s.method, mu=s.mu)
+        pairs, conf = self._match(out, s)
         ch = self.change_net(kv.O[pairs[:, 0]], lv.O[pairs[:, 1]])
-        changed = ch.distance > self.cfg.change_threshold
+        changed = ch.distance > s.change_threshold
         kd, ld = kv.detections(self.cfg.classes), lv.detections(self.cfg.classes)
         live_mask, key_mask = self._masks(kv, lv, pairs, changed, ch)
         return ChangeResult(
@@ -259,15 +271,15 @@ class OBJCDNet(nn.Module):
             match_confidence=conf.cpu().numpy().astype(np.float32),
             distances=ch.distance.cpu().numpy().astype(np.float32),
             changes=self._changes(kd, ld, pairs, conf, ch.distance, changed), live_mask=live_mask,
-            keyframe_mask=key_mask, method=self.cfg.method,
+            keyframe_mask=key_mask, method=s.method,
             extras={} if out.P is None else {"P": out.P.detach().cpu().numpy()})
 
-    def _match(self, out: MatchOutput) -> Tuple[Tensor, Tensor]:
+    def _match(self, out: MatchOutput, s: InferenceSettings) -> Tuple[Tensor, Tensor]:
         """Mutual-argmax pairs on S whose confidence clears the threshold, and that confidence."""
         cfg = self.cfg
         if cfg.normalization == "sinkhorn_dustbin":  # S is already an assignment probability
-            return mutual_matches(out.S, cfg.sinkhorn_threshold)
-        return mutual_matches(out.S, cfg.gamma, match_confidence(out.S, cfg.confidence, cfg.tau, out.P))
+            return mutual_matches(out.S, s.sinkhorn_threshold)
+        return mutual_matches(out.S, s.gamma, match_confidence(out.S, cfg.confidence, cfg.tau, out.P))
 
     @staticmethod
     def _changes(kd: Detections, ld: Detections, pairs: Tensor, conf: Tensor, dist: Tensor,

@@ -17,7 +17,7 @@
 - ``core``: ``ChangePipeline``, ``PipelineConfig``, ``PipelineResult``;
 - ``params``: the node's parameters as data (``PARAMS``, ``validate``, ``load_yaml``,
   ``pipeline_config``, ``threshold_kwargs``) so replay reads config/change_node.yaml alike;
-- ``model_loading``: ``load_model(path, config, device, method)`` -> ``LoadedModel``;
+- ``model_loading``: ``load_model(path, config, device)`` -> ``LoadedModel``;
 - ``messages``: ROS messages (rclpy or rosbags objects, duck-typed) -> ``Frame``;
 - ``map_bag``: ``read_keyframes`` (map keyframes from a rosbag2 bag, with rosbags);
 - ``debug``: ``render_debug`` (the rgb8 side-by-side view).

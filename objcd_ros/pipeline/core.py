@@ -6,10 +6,12 @@ the images with the keyframe's cached features, running concurrently with the
 live ``encode``), ``encode`` (the live detector, or the external boxes),
 ``match`` (EGMNet + change net against the keyframe's cached encoding),
 ``visibility`` (DISAPPEARED -> OUT_OF_VIEW with poses), ``total``.
-Thread-safe: one ``process`` / ``add_keyframe`` / ``set_thresholds`` at a time.
+Thread-safe: one ``process`` / ``add_keyframe`` / ``set_thresholds`` at a time. The model is
+only read: thresholds and method travel with each call (``settings``), so pipelines may share one.
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -102,9 +104,19 @@ class ChangePipeline:
         self._version = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="objcd-fest")
         self.unknown_class_detections = 0  # external detections (live + new keyframes) of a class the model lacks
-        cfg = model.cfg  # the model file's own thresholds: what a negative value in set_thresholds restores
-        self.model_thresholds = {"gamma": float(cfg.gamma), "change_threshold": float(cfg.change_threshold),
-                                 "score_threshold": float(cfg.score_threshold)}
+        self.settings = model.settings()  # effective inference settings; the model's own until set_thresholds
+        self._evict_warned = False
+
+    def eviction_warning(self) -> Optional[str]:
+        """Once per pipeline, after its first eviction: the warning that keyframe_capacity is
+        reached (None before that and after it was given)."""
+        with self._lock:
+            if not self.store.evicted or self._evict_warned:
+                return None
+            self._evict_warned = True
+            return (f"keyframe_capacity {self.store.capacity} reached: the oldest keyframes are evicted and "
+                    f"live frames cannot use them (counted in keyframes_evicted; raise keyframe_capacity to "
+                    f"keep them all)")
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -113,42 +125,37 @@ class ChangePipeline:
     # ------------------------------------------------------------------ settings
     def set_thresholds(self, *, gamma: Optional[float] = None, change_threshold: Optional[float] = None,
                        mu: Optional[Union[float, str]] = None, score_threshold: Optional[float] = None,
-                       max_objects: Optional[int] = None, assoc_max_distance_m: Optional[float] = None,
-                       assoc_max_angle_deg: Optional[float] = None, near_m: Optional[float] = None,
-                       far_m: Optional[float] = None) -> None:
-        """Run-time changes. Detection settings (score threshold, max objects) make the
-        keyframes be re-encoded on their next use. A negative gamma, change_threshold or
-        score_threshold means the model file's own value (``model_thresholds``)."""
-        own = self.model_thresholds
-        gamma = own["gamma"] if gamma is not None and gamma < 0 else gamma
-        change_threshold = own["change_threshold"] if change_threshold is not None and change_threshold < 0 \
-            else change_threshold
-        score_threshold = own["score_threshold"] if score_threshold is not None and score_threshold < 0 \
-            else score_threshold
+                       max_objects: Optional[int] = None, method: Optional[str] = None,
+                       assoc_max_distance_m: Optional[float] = None, assoc_max_angle_deg: Optional[float] = None,
+                       near_m: Optional[float] = None, far_m: Optional[float] = None) -> None:
+        """Run-time changes (None: unchanged). A negative gamma, change_threshold or
+        score_threshold, or an empty method, means the model file's own value: resolved here,
+        once; ``settings`` holds the effective values. The model itself is never changed.
+        Detection settings (score threshold, max objects, method) make the keyframes be
+        re-encoded on their next use."""
+        own = self.model.settings()
+        new = {"gamma": gamma, "change_threshold": change_threshold, "score_threshold": score_threshold}
+        new = {k: (getattr(own, k) if float(v) < 0 else float(v)) for k, v in new.items() if v is not None}
+        if method is not None:
+            new["method"] = method or own.method
+        if mu is not None:
+            new["mu"] = mu
+        if max_objects is not None:
+            new["max_objects"] = int(max_objects)
+        near = self.config.near_m if near_m is None else float(near_m)
+        far = self.config.far_m if far_m is None else float(far_m)
+        if not 0 < near < far:
+            raise ValueError(f"visibility limits need 0 < near < far, got {near}, {far}")
         with self._lock:
-            m = self.model
-            if gamma is not None:
-                m.cfg.gamma = float(gamma)
-            if change_threshold is not None:
-                m.cfg.change_threshold = float(change_threshold)
-            if mu is not None:
-                m.cfg.mu = mu
-                m.matcher.mu = mu
-            rh = m.detector.rcnn.roi_heads
-            if score_threshold is not None and float(score_threshold) != m.cfg.score_threshold:
-                m.cfg.score_threshold = rh.score_thresh = float(score_threshold)
+            settings = dataclasses.replace(self.settings, **new)  # validated
+            detection = ("score_threshold", "max_objects", "method")
+            if any(getattr(settings, k) != getattr(self.settings, k) for k in detection):
                 self._version += 1
-            if max_objects is not None and int(max_objects) != m.cfg.detections_per_image:
-                m.cfg.detections_per_image = rh.detections_per_img = int(max_objects)
-                self._version += 1
+            self.settings = settings
             if assoc_max_distance_m is not None:
                 self.config.assoc_max_distance_m = self.store.max_distance_m = float(assoc_max_distance_m)
             if assoc_max_angle_deg is not None:
                 self.config.assoc_max_angle_deg = self.store.max_angle_deg = float(assoc_max_angle_deg)
-            near = self.config.near_m if near_m is None else float(near_m)
-            far = self.config.far_m if far_m is None else float(far_m)
-            if not 0 < near < far:
-                raise ValueError(f"visibility limits need 0 < near < far, got {near}, {far}")
             self.config.near_m, self.config.far_m = near, far
 
     # ------------------------------------------------------------------ encoding
@@ -162,13 +169,14 @@ class ChangePipeline:
             dets = frame.detections
             if dets is None:
                 raise LookupError("detection source is 'external' but the frame has no detections")
-            dets = dets.top(self.model.cfg.detections_per_image)
+            dets = dets.top(self.settings.max_objects)
             classes = self.model.cfg.classes
             labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)
             if count_unknown:
                 self.unknown_class_detections += sum(1 for n in dets.class_names if n not in classes)
-            return self.model.encode(frame.image, dets.boxes, labels, dets.scores), list(dets.class_names)
-        return self.model.encode(frame.image), None
+            return (self.model.encode(frame.image, dets.boxes, labels, dets.scores, settings=self.settings),
+                    list(dets.class_names))
+        return self.model.encode(frame.image, settings=self.settings), None
 
     def add_keyframe(self, frame: Frame, keyframe_id: Optional[str] = None) -> Union[Keyframe, Skip]:
         """Encode and store a map keyframe (replacing one with the same id)."""
@@ -254,7 +262,7 @@ class ChangePipeline:
             H = None  # the model's position prior (beyond the paper), for small baselines with known poses
             if getattr(self.model.cfg, "position_prior", "none") == "homography":
                 H = rotation_homography_from_poses(kf.frame, frame, self.model.cfg.homography_max_baseline)
-            result = self.model.infer(live_view, kf.encoded, fchoice.F, H)
+            result = self.model.infer(live_view, kf.encoded, fchoice.F, H, settings=self.settings)
         except (ValueError, RuntimeError) as exc:
             return Skip(frame.stamp_ns, frame.frame_id, SkipReason.MODEL_ERROR, str(exc))
         timings["match"] = _ms(t0)

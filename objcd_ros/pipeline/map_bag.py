@@ -7,17 +7,15 @@ the tolerance); an empty topic name means "not used".
 """
 from __future__ import annotations
 
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Union
 
 from .frame import Frame
 from .messages import frame_from_msgs, stamp_ns
-from .skip import InputError
-
-
-def _nearest(items: List[Tuple[int, Any]], stamp: int, tol: int) -> Optional[Any]:
-    best = min(items, key=lambda it: abs(it[0] - stamp), default=None)
-    return None if best is None or abs(best[0] - stamp) > tol else best[1]
+from .skip import InputError, Skip
+from .stamps import StampIndex
 
 
 def read_keyframes(path: str, image_topic: str, camera_info_topic: str = "", pose_topic: str = "",
@@ -40,9 +38,41 @@ def read_keyframes(path: str, image_topic: str, camera_info_topic: str = "", pos
         for conn, _t, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
             msgs[by_topic[conn.topic]].append((stamp_ns(msg.header), msg))
+    index = {k: StampIndex(msgs[k], tolerance_ns) for k in ("info", "pose", "dets")}
     for ns, img in sorted(msgs["image"], key=lambda it: it[0]):
-        comp = {k: _nearest(msgs[k], ns, tolerance_ns) if topics[k] else None for k in ("info", "pose", "dets")}
+        comp = {k: index[k].find(ns) if topics[k] else None for k in ("info", "pose", "dets")}
         try:
             yield frame_from_msgs(img, comp["info"], comp["pose"], comp["dets"]), None
         except InputError as exc:
             yield None, exc
+
+
+@dataclass
+class KeyframeLoad:
+    """What loading a run of map keyframes gave: loaded, skipped by reason, evicted."""
+
+    loaded: int = 0
+    skipped: Counter = field(default_factory=Counter)  # SkipReason value -> count
+    evicted: int = 0  # of the pipeline's keyframes, dropped (oldest first) beyond its capacity
+
+
+def load_keyframes(pipe: Any, keyframes: Iterable[Union[Frame, InputError, Skip]],
+                   warn: Callable[[str], None], warn_skips: bool = True) -> KeyframeLoad:
+    """Add map keyframes to ``pipe`` (the node and replay alike): each item a ``Frame``, or
+    the ``InputError`` / ``Skip`` that a keyframe could not become. Every skip is counted
+    (and ``warn``-ed with ``warn_skips``); reaching the keyframe capacity is warned once."""
+    out = KeyframeLoad()
+    for item in keyframes:
+        res = pipe.add_keyframe(item) if isinstance(item, Frame) else item
+        if isinstance(res, (InputError, Skip)):
+            out.skipped[res.reason.value] += 1
+            detail = res.detail if isinstance(res, Skip) else str(res)
+            if warn_skips:
+                warn(f"keyframe skipped: {res.reason.value}: {detail}")
+            continue
+        out.loaded += 1
+        text = pipe.eviction_warning()
+        if text:
+            warn(text)
+    out.evicted = pipe.store.evicted
+    return out

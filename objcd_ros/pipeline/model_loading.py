@@ -26,11 +26,12 @@ def default_config_path() -> Path:
     return Path(get_package_share_directory("objcd_ros")) / "config" / "model_default.yaml"
 
 
-def load_model(path: str = "", config: str = "", device: str = "cpu", method: str = "",
+def load_model(path: str = "", config: str = "", device: str = "cpu",
                warn: Callable[[str], None] = print) -> LoadedModel:
     """``path`` empty: ``objcd_ros.model.load_default()`` when the package ships one, else
     a model built from the default config with ``torch.manual_seed(SEED)`` (``warn`` says
-    so loudly). ``method`` (non-empty) replaces the model's matching method."""
+    so loudly). The model is returned as its file says (a matching method or thresholds
+    of a run go to ``ChangePipeline.set_thresholds``, never into the model)."""
     import torch
 
     from .. import model as M
@@ -55,9 +56,5 @@ def load_model(path: str = "", config: str = "", device: str = "cpu", method: st
             loaded = LoadedModel(model, f"UNTRAINED model from {cfg_path} (seed {SEED})", False)
             warn(f"no shipped model exists yet: running an UNTRAINED model built from {cfg_path} with seed "
                  f"{SEED}; its detections and changes are meaningless (wiring only). Set model_path.")
-    if method:
-        m = loaded.model
-        m.cfg.method = method
-        m.matcher.method = method
     loaded.model.to(device).eval()
     return loaded

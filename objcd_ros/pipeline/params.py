@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
+from ..model.config import METHODS
 from .core import PipelineConfig
 from .fundamental import EstimationSettings
 
-METHODS = ("nn", "enn", "gmn", "egmnet_fc", "egmnet_dt")
 Number = Union[int, float]
 
 
@@ -52,7 +52,7 @@ PARAMS: Dict[str, Param] = {
     "device": _p(str, "cpu", "torch device: cpu, cuda or cuda:N (cuda untested: no GPU here)",
                  pattern=r"cpu|cuda(:\d+)?"),
     "method": _p(str, "", "matching method nn | enn | gmn | egmnet_fc | egmnet_dt (hyphens accepted); "
-                          "empty = the model's own", choices=("",) + METHODS),
+                          "empty = the model's own", choices=("",) + tuple(METHODS)),
     "gamma": _p(float, MODEL_OWN, "matching confidence threshold (matched when confidence > gamma); "
                                   "-1 = the model's own", (0.0, 1.0), runtime=True, model_own=True),
     "change_threshold": _p(float, MODEL_OWN, "change distance above which a matched pair is CHANGED; "
@@ -191,9 +191,10 @@ def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
 
 
 def threshold_kwargs(values: Mapping[str, Any]) -> Dict[str, Any]:
-    """``ChangePipeline.set_thresholds`` keywords of the run-time parameters present in ``values``."""
+    """``ChangePipeline.set_thresholds`` keywords of the parameters present in ``values``
+    (MODEL_OWN and an empty method are passed on: the pipeline resolves them)."""
     names = {"gamma": "gamma", "change_threshold": "change_threshold", "score_threshold": "score_threshold",
-             "max_objects": "max_objects", "keyframe_max_distance_m": "assoc_max_distance_m",
+             "max_objects": "max_objects", "method": "method", "keyframe_max_distance_m": "assoc_max_distance_m",
              "keyframe_max_angle_deg": "assoc_max_angle_deg", "visibility_near_m": "near_m",
              "visibility_far_m": "far_m"}
     out = {names[k]: v for k, v in values.items() if k in names}

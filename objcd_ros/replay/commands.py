@@ -182,28 +182,14 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ros_node(name: str):
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    return rclpy.create_node(name)
-
-
 def _play(args: argparse.Namespace) -> int:
-    import rclpy
-
-    from ..ros.rosio import StopFlag, parse_remaps, play
+    from ..ros.rosio import StopFlag, parse_remaps, play, ros_node
 
     remap = parse_remaps(args.remap)
     stop = StopFlag()
-    node = _ros_node("objcd_play")
-    try:
+    with ros_node("objcd_play") as node:
         st = play(node, args.bag, rate=args.rate, clock=args.clock, topics=args.topics, remap=remap,
                   latch=args.latch, wait_s=args.wait, hold_s=args.hold, should_stop=stop)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     per = ", ".join(f"{t} {n}" for t, n in sorted(st.per_topic.items()))
     print(f"played {st.published} messages in {st.duration_s:.1f} s ({per})")
     if st.problem:
@@ -213,18 +199,12 @@ def _play(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    import rclpy
-
-    from ..ros.rosio import StopFlag, record
+    from ..ros.rosio import StopFlag, record, ros_node
 
     stop = StopFlag()
-    node = _ros_node("objcd_record")
-    try:
+    with ros_node("objcd_record") as node:
         counts = record(node, args.out, args.topics, args.storage, args.duration, args.idle, stop,
                         args.ready_file, args.idle_topics, args.subscribed_file)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     per = ", ".join(f"{t} {n}" for t, n in sorted(counts.items())) or "nothing"
     print(f"recorded {sum(counts.values())} messages to {args.out} ({per})")
     return 0

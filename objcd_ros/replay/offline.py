@@ -4,9 +4,10 @@ Keyframes come from the map bag (or the drive bag itself), live frames from the 
 bag's image / camera_info / pose (/ external detections) topics, paired by header
 stamp like the node (exact, or nearest within ``sync_tolerance_s``). Frames become
 ``Frame``s with ``objcd_ros.pipeline.messages``, run through ``ChangePipeline.process``,
-and the node's output messages (built by the same converters, serialized with
-``rclpy.serialization``) are written with the live image's stamp as bag time into an
-MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
+and the node's output messages (built by the node's converters, ``ros.convert``, as
+rosbags typestore messages and serialized with that typestore: no rclpy and no ROS
+message package is imported) are written with the live image's stamp as bag time into
+an MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
 no result is counted by reason and recorded as a ``/diagnostics`` message with its
 stamp, so ``frames read = processed + skipped`` and the bag accounts for every one.
 A damaged input bag is read as far as it can be; the images of an MCAP chunk that
@@ -16,7 +17,6 @@ the change report (JSON Lines, see ``report``).
 """
 from __future__ import annotations
 
-import bisect
 import sys
 import time
 from collections import Counter
@@ -27,6 +27,7 @@ from typing import Any, Callable, Dict, List, Optional
 import numpy as np
 
 from ..bags.reader import BagReader, LostMessage
+from ..pipeline.stamps import StampIndex
 from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -123,30 +124,7 @@ def _stamp(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
 
 
-class _Companions:
-    """Messages of one topic by header stamp; ``find(ns)`` exact or nearest within the tolerance."""
-
-    def __init__(self, items: List[tuple[int, Any]], tol_ns: int) -> None:
-        items.sort(key=lambda x: x[0])
-        self.stamps = [s for s, _ in items]
-        self.msgs = [m for _, m in items]
-        self.tol = tol_ns
-
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def find(self, ns: int) -> Any:
-        i = bisect.bisect_left(self.stamps, ns)
-        best, best_d = None, None
-        for j in (i - 1, i):
-            if 0 <= j < len(self.stamps):
-                d = abs(self.stamps[j] - ns)
-                if d <= self.tol and (best_d is None or d < best_d):
-                    best, best_d = self.msgs[j], d
-        return best
-
-
-def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) -> Dict[str, _Companions]:
+def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) -> Dict[str, StampIndex]:
     """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
     topics = [t for t in topics if t]
     out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
@@ -161,7 +139,7 @@ def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) 
                 problems.append(str(exc))
         if r.problem:
             problems.append(r.problem)
-    return {t: _Companions(v, tol_ns) for t, v in out.items() if v}
+    return {t: StampIndex(v, tol_ns) for t, v in out.items() if v}
 
 
 class _FrameSource:
@@ -221,12 +199,13 @@ class _FrameSource:
 
 
 class _Out:
-    """The output bag: rclpy messages serialized with rclpy, written with rosbags."""
+    """The output bag: messages of the typestore's types, serialized with it, written with rosbags."""
 
     def __init__(self, path: str, storage: str) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         from ..bags.typestore import typestore
+        from ..ros.convert import RosbagsTypes
 
         p = Path(path)
         if p.exists():
@@ -234,6 +213,7 @@ class _Out:
         if storage not in ("mcap", "sqlite3"):
             raise ValueError(f"storage must be mcap or sqlite3, got {storage!r}")
         self.ts = typestore()
+        self.types = RosbagsTypes(self.ts)
         self.writer = Writer(p, version=9,
                              storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
         self.writer.open()
@@ -241,35 +221,16 @@ class _Out:
         self.count = 0
 
     def write(self, topic: str, ns: int, msg: Any) -> None:
-        from rclpy.serialization import serialize_message
-
         c = self.conns.get(topic)
         if c is None:
             c = self.conns[topic] = self.writer.add_connection(topic, OUTPUT_TOPICS[topic], typestore=self.ts)
-        self.writer.write(c, ns, serialize_message(msg))
+        self.writer.write(c, ns, self.types.serialize(msg))
         self.count += 1
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
-
-
-def _skip_msg(ns: int, frame_id: str, reason: str, detail: str) -> Any:
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
-    from ..ros.convert import header_msg
-
-    arr = DiagnosticArray()
-    arr.header = header_msg(ns, frame_id)
-    st = DiagnosticStatus()
-    st.level = DiagnosticStatus.WARN
-    st.name = "change_node: skipped frame"
-    st.hardware_id = frame_id
-    st.message = f"{reason}: {detail}" if detail else reason
-    st.values = [KeyValue(key="reason", value=reason), KeyValue(key="stamp_ns", value=str(ns))]
-    arr.status = [st]
-    return arr
 
 
 def load_values(opts: ReplayOptions) -> Dict[str, Any]:
@@ -287,121 +248,153 @@ def load_values(opts: ReplayOptions) -> Dict[str, Any]:
     return values
 
 
-def replay(opts: ReplayOptions, progress: bool = True,
-           log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ReplaySummary:
-    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always closed)."""
-    from ..pipeline import ChangePipeline, load_model
-    from ..pipeline import params as P
-    from ..ros.convert import header_msg, label_info_msg, result_msgs
+@dataclass
+class _Run:
+    """One replay's resolved inputs (the options are never changed)."""
 
+    opts: ReplayOptions
+    values: Dict[str, Any]
+    image_topic: str
+    external: bool
+    map_bag: str
+    report_path: Path
+
+
+def _resolve(opts: ReplayOptions) -> _Run:
+    """Parameters, topics and paths of a replay, checked before anything is written."""
     values = load_values(opts)
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
-    if values["input_transport"] == "compressed" and opts.image_topic == LIVE_DEFAULTS[0]:
-        opts.image_topic = LIVE_DEFAULTS[0] + "/compressed"
+    image_topic = opts.image_topic
+    if values["input_transport"] == "compressed" and image_topic == LIVE_DEFAULTS[0]:
+        image_topic = LIVE_DEFAULTS[0] + "/compressed"
     external = values["detection_source"] == "external"
     if external and not opts.detections_topic:
         raise ValueError("detection_source is external: give the live detections topic (--detections-topic)")
-    summ = ReplaySummary(out=str(opts.out))
-    report_path = Path(opts.report) if opts.report else Path(str(opts.out).rstrip("/") + ".report.jsonl")
-    summ.report = str(report_path)
+    report = Path(opts.report) if opts.report else Path(str(opts.out).rstrip("/") + ".report.jsonl")
+    return _Run(opts, values, image_topic, external, opts.map or opts.drive, report)
+
+
+def _pipeline(run: _Run, summ: ReplaySummary, log: Callable[[str], None]) -> Any:
+    """The ChangePipeline of the node's parameters over the given or loaded model (never changed)."""
+    from ..pipeline import ChangePipeline, load_model
+    from ..pipeline import params as P
+
+    v = run.values
+    if run.opts.model is not None:  # a ready model (tests, benchmarks)
+        model, summ.model = run.opts.model, "given model"
+    else:
+        lm = load_model(v["model_path"], v["model_config"], v["device"], warn=log)
+        model, summ.model = lm.model, lm.source
+    pipe = ChangePipeline(model, P.pipeline_config(v))
+    pipe.set_thresholds(**P.threshold_kwargs(v))
+    return pipe
+
+
+def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[str], None]) -> None:
+    """The map keyframes into the pipeline, like the node's map bag (skips counted, eviction warned)."""
+    from ..pipeline.map_bag import load_keyframes
+    from ..pipeline.skip import Skip
+
+    v = run.values
+    try:
+        ksrc = _FrameSource(run.map_bag, v["map_image_topic"], v["map_camera_info_topic"], v["map_pose_topic"],
+                            v["map_detections_topic"] if run.external else "", v, summ.problems)
+    except ValueError as exc:
+        if run.opts.map or "no image topic" not in str(exc):
+            raise
+        raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
+    frames = (Skip(ns, "", *fr) if isinstance(fr, tuple) else fr for ns, fr, _ in ksrc.frames())
+    got = load_keyframes(pipe, frames, lambda text: log(f"warning: {text}"), warn_skips=False)  # counted
+    summ.keyframes, summ.keyframes_skipped, summ.keyframes_evicted = got.loaded, got.skipped, got.evicted
+
+
+def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
+    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip."""
+    from ..ros.convert import result_msgs
+
+    if isinstance(fr, tuple):
+        return fr[0].value, fr[1]
+    res = pipe.process(fr)
+    if not res.ok:
+        return res.reason.value, res.detail
+    kf = pipe.store.get(res.keyframe.keyframe_id)
+    return res, result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug, types=types)
+
+
+def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, progress: bool) -> None:
+    """Every live frame through the pipeline into the output bag (a result or a counted skip)."""
+    from ..ros.convert import header_msg, label_info_msg, skip_diagnostics_msg
+
+    o, v, types = run.opts, run.values, out.types
+    src = _FrameSource(o.drive, run.image_topic, o.camera_info_topic, o.pose_topic,
+                       o.detections_topic if run.external else "", v, summ.problems, required=("detections",))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
+    stamps: List[int] = []
+    t_loop = time.perf_counter()
+    for ns, fr, img in src.frames():
+        summ.frames_read += 1
+        stamps.append(ns)
+        frame_id = str(img.header.frame_id) if img is not None else ""
+        if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
+            out.write("/label_info", ns, label_info_msg(pipe.model.cfg.classes, header_msg(ns, frame_id, types),
+                                                        pipe.settings.score_threshold, types))
+        got = _frame_outputs(pipe, fr, bool(v["publish_debug_image"]), types)
+        if isinstance(got[0], str):
+            summ.skipped[got[0]] += 1
+            out.write("/diagnostics", ns, skip_diagnostics_msg(ns, frame_id, got[0], got[1], types))
+        else:
+            res, msgs = got
+            for topic, msg in msgs.items():
+                out.write("/" + topic, ns, msg)
+            summ.processed += 1
+            summ.ms_per_frame.append(float(res.timings_ms.get("total", 0.0)))
+            summ.f_sources[res.f_source.name] += 1
+            summ.statuses.update(c.status.name for c in res.change.changes)
+            rb.add(frame_from_msg(msgs["changes"]))
+        if bar is not None:
+            bar.update(1)
+    summ.loop_s = time.perf_counter() - t_loop
+    if bar is not None:
+        bar.close()
+    summ.drive_span_s = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
+
+
+def _write_report(run: _Run, summ: ReplaySummary, rb: ReportBuilder) -> None:
+    o = run.opts
+    gt = o.ground_truth
+    if gt is None and (Path(o.drive).parent / "ground_truth.json").is_file():
+        gt = str(Path(o.drive).parent / "ground_truth.json")
+    header = {"frames": summ.processed, "k": o.vote_k, "n": o.vote_n,
+              "drive_bag": str(Path(o.drive).resolve()), "map_bag": str(Path(run.map_bag).resolve()),
+              "output_bag": str(Path(o.out).resolve()), "model": summ.model,
+              "ground_truth": str(Path(gt).resolve()) if gt else "",
+              "topics": {"live_image": run.image_topic, "keyframe_image": run.values["map_image_topic"],
+                         "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
+                         "changes": "/changes"}}
+    write_report(run.report_path, rb.records(), header)
+
+
+def replay(opts: ReplayOptions, progress: bool = True,
+           log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ReplaySummary:
+    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always
+    closed). ``opts`` is left as given."""
+    run = _resolve(opts)
+    summ = ReplaySummary(out=str(opts.out), report=str(run.report_path))
     t_wall = time.perf_counter()
     out = _Out(opts.out, opts.storage)  # first: whatever happens next, a valid bag is left behind
     pipe = None
     try:
-        if opts.model is not None:  # a ready model (tests, benchmarks): the method parameter still applies
-            model, summ.model = opts.model, "given model"
-            if values["method"]:
-                model.cfg.method = model.matcher.method = values["method"]
-        else:
-            lm = load_model(values["model_path"], values["model_config"], values["device"], values["method"],
-                            warn=log)
-            model, summ.model = lm.model, lm.source
-        pipe = ChangePipeline(model, P.pipeline_config(values))
-        pipe.set_thresholds(**P.threshold_kwargs(values))
-        # keyframes
-        map_bag = opts.map or opts.drive
-        try:
-            ksrc = _FrameSource(map_bag, values["map_image_topic"], values["map_camera_info_topic"],
-                                values["map_pose_topic"], values["map_detections_topic"] if external else "",
-                                values, summ.problems)
-        except ValueError as exc:
-            if opts.map or "no image topic" not in str(exc):
-                raise
-            raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
-        for ns, fr, _ in ksrc.frames():
-            if isinstance(fr, tuple):
-                summ.keyframes_skipped[fr[0].value] += 1
-                continue
-            kf = pipe.add_keyframe(fr)
-            if kf.ok:
-                summ.keyframes += 1
-                if pipe.store.evicted and not summ.keyframes_evicted:
-                    log(f"warning: keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
-                        f"evicted and live frames cannot use them (raise keyframe_capacity to keep them all)")
-                summ.keyframes_evicted = pipe.store.evicted
-            else:
-                summ.keyframes_skipped[kf.reason.value] += 1
-        cfg = model.cfg
-        # live frames
-        src = _FrameSource(opts.drive, opts.image_topic, opts.camera_info_topic, opts.pose_topic,
-                           opts.detections_topic if external else "", values, summ.problems,
-                           required=("detections",))
+        pipe = _pipeline(run, summ, log)
+        _load_keyframes(run, pipe, summ, log)
         rb = ReportBuilder(opts.vote_k, opts.vote_n)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
-        first_ns = last_ns = None
-        debug = bool(values["publish_debug_image"])
-        t_loop = time.perf_counter()
-        for ns, fr, img in src.frames():
-            summ.frames_read += 1
-            first_ns = ns if first_ns is None else min(first_ns, ns)
-            last_ns = ns if last_ns is None else max(last_ns, ns)
-            frame_id = str(img.header.frame_id) if img is not None else ""
-            if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
-                out.write("/label_info", ns, label_info_msg(cfg.classes, header_msg(ns, frame_id),
-                                                            float(cfg.score_threshold)))
-            if isinstance(fr, tuple):
-                reason, detail = fr[0].value, fr[1]
-            else:
-                res = pipe.process(fr)
-                if res.ok:
-                    kf = pipe.store.get(res.keyframe.keyframe_id)
-                    msgs = result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug)
-                    for topic, msg in msgs.items():
-                        out.write("/" + topic, ns, msg)
-                    summ.processed += 1
-                    summ.ms_per_frame.append(float(res.timings_ms.get("total", 0.0)))
-                    summ.f_sources[res.f_source.name] += 1
-                    summ.statuses.update(c.status.name for c in res.change.changes)
-                    rb.add(frame_from_msg(msgs["changes"]))
-                    reason = None
-                else:
-                    reason, detail = res.reason.value, res.detail
-            if reason is not None:
-                summ.skipped[reason] += 1
-                out.write("/diagnostics", ns, _skip_msg(ns, frame_id, reason, detail))
-            if bar is not None:
-                bar.update(1)
-        summ.loop_s = time.perf_counter() - t_loop
-        if bar is not None:
-            bar.close()
-        summ.drive_span_s = (last_ns - first_ns) / 1e9 if first_ns is not None else 0.0
-        gt = opts.ground_truth
-        if gt is None and (Path(opts.drive).parent / "ground_truth.json").is_file():
-            gt = str(Path(opts.drive).parent / "ground_truth.json")
-        header = {"frames": summ.processed, "k": opts.vote_k, "n": opts.vote_n,
-                  "drive_bag": str(Path(opts.drive).resolve()), "map_bag": str(Path(map_bag).resolve()),
-                  "output_bag": str(Path(opts.out).resolve()), "model": summ.model,
-                  "ground_truth": str(Path(gt).resolve()) if gt else "",
-                  "topics": {"live_image": opts.image_topic, "keyframe_image": values["map_image_topic"],
-                             "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
-                             "changes": "/changes"}}
-        write_report(report_path, rb.records(), header)
+        _replay_live(run, pipe, out, summ, rb, progress)
+        _write_report(run, summ, rb)
     finally:
         out.close()
         if pipe is not None:

@@ -82,7 +82,6 @@ class ChangeNode(LifecycleNode):
         self.loaded = None
         self.pipeline = None
         self.keyframes_rejected = 0
-        self._evict_warned = False
         self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
         self.queue = LatestQueue(self.values["queue_size"])
         self._stop = threading.Event()
@@ -137,6 +136,8 @@ class ChangeNode(LifecycleNode):
                     pipe.config.estimation.enabled = bool(changed["f_estimation"])
                 if "visibility" in changed:
                     pipe.config.visibility = bool(changed["visibility"])
+                if "score_threshold" in changed and self.state_name == "active":
+                    self._publish_label_info()
             except ValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
         self.values = new
@@ -155,12 +156,10 @@ class ChangeNode(LifecycleNode):
 
             if v["threads"] > 0:
                 torch.set_num_threads(v["threads"])
-            self.loaded = load_model(v["model_path"], v["model_config"], v["device"], v["method"],
-                                     warn=lambda m: log.warn(m))
-            log.info(f"model: {self.loaded.source}, method {self.loaded.model.cfg.method}")
+            self.loaded = load_model(v["model_path"], v["model_config"], v["device"], warn=lambda m: log.warn(m))
             self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
-            self._evict_warned = False
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
+            log.info(f"model: {self.loaded.source}; effective {self.pipeline.settings}")
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
         except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
@@ -177,25 +176,16 @@ class ChangeNode(LifecycleNode):
         return super().on_configure(state)
 
     def _load_map_bag(self, path: str) -> None:
-        from ..pipeline.map_bag import read_keyframes
+        from ..pipeline.map_bag import load_keyframes, read_keyframes
 
         v = self.values
-        n = 0
-        for frame, err in read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
-                                         else "", v["map_pose_topic"] if v["use_pose"] else "",
-                                         v["map_detections_topic"], int(v["sync_tolerance_s"] * 1e9)):
-            if err is not None:
-                self.keyframes_rejected += 1
-                self.get_logger().warn(f"map bag keyframe skipped: {err.reason.value}: {err}")
-                continue
-            res = self.pipeline.add_keyframe(frame)
-            if res.ok:
-                n += 1
-                self._warn_evictions()
-            else:
-                self.keyframes_rejected += 1
-                self.get_logger().warn(f"map bag keyframe skipped: {res}")
-        self.get_logger().info(f"map bag {path}: {n} keyframes loaded ({len(self.pipeline.store)} held)")
+        frames = read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
+                                else "", v["map_pose_topic"] if v["use_pose"] else "", v["map_detections_topic"],
+                                int(v["sync_tolerance_s"] * 1e9))
+        got = load_keyframes(self.pipeline, (f if err is None else err for f, err in frames),
+                             self.get_logger().warn)
+        self.keyframes_rejected += sum(got.skipped.values())
+        self.get_logger().info(f"map bag {path}: {got.loaded} keyframes loaded ({len(self.pipeline.store)} held)")
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         v = self.values
@@ -228,10 +218,16 @@ class ChangeNode(LifecycleNode):
         self._sync_timer = self.create_timer(0.05, self._poll_sync)
         ret = super().on_activate(state)
         self.state_name = "active"
-        names = self.loaded.model.cfg.classes if self.loaded else []
-        self._label_pub.publish(convert.label_info_msg(
-            names, convert.header_msg(self.get_clock().now().nanoseconds, ""), float(v["score_threshold"])))
+        self._publish_label_info()
         return ret
+
+    def _publish_label_info(self) -> None:
+        """Latched vision_msgs/LabelInfo: the model's classes and the effective score threshold."""
+        if self._label_pub is None or self.pipeline is None or self.loaded is None:
+            return
+        self._label_pub.publish(convert.label_info_msg(
+            self.loaded.model.cfg.classes, convert.header_msg(self.get_clock().now().nanoseconds, ""),
+            self.pipeline.settings.score_threshold))
 
     def _lost_events(self) -> Any:
         """Count images the middleware reports lost on the way (they never reach a callback)."""
@@ -373,29 +369,16 @@ class ChangeNode(LifecycleNode):
             self.keyframes_rejected += 1
             self.get_logger().warn(f"keyframe skipped: {SkipReason.UNPAIRED.value}: no {', '.join(em.missing_required)}")
             return
-        try:
-            frame = self._frame(em)
-        except InputError as exc:
-            self.keyframes_rejected += 1
-            self.get_logger().warn(f"keyframe skipped: {exc.reason.value}: {exc}")
-            return
-        res = pipe.add_keyframe(frame)
-        if not res.ok:
-            self.keyframes_rejected += 1
-            self.get_logger().warn(f"keyframe skipped: {res}")
-        else:
-            self.get_logger().info(f"keyframe {res.keyframe_id}: {len(res.object_ids)} objects "
-                                   f"({len(pipe.store)} held)")
-            self._warn_evictions()
+        from ..pipeline.map_bag import load_keyframes
 
-    def _warn_evictions(self) -> None:
-        """Once per pipeline: say that keyframe_capacity is reached and old keyframes are dropped."""
-        pipe = self.pipeline
-        if pipe is not None and pipe.store.evicted and not self._evict_warned:
-            self._evict_warned = True
-            self.get_logger().warn(f"keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
-                                   f"evicted and live frames cannot use them (counted in diagnostics "
-                                   f"keyframes_evicted; raise keyframe_capacity to keep them all)")
+        try:
+            item: Any = self._frame(em)
+        except InputError as exc:
+            item = exc
+        got = load_keyframes(pipe, [item], self.get_logger().warn)
+        self.keyframes_rejected += sum(got.skipped.values())
+        if got.loaded:
+            self.get_logger().info(f"keyframe {item.stamp_ns}: loaded ({len(pipe.store)} held)")
 
     def _live(self, em: Emission) -> None:
         t_pick = time.monotonic_ns()

@@ -11,12 +11,13 @@ and writes what arrives, with the receive time, into a rosbag2 bag with rosbags.
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Optional
+from typing import Any, Callable, Iterable, Iterator, Optional
 
 from ..bags.reader import BagReader
 
@@ -30,6 +31,22 @@ def msg_class(msgtype: str):
         return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
     except (ValueError, ImportError, AttributeError):
         raise ValueError(f"message type {msgtype!r} is not installed in this ROS environment") from None
+
+
+@contextlib.contextmanager
+def ros_node(name: str) -> Iterator[Any]:
+    """An rclpy node for one command: rclpy initialised without its signal handlers (the
+    command's ``StopFlag`` handles SIGINT / SIGTERM), shut down afterwards."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(name)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def parse_remaps(items: Iterable[str]) -> dict[str, str]:

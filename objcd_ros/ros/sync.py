@@ -3,8 +3,9 @@
 ``StampSynchronizer``: one master stream (the image) and named companion streams
 (camera_info, pose, detections). A master is emitted as soon as every stream it
 waits for has a message with the same stamp (``tolerance_ns`` 0) or the nearest
-one within ``tolerance_ns``. A companion stream is waited for when it is
-``required``, or ``wait_if_unseen``, or has delivered at least one message
+one within ``tolerance_ns`` (``pipeline.stamps``: the rule replay uses too). A
+companion stream is waited for when it is ``required``, or ``wait_if_unseen``, or
+has delivered at least one message
 (so an unused optional pose topic does not hold images back). A master still
 waiting after ``timeout_ns`` (receive time) is emitted with what it has and the
 names of the missing streams; the caller decides (missing required -> unpaired).
@@ -15,6 +16,8 @@ import threading
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, List, Optional, Tuple
+
+from ..pipeline.stamps import StampIndex
 
 
 @dataclass
@@ -55,12 +58,7 @@ class StampSynchronizer:
         return [n for n, s in self.streams.items() if s.required or s.wait_if_unseen or s.seen]
 
     def _find(self, name: str, stamp: int) -> Optional[Any]:
-        best, best_dt = None, None
-        for t, msg in self.streams[name].buffer:
-            dt = abs(t - stamp)
-            if dt <= self.tolerance_ns and (best_dt is None or dt < best_dt):
-                best, best_dt = msg, dt
-        return best
+        return StampIndex(self.streams[name].buffer, self.tolerance_ns).find(stamp)
 
     def _try(self, stamp: int, master: Any, received: int, now: int, force: bool) -> Optional[Emission]:
         found, missing = {}, []

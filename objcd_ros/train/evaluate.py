@@ -10,12 +10,12 @@ apart), and the latency of ``infer`` on detections.
 """
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -91,16 +91,10 @@ def score_changes(meter: ChangeMeter, rd, assignment: tuple, kinds: tuple) -> No
     meter.update(pc1, assignment[1], *kinds[1])
 
 
-@contextlib.contextmanager
-def detection_score_threshold(model, threshold: float) -> Iterator[None]:
-    """The detector keeps detections down to ``threshold`` inside the block (then its own again)."""
-    rh = model.detector.rcnn.roi_heads
-    old = rh.score_thresh
-    rh.score_thresh = threshold
-    try:
-        yield
-    finally:
-        rh.score_thresh = old
+def low_threshold(model, threshold: float) -> Any:
+    """The model's own inference settings with the detector score threshold ``threshold``
+    (pass as ``settings=``: the model itself is not changed)."""
+    return dataclasses.replace(model.settings(), score_threshold=threshold)
 
 
 def _F(s) -> Optional[np.ndarray]:
@@ -197,9 +191,9 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
         if gt_only:
             continue
         # detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold for the rest)
-        with detection_score_threshold(model, min(AP_SCORE_THRESHOLD, cfg.score_threshold)):
-            k_all = model.encode(s.image0)
-            l_all = model.encode(s.image1)
+        low = low_threshold(model, min(AP_SCORE_THRESHOLD, cfg.score_threshold))
+        k_all = model.encode(s.image0, settings=low)
+        l_all = model.encode(s.image1, settings=low)
         kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
         ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
         rd = model.infer(ld, kd, F, H)

@@ -17,7 +17,6 @@ score the held-out one, pool the held-out counts.
 """
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import itertools
@@ -26,12 +25,12 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from .evaluate import (AP_SCORE_THRESHOLD, _F, _H, detection_assignment, detection_score_threshold,
+from .evaluate import (AP_SCORE_THRESHOLD, _F, _H, detection_assignment,
                        gt_change_kinds, load_for_method, score_changes, select_pairs)
 from .metrics import ChangeMeter
 
@@ -90,26 +89,11 @@ def assign_folds(records: Sequence[dict], k: int) -> List[int]:
     return [groups[r.get("scene") or ("pair", r.get("id"))] % k for r in records]
 
 
-@contextlib.contextmanager
-def _model_settings(model, **kw: Any) -> Iterator[None]:
-    """Inference settings of ``model.cfg`` changed for the block (the config object is shared by
-    the model's parts; only settings ``infer`` reads at call time are changed here)."""
-    old = {k: getattr(model.cfg, k) for k in kw}
-    for k, v in kw.items():
-        setattr(model.cfg, k, v)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            setattr(model.cfg, k, v)
-
-
 def _detect(model, image, threshold: float):
     """(detector pass, detections with their index) of one image at score ``threshold``."""
     from ..model.objcdnet import image_to_tensor
 
-    with detection_score_threshold(model, threshold):
-        dpass = model.detector([image_to_tensor(image)])
+    dpass = model.detector([image_to_tensor(image)], score_threshold=threshold)
     det = dict(dpass.detections[0])
     det["index"] = torch.arange(len(det["scores"]))
     return dpass, det
@@ -155,8 +139,8 @@ def pair_meters(model, s, rec, settings: Sequence[Setting], match_key: str,
             keys.append(key)
         ikey = (keys[0], keys[1], gamma)
         if ikey not in inferred:
-            with _model_settings(model, **{match_key: gamma}):
-                rd = model.infer(encoded[keys[1]], encoded[keys[0]], F, H)
+            rd = model.infer(encoded[keys[1]], encoded[keys[0]], F, H,
+                             settings=dataclasses.replace(model.settings(), **{match_key: gamma}))
             inferred[ikey] = (rd, detection_assignment(rd, s))
         rd, assignment = inferred[ikey]
         meter = ChangeMeter()
@@ -188,6 +172,56 @@ def _rank_key(fold_f1: Sequence[float], pooled_f1: float) -> tuple:
     return (_num(mean), _num(min(vals) if vals else float("nan")), _num(pooled_f1))
 
 
+def _check_args(data: Path, weights: Path, folds: int, limit: Optional[int]) -> None:
+    if not data.is_dir():
+        raise FileNotFoundError(f"data folder not found: {data}")
+    if not weights.is_file():
+        raise FileNotFoundError(f"weights file not found: {weights}")
+    if folds < 2:
+        raise ValueError(f"--folds must be at least 2, got {folds}")
+    if limit is not None and limit < 1:
+        raise ValueError(f"--limit must be at least 1, got {limit}")
+
+
+def _ranked_rows(settings: List[Setting], candidates: List[Setting], current: Setting,
+                 per_pair: List[Dict[Setting, ChangeMeter]], fold_of: List[int], folds: int) -> List[Dict[str, Any]]:
+    """One row per setting (pooled and per-fold figures), best first by the rule; rows keep
+    their per-fold meters under ``_fm`` for the out-of-sample check."""
+    rows = []
+    for setting in settings:
+        fm = [_pool([m[setting] for m, f in zip(per_pair, fold_of) if f == k]) for k in range(folds)]
+        pooled = _figures(_pool(fm))
+        fold_figs = [_figures(m) for m in fm]
+        f1s = [f["f1"] for f in fold_figs]
+        vals = [f for f in f1s if not math.isnan(f)]
+        rows.append({**dict(zip(AXES, setting)), "setting": setting, "in_grid": setting in candidates,
+                     "current": setting == current, "pooled": pooled, "folds": fold_figs,
+                     "fold_f1_mean": float(np.mean(vals)) if vals else float("nan"),
+                     "fold_f1_min": float(min(vals)) if vals else float("nan"),
+                     "_key": _rank_key(f1s, pooled["f1"]), "_fm": fm})
+    order = sorted(range(len(rows)), key=lambda k: rows[k]["_key"], reverse=True)  # stable: grid order on ties
+    rows = [rows[k] for k in order]
+    for rank, r in enumerate(rows, 1):
+        r["rank"] = rank
+    return rows
+
+
+def _out_of_sample(rows: List[Dict[str, Any]], cur: Dict[str, Any], folds: int) -> Dict[str, Any]:
+    """The rule checked out of sample: choose on the other folds, score the held-out one."""
+    oos_folds, held, held_cur = [], [], []
+    for k in range(folds):
+        train = [j for j in range(folds) if j != k]
+        best = max((r for r in rows if r["in_grid"]),
+                   key=lambda r: _rank_key([r["folds"][j]["f1"] for j in train],
+                                           _figures(_pool([r["_fm"][j] for j in train]))["f1"]))
+        held.append(best["_fm"][k])
+        held_cur.append(cur["_fm"][k])
+        oos_folds.append({"fold": k + 1, "chosen": dict(zip(AXES, best["setting"])),
+                          "train_f1_mean": float(np.nanmean([best["folds"][j]["f1"] for j in train])),
+                          "held_out": best["folds"][k], "current_held_out": cur["folds"][k]})
+    return {"folds": oos_folds, "tuned": _figures(_pool(held)), "current": _figures(_pool(held_cur))}
+
+
 def tune(data: Path, weights: Path, grid: Optional[Dict[str, Sequence[float]]] = None,
          limit: Optional[int] = None, folds: int = 3, progress: bool = True) -> Dict[str, Any]:
     """Every grid setting's change figures (pooled and per fold), the chosen setting, the
@@ -199,14 +233,7 @@ def tune(data: Path, weights: Path, grid: Optional[Dict[str, Sequence[float]]] =
     from ..model.weights import config_path_for
 
     data, weights = Path(data), Path(weights)
-    if not data.is_dir():
-        raise FileNotFoundError(f"data folder not found: {data}")
-    if not weights.is_file():
-        raise FileNotFoundError(f"weights file not found: {weights}")
-    if folds < 2:
-        raise ValueError(f"--folds must be at least 2, got {folds}")
-    if limit is not None and limit < 1:
-        raise ValueError(f"--limit must be at least 1, got {limit}")
+    _check_args(data, weights, folds, limit)
     grid = {a: tuple(grid[a]) if grid and a in grid else DEFAULT_GRID[a] for a in AXES}
     cfg = ModelConfig.from_file(config_path_for(weights))
     match_key = "sinkhorn_threshold" if cfg.normalization == "sinkhorn_dustbin" else "gamma"
@@ -227,40 +254,10 @@ def tune(data: Path, weights: Path, grid: Optional[Dict[str, Sequence[float]]] =
         for i in tqdm(idx, desc="tune", unit="pair", disable=not progress, file=sys.stderr):
             per_pair.append(pair_meters(model, ds[i], ds.records[i], settings, match_key, det_threshold))
     wall = time.perf_counter() - t0
-
-    def fold_meters(setting: Setting) -> List[ChangeMeter]:
-        return [_pool([m[setting] for m, f in zip(per_pair, fold_of) if f == k]) for k in range(folds)]
-
-    rows = []
-    for setting in settings:
-        fm = fold_meters(setting)
-        pooled = _figures(_pool(fm))
-        fold_figs = [_figures(m) for m in fm]
-        f1s = [f["f1"] for f in fold_figs]
-        vals = [f for f in f1s if not math.isnan(f)]
-        rows.append({**dict(zip(AXES, setting)), "setting": setting, "in_grid": setting in candidates,
-                     "current": setting == current, "pooled": pooled, "folds": fold_figs,
-                     "fold_f1_mean": float(np.mean(vals)) if vals else float("nan"),
-                     "fold_f1_min": float(min(vals)) if vals else float("nan"),
-                     "_key": _rank_key(f1s, pooled["f1"]), "_fm": fm})
-    order = sorted(range(len(rows)), key=lambda k: rows[k]["_key"], reverse=True)  # stable: grid order on ties
-    rows = [rows[k] for k in order]
-    for rank, r in enumerate(rows, 1):
-        r["rank"] = rank
+    rows = _ranked_rows(settings, candidates, current, per_pair, fold_of, folds)
     chosen = next(r for r in rows if r["in_grid"])
     cur = next(r for r in rows if r["current"])
-    # out-of-sample check of the rule: choose on the other folds, score the held-out one
-    oos_folds, held, held_cur = [], [], []
-    for k in range(folds):
-        train = [j for j in range(folds) if j != k]
-        best = max((r for r in rows if r["in_grid"]),
-                   key=lambda r: _rank_key([r["folds"][j]["f1"] for j in train],
-                                           _figures(_pool([r["_fm"][j] for j in train]))["f1"]))
-        held.append(best["_fm"][k])
-        held_cur.append(cur["_fm"][k])
-        oos_folds.append({"fold": k + 1, "chosen": dict(zip(AXES, best["setting"])),
-                          "train_f1_mean": float(np.nanmean([best["folds"][j]["f1"] for j in train])),
-                          "held_out": best["folds"][k], "current_held_out": cur["folds"][k]})
+    oos = _out_of_sample(rows, cur, folds)
     for r in rows:
         del r["_key"], r["_fm"]
     return {
@@ -269,8 +266,7 @@ def tune(data: Path, weights: Path, grid: Optional[Dict[str, Sequence[float]]] =
         "fold_sizes": [fold_of.count(k) for k in range(folds)], "folds": folds,
         "grid": {a: list(grid[a]) for a in AXES}, "detection_threshold": det_threshold,
         "rule": RULE.format(k=folds), "rows": rows, "chosen": chosen, "current": cur,
-        "out_of_sample": {"folds": oos_folds, "tuned": _figures(_pool(held)), "current": _figures(_pool(held_cur))},
-        "wall_s": wall,
+        "out_of_sample": oos, "wall_s": wall,
     }
 
 
