@@ -142,9 +142,36 @@ class _Checker:
                     self.add(f, f"{r!r} but instance {o['id']} has pixels in view {1 - v}'s instance map")
 
     def view(self, view: Any, f: str, categories: set[str]):
+        """Check one view; returns (number of objects, their ids, the instance map, changed flags)."""
         if not isinstance(view, dict):
             self.add(f, "must be an object")
             return 0, [], None, []
+        W, H = self._view_frame(view, f)
+        objs = view.get("objects")
+        if not isinstance(objs, list):
+            self.add(f"{f}.objects", "must be a list")
+            objs = []
+        boxes, vids, ch = [], [], []
+        for i, o in enumerate(objs):
+            b, vid, c = self._object(o, f"{f}.objects[{i}]", categories, W, H)
+            boxes.append(b), vids.append(vid), ch.append(c)
+        inst = self._instances(view, f, W, H)
+        if inst is not None and self.check_pixels:
+            self._boxes_match_masks(inst, {i: (b, vid) for i, (b, vid) in enumerate(zip(boxes, vids))},
+                                    f"{f}.objects", view["instances"])
+        ign_ids = self.ignore(view.get("ignore"), f, W, H, set(x for x in vids if x is not None))
+        if inst is not None and self.check_pixels and ign_ids:
+            self._boxes_match_masks(inst, ign_ids, f"{f}.ignore", view["instances"])
+        if view.get("change_mask") is not None:
+            self._change_mask(view["change_mask"], f"{f}.change_mask", W, H, inst, vids, ch)
+        if view.get("depth") is not None:
+            d = self.image(view["depth"], f"{f}.depth", cv2.IMREAD_UNCHANGED)
+            if d is not None and (d.dtype != np.uint16 or d.ndim != 2):
+                self.add(f"{f}.depth", "must be a single-channel 16-bit PNG (millimetres)")
+        return len(objs), vids, inst, ch
+
+    def _view_frame(self, view: dict, f: str) -> tuple[Optional[int], Optional[int]]:
+        """Size, image and K of a view; returns (W, H), None each when the size is bad."""
         size = view.get("size")
         W = H = None
         if not (isinstance(size, list) and len(size) == 2 and all(_int(s) and s > 0 for s in size)):
@@ -158,95 +185,81 @@ class _Checker:
             self.add(f"{f}.K", "must be a finite 3x3 matrix")
         elif abs(np.linalg.det(np.array(view["K"], dtype=float))) < 1e-9:
             self.add(f"{f}.K", "is singular")
-        objs = view.get("objects")
-        if not isinstance(objs, list):
-            self.add(f"{f}.objects", "must be a list")
-            objs = []
-        boxes, vids, ch = [], [], []
-        for i, o in enumerate(objs):
-            of = f"{f}.objects[{i}]"
-            if not isinstance(o, dict):
-                self.add(of, "must be an object")
-                boxes.append(None), vids.append(None), ch.append(False)
+        return W, H
+
+    def _object(self, o: Any, of: str, categories: set[str], W: Optional[int], H: Optional[int]):
+        """One object of a view; returns (box or None, id or None, changed)."""
+        if not isinstance(o, dict):
+            self.add(of, "must be an object")
+            return None, None, False
+        cat = o.get("category")
+        if not isinstance(cat, str):
+            self.add(f"{of}.category", f"must be a category name (string), got {cat!r}")
+        elif cat not in categories:
+            self.add(f"{of}.category", f"unknown category {cat!r}")
+        b = o.get("box")
+        if not _box(b):
+            self.add(f"{of}.box", f"must be [x1, y1, x2, y2] numbers, got {b!r}")
+            b = None
+        else:
+            if b[2] <= b[0] or b[3] <= b[1]:
+                self.add(f"{of}.box", f"empty box {b} (needs x2 > x1 and y2 > y1)")
+            if W is not None and (b[0] < -self.box_tol or b[1] < -self.box_tol or
+                                  b[2] > W + self.box_tol or b[3] > H + self.box_tol):
+                self.add(f"{of}.box", f"box {b} outside the {W}x{H} image")
+        if "changed" in o and not isinstance(o["changed"], bool):
+            self.add(f"{of}.changed", f"must be true or false, got {o['changed']!r}")
+        for key in ("id", "area"):
+            if key in o and not _int(o[key]):
+                self.add(f"{of}.{key}", f"must be an integer, got {o[key]!r}")
+        return b, (o.get("id") if _int(o.get("id")) else None), o.get("changed") is True
+
+    def _instances(self, view: dict, f: str, W: Optional[int], H: Optional[int]) -> Optional[np.ndarray]:
+        """The view's instance map when it is a readable 8/16-bit map of the view's size."""
+        if view.get("instances") is None:
+            return None
+        inst = self.image(view["instances"], f"{f}.instances", cv2.IMREAD_UNCHANGED)
+        if inst is None:
+            return None
+        if inst.ndim != 2 or inst.dtype not in (np.uint8, np.uint16):
+            self.add(f"{f}.instances", "must be a single-channel 8- or 16-bit PNG")
+            return None
+        if W is not None and inst.shape != (H, W):
+            self.add(f"{f}.instances", f"is {inst.shape[1]}x{inst.shape[0]}, size says {W}x{H}")
+            return None
+        return inst
+
+    def _boxes_match_masks(self, inst: np.ndarray, items: dict, prefix: str, name: str) -> None:
+        """Each {index: (box, id)} with an id: the instance has pixels and its mask's box is the box."""
+        from scipy import ndimage
+
+        slices = ndimage.find_objects(inst.astype(np.int32))  # bounding slices of ids 1..max
+        for i, (b, vid) in items.items():
+            if b is None or not isinstance(vid, int):
                 continue
-            cat = o.get("category")
-            if not isinstance(cat, str):
-                self.add(f"{of}.category", f"must be a category name (string), got {cat!r}")
-            elif cat not in categories:
-                self.add(f"{of}.category", f"unknown category {cat!r}")
-            b = o.get("box")
-            if not _box(b):
-                self.add(f"{of}.box", f"must be [x1, y1, x2, y2] numbers, got {b!r}")
-                b = None
-            else:
-                if b[2] <= b[0] or b[3] <= b[1]:
-                    self.add(f"{of}.box", f"empty box {b} (needs x2 > x1 and y2 > y1)")
-                if W is not None and (b[0] < -self.box_tol or b[1] < -self.box_tol or
-                                      b[2] > W + self.box_tol or b[3] > H + self.box_tol):
-                    self.add(f"{of}.box", f"box {b} outside the {W}x{H} image")
-            if "changed" in o and not isinstance(o["changed"], bool):
-                self.add(f"{of}.changed", f"must be true or false, got {o['changed']!r}")
-            if "id" in o and not _int(o["id"]):
-                self.add(f"{of}.id", f"must be an integer, got {o['id']!r}")
-            if "area" in o and not _int(o["area"]):
-                self.add(f"{of}.area", f"must be an integer, got {o['area']!r}")
-            boxes.append(b)
-            vids.append(o.get("id") if _int(o.get("id")) else None)
-            ch.append(o.get("changed") is True)
-        inst = None
-        if view.get("instances") is not None:
-            inst = self.image(view["instances"], f"{f}.instances", cv2.IMREAD_UNCHANGED)
-            if inst is not None:
-                if inst.ndim != 2 or inst.dtype not in (np.uint8, np.uint16):
-                    self.add(f"{f}.instances", "must be a single-channel 8- or 16-bit PNG")
-                    inst = None
-                elif W is not None and inst.shape != (H, W):
-                    self.add(f"{f}.instances", f"is {inst.shape[1]}x{inst.shape[0]}, size says {W}x{H}")
-                    inst = None
-        if inst is not None and self.check_pixels:
-            from scipy import ndimage
+            sl = slices[vid - 1] if 0 < vid <= len(slices) else None
+            if sl is None:
+                self.add(f"{prefix}[{i}].id", f"instance {vid} has no pixels in {name}")
+                continue
+            mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
+            if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
+                self.add(f"{prefix}[{i}].box", f"box {b} differs from its instance mask's box {mb}")
 
-            slices = ndimage.find_objects(inst.astype(np.int32))  # bounding slices of ids 1..max
-            for i, (b, vid) in enumerate(zip(boxes, vids)):
-                if b is None or not isinstance(vid, int):
-                    continue
-                sl = slices[vid - 1] if 0 < vid <= len(slices) else None
-                if sl is None:
-                    self.add(f"{f}.objects[{i}].id", f"instance {vid} has no pixels in {view['instances']}")
-                    continue
-                mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
-                if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
-                    self.add(f"{f}.objects[{i}].box", f"box {b} differs from its instance mask's box {mb}")
-        ign_ids = self.ignore(view.get("ignore"), f, W, H, set(x for x in vids if x is not None))
-        if inst is not None and self.check_pixels and ign_ids:
-            from scipy import ndimage
-
-            slices = ndimage.find_objects(inst.astype(np.int32))
-            for k, (b, vid) in ign_ids.items():
-                sl = slices[vid - 1] if 0 < vid <= len(slices) else None
-                if sl is None:
-                    self.add(f"{f}.ignore[{k}].id", f"instance {vid} has no pixels in {view['instances']}")
-                    continue
-                mb = [sl[1].start, sl[0].start, sl[1].stop, sl[0].stop]
-                if max(abs(a - c) for a, c in zip(mb, b)) > self.box_tol:
-                    self.add(f"{f}.ignore[{k}].box", f"box {b} differs from its instance mask's box {mb}")
-        if view.get("change_mask") is not None:
-            cm = self.image(view["change_mask"], f"{f}.change_mask", cv2.IMREAD_UNCHANGED)
-            if cm is not None:
-                if cm.ndim != 2:
-                    self.add(f"{f}.change_mask", "must be a single-channel PNG")
-                elif W is not None and cm.shape != (H, W):
-                    self.add(f"{f}.change_mask", f"is {cm.shape[1]}x{cm.shape[0]}, size says {W}x{H}")
-                elif inst is not None and self.check_pixels and all(isinstance(x, int) for x in vids):
-                    want = np.isin(inst, [x for x, c in zip(vids, ch) if c])
-                    bad = int(np.count_nonzero(want != (cm > 0)))
-                    if bad:
-                        self.add(f"{f}.change_mask", f"{bad} pixels disagree with the changed objects' instance masks")
-        if view.get("depth") is not None:
-            d = self.image(view["depth"], f"{f}.depth", cv2.IMREAD_UNCHANGED)
-            if d is not None and (d.dtype != np.uint16 or d.ndim != 2):
-                self.add(f"{f}.depth", "must be a single-channel 16-bit PNG (millimetres)")
-        return len(objs), vids, inst, ch
+    def _change_mask(self, path: Any, f: str, W: Optional[int], H: Optional[int], inst: Optional[np.ndarray],
+                     vids: list, ch: list) -> None:
+        """The change mask: single channel, the view's size, the union of the changed objects' masks."""
+        cm = self.image(path, f, cv2.IMREAD_UNCHANGED)
+        if cm is None:
+            return
+        if cm.ndim != 2:
+            self.add(f, "must be a single-channel PNG")
+        elif W is not None and cm.shape != (H, W):
+            self.add(f, f"is {cm.shape[1]}x{cm.shape[0]}, size says {W}x{H}")
+        elif inst is not None and self.check_pixels and all(isinstance(x, int) for x in vids):
+            want = np.isin(inst, [x for x, c in zip(vids, ch) if c])
+            bad = int(np.count_nonzero(want != (cm > 0)))
+            if bad:
+                self.add(f, f"{bad} pixels disagree with the changed objects' instance masks")
 
     def ignore(self, ign: Any, f: str, W: Optional[int], H: Optional[int], annotated: set) -> dict:
         """Check a view's ignore regions; returns {index: (box, id)} of those with an id."""

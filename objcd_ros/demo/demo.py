@@ -79,7 +79,7 @@ def _last_diagnostics(bag: Path) -> dict:
     return last
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def _parse(argv: Optional[list[str]]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="scripts/demo", description=__doc__.splitlines()[0])
     ap.add_argument("--dir", default=os.environ.get("OBJCD_DEMO_DIR", str(ROOT / "demo_out")),
                     help="demo folder: bags/ (built once) and run/ (each run's outputs); default ./demo_out")
@@ -93,34 +93,30 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="torch threads of the node (default 1: faster than 2 on a busy 2-core machine)")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="extra change_node --ros-args argument, e.g. --node-arg=-p --node-arg=gamma:=0.4")
-    a = ap.parse_args(argv)
-    t_start = time.monotonic()
-    from .bags import ensure_demo_bags
+    return ap.parse_args(argv)
 
-    base = Path(a.dir)
-    _say(f"demo bags in {base / 'bags'} (built if missing)")
-    bags = ensure_demo_bags(base / "bags")
-    run = base / "run"
-    if run.exists():
-        shutil.rmtree(run)
-    run.mkdir(parents=True)
-    source = a.detections
+
+def _detection_source(choice: str) -> tuple[str, list[str]]:
+    """(model | external, extra node arguments) for ``--detections``, said to the user."""
     trained = _trained_model_shipped()
-    if source == "auto":
-        source = "model" if trained else "external"
-    extra = []
+    source = ("model" if trained else "external") if choice == "auto" else choice
     if trained and source == "model":
         _say("the shipped model's detector is below the paper's (class-agnostic AP50 about 0.6 on the "
              "held-out town, docs/results.md), so expect missed and spurious objects; `scripts/demo "
              "--detections external` feeds the bag's ground-truth boxes instead and shows the matching and "
              "change network on their own")
-    if not trained:
-        _say("no trained model is shipped yet: change_node runs the seeded UNTRAINED stand-in"
-             + (", so the demo gives it the bag's ground-truth boxes as external detections (change_node's "
-                "bring-your-own-detector input)" if source == "external" else "; its own detections mean nothing")
-             + "; matching uses method enn (epipolar-weighted nearest neighbour: with F from the poses the "
-               "geometry carries the matching while the learned parts are untrained)")
-        extra = ["-p", "method:=enn"]
+    if trained:
+        return source, []
+    _say("no trained model is shipped yet: change_node runs the seeded UNTRAINED stand-in"
+         + (", so the demo gives it the bag's ground-truth boxes as external detections (change_node's "
+            "bring-your-own-detector input)" if source == "external" else "; its own detections mean nothing")
+         + "; matching uses method enn (epipolar-weighted nearest neighbour: with F from the poses the "
+           "geometry carries the matching while the learned parts are untrained)")
+    return source, ["-p", "method:=enn"]
+
+
+def _ros_env() -> dict:
+    """The environment of the demo's ROS processes (local discovery, Fast DDS with large segments)."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
                RMW_IMPLEMENTATION=os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
                ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(1, 100))))
@@ -131,16 +127,25 @@ def main(argv: Optional[list[str]] = None) -> int:
         # images go over UDP and best-effort subscribers (the node's default) lose most of them
         env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
         _say(f"Fast DDS profile {profile} (16 MB shared-memory segments for camera images)")
-    node_cmd = _tool("change_node", "objcd_ros.ros.change_node") + [
+    return env
+
+
+def _node_cmd(a: argparse.Namespace, bags: dict, source: str, extra: list[str]) -> list[str]:
+    cmd = _tool("change_node", "objcd_ros.ros.change_node") + [
         "--ros-args", "--params-file", str(ROOT / "config" / "change_node.yaml"),
         "-p", f"map_bag:={bags['map']}", "-p", f"threads:={a.threads}",
         "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
         *extra, *a.node_arg]
     if source == "external":
-        node_cmd += ["-p", "detection_source:=external", "-p", "map_detections_topic:=/map/camera/detections",
-                     "-r", "external_detections:=/camera/detections"]
+        cmd += ["-p", "detection_source:=external", "-p", "map_detections_topic:=/map/camera/detections",
+                "-r", "external_detections:=/camera/detections"]
+    return cmd
+
+
+def _play_into_node(a: argparse.Namespace, bags: dict, run: Path, source: str, node_cmd: list[str],
+                    env: dict, out_bag: Path) -> bool:
+    """Start the recorder and change_node, play the drive, wait for the last outputs; False on failure."""
     objcd = _tool("objcd", "objcd_ros.cli")
-    out_bag = run / "changes_bag"
     node = rec = None
     node_log = open(run / "change_node.log", "w")
     try:
@@ -162,10 +167,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                                        "--topics", *topics], env=env, capture_output=True, text=True)
         if node.poll() is not None:
             _say(f"change_node exited with {node.returncode}; see {run / 'change_node.log'}")
-            return 1
+            return False
         if play.returncode != 0:
             _say(f"objcd play failed: {play.stderr.strip()}")
-            return 1
+            return False
         _say(play.stdout.strip())
         _say("waiting for the last outputs (the recorder stops 5 s after the last /changes)")
         try:
@@ -174,10 +179,30 @@ def main(argv: Optional[list[str]] = None) -> int:
             _stop(rec, "objcd record")
             rout, _ = rec.communicate()
         _say(rout.strip().splitlines()[-1] if rout.strip() else "recorder stopped")
+        return True
     finally:
         _stop(rec, "objcd record")
         _stop(node, "change_node")
         node_log.close()
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    a = _parse(argv)
+    t_start = time.monotonic()
+    from .bags import ensure_demo_bags
+
+    base = Path(a.dir)
+    _say(f"demo bags in {base / 'bags'} (built if missing)")
+    bags = ensure_demo_bags(base / "bags")
+    run = base / "run"
+    if run.exists():
+        shutil.rmtree(run)
+    run.mkdir(parents=True)
+    source, extra = _detection_source(a.detections)
+    env = _ros_env()
+    out_bag = run / "changes_bag"
+    if not _play_into_node(a, bags, run, source, _node_cmd(a, bags, source, extra), env, out_bag):
+        return 1
     if not out_bag.exists():
         _say("nothing was recorded")
         return 1

@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
@@ -115,20 +116,41 @@ def _init_from(model, path: str) -> None:
         raise ValueError(f"--init {path}: its architecture differs from the training config's model ({first})") from None
 
 
-def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-          max_steps: Optional[int] = None, init: Optional[str] = None) -> Dict[str, Any]:
-    """Train into ``run_dir``; returns a summary (steps, losses, wall time, last checkpoint).
+@dataclass
+class _Setup:
+    """What a training run starts from (fresh or resumed)."""
 
-    ``max_steps`` stops after that many steps of this invocation (tests of --resume).
-    ``init``: model weights (.safetensors of ``objcd export-model``, e.g. the shipped
-    model) a NEW run starts from (step 0, fresh optimizer); ignored when resuming.
-    """
+    model: Any
+    mcfg: Any
+    opt: Any
+    base_lrs: List[float]
+    step: int
+    checkpoint: Optional[Path]
+    ds: Any
+    val_ds: Any
+
+
+def _resume(existing: Path, cfg: TrainConfig, model, opt, base_lrs: List[float]) -> int:
+    """Load a checkpoint into model and optimizer (warning when the schedule changed); its step."""
+    before = checkpoint_train_config(existing)
+    changed = [f"{k} {before[k]!r} -> {getattr(cfg, k)!r}" for k in SCHEDULE_KEYS
+               if k in before and before[k] != getattr(cfg, k)]
+    if changed:  # allowed (e.g. more steps), but the LR curve then differs from an uninterrupted run
+        print(f"warning: resuming {existing.name} with another schedule: {', '.join(changed)}; the run is no "
+              f"longer the same as one that was never stopped", file=sys.stderr)
+    step = load_checkpoint(existing, model, opt)
+    for g, lr in zip(opt.param_groups, base_lrs):
+        g["lr"] = lr  # the schedule sets it per step
+    return step
+
+
+def _setup(cfg: TrainConfig, run_dir: Path, resume: bool, init: Optional[str]) -> _Setup:
+    """Data, model, optimizer and step of a new or resumed run; writes the run's configs."""
     import yaml
-    from tqdm import tqdm
 
+    from ..data.dataset import read_meta
     from ..model.objcdnet import OBJCDNet
 
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.threads))
     existing = latest_checkpoint(run_dir)
@@ -136,10 +158,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
         raise ValueError(f"{run_dir} already has checkpoints ({existing.name}); pass --resume or another --out")
     train_root = prepare_dataset(cfg.train_data, run_dir / "data" / "train")
     val_root = None if cfg.val_data is None else prepare_dataset(cfg.val_data, run_dir / "data" / "val")
-    from ..data.dataset import read_meta
-
-    classes = read_meta(train_root).get("categories")
-    mcfg = cfg.model_config(classes)
+    mcfg = cfg.model_config(read_meta(train_root).get("categories"))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = OBJCDNet(mcfg).train()
@@ -149,15 +168,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
     if existing is None and init:
         _init_from(model, init)
     if existing is not None:
-        before = checkpoint_train_config(existing)
-        changed = [f"{k} {before[k]!r} -> {getattr(cfg, k)!r}" for k in SCHEDULE_KEYS
-                   if k in before and before[k] != getattr(cfg, k)]
-        if changed:  # allowed (e.g. more steps), but the LR curve then differs from an uninterrupted run
-            print(f"warning: resuming {existing.name} with another schedule: {', '.join(changed)}; the run is no "
-                  f"longer the same as one that was never stopped", file=sys.stderr)
-        step = load_checkpoint(existing, model, opt)
-        for g, lr in zip(opt.param_groups, base_lrs):
-            g["lr"] = lr  # the schedule sets it per step below
+        step = _resume(existing, cfg, model, opt, base_lrs)
     if not cfg.train_detector:
         if mcfg.segnet:
             raise ValueError("train_detector: false with OBJ-CDSegNet would freeze its attention (the detector's "
@@ -168,8 +179,62 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
     (run_dir / "model.yaml").write_text(yaml.safe_dump(mcfg.to_dict(), sort_keys=False))
     ds = PairDataset(train_root, masks=mcfg.segnet)
     val_ds = None if val_root is None else PairDataset(val_root, masks=mcfg.segnet)
-    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, collate_fn=collate,
-                                         sampler=EpochSampler(len(ds), cfg.seed, step * cfg.batch_size),
+    return _Setup(model, mcfg, opt, base_lrs, step, existing, ds, val_ds)
+
+
+def _train_step(cfg: TrainConfig, s: _Setup, batch: Any, step: int, t0: float) -> Dict[str, Any]:
+    """One optimizer step at ``step`` (LR schedule, backbone gradient scale, clipping); its log row."""
+    model, opt = s.model, s.opt
+    f = lr_factor(cfg, step)
+    for g, lr in zip(opt.param_groups, s.base_lrs):
+        g["lr"] = lr * f
+    bg = backbone_grad(cfg, step)
+    if not cfg.train_detector:
+        _freeze_bn(model.detector)  # frozen means its BatchNorm statistics too
+    opt.zero_grad(set_to_none=True)
+    losses = model(batch, backbone_grad=bg, seed=cfg.seed * 1_000_003 + step)
+    if not cfg.train_detector:  # a frozen detector: only the heads' losses count
+        losses["loss"] = losses["loss_gm"] + losses["loss_gate"] + losses["loss_cd"]
+    losses["loss"].backward()
+    params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+    if torch.isfinite(gn):
+        opt.step()
+    return {"step": step + 1, "wall_s": time.perf_counter() - t0, "lr_scale": f, "backbone_grad": bg,
+            "grad_norm": float(gn), **{k: float(v.detach()) for k, v in losses.items()}}
+
+
+def _finish(cfg: TrainConfig, s: _Setup, run_dir: Path, summary: Dict[str, Any], step: int) -> None:
+    """At the end of the schedule: validation losses and (configured) the gate calibration."""
+    if step < cfg.steps or s.val_ds is None:
+        return
+    summary["val"] = validation_losses(s.model, s.val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
+                                       not cfg.train_detector)
+    if cfg.calibrate_gate and s.mcfg.normalization == "none" and s.mcfg.confidence == "gate":
+        from .calibrate import calibrate_gate
+
+        idx = np.linspace(0, len(s.val_ds) - 1, min(cfg.val_pairs, len(s.val_ds))).round().astype(int)
+        summary["gate_calibration"] = calibrate_gate(s.model, (s.val_ds.ds[int(i)] for i in idx))
+        ckpt = save_checkpoint(run_dir, s.model, s.opt, step, cfg.to_dict(),
+                               extra={"gate_calibrated": True}, keep=cfg.keep_checkpoints)
+        summary["checkpoint"] = str(ckpt)
+
+
+def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+          max_steps: Optional[int] = None, init: Optional[str] = None) -> Dict[str, Any]:
+    """Train into ``run_dir``; returns a summary (steps, losses, wall time, last checkpoint).
+
+    ``max_steps`` stops after that many steps of this invocation (tests of --resume).
+    ``init``: model weights (.safetensors of ``objcd export-model``, e.g. the shipped
+    model) a NEW run starts from (step 0, fresh optimizer); ignored when resuming.
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(run_dir)
+    s = _setup(cfg, run_dir, resume, init)
+    step = s.step
+    loader = torch.utils.data.DataLoader(s.ds, batch_size=cfg.batch_size, collate_fn=collate,
+                                         sampler=EpochSampler(len(s.ds), cfg.seed, step * cfg.batch_size),
                                          num_workers=cfg.workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))  # not the global RNG
     log = _Log(run_dir / "log.csv")
@@ -177,31 +242,14 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
     t0 = time.perf_counter()
     last_ckpt_time = t0
     end = cfg.steps if max_steps is None else min(cfg.steps, step + max_steps)
-    ckpt = existing
+    ckpt = s.checkpoint
     bar = tqdm(total=cfg.steps, initial=step, unit="step", disable=not progress, file=sys.stderr,
                dynamic_ncols=True, mininterval=5.0)
     it = iter(loader)
     try:
         while step < end:
-            batch = next(it)
-            f = lr_factor(cfg, step)
-            for g, lr in zip(opt.param_groups, base_lrs):
-                g["lr"] = lr * f
-            bg = backbone_grad(cfg, step)
-            if not cfg.train_detector:
-                _freeze_bn(model.detector)  # frozen means its BatchNorm statistics too
-            opt.zero_grad(set_to_none=True)
-            losses = model(batch, backbone_grad=bg, seed=cfg.seed * 1_000_003 + step)
-            if not cfg.train_detector:  # a frozen detector: only the heads' losses count
-                losses["loss"] = losses["loss_gm"] + losses["loss_gate"] + losses["loss_cd"]
-            losses["loss"].backward()
-            params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
-            gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
-            if torch.isfinite(gn):
-                opt.step()
+            row = _train_step(cfg, s, next(it), step, t0)
             step += 1
-            row = {"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": f, "backbone_grad": bg,
-                   "grad_norm": float(gn), **{k: float(v.detach()) for k, v in losses.items()}}
             log.add(row)
             if len(first_losses) < 10:
                 first_losses.append(row["loss"])
@@ -210,16 +258,15 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
             bar.update(1)
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in log.ema.items()
                              if k in ("loss", "loss_classifier", "loss_gm", "loss_gate", "loss_cd")}, refresh=False)
-            if val_ds is not None and cfg.val_every and step % cfg.val_every == 0:
-                v = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
-                                                 not cfg.train_detector)
-                log.write({"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": "val",
-                           **{k: v[k] for k in v}})
+            if s.val_ds is not None and cfg.val_every and step % cfg.val_every == 0:
+                v = validation_losses(s.model, s.val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
+                                      not cfg.train_detector)
+                log.write({"step": step, "wall_s": time.perf_counter() - t0, "lr_scale": "val", **v})
             now = time.perf_counter()
             if cfg.max_minutes > 0 and now - t0 >= 60 * cfg.max_minutes:
                 end = step  # wall-time budget spent: checkpoint and stop
             if step % cfg.checkpoint_every == 0 or now - last_ckpt_time >= 60 * cfg.checkpoint_minutes or step == end:
-                ckpt = save_checkpoint(run_dir, model, opt, step, cfg.to_dict(), keep=cfg.keep_checkpoints)
+                ckpt = save_checkpoint(run_dir, s.model, s.opt, step, cfg.to_dict(), keep=cfg.keep_checkpoints)
                 last_ckpt_time = now
     finally:
         bar.close()
@@ -228,16 +275,6 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool 
                                "wall_s": time.perf_counter() - t0, "checkpoint": None if ckpt is None else str(ckpt),
                                "first_loss": float(np.mean(first_losses)) if first_losses else float("nan"),
                                "last_loss_ema": log.ema.get("loss", float("nan")), "ema": dict(log.ema)}
-    if step >= cfg.steps and val_ds is not None:
-        summary["val"] = validation_losses(model, val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
-                                                 not cfg.train_detector)
-        if cfg.calibrate_gate and mcfg.normalization == "none" and mcfg.confidence == "gate":
-            from .calibrate import calibrate_gate
-
-            idx = np.linspace(0, len(val_ds) - 1, min(cfg.val_pairs, len(val_ds))).round().astype(int)
-            summary["gate_calibration"] = calibrate_gate(model, (val_ds.ds[int(i)] for i in idx))
-            ckpt = save_checkpoint(run_dir, model, opt, step, cfg.to_dict(),
-                                   extra={"gate_calibrated": True}, keep=cfg.keep_checkpoints)
-            summary["checkpoint"] = str(ckpt)
+    _finish(cfg, s, run_dir, summary, step)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary
