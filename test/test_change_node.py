@@ -290,12 +290,12 @@ def test_map_bag_keyframes_are_read_with_rosbags(tmp_path, scene_images, storage
     from objcd_ros.pipeline.map_bag import read_keyframes
 
     write_map_bag(tmp_path / "bag", scene_images, storage)
-    (frame, err), = list(read_keyframes(str(tmp_path / "bag"), "/map/camera/image_raw", "/map/camera/camera_info",
-                                        "/map/camera/pose", "/map/camera/detections"))
-    assert err is None and frame.stamp_ns == KF1_NS and frame.frame_id == "map_cam"
+    (frame,) = list(read_keyframes(str(tmp_path / "bag"), "/map/camera/image_raw", "/map/camera/camera_info",
+                                   "/map/camera/pose", "/map/camera/detections"))
+    assert frame.stamp_ns == KF1_NS and frame.frame_id == "map_cam"
     assert np.array_equal(frame.image, scene_images) and np.allclose(frame.K, K)
     assert np.allclose(frame.pose, T_KF1, atol=1e-9) and frame.detections.class_names == NAMES
-    with pytest.raises(ValueError, match="has no topic '/nope'"):
+    with pytest.raises(ValueError, match="no image topic /nope"):
         list(read_keyframes(str(tmp_path / "bag"), "/nope"))
 
 

@@ -54,14 +54,14 @@ def _expected(drive: Path, mapb: Path):
     pipe = ChangePipeline(load_model(warn=lambda s: None).model, P.pipeline_config(values))
     pipe.set_thresholds(**P.threshold_kwargs(values))
     tol = int(values["sync_tolerance_s"] * 1e9)
-    for f, err in read_keyframes(str(mapb), "/map/camera/image_raw", "/map/camera/camera_info", "/map/camera/pose",
-                                 "/map/camera/detections", tol):
-        assert err is None and pipe.add_keyframe(f).ok
+    for f in read_keyframes(str(mapb), "/map/camera/image_raw", "/map/camera/camera_info", "/map/camera/pose",
+                            "/map/camera/detections", tol):
+        assert pipe.add_keyframe(f).ok
     out = {}
-    for f, err in read_keyframes(str(drive), "/camera/image_raw", "/camera/camera_info", "/camera/pose",
-                                 "/camera/detections", tol):
+    for f in read_keyframes(str(drive), "/camera/image_raw", "/camera/camera_info", "/camera/pose",
+                            "/camera/detections", tol):
         res = pipe.process(f)
-        assert err is None and res.ok
+        assert res.ok
         out[f.stamp_ns] = cv.result_msgs(res, f.image, pipe.store.get(res.keyframe.keyframe_id).frame.image)
     return out, pipe.settings
 

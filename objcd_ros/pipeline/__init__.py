@@ -14,12 +14,15 @@
 - ``fundamental``: F from poses + K, else estimated (keyframe features cached), else NONE;
 - ``visibility``: OUT_OF_VIEW for keyframe objects the live camera could not see;
 - ``skip``: the fixed ``SkipReason`` codes (table in its docstring);
-- ``core``: ``ChangePipeline``, ``PipelineConfig``, ``PipelineResult``;
+- ``core``: ``ChangePipeline`` (``settings``: its effective inference settings, passed to the
+  model per call; the model is never changed), ``PipelineConfig``, ``PipelineResult``;
 - ``params``: the node's parameters as data (``PARAMS``, ``validate``, ``load_yaml``,
   ``pipeline_config``, ``threshold_kwargs``) so replay reads config/change_node.yaml alike;
 - ``model_loading``: ``load_model(path, config, device)`` -> ``LoadedModel``;
 - ``messages``: ROS messages (rclpy or rosbags objects, duck-typed) -> ``Frame``;
-- ``map_bag``: ``read_keyframes`` (map keyframes from a rosbag2 bag, with rosbags);
+- ``stamps``: the one stamp-pairing rule (nearest within the tolerance);
+- ``map_bag``: ``BagFrames`` / ``read_keyframes`` (a camera's frames from a rosbag2 bag) and
+  ``load_keyframes`` (into a pipeline, as the node and replay do);
 - ``debug``: ``render_debug`` (the rgb8 side-by-side view).
 Model code (torch) is loaded only when a pipeline is built.
 """

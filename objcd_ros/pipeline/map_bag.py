@@ -1,50 +1,110 @@
-"""Map keyframes from a rosbag2 bag (MCAP or sqlite3), read with rosbags (no rclpy).
+"""Camera frames and map keyframes from a rosbag2 bag (MCAP or sqlite3), no rclpy.
 
-``read_keyframes(path, image_topic, camera_info_topic, pose_topic, detections_topic,
-tolerance_ns)`` yields ``(Frame | None, InputError | None)`` per keyframe image:
-companions are paired with the image by header stamp (exact, or nearest within
-the tolerance); an empty topic name means "not used".
+``BagFrames``: one camera's images streamed with the damage-tolerant ``bags.reader``,
+each paired with its companions (camera_info, pose, detections; "" = not used) by
+header stamp (``stamps``: exact, or nearest within the tolerance) -> Frame or the
+reason it cannot be one. ``read_keyframes(path, image_topic, camera_info_topic,
+pose_topic, detections_topic, tolerance_ns)`` yields a ``Frame`` or a ``Skip`` per
+keyframe image; ``load_keyframes(pipe, keyframes, warn)`` adds them to a pipeline
+(skips counted, the keyframe-capacity warning once). The node's map bag and offline
+replay both read bags this way.
 """
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Union
 
+from ..bags.reader import BagReader, LostMessage
 from .frame import Frame
 from .messages import frame_from_msgs, stamp_ns
-from .skip import InputError, Skip
+from .skip import InputError, Skip, SkipReason
 from .stamps import StampIndex
 
 
-def read_keyframes(path: str, image_topic: str, camera_info_topic: str = "", pose_topic: str = "",
-                   detections_topic: str = "", tolerance_ns: int = 0
-                   ) -> Iterator[Tuple[Optional[Frame], Optional[InputError]]]:
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) -> Dict[str, StampIndex]:
+    """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
+    topics = [t for t in topics if t]
+    out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
+    if not topics:
+        return {}
+    with BagReader(path, topics) as r:
+        for m in r.messages():
+            try:
+                msg = r.deserialize(m)
+                out[m.topic].append((stamp_ns(msg.header), msg))
+            except ValueError as exc:
+                problems.append(str(exc))
+        if r.problem:
+            problems.append(r.problem)
+    return {t: StampIndex(v, tol_ns) for t, v in out.items() if v}
 
-    p = Path(path)
-    if not p.exists():
+
+class BagFrames:
+    """Frames of one camera in a bag (the node's map bag, replay's map and drive): images
+    streamed with the damage-tolerant reader, companions (topic "" = not used) paired by
+    header stamp (``stamps``); what the reader could not read is added to ``problems``."""
+
+    def __init__(self, path: str, image: str, info: str = "", pose: str = "", dets: str = "",
+                 tolerance_ns: int = 0, problems: Optional[List[str]] = None, required: tuple = ()) -> None:
+        self.path, self.image_topic, self.required = path, image, set(required)
+        self.problems: List[str] = [] if problems is None else problems
+        self.info_t, self.pose_t, self.dets_t = info, pose, dets
+        self.comp = _companions(path, [info, pose, dets], int(tolerance_ns), self.problems)
+        self.reader = BagReader(path, [image])
+        if image not in self.reader.topics:
+            have = ", ".join(sorted(BagReader(path).topics)) or "none"
+            raise ValueError(f"{path}: no image topic {image} (topics: {have})")
+        self.count = self.reader.topics[image].count
+
+    def frames(self):
+        """(stamp_ns, Frame or (SkipReason, detail), image message or None) per image message."""
+        for m in self.reader.messages(lost=True):
+            if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
+                yield m.timestamp, (SkipReason.BAD_CHUNK, m.why), None
+                continue
+            try:
+                img = self.reader.deserialize(m)
+            except ValueError as exc:
+                yield m.timestamp, (SkipReason.BAD_IMAGE, str(exc)), None
+                continue
+            ns = stamp_ns(img.header)
+            # like the node's synchroniser: a companion found by stamp is used, a missing one is
+            # left out (the frame goes on without it) unless it is required (external detections)
+            parts = {}
+            missing = []
+            for key, topic in (("camera_info", self.info_t), ("pose", self.pose_t), ("detections", self.dets_t)):
+                if not topic:
+                    continue
+                parts[key] = self.comp[topic].find(ns) if topic in self.comp else None
+                if parts[key] is None and key in self.required:
+                    missing.append(topic)
+            if missing:
+                yield ns, (SkipReason.UNPAIRED, f"no {', '.join(missing)} within the sync tolerance"), img
+                continue
+            try:
+                yield ns, frame_from_msgs(img, parts.get("camera_info"), parts.get("pose"),
+                                          parts.get("detections")), img
+            except InputError as exc:
+                yield ns, (exc.reason, str(exc)), img
+            except ValueError as exc:  # Frame checks
+                yield ns, (SkipReason.BAD_IMAGE, str(exc)), img
+        if self.reader.problem:
+            self.problems.append(self.reader.problem)
+        self.reader.close()
+
+
+def read_keyframes(path: str, image_topic: str, camera_info_topic: str = "", pose_topic: str = "",
+                   detections_topic: str = "", tolerance_ns: int = 0,
+                   problems: Optional[List[str]] = None) -> Iterator[Union[Frame, Skip]]:
+    """The map keyframes of a bag: a ``Frame`` per image, or the ``Skip`` saying why an image
+    cannot be one (``load_keyframes`` takes either); unreadable parts go to ``problems``."""
+    if not os.path.exists(path):
         raise FileNotFoundError(f"map bag {path} does not exist")
-    topics = {"image": image_topic, "info": camera_info_topic, "pose": pose_topic, "dets": detections_topic}
-    msgs: Dict[str, List[Tuple[int, Any]]] = {k: [] for k in topics}
-    with AnyReader([p], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        by_topic = {v: k for k, v in topics.items() if v}
-        conns = [c for c in reader.connections if c.topic in by_topic]
-        if not any(c.topic == image_topic for c in conns):
-            have = sorted({c.topic for c in reader.connections})
-            raise ValueError(f"map bag {path} has no topic {image_topic!r} (topics: {have})")
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            msgs[by_topic[conn.topic]].append((stamp_ns(msg.header), msg))
-    index = {k: StampIndex(msgs[k], tolerance_ns) for k in ("info", "pose", "dets")}
-    for ns, img in sorted(msgs["image"], key=lambda it: it[0]):
-        comp = {k: index[k].find(ns) if topics[k] else None for k in ("info", "pose", "dets")}
-        try:
-            yield frame_from_msgs(img, comp["info"], comp["pose"], comp["dets"]), None
-        except InputError as exc:
-            yield None, exc
+    src = BagFrames(path, image_topic, camera_info_topic, pose_topic, detections_topic, tolerance_ns, problems)
+    for ns, fr, _ in src.frames():
+        yield Skip(ns, "", *fr) if isinstance(fr, tuple) else fr
 
 
 @dataclass

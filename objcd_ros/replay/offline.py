@@ -26,8 +26,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from ..bags.reader import BagReader, LostMessage
-from ..pipeline.stamps import StampIndex
+from ..pipeline.map_bag import BagFrames
 from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -120,84 +119,6 @@ class ReplaySummary:
         return "\n".join(lines)
 
 
-def _stamp(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
-
-
-def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str]) -> Dict[str, StampIndex]:
-    """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
-    topics = [t for t in topics if t]
-    out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
-    if not topics:
-        return {}
-    with BagReader(path, topics) as r:
-        for m in r.messages():
-            try:
-                msg = r.deserialize(m)
-                out[m.topic].append((_stamp(msg), msg))
-            except ValueError as exc:
-                problems.append(str(exc))
-        if r.problem:
-            problems.append(r.problem)
-    return {t: StampIndex(v, tol_ns) for t, v in out.items() if v}
-
-
-class _FrameSource:
-    """Frames of one camera in a bag: images streamed, companions paired by stamp."""
-
-    def __init__(self, path: str, image: str, info: str, pose: str, dets: str, values: Dict[str, Any],
-                 problems: List[str], required: tuple = ()) -> None:
-        self.path, self.image_topic, self.problems, self.required = path, image, problems, set(required)
-        tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
-        wanted = [info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets]
-        self.info_t, self.pose_t, self.dets_t = wanted
-        self.comp = _companions(path, wanted, tol, problems)
-        self.reader = BagReader(path, [image])
-        if image not in self.reader.topics:
-            have = ", ".join(sorted(BagReader(path).topics)) or "none"
-            raise ValueError(f"{path}: no image topic {image} (topics: {have})")
-        self.count = self.reader.topics[image].count
-
-    def frames(self):
-        """(stamp_ns, Frame or (SkipReason, detail), image message or None) per image message."""
-        from ..pipeline.skip import InputError, SkipReason
-        from ..pipeline.messages import frame_from_msgs
-
-        for m in self.reader.messages(lost=True):
-            if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
-                yield m.timestamp, (SkipReason.BAD_CHUNK, m.why), None
-                continue
-            try:
-                img = self.reader.deserialize(m)
-            except ValueError as exc:
-                yield m.timestamp, (SkipReason.BAD_IMAGE, str(exc)), None
-                continue
-            ns = _stamp(img)
-            # like the node's synchroniser: a companion found by stamp is used, a missing one is
-            # left out (the frame goes on without it) unless it is required (external detections)
-            parts = {}
-            missing = []
-            for key, topic in (("camera_info", self.info_t), ("pose", self.pose_t), ("detections", self.dets_t)):
-                if not topic:
-                    continue
-                parts[key] = self.comp[topic].find(ns) if topic in self.comp else None
-                if parts[key] is None and key in self.required:
-                    missing.append(topic)
-            if missing:
-                yield ns, (SkipReason.UNPAIRED, f"no {', '.join(missing)} within the sync tolerance"), img
-                continue
-            try:
-                yield ns, frame_from_msgs(img, parts.get("camera_info"), parts.get("pose"),
-                                          parts.get("detections")), img
-            except InputError as exc:
-                yield ns, (exc.reason, str(exc)), img
-            except ValueError as exc:  # Frame checks
-                yield ns, (SkipReason.BAD_IMAGE, str(exc)), img
-        if self.reader.problem:
-            self.problems.append(self.reader.problem)
-        self.reader.close()
-
-
 class _Out:
     """The output bag: messages of the typestore's types, serialized with it, written with rosbags."""
 
@@ -231,6 +152,15 @@ class _Out:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def _companion_topics(values: Dict[str, Any], info: str, pose: str, dets: str) -> tuple[str, str, str]:
+    """The companion topics a camera's frames are paired with ("" = not used), as the node does."""
+    return info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets
+
+
+def _tolerance(values: Dict[str, Any]) -> int:
+    return int(round(float(values["sync_tolerance_s"]) * 1e9))
 
 
 def load_values(opts: ReplayOptions) -> Dict[str, Any]:
@@ -294,19 +224,18 @@ def _pipeline(run: _Run, summ: ReplaySummary, log: Callable[[str], None]) -> Any
 
 def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[str], None]) -> None:
     """The map keyframes into the pipeline, like the node's map bag (skips counted, eviction warned)."""
-    from ..pipeline.map_bag import load_keyframes
-    from ..pipeline.skip import Skip
+    from ..pipeline.map_bag import load_keyframes, read_keyframes
 
     v = run.values
+    frames = read_keyframes(run.map_bag, v["map_image_topic"], *_companion_topics(
+        v, v["map_camera_info_topic"], v["map_pose_topic"], v["map_detections_topic"] if run.external else ""),
+        _tolerance(v), summ.problems)
     try:
-        ksrc = _FrameSource(run.map_bag, v["map_image_topic"], v["map_camera_info_topic"], v["map_pose_topic"],
-                            v["map_detections_topic"] if run.external else "", v, summ.problems)
+        got = load_keyframes(pipe, frames, lambda text: log(f"warning: {text}"), warn_skips=False)  # counted
     except ValueError as exc:
         if run.opts.map or "no image topic" not in str(exc):
             raise
         raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
-    frames = (Skip(ns, "", *fr) if isinstance(fr, tuple) else fr for ns, fr, _ in ksrc.frames())
-    got = load_keyframes(pipe, frames, lambda text: log(f"warning: {text}"), warn_skips=False)  # counted
     summ.keyframes, summ.keyframes_skipped, summ.keyframes_evicted = got.loaded, got.skipped, got.evicted
 
 
@@ -328,8 +257,9 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
     from ..ros.convert import header_msg, label_info_msg, skip_diagnostics_msg
 
     o, v, types = run.opts, run.values, out.types
-    src = _FrameSource(o.drive, run.image_topic, o.camera_info_topic, o.pose_topic,
-                       o.detections_topic if run.external else "", v, summ.problems, required=("detections",))
+    src = BagFrames(o.drive, run.image_topic, *_companion_topics(v, o.camera_info_topic, o.pose_topic,
+                    o.detections_topic if run.external else ""), tolerance_ns=_tolerance(v), problems=summ.problems,
+                    required=("detections",))
     bar = None
     if progress:
         from tqdm import tqdm

@@ -179,11 +179,13 @@ class ChangeNode(LifecycleNode):
         from ..pipeline.map_bag import load_keyframes, read_keyframes
 
         v = self.values
+        problems: List[str] = []
         frames = read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
                                 else "", v["map_pose_topic"] if v["use_pose"] else "", v["map_detections_topic"],
-                                int(v["sync_tolerance_s"] * 1e9))
-        got = load_keyframes(self.pipeline, (f if err is None else err for f, err in frames),
-                             self.get_logger().warn)
+                                int(v["sync_tolerance_s"] * 1e9), problems)
+        got = load_keyframes(self.pipeline, frames, self.get_logger().warn)
+        for p in problems:  # a damaged bag is read as far as it can be
+            self.get_logger().warn(f"map bag: {p}")
         self.keyframes_rejected += sum(got.skipped.values())
         self.get_logger().info(f"map bag {path}: {got.loaded} keyframes loaded ({len(self.pipeline.store)} held)")
 
