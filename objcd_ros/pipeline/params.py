@@ -147,6 +147,21 @@ def defaults() -> Dict[str, Any]:
     return {k: p.default for k, p in PARAMS.items()}
 
 
+def apply(values: Mapping[str, Any], changes: Mapping[str, Any]) -> Dict[str, Any]:
+    """``values`` updated with ``changes``, each validated and put in its canonical form, then
+    cross-checked (node start, node parameter changes, replay --set); ValueError says what is wrong."""
+    out = dict(values)
+    for name, value in changes.items():
+        err = validate(name, value)
+        if err:
+            raise ValueError(err)
+        out[name] = float(value) if PARAMS[name].type is float else normalize(name, value)
+    err = check_all(out)
+    if err:
+        raise ValueError(err)
+    return out
+
+
 def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[str, Any]:
     """Defaults updated from a ROS 2 parameter YAML file; raises ValueError naming the bad entry."""
     import yaml
@@ -168,16 +183,10 @@ def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[st
                 raise ValueError(f"{path}: {key}.ros__parameters must be a mapping of parameter "
                                  f"names to values, not {type(data).__name__}")
             break
-    values = defaults()
-    for name, value in data.items():
-        err = validate(name, value)
-        if err:
-            raise ValueError(f"{path}: {err}")
-        values[name] = float(value) if PARAMS[name].type is float else normalize(name, value)
-    err = check_all(values)
-    if err:
-        raise ValueError(f"{path}: {err}")
-    return values
+    try:
+        return apply(defaults(), data)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:

@@ -164,18 +164,10 @@ def _tolerance(values: Dict[str, Any]) -> int:
 
 
 def load_values(opts: ReplayOptions) -> Dict[str, Any]:
+    """The node's parameters of a replay: the parameter file's (or the defaults), then ``overrides``."""
     from ..pipeline import params as P
 
-    values = P.load_yaml(opts.params) if opts.params else P.defaults()
-    for name, value in opts.overrides.items():
-        err = P.validate(name, value)
-        if err:
-            raise ValueError(err)
-        values[name] = P.normalize(name, value)
-    err = P.check_all(values)
-    if err:
-        raise ValueError(err)
-    return values
+    return P.apply(P.load_yaml(opts.params) if opts.params else P.defaults(), opts.overrides)
 
 
 @dataclass

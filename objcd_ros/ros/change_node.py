@@ -101,32 +101,20 @@ class ChangeNode(LifecycleNode):
         values = {}
         for name, p in P.PARAMS.items():
             try:
-                value = self.declare_parameter(name, p.default, _descriptor(name, p)).value
+                values[name] = self.declare_parameter(name, p.default, _descriptor(name, p)).value
             except Exception as exc:  # wrong type or out of range in an override (YAML, --ros-args -p)
                 raise ParameterError(f"parameter {name}: {exc}") from None
-            err = P.validate(name, value)
-            if err:
-                raise ParameterError(err)
-            values[name] = P.normalize(name, value)
-        err = P.check_all(values)
-        if err:
-            raise ParameterError(err)
-        return values
+        try:
+            return P.apply(P.defaults(), values)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
 
     def _on_set_parameters(self, parameters: List[Any]) -> SetParametersResult:
-        new = dict(self.values)
-        for prm in parameters:
-            if prm.name not in P.PARAMS:
-                continue
-            err = P.validate(prm.name, prm.value)
-            if err:
-                self.get_logger().warn(f"refused: {err}")
-                return SetParametersResult(successful=False, reason=err)
-            new[prm.name] = P.normalize(prm.name, prm.value)
-        err = P.check_all(new)
-        if err:
-            self.get_logger().warn(f"refused: {err}")
-            return SetParametersResult(successful=False, reason=err)
+        try:
+            new = P.apply(self.values, {prm.name: prm.value for prm in parameters if prm.name in P.PARAMS})
+        except ValueError as exc:
+            self.get_logger().warn(f"refused: {exc}")
+            return SetParametersResult(successful=False, reason=str(exc))
         changed = {k: v for k, v in new.items() if v != self.values.get(k)}
         pipe = self.pipeline
         if pipe is not None and changed:
