@@ -207,17 +207,16 @@ def test_bad_first_chunk_keeps_the_channels_of_the_summary(intact, tmp_path):
 
 
 def test_replay_counts_the_frames_of_a_bad_chunk(intact, tmp_path):
-    """objcd replay's frame source: a lost image is a bad_chunk skip at its bag time (played = processed
-    + skipped holds), not a missing frame."""
-    from objcd_ros.pipeline import params as P
+    """The bag frame source of replay and the node's map bag: a lost image is a bad_chunk skip at its
+    bag time (played = processed + skipped holds), not a missing frame."""
+    from objcd_ros.pipeline.map_bag import BagFrames
     from objcd_ros.pipeline.skip import SkipReason
-    from objcd_ros.replay.offline import _FrameSource
 
     path, f, msgs, comp = _copy(intact, tmp_path)
     chunk = _chunks(f)[2]
     _flip(f, chunk)
     problems = []
-    src = _FrameSource(str(path), IMAGE, "", POSE, "", P.defaults(), problems)
+    src = BagFrames(str(path), IMAGE, "", POSE, "", tolerance_ns=20_000_000, problems=problems)
     out = list(src.frames())
     assert len(out) == FRAMES
     skipped = [(ns, fr) for ns, fr, _ in out if isinstance(fr, tuple)]
