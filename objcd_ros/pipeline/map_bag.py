@@ -1,87 +1,147 @@
-"""Map keyframes from a rosbag2 bag (MCAP or sqlite3), read with the damage-tolerant ``BagReader`` (no rclpy).
+"""Camera frames and map keyframes from a rosbag2 bag (MCAP or sqlite3), no rclpy.
 
-``read_keyframes(path, image_topic, camera_info_topic, pose_topic, detections_topic,
-tolerance_ns, max_pixels, max_chunk_bytes, problems)`` yields ``(Frame | None, InputError | None)``
-per keyframe image, in bag order: companions are paired with the image by header stamp (exact,
-or nearest within the tolerance); an empty topic name means "not used". Images are streamed
-(companions, small, are read first). A damaged bag gives the keyframes it could read: an image of
-a bad MCAP chunk is an ``InputError`` (``bad_chunk``), and the reader's one-line account of the
-damage (naming the file) is appended to ``problems``.
+``BagFrames``: one camera's images streamed with the damage-tolerant ``bags.reader``,
+each paired with its companions (camera_info, pose, detections; "" = not used) by
+header stamp (``stamps``: exact, or nearest within the tolerance) -> Frame or the
+reason it cannot be one. ``read_keyframes(path, image_topic, camera_info_topic,
+pose_topic, detections_topic, tolerance_ns, problems, max_pixels, max_chunk_bytes)`` yields a ``Frame`` or a ``Skip`` per
+keyframe image; ``load_keyframes(pipe, keyframes, warn)`` adds them to a pipeline
+(skips counted, the keyframe-capacity warning once). The node's map bag and offline
+replay both read bags this way.
 """
 from __future__ import annotations
 
-import bisect
-from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Union
 
 from ..bags.reader import DEFAULT_MAX_CHUNK_BYTES, BagReader, LostMessage
 from .frame import Frame
 from .messages import MAX_PIXELS, frame_from_msgs, stamp_ns
-from .skip import InputError, SkipReason
+from .skip import InputError, Skip, SkipReason
+from .stamps import StampIndex
 
 
-def _nearest(stamps: List[int], items: List[Any], stamp: int, tol: int) -> Optional[Any]:
-    i = bisect.bisect_left(stamps, stamp)
-    near = [j for j in (i - 1, i) if 0 <= j < len(stamps) and abs(stamps[j] - stamp) <= tol]
-    return items[min(near, key=lambda j: abs(stamps[j] - stamp))] if near else None
-
-
-def _companions(path: Path, topics: List[str], max_chunk_bytes: int,
-                problems: List[str]) -> Dict[str, Tuple[List[int], List[Any]]]:
+def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str],
+                max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> Dict[str, StampIndex]:
+    """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
     topics = [t for t in topics if t]
+    out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
     if not topics:
         return {}
-    found: Dict[str, List[Tuple[int, Any]]] = {t: [] for t in topics}
     with BagReader(path, topics, max_chunk_bytes) as r:
         for m in r.messages():
             try:
                 msg = r.deserialize(m)
-                found[m.topic].append((stamp_ns(msg.header), msg))
+                out[m.topic].append((stamp_ns(msg.header), msg))
             except (ValueError, AttributeError) as exc:
-                problems.append(f"map bag {path}: {exc}")
+                problems.append(f"{path}: {exc}")
         if r.problem:
             problems.append(r.problem)
-    out = {}
-    for t, items in found.items():
-        items.sort(key=lambda it: it[0])
-        out[t] = ([s for s, _ in items], [m for _, m in items])
-    return out
+    return {t: StampIndex(v, tol_ns) for t, v in out.items() if v}
+
+
+class BagFrames:
+    """Frames of one camera in a bag (the node's map bag, replay's map and drive): images
+    streamed with the damage-tolerant reader, companions (topic "" = not used) paired by
+    header stamp (``stamps``); what the reader could not read is added to ``problems``."""
+
+    def __init__(self, path: str, image: str, info: str = "", pose: str = "", dets: str = "",
+                 tolerance_ns: int = 0, problems: Optional[List[str]] = None, required: tuple = (),
+                 max_pixels: int = MAX_PIXELS, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+                 notes: Optional[List[str]] = None) -> None:
+        self.path, self.image_topic, self.required = path, image, set(required)
+        self.notes: List[str] = [] if notes is None else notes  # worked around by the reader, nothing lost
+        self.problems: List[str] = [] if problems is None else problems
+        self.info_t, self.pose_t, self.dets_t = info, pose, dets
+        self.max_pixels = max_pixels
+        self.comp = _companions(path, [info, pose, dets], int(tolerance_ns), self.problems, max_chunk_bytes)
+        self.reader = BagReader(path, [image], max_chunk_bytes)
+        if image not in self.reader.topics:
+            self.reader.close()
+            have = ", ".join(sorted(BagReader(path, None, max_chunk_bytes).topics)) or "none"
+            raise ValueError(f"{path}: no image topic {image} (topics: {have})")
+        self.count = self.reader.topics[image].count
+
+    def frames(self):
+        """(stamp_ns, Frame or (SkipReason, detail), image message or None) per image message."""
+        for m in self.reader.messages(lost=True):
+            if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
+                yield m.timestamp, (SkipReason.BAD_CHUNK, m.why), None
+                continue
+            try:
+                img = self.reader.deserialize(m)
+                ns = stamp_ns(img.header)
+            except (ValueError, AttributeError) as exc:
+                yield m.timestamp, (SkipReason.BAD_IMAGE, str(exc)), None
+                continue
+            # like the node's synchroniser: a companion found by stamp is used, a missing one is
+            # left out (the frame goes on without it) unless it is required (external detections)
+            parts = {}
+            missing = []
+            for key, topic in (("camera_info", self.info_t), ("pose", self.pose_t), ("detections", self.dets_t)):
+                if not topic:
+                    continue
+                parts[key] = self.comp[topic].find(ns) if topic in self.comp else None
+                if parts[key] is None and key in self.required:
+                    missing.append(topic)
+            if missing:
+                yield ns, (SkipReason.UNPAIRED, f"no {', '.join(missing)} within the sync tolerance"), img
+                continue
+            try:
+                yield ns, frame_from_msgs(img, parts.get("camera_info"), parts.get("pose"),
+                                          parts.get("detections"), self.max_pixels), img
+            except InputError as exc:
+                yield ns, (exc.reason, str(exc)), img
+            except ValueError as exc:  # Frame checks
+                yield ns, (SkipReason.BAD_IMAGE, str(exc)), img
+        if self.reader.problem:
+            self.problems.append(self.reader.problem)
+        self.notes.extend(n for n in self.reader.notes if n not in self.notes)
+        self.reader.close()
 
 
 def read_keyframes(path: str, image_topic: str, camera_info_topic: str = "", pose_topic: str = "",
-                   detections_topic: str = "", tolerance_ns: int = 0, max_pixels: int = MAX_PIXELS,
-                   max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, problems: Optional[List[str]] = None
-                   ) -> Iterator[Tuple[Optional[Frame], Optional[InputError]]]:
-    """Keyframes of a map bag (see the module docstring); ``problems`` receives what was lost."""
-    p = Path(path)
-    if not p.exists():
+                   detections_topic: str = "", tolerance_ns: int = 0, problems: Optional[List[str]] = None,
+                   max_pixels: int = MAX_PIXELS, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+                   notes: Optional[List[str]] = None) -> Iterator[Union[Frame, Skip]]:
+    """The map keyframes of a bag: a ``Frame`` per image, or the ``Skip`` saying why an image
+    cannot be one (``load_keyframes`` takes either); unreadable parts go to ``problems``."""
+    if not os.path.exists(path):
         raise FileNotFoundError(f"map bag {path} does not exist")
-    problems = [] if problems is None else problems
-    reader = BagReader(p, [image_topic], max_chunk_bytes)
-    if image_topic not in reader.topics:
-        reader.close()
-        have = sorted(BagReader(p, None, max_chunk_bytes).topics)
-        raise ValueError(f"map bag {path} has no topic {image_topic!r} (topics: {have})")
-    companions = _companions(p, [camera_info_topic, pose_topic, detections_topic], max_chunk_bytes, problems)
-    names = {"info": camera_info_topic, "pose": pose_topic, "dets": detections_topic}
-    with reader:
-        for m in reader.messages(lost=True):
-            if isinstance(m, LostMessage):
-                yield None, InputError(SkipReason.BAD_CHUNK, m.why)
-                continue
-            try:
-                img = reader.deserialize(m)
-                ns = stamp_ns(img.header)
-            except (ValueError, AttributeError) as exc:
-                yield None, InputError(SkipReason.BAD_IMAGE, str(exc))
-                continue
-            comp = {k: _nearest(*companions[t], ns, tolerance_ns) if t in companions else None
-                    for k, t in names.items()}
-            try:
-                yield frame_from_msgs(img, comp["info"], comp["pose"], comp["dets"], max_pixels), None
-            except InputError as exc:
-                yield None, exc
-            except ValueError as exc:  # Frame checks
-                yield None, InputError(SkipReason.BAD_IMAGE, str(exc))
-        if reader.problem:
-            problems.append(reader.problem)
+    src = BagFrames(path, image_topic, camera_info_topic, pose_topic, detections_topic, tolerance_ns, problems,
+                    max_pixels=max_pixels, max_chunk_bytes=max_chunk_bytes, notes=notes)
+    for ns, fr, _ in src.frames():
+        yield Skip(ns, "", *fr) if isinstance(fr, tuple) else fr
+
+
+@dataclass
+class KeyframeLoad:
+    """What loading a run of map keyframes gave: loaded, skipped by reason, evicted."""
+
+    loaded: int = 0
+    skipped: Counter = field(default_factory=Counter)  # SkipReason value -> count
+    evicted: int = 0  # of the pipeline's keyframes, dropped (oldest first) beyond its capacity
+
+
+def load_keyframes(pipe: Any, keyframes: Iterable[Union[Frame, InputError, Skip]],
+                   warn: Callable[[str], None], warn_skips: bool = True) -> KeyframeLoad:
+    """Add map keyframes to ``pipe`` (the node and replay alike): each item a ``Frame``, or
+    the ``InputError`` / ``Skip`` that a keyframe could not become. Every skip is counted
+    (and ``warn``-ed with ``warn_skips``); reaching the keyframe capacity is warned once."""
+    out = KeyframeLoad()
+    for item in keyframes:
+        res = pipe.add_keyframe(item) if isinstance(item, Frame) else item
+        if isinstance(res, (InputError, Skip)):
+            out.skipped[res.reason.value] += 1
+            detail = res.detail if isinstance(res, Skip) else str(res)
+            if warn_skips:
+                warn(f"keyframe skipped: {res.reason.value}: {detail}")
+            continue
+        out.loaded += 1
+        text = pipe.eviction_warning()
+        if text:
+            warn(text)
+    out.evicted = pipe.store.evicted
+    return out

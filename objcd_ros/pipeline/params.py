@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
+from ..model.config import METHODS
 from .core import PipelineConfig
 from .fundamental import EstimationSettings
 
-METHODS = ("nn", "enn", "gmn", "egmnet_fc", "egmnet_dt")
 Number = Union[int, float]
 
 
@@ -52,7 +52,7 @@ PARAMS: Dict[str, Param] = {
     "device": _p(str, "cpu", "torch device: cpu, cuda or cuda:N (cuda untested: no GPU here)",
                  pattern=r"cpu|cuda(:\d+)?"),
     "method": _p(str, "", "matching method nn | enn | gmn | egmnet_fc | egmnet_dt (hyphens accepted); "
-                          "empty = the model's own", choices=("",) + METHODS),
+                          "empty = the model's own", choices=("",) + tuple(METHODS)),
     "gamma": _p(float, MODEL_OWN, "matching confidence threshold (matched when confidence > gamma); "
                                   "-1 = the model's own", (0.0, 1.0), runtime=True, model_own=True),
     "change_threshold": _p(float, MODEL_OWN, "change distance above which a matched pair is CHANGED; "
@@ -171,6 +171,21 @@ def defaults() -> Dict[str, Any]:
     return {k: p.default for k, p in PARAMS.items()}
 
 
+def apply(values: Mapping[str, Any], changes: Mapping[str, Any]) -> Dict[str, Any]:
+    """``values`` updated with ``changes``, each validated and put in its canonical form, then
+    cross-checked (node start, node parameter changes, replay --set); ValueError says what is wrong."""
+    out = dict(values)
+    for name, value in changes.items():
+        err = validate(name, value)
+        if err:
+            raise ValueError(err)
+        out[name] = float(value) if PARAMS[name].type is float else normalize(name, value)
+    err = check_all(out)
+    if err:
+        raise ValueError(err)
+    return out
+
+
 def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[str, Any]:
     """Defaults updated from a ROS 2 parameter YAML file; raises ValueError naming the bad entry."""
     import yaml
@@ -192,16 +207,10 @@ def load_yaml(path: Union[str, Path], node_name: str = "change_node") -> Dict[st
                 raise ValueError(f"{path}: {key}.ros__parameters must be a mapping of parameter "
                                  f"names to values, not {type(data).__name__}")
             break
-    values = defaults()
-    for name, value in data.items():
-        err = validate(name, value)
-        if err:
-            raise ValueError(f"{path}: {err}")
-        values[name] = float(value) if PARAMS[name].type is float else normalize(name, value)
-    err = check_all(values)
-    if err:
-        raise ValueError(f"{path}: {err}")
-    return values
+    try:
+        return apply(defaults(), data)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
@@ -220,9 +229,10 @@ def pipeline_config(values: Mapping[str, Any]) -> PipelineConfig:
 
 
 def threshold_kwargs(values: Mapping[str, Any]) -> Dict[str, Any]:
-    """``ChangePipeline.set_thresholds`` keywords of the run-time parameters present in ``values``."""
+    """``ChangePipeline.set_thresholds`` keywords of the parameters present in ``values``
+    (MODEL_OWN and an empty method are passed on: the pipeline resolves them)."""
     names = {"gamma": "gamma", "change_threshold": "change_threshold", "score_threshold": "score_threshold",
-             "max_objects": "max_objects", "keyframe_max_distance_m": "assoc_max_distance_m",
+             "max_objects": "max_objects", "method": "method", "keyframe_max_distance_m": "assoc_max_distance_m",
              "keyframe_max_angle_deg": "assoc_max_angle_deg", "visibility_near_m": "near_m",
              "visibility_far_m": "far_m"}
     out = {names[k]: v for k, v in values.items() if k in names}

@@ -202,29 +202,14 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ros_node(name: str):
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    # our own command line is not a ROS one: rclpy would otherwise parse sys.argv (and warn about --remap)
-    rclpy.init(args=[sys.argv[0]], signal_handler_options=SignalHandlerOptions.NO)
-    return rclpy.create_node(name)
-
-
 def _play(args: argparse.Namespace) -> int:
-    import rclpy
-
-    from ..ros.rosio import StopFlag, parse_remaps, play
+    from ..ros.rosio import StopFlag, parse_remaps, play, ros_node
 
     remap = parse_remaps(args.remap)
     stop = StopFlag()
-    node = _ros_node("objcd_play")
-    try:
+    with ros_node("objcd_play") as node:
         st = play(node, args.bag, rate=args.rate, clock=args.clock, topics=args.topics, remap=remap,
                   latch=args.latch, wait_s=args.wait, hold_s=args.hold, should_stop=stop)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     if args.wait > 0 and st.unsubscribed:
         print(f"objcd play: warning: no subscriber on {', '.join(st.unsubscribed)} after waiting {args.wait:g} s "
               f"(played anyway; is the node running, on this ROS_DOMAIN_ID, with these topic names?)",
@@ -238,21 +223,15 @@ def _play(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    import rclpy
-
-    from ..ros.rosio import StopFlag, record
+    from ..ros.rosio import StopFlag, record, ros_node
 
     if bool(args.out) == bool(args.out_opt):
         raise ValueError("give the output bag folder once: OUT or -o/--out OUT")
     out = args.out or args.out_opt
     stop = StopFlag()
-    node = _ros_node("objcd_record")
-    try:
+    with ros_node("objcd_record") as node:
         counts = record(node, out, args.topics, args.storage, args.duration, args.idle, stop,
                         args.ready_file, args.idle_topics, args.subscribed_file)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     per = ", ".join(f"{t} {n}" for t, n in sorted(counts.items())) or "nothing"
     print(f"recorded {sum(counts.values())} messages to {out} ({per})")
     return 0

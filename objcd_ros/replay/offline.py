@@ -4,9 +4,10 @@ Keyframes come from the map bag (or the drive bag itself), live frames from the 
 bag's image / camera_info / pose (/ external detections) topics, paired by header
 stamp like the node (exact, or nearest within ``sync_tolerance_s``). Frames become
 ``Frame``s with ``objcd_ros.pipeline.messages``, run through ``ChangePipeline.process``,
-and the node's output messages (built by the same converters, serialized with
-``rclpy.serialization``) are written with the live image's stamp as bag time into an
-MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
+and the node's output messages (built by the node's converters, ``ros.convert``, as
+rosbags typestore messages and serialized with that typestore: no rclpy and no ROS
+message package is imported) are written with the live image's stamp as bag time into
+an MCAP (or sqlite3) bag with rosbags, under the node's topic names. A frame that gives
 no result is counted by reason and recorded as a ``/diagnostics`` message with its
 stamp, so ``frames read = processed + skipped`` and the bag accounts for every one.
 A damaged input bag is read as far as it can be; the images of an MCAP chunk that
@@ -16,7 +17,6 @@ the change report (JSON Lines, see ``report``).
 """
 from __future__ import annotations
 
-import bisect
 import sys
 import time
 from collections import Counter
@@ -26,7 +26,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
-from ..bags.reader import BagReader, LostMessage
+from ..pipeline.map_bag import BagFrames
 from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -131,117 +131,13 @@ class ReplaySummary:
         return "\n".join(lines)
 
 
-def _stamp(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
-
-
-class _Companions:
-    """Messages of one topic by header stamp; ``find(ns)`` exact or nearest within the tolerance."""
-
-    def __init__(self, items: List[tuple[int, Any]], tol_ns: int) -> None:
-        items.sort(key=lambda x: x[0])
-        self.stamps = [s for s, _ in items]
-        self.msgs = [m for _, m in items]
-        self.tol = tol_ns
-
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def find(self, ns: int) -> Any:
-        i = bisect.bisect_left(self.stamps, ns)
-        best, best_d = None, None
-        for j in (i - 1, i):
-            if 0 <= j < len(self.stamps):
-                d = abs(self.stamps[j] - ns)
-                if d <= self.tol and (best_d is None or d < best_d):
-                    best, best_d = self.msgs[j], d
-        return best
-
-
-def _companions(path: str, topics: List[str], tol_ns: int, problems: List[str],
-                max_chunk_bytes: int) -> Dict[str, _Companions]:
-    """Small per-frame messages (camera_info, pose, detections) of a bag, by topic."""
-    topics = [t for t in topics if t]
-    out: Dict[str, List[tuple[int, Any]]] = {t: [] for t in topics}
-    if not topics:
-        return {}
-    with BagReader(path, topics, max_chunk_bytes) as r:
-        for m in r.messages():
-            try:
-                msg = r.deserialize(m)
-                out[m.topic].append((_stamp(msg), msg))
-            except ValueError as exc:
-                problems.append(str(exc))
-        if r.problem:
-            problems.append(r.problem)
-    return {t: _Companions(v, tol_ns) for t, v in out.items() if v}
-
-
-class _FrameSource:
-    """Frames of one camera in a bag: images streamed, companions paired by stamp."""
-
-    def __init__(self, path: str, image: str, info: str, pose: str, dets: str, values: Dict[str, Any],
-                 problems: List[str], required: tuple = (), notes: Optional[List[str]] = None) -> None:
-        self.path, self.image_topic, self.problems, self.required = path, image, problems, set(required)
-        self.notes = notes if notes is not None else []
-        self.max_pixels, cap = int(values["max_image_pixels"]), int(values["max_chunk_bytes"])
-        tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
-        wanted = [info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets]
-        self.info_t, self.pose_t, self.dets_t = wanted
-        self.comp = _companions(path, wanted, tol, problems, cap)
-        self.reader = BagReader(path, [image], cap)
-        if image not in self.reader.topics:
-            have = ", ".join(sorted(BagReader(path, None, cap).topics)) or "none"
-            raise ValueError(f"{path}: no image topic {image} (topics: {have})")
-        self.count = self.reader.topics[image].count
-
-    def frames(self):
-        """(stamp_ns, Frame or (SkipReason, detail), image message or None) per image message."""
-        from ..pipeline.skip import InputError, SkipReason
-        from ..pipeline.messages import frame_from_msgs
-
-        for m in self.reader.messages(lost=True):
-            if isinstance(m, LostMessage):  # in a bad MCAP chunk: counted and logged, never used
-                yield m.timestamp, (SkipReason.BAD_CHUNK, m.why), None
-                continue
-            try:
-                img = self.reader.deserialize(m)
-            except ValueError as exc:
-                yield m.timestamp, (SkipReason.BAD_IMAGE, str(exc)), None
-                continue
-            ns = _stamp(img)
-            # like the node's synchroniser: a companion found by stamp is used, a missing one is
-            # left out (the frame goes on without it) unless it is required (external detections)
-            parts = {}
-            missing = []
-            for key, topic in (("camera_info", self.info_t), ("pose", self.pose_t), ("detections", self.dets_t)):
-                if not topic:
-                    continue
-                parts[key] = self.comp[topic].find(ns) if topic in self.comp else None
-                if parts[key] is None and key in self.required:
-                    missing.append(topic)
-            if missing:
-                yield ns, (SkipReason.UNPAIRED, f"no {', '.join(missing)} within the sync tolerance"), img
-                continue
-            try:
-                yield ns, frame_from_msgs(img, parts.get("camera_info"), parts.get("pose"),
-                                          parts.get("detections"), self.max_pixels), img
-            except InputError as exc:
-                yield ns, (exc.reason, str(exc)), img
-            except ValueError as exc:  # Frame checks
-                yield ns, (SkipReason.BAD_IMAGE, str(exc)), img
-        if self.reader.problem:
-            self.problems.append(self.reader.problem)
-        self.notes.extend(n for n in self.reader.notes if n not in self.notes)
-        self.reader.close()
-
-
 class OutputError(Exception):
     """Writing the output bag failed (disk full, file size limit, I/O error); the message names the bag."""
 
 
 class _Out:
-    """The output bag: rclpy messages serialized with rclpy, written with rosbags. A write that fails
+    """The output bag: messages of the typestore's types, serialized with it, written with
+    rosbags. A write that fails
     raises OutputError; ``close`` then keeps what can be kept (an MCAP is cut after its last whole chunk
     and finished with a summary and metadata.yaml, see ``mcap_finish``)."""
 
@@ -249,6 +145,7 @@ class _Out:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         from ..bags.typestore import typestore
+        from ..ros.convert import RosbagsTypes
 
         p = Path(path)
         if p.exists():
@@ -257,6 +154,7 @@ class _Out:
             raise ValueError(f"storage must be mcap or sqlite3, got {storage!r}")
         self.path, self.storage = p, storage
         self.ts = typestore()
+        self.types = RosbagsTypes(self.ts)
         self.writer = Writer(p, version=9,
                              storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
         self.writer.open()
@@ -268,15 +166,13 @@ class _Out:
     def write(self, topic: str, ns: int, msg: Any) -> None:
         import sqlite3
 
-        from rclpy.serialization import serialize_message
-
         if self.failed:
             raise OutputError(self.failed)
         try:
             c = self.conns.get(topic)
             if c is None:
                 c = self.conns[topic] = self.writer.add_connection(topic, OUTPUT_TOPICS[topic], typestore=self.ts)
-            self.writer.write(c, ns, serialize_message(msg))
+            self.writer.write(c, ns, self.types.serialize(msg))
         except (OSError, sqlite3.Error) as exc:
             self.failed = f"output bag {self.path}: writing failed ({_oserror(exc)})"
             raise OutputError(self.failed) from None
@@ -322,80 +218,205 @@ def _oserror(exc: BaseException) -> str:
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
-def _skip_msg(ns: int, frame_id: str, reason: str, detail: str) -> Any:
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+def _companion_topics(values: Dict[str, Any], info: str, pose: str, dets: str) -> tuple[str, str, str]:
+    """The companion topics a camera's frames are paired with ("" = not used), as the node does."""
+    return info if values["use_camera_info"] else "", pose if values["use_pose"] else "", dets
 
-    from ..ros.convert import header_msg
 
-    arr = DiagnosticArray()
-    arr.header = header_msg(ns, frame_id)
-    st = DiagnosticStatus()
-    st.level = DiagnosticStatus.WARN
-    st.name = "change_node: skipped frame"
-    st.hardware_id = frame_id
-    st.message = f"{reason}: {detail}" if detail else reason
-    st.values = [KeyValue(key="reason", value=reason), KeyValue(key="stamp_ns", value=str(ns))]
-    arr.status = [st]
-    return arr
+def _tolerance(values: Dict[str, Any]) -> int:
+    return int(round(float(values["sync_tolerance_s"]) * 1e9))
 
 
 def load_values(opts: ReplayOptions) -> Dict[str, Any]:
+    """The node's parameters of a replay: the parameter file's (or the defaults), then ``overrides``."""
     from ..pipeline import params as P
 
-    values = P.load_yaml(opts.params) if opts.params else P.defaults()
-    for name, value in opts.overrides.items():
-        err = P.validate(name, value)
-        if err:
-            raise ValueError(err)
-        values[name] = P.normalize(name, value)
-    err = P.check_all(values)
-    if err:
-        raise ValueError(err)
-    return values
+    return P.apply(P.load_yaml(opts.params) if opts.params else P.defaults(), opts.overrides)
 
 
-def replay(opts: ReplayOptions, progress: bool = True,
-           log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ReplaySummary:
-    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always closed).
+@dataclass
+class _Run:
+    """One replay's resolved inputs (the options are never changed)."""
 
-    A failed write (disk full) stops the run: ``output_error`` says what was kept; ``opts.should_stop``
-    (SIGINT) stops it with ``stopped`` set. Either way the report of what was done is written."""
-    from ..pipeline import ChangePipeline, load_model
-    from ..pipeline import params as P
+    opts: ReplayOptions
+    values: Dict[str, Any]
+    image_topic: str
+    external: bool
+    map_bag: str
+    report_path: Path
 
+
+def _resolve(opts: ReplayOptions) -> _Run:
+    """Parameters, topics and paths of a replay, checked before anything is written."""
     values = load_values(opts)
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
-    if values["input_transport"] == "compressed" and opts.image_topic == LIVE_DEFAULTS[0]:
-        opts.image_topic = LIVE_DEFAULTS[0] + "/compressed"
+    image_topic = opts.image_topic
+    if values["input_transport"] == "compressed" and image_topic == LIVE_DEFAULTS[0]:
+        image_topic = LIVE_DEFAULTS[0] + "/compressed"
     external = values["detection_source"] == "external"
     if external and not opts.detections_topic:
         raise ValueError("detection_source is external: give the live detections topic (--detections-topic)")
-    summ = ReplaySummary(out=str(opts.out))
-    report_path = Path(opts.report) if opts.report else Path(str(opts.out).rstrip("/") + ".report.jsonl")
-    summ.report = str(report_path)
+    report = Path(opts.report) if opts.report else Path(str(opts.out).rstrip("/") + ".report.jsonl")
+    return _Run(opts, values, image_topic, external, opts.map or opts.drive, report)
+
+
+def _pipeline(run: _Run, summ: ReplaySummary, log: Callable[[str], None]) -> Any:
+    """The ChangePipeline of the node's parameters over the given or loaded model (never changed)."""
+    from ..pipeline import ChangePipeline, load_model
+    from ..pipeline import params as P
+
+    v = run.values
+    if run.opts.model is not None:  # a ready model (tests, benchmarks)
+        model, summ.model = run.opts.model, "given model"
+    else:
+        lm = load_model(v["model_path"], v["model_config"], v["device"], warn=log)
+        model, summ.model = lm.model, lm.source
+    pipe = ChangePipeline(model, P.pipeline_config(v))
+    pipe.set_thresholds(**P.threshold_kwargs(v))
+    return pipe
+
+
+def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[str], None]) -> None:
+    """The map keyframes into the pipeline, like the node's map bag (skips counted, eviction warned)."""
+    from ..pipeline.map_bag import load_keyframes, read_keyframes
+
+    v = run.values
+    frames = read_keyframes(run.map_bag, v["map_image_topic"], *_companion_topics(
+        v, v["map_camera_info_topic"], v["map_pose_topic"], v["map_detections_topic"] if run.external else ""),
+        _tolerance(v), summ.problems, max_pixels=int(v["max_image_pixels"]), max_chunk_bytes=int(v["max_chunk_bytes"]),
+        notes=summ.notes)
+
+    def until_stopped(items: Any) -> Any:  # SIGINT while loading: stop, the report is partial
+        for item in items:
+            if run.opts.should_stop():
+                summ.stopped = True
+                return
+            yield item
+
+    try:
+        got = load_keyframes(pipe, until_stopped(frames), lambda text: log(f"warning: {text}"),
+                             warn_skips=False)  # counted
+    except ValueError as exc:
+        if run.opts.map or "no image topic" not in str(exc):
+            raise
+        raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
+    summ.keyframes, summ.keyframes_skipped, summ.keyframes_evicted = got.loaded, got.skipped, got.evicted
+
+
+def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
+    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip."""
+    from ..ros.convert import result_msgs
+
+    if isinstance(fr, tuple):
+        return fr[0].value, fr[1]
+    res = pipe.process(fr)
+    if not res.ok:
+        return res.reason.value, res.detail
+    kf = pipe.store.get(res.keyframe.keyframe_id)
+    return res, result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug, types=types)
+
+
+def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, progress: bool) -> None:
+    """Every live frame through the pipeline into the output bag (a result or a counted skip)."""
+    o, v = run.opts, run.values
+    src = BagFrames(o.drive, run.image_topic, *_companion_topics(v, o.camera_info_topic, o.pose_topic,
+                    o.detections_topic if run.external else ""), tolerance_ns=_tolerance(v), problems=summ.problems,
+                    required=("detections",), max_pixels=int(v["max_image_pixels"]),
+                    max_chunk_bytes=int(v["max_chunk_bytes"]), notes=summ.notes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
+    stamps: List[int] = []
+    t_loop = time.perf_counter()
+    try:
+        for ns, fr, img in src.frames():
+            if o.should_stop():
+                summ.stopped = True
+                break
+            summ.frames_read += 1
+            stamps.append(ns)
+            _replay_frame(run, pipe, out, summ, rb, ns, fr, img)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        summ.loop_s = time.perf_counter() - t_loop
+        if bar is not None:
+            bar.close()
+        summ.drive_span_s = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
+
+
+def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, ns: int, fr: Any,
+                  img: Any) -> None:
+    """One live frame: its outputs, or a counted skip with a /diagnostics message (OutputError: writing failed)."""
+    from ..ros.convert import header_msg, label_info_msg, skip_diagnostics_msg
+
+    types = out.types
+    frame_id = str(img.header.frame_id) if img is not None else ""
+    if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
+        out.write("/label_info", ns, label_info_msg(pipe.model.cfg.classes, header_msg(ns, frame_id, types),
+                                                    pipe.settings.score_threshold, types))
+    got = _frame_outputs(pipe, fr, bool(run.values["publish_debug_image"]), types)
+    if isinstance(got[0], str):
+        summ.skipped[got[0]] += 1
+        out.write("/diagnostics", ns, skip_diagnostics_msg(ns, frame_id, got[0], got[1], types))
+        return
+    res, msgs = got
+    for topic, msg in msgs.items():
+        out.write("/" + topic, ns, msg)
+    summ.processed += 1
+    summ.ms_per_frame.append(float(res.timings_ms.get("total", 0.0)))
+    summ.f_sources[res.f_source.name] += 1
+    summ.statuses.update(c.status.name for c in res.change.changes)
+    rb.add(frame_from_msg(msgs["changes"]))
+
+
+def _write_report(run: _Run, summ: ReplaySummary, rb: ReportBuilder) -> None:
+    o = run.opts
+    gt = o.ground_truth
+    if gt is None and (Path(o.drive).parent / "ground_truth.json").is_file():
+        gt = str(Path(o.drive).parent / "ground_truth.json")
+    header = {"frames": summ.processed, "k": o.vote_k, "n": o.vote_n,
+              "drive_bag": str(Path(o.drive).resolve()), "map_bag": str(Path(run.map_bag).resolve()),
+              "output_bag": str(Path(o.out).resolve()), "model": summ.model,
+              "ground_truth": str(Path(gt).resolve()) if gt else "",
+              "topics": {"live_image": run.image_topic, "keyframe_image": run.values["map_image_topic"],
+                         "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
+                         "changes": "/changes"}}
+    if summ.stopped or summ.output_error:
+        header["partial"] = True
+        header["partial_why"] = "interrupted" if summ.stopped else summ.output_error
+    try:
+        write_report(run.report_path, rb.records(), header)
+    except OSError as exc:
+        summ.problems.append(f"report {run.report_path}: not written ({_oserror(exc)})")
+        summ.report = ""
+
+
+def replay(opts: ReplayOptions, progress: bool = True,
+           log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ReplaySummary:
+    """Run the drive through the pipeline into ``opts.out``; returns the summary (the bag is always
+    closed). ``opts`` is left as given.
+
+    A failed write (disk full) stops the run: ``output_error`` says what was kept; ``opts.should_stop``
+    (SIGINT) stops it with ``stopped`` set. Either way the report of what was done is written."""
+    run = _resolve(opts)
+    summ = ReplaySummary(out=str(opts.out), report=str(run.report_path))
     t_wall = time.perf_counter()
     out = _Out(opts.out, opts.storage)  # first: whatever happens next, a valid bag is left behind
     pipe = None
     rb = ReportBuilder(opts.vote_k, opts.vote_n)
-    map_bag = opts.map or opts.drive
     try:
-        if opts.model is not None:  # a ready model (tests, benchmarks): the method parameter still applies
-            model, summ.model = opts.model, "given model"
-            if values["method"]:
-                model.cfg.method = model.matcher.method = values["method"]
-        else:
-            lm = load_model(values["model_path"], values["model_config"], values["device"], values["method"],
-                            warn=log)
-            model, summ.model = lm.model, lm.source
-        pipe = ChangePipeline(model, P.pipeline_config(values))
-        pipe.set_thresholds(**P.threshold_kwargs(values))
-        _load_keyframes(opts, values, pipe, summ, log)
-        try:
-            _live_frames(opts, values, pipe, out, rb, summ, progress)
-        except OutputError as exc:
-            summ.output_error = str(exc)
+        pipe = _pipeline(run, summ, log)
+        _load_keyframes(run, pipe, summ, log)
+        if not summ.stopped:
+            try:
+                _replay_live(run, pipe, out, summ, rb, progress)
+            except OutputError as exc:
+                summ.output_error = str(exc)
         summ.detections_clipped = pipe.clipped_detections
     finally:
         out.close()
@@ -405,116 +426,5 @@ def replay(opts: ReplayOptions, progress: bool = True,
         summ.wall_s = time.perf_counter() - t_wall
     if out.failed:
         summ.output_error = f"{out.failed}; {out.kept}"
-    _write_report(opts, values, summ, rb, map_bag, report_path)
+    _write_report(run, summ, rb)
     return summ
-
-
-def _load_keyframes(opts: ReplayOptions, values: Dict[str, Any], pipe: Any, summ: ReplaySummary,
-                    log: Callable[[str], None]) -> None:
-    external = values["detection_source"] == "external"
-    try:
-        ksrc = _FrameSource(opts.map or opts.drive, values["map_image_topic"], values["map_camera_info_topic"],
-                            values["map_pose_topic"], values["map_detections_topic"] if external else "",
-                            values, summ.problems, notes=summ.notes)
-    except ValueError as exc:
-        if opts.map or "no image topic" not in str(exc):
-            raise
-        raise ValueError(f"{exc}; keyframes: give --map MAP_BAG or set map_image_topic") from None
-    for ns, fr, _ in ksrc.frames():
-        if opts.should_stop():
-            summ.stopped = True
-            return
-        if isinstance(fr, tuple):
-            summ.keyframes_skipped[fr[0].value] += 1
-            continue
-        kf = pipe.add_keyframe(fr)
-        if kf.ok:
-            summ.keyframes += 1
-            if pipe.store.evicted and not summ.keyframes_evicted:
-                log(f"warning: keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
-                    f"evicted and live frames cannot use them (raise keyframe_capacity to keep them all)")
-            summ.keyframes_evicted = pipe.store.evicted
-        else:
-            summ.keyframes_skipped[kf.reason.value] += 1
-
-
-def _live_frames(opts: ReplayOptions, values: Dict[str, Any], pipe: Any, out: _Out, rb: ReportBuilder,
-                 summ: ReplaySummary, progress: bool) -> None:
-    """Every live frame through the pipeline into ``out`` (stops early on ``opts.should_stop``)."""
-    from ..ros.convert import header_msg, label_info_msg, result_msgs
-
-    if summ.stopped:
-        return
-    external = values["detection_source"] == "external"
-    cfg = pipe.model.cfg
-    src = _FrameSource(opts.drive, opts.image_topic, opts.camera_info_topic, opts.pose_topic,
-                       opts.detections_topic if external else "", values, summ.problems,
-                       required=("detections",), notes=summ.notes)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
-    first_ns = last_ns = None
-    debug = bool(values["publish_debug_image"])
-    t_loop = time.perf_counter()
-    try:
-        for ns, fr, img in src.frames():
-            if opts.should_stop():
-                summ.stopped = True
-                break
-            summ.frames_read += 1
-            first_ns = ns if first_ns is None else min(first_ns, ns)
-            last_ns = ns if last_ns is None else max(last_ns, ns)
-            frame_id = str(img.header.frame_id) if img is not None else ""
-            if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
-                out.write("/label_info", ns, label_info_msg(cfg.classes, header_msg(ns, frame_id),
-                                                            float(cfg.score_threshold)))
-            if isinstance(fr, tuple):
-                reason, detail = fr[0].value, fr[1]
-            else:
-                res = pipe.process(fr)
-                reason, detail = (None, "") if res.ok else (res.reason.value, res.detail)
-                if res.ok:
-                    kf = pipe.store.get(res.keyframe.keyframe_id)
-                    msgs = result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug)
-                    for topic, msg in msgs.items():
-                        out.write("/" + topic, ns, msg)
-                    summ.processed += 1
-                    summ.ms_per_frame.append(float(res.timings_ms.get("total", 0.0)))
-                    summ.f_sources[res.f_source.name] += 1
-                    summ.statuses.update(c.status.name for c in res.change.changes)
-                    rb.add(frame_from_msg(msgs["changes"]))
-            if reason is not None:
-                summ.skipped[reason] += 1
-                out.write("/diagnostics", ns, _skip_msg(ns, frame_id, reason, detail))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        summ.loop_s = time.perf_counter() - t_loop
-        if bar is not None:
-            bar.close()
-        summ.drive_span_s = (last_ns - first_ns) / 1e9 if first_ns is not None else 0.0
-
-
-def _write_report(opts: ReplayOptions, values: Dict[str, Any], summ: ReplaySummary, rb: ReportBuilder,
-                  map_bag: str, report_path: Path) -> None:
-    """The change report of what was done (``partial`` when stopped or when the output failed)."""
-    gt = opts.ground_truth
-    if gt is None and (Path(opts.drive).parent / "ground_truth.json").is_file():
-        gt = str(Path(opts.drive).parent / "ground_truth.json")
-    header = {"frames": summ.processed, "k": opts.vote_k, "n": opts.vote_n,
-              "drive_bag": str(Path(opts.drive).resolve()), "map_bag": str(Path(map_bag).resolve()),
-              "output_bag": str(Path(opts.out).resolve()), "model": summ.model,
-              "ground_truth": str(Path(gt).resolve()) if gt else "",
-              "topics": {"live_image": opts.image_topic, "keyframe_image": values["map_image_topic"],
-                         "change_mask": "/change_mask", "keyframe_change_mask": "/keyframe_change_mask",
-                         "changes": "/changes"}}
-    if summ.stopped or summ.output_error:
-        header["partial"] = True
-        header["partial_why"] = "interrupted" if summ.stopped else summ.output_error
-    try:
-        write_report(report_path, rb.records(), header)
-    except OSError as exc:
-        summ.problems.append(f"report {report_path}: not written ({_oserror(exc)})")
-        summ.report = ""

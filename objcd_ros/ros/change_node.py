@@ -95,7 +95,6 @@ class ChangeNode(LifecycleNode):
         self.pipeline = None
         self.keyframes_rejected = 0
         self.keyframe_counts: Counter = Counter()  # without_camera_info, without_pose, reused, queue_dropped
-        self._evict_warned = False
         self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
         self.queue = LatestQueue(self.values["queue_size"], self.values["keyframe_capacity"])
         self._stop = threading.Event()
@@ -120,37 +119,28 @@ class ChangeNode(LifecycleNode):
         values = {}
         for name, p in P.PARAMS.items():
             try:
-                value = self.declare_parameter(name, p.default, _descriptor(name, p)).value
+                values[name] = self.declare_parameter(name, p.default, _descriptor(name, p)).value
             except Exception as exc:  # wrong type or out of range in an override (YAML, --ros-args -p)
                 raise ParameterError(f"parameter {name}: {exc}") from None
-            err = P.validate(name, value)
-            if err:
-                raise ParameterError(err)
-            values[name] = P.normalize(name, value)
-        err = P.check_all(values)
-        if err:
-            raise ParameterError(err)
-        return values
+        try:
+            return P.apply(P.defaults(), values)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
 
     def _refuse(self, reason: str) -> SetParametersResult:
         self.get_logger().warn(f"refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
     def _on_set_parameters(self, parameters: List[Any]) -> SetParametersResult:
-        new = dict(self.values)
-        for prm in parameters:
-            if prm.name not in P.PARAMS:
-                continue
-            err = P.validate(prm.name, prm.value)
-            if err:
-                return self._refuse(err)
-            if not P.PARAMS[prm.name].runtime and self.state_name == "active" and prm.value != self.values[prm.name]:
-                return self._refuse(f"{prm.name} is read at configure: set it while the node is unconfigured or "
+        changes = {prm.name: prm.value for prm in parameters if prm.name in P.PARAMS}
+        for name, value in changes.items():
+            if not P.PARAMS[name].runtime and self.state_name == "active" and value != self.values[name]:
+                return self._refuse(f"{name} is read at configure: set it while the node is unconfigured or "
                                     f"inactive (deactivate first); it is applied at the next configure")
-            new[prm.name] = P.normalize(prm.name, prm.value)
-        err = P.check_all(new)
-        if err:
-            return self._refuse(err)
+        try:
+            new = P.apply(self.values, changes)
+        except ValueError as exc:
+            return self._refuse(str(exc))
         changed = {k: v for k, v in new.items() if v != self.values.get(k)}
         try:
             self._apply_runtime(changed)
@@ -173,6 +163,8 @@ class ChangeNode(LifecycleNode):
                 pipe.config.estimation.enabled = bool(changed["f_estimation"])
             if "visibility" in changed:
                 pipe.config.visibility = bool(changed["visibility"])
+            if "score_threshold" in changed and self.state_name == "active":
+                self._publish_label_info()
         if "diagnostics_period_s" in changed:
             self._restart_diagnostics(float(changed["diagnostics_period_s"]))
 
@@ -220,16 +212,14 @@ class ChangeNode(LifecycleNode):
 
             if v["threads"] > 0:
                 torch.set_num_threads(v["threads"])
-            self.loaded = load_model(v["model_path"], v["model_config"], v["device"], v["method"],
-                                     warn=lambda m: log.warn(m))
-            log.info(f"model: {self.loaded.source}, method {self.loaded.model.cfg.method}")
+            self.loaded = load_model(v["model_path"], v["model_config"], v["device"], warn=lambda m: log.warn(m))
             self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
-            self._evict_warned = False
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
             cmap = self.pipeline.config.class_map
             warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None
             if warn:
                 log.warn(warn)
+            log.info(f"model: {self.loaded.source}; effective {self.pipeline.settings}")
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
         except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
@@ -249,33 +239,30 @@ class ChangeNode(LifecycleNode):
     def _load_map_bag(self, path: str) -> None:
         """Keyframes of the map bag, read as far as it can be (a damaged bag gives what is readable; the
         log names the file, what was used and what was lost)."""
-        from ..pipeline.map_bag import read_keyframes
+        from ..pipeline.frame import Frame
+        from ..pipeline.map_bag import load_keyframes, read_keyframes
 
         v = self.values
-        n = seen = 0
-        skipped: Dict[str, int] = {}
         problems: List[str] = []
-        for frame, err in read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
-                                         else "", v["map_pose_topic"] if v["use_pose"] else "",
-                                         v["map_detections_topic"], int(v["sync_tolerance_s"] * 1e9),
-                                         v["max_image_pixels"], v["max_chunk_bytes"], problems):
-            seen += 1
-            if err is None:
-                self._note_keyframe_gaps(frame, f"map bag {path}")
-            res = err if err is not None else self.pipeline.add_keyframe(frame)
-            if err is None and res.ok:
-                n += 1
-                self._warn_evictions()
-                continue
-            self.keyframes_rejected += 1
-            reason = res.reason.value
-            skipped[reason] = skipped.get(reason, 0) + 1
-            detail = res.detail if hasattr(res, "detail") else str(res)
-            self.get_logger().warn(f"map bag {path}: keyframe skipped: {reason}: {detail}")
+        frames = read_keyframes(path, v["map_image_topic"], v["map_camera_info_topic"] if v["use_camera_info"]
+                                else "", v["map_pose_topic"] if v["use_pose"] else "", v["map_detections_topic"],
+                                int(v["sync_tolerance_s"] * 1e9), problems, max_pixels=v["max_image_pixels"],
+                                max_chunk_bytes=v["max_chunk_bytes"])
+
+        def noted(items: Any) -> Any:
+            for item in items:
+                if isinstance(item, Frame):
+                    self._note_keyframe_gaps(item, f"map bag {path}")
+                yield item
+
         log = self.get_logger()
-        what = f"map bag {path}: {n} of {seen} keyframe images used ({len(self.pipeline.store)} held)"
-        if skipped:
-            what += "; skipped: " + ", ".join(f"{k} {c}" for k, c in sorted(skipped.items()))
+        got = load_keyframes(self.pipeline, noted(frames), lambda text: log.warn(f"map bag {path}: {text}"))
+        skipped = sum(got.skipped.values())
+        self.keyframes_rejected += skipped
+        what = (f"map bag {path}: {got.loaded} of {got.loaded + skipped} keyframe images used "
+                f"({len(self.pipeline.store)} held)")
+        if got.skipped:
+            what += "; skipped: " + ", ".join(f"{k} {c}" for k, c in sorted(got.skipped.items()))
         if problems:
             log.warn(f"{what}; the bag is damaged: {'; '.join(problems)}")
         else:
@@ -314,10 +301,16 @@ class ChangeNode(LifecycleNode):
         self._sync_timer = self.create_timer(0.05, self._poll_sync)
         ret = super().on_activate(state)
         self.state_name = "active"
-        names = self.loaded.model.cfg.classes if self.loaded else []
-        self._label_pub.publish(convert.label_info_msg(
-            names, convert.header_msg(self.get_clock().now().nanoseconds, ""), float(v["score_threshold"])))
+        self._publish_label_info()
         return ret
+
+    def _publish_label_info(self) -> None:
+        """Latched vision_msgs/LabelInfo: the model's classes and the effective score threshold."""
+        if self._label_pub is None or self.pipeline is None or self.loaded is None:
+            return
+        self._label_pub.publish(convert.label_info_msg(
+            self.loaded.model.cfg.classes, convert.header_msg(self.get_clock().now().nanoseconds, ""),
+            self.pipeline.settings.score_threshold))
 
     def _lost_events(self) -> Any:
         """Count images the middleware reports lost on the way (they never reach a callback)."""
@@ -507,12 +500,9 @@ class ChangeNode(LifecycleNode):
 
     def _warn_evictions(self) -> None:
         """Once per pipeline: say that keyframe_capacity is reached and old keyframes are dropped."""
-        pipe = self.pipeline
-        if pipe is not None and pipe.store.evicted and not self._evict_warned:
-            self._evict_warned = True
-            self.get_logger().warn(f"keyframe_capacity {pipe.store.capacity} reached: the oldest keyframes are "
-                                   f"evicted and live frames cannot use them (counted in diagnostics "
-                                   f"keyframes_evicted; raise keyframe_capacity to keep them all)")
+        text = self.pipeline.eviction_warning() if self.pipeline is not None else None
+        if text:
+            self.get_logger().warn(text)
 
     def _live(self, em: Emission) -> None:
         t_pick = time.monotonic_ns()

@@ -11,13 +11,16 @@ and writes what arrives, with the receive time, into a rosbag2 bag with rosbags.
 """
 from __future__ import annotations
 
+import sys
+
+import contextlib
 import importlib
 import re
 import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Optional
+from typing import Any, Callable, Iterable, Iterator, Optional
 
 from ..bags.reader import BagReader
 
@@ -52,6 +55,23 @@ def msg_class(msgtype: str):
         return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
     except (ImportError, AttributeError):
         raise ValueError(f"message type {msgtype!r} is not installed in this ROS environment") from None
+
+
+@contextlib.contextmanager
+def ros_node(name: str) -> Iterator[Any]:
+    """An rclpy node for one command: rclpy initialised without its signal handlers (the
+    command's ``StopFlag`` handles SIGINT / SIGTERM), shut down afterwards."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    # our own command line is not a ROS one: rclpy would otherwise parse sys.argv (and warn about --remap)
+    rclpy.init(args=[sys.argv[0]], signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(name)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def parse_remaps(items: Iterable[str]) -> dict[str, str]:
