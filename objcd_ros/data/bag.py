@@ -18,13 +18,20 @@ listed separately; ``detections`` adds the ground-truth boxes as
 vision_msgs/Detection2DArray on ``/camera/detections`` and ``/map/camera/detections``
 (for change_node's external-detections input). Written with rosbags only (pure
 Python, no rclpy).
+
+The ground truth also holds every object's exact 3D centre and size in the map
+frame (``objects``) and, per keyframe and drive frame, the visibility of every
+object (``visibility``: visible / out_of_view / occluded / too_small, see
+``ground_truth.py``). ``BagConfig.drives`` > 1 writes ``DIR/drive_1`` ...
+``DIR/drive_N``: drives a day apart with their own lighting and path over the same
+street and the same changes; the ground truth's ``drives`` lists each drive's frames.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -33,8 +40,10 @@ import numpy as np
 from .camera import camera_pose, intrinsics
 from .categories import APPEARED, CHANGED, DISAPPEARED, UNCHANGED
 from .generator import annotate_view
+from .ground_truth import STATUS_OF as _STATUS
+from .ground_truth import VISIBILITY, SceneTruth
 from .render import place_scene, render_view
-from .scene import ADDED, REMOVED, REPLACED, generate_scene
+from .scene import generate_scene, sample_lighting
 
 MAP_TOPICS = {"image": "/map/camera/image_raw", "info": "/map/camera/camera_info", "pose": "/map/camera/pose",
               "detections": "/map/camera/detections"}
@@ -47,7 +56,8 @@ LIVE_START_NS = MAP_START_NS + 86_400 * 10**9 + 3_600 * 10**9  # one day and an 
 LIVE_PERIOD_NS = 100_000_000  # 10 Hz
 GROUND_TRUTH = "ground_truth.json"
 BAD_KINDS = ("unknown_encoding", "truncated_data", "no_keyframe")
-_STATUS = {ADDED: APPEARED, REMOVED: DISAPPEARED, REPLACED: CHANGED, "unchanged": UNCHANGED}
+DRIVE_GAP_NS = 86_400 * 10**9  # --drives: drive k starts a day after drive k - 1
+MIN_SIDE = 3  # pixels: an annotated box is at least this wide and high
 _OUR_PACKAGES = ("vision_msgs", "objcd_msgs")
 
 
@@ -64,12 +74,15 @@ class BagConfig:
     min_area: int = 30
     bad_frames: bool = False  # add one drive frame of every BAD_KINDS (between good frames)
     detections: bool = False  # also write the ground-truth boxes as vision_msgs/Detection2DArray
+    drives: int = 1  # drives over the street, a day apart (DIR/drive_1 ... DIR/drive_N when > 1)
 
     def check(self) -> None:
         if self.storage not in ("mcap", "sqlite3"):
             raise ValueError(f"storage must be mcap or sqlite3, got {self.storage!r}")
         if self.live_frames < 1 or self.keyframe_spacing <= 0 or self.speed <= 0:
             raise ValueError("live frames, keyframe spacing and speed must be positive")
+        if not 1 <= self.drives <= 100:
+            raise ValueError(f"drives must be in 1..100, got {self.drives}")
         if self.width < 16 or self.height < 16:
             raise ValueError(f"image size must be at least 16x16, got {self.width}x{self.height}")
 
@@ -197,17 +210,77 @@ class _Drive:
     K: np.ndarray
     scene: Any
     keys: list
-    lives: list
+    lives: list  # drive 1's frames (== runs[0]["lives"])
     bad: list
+    runs: list = field(default_factory=list)  # every drive: name, start_ns, lighting, trajectory, lives, bad
+    truth: Any = None  # ground_truth.SceneTruth
+
+
+def _slim(view, truth: SceneTruth, epoch: int, K: np.ndarray, T: np.ndarray, cfg: BagConfig):
+    """(annotation, visibility of every object) of a rendered view; the view keeps only its image."""
+    ann = annotate_view(view.instances, cfg.min_area, MIN_SIDE)
+    vis = truth.visibility(epoch, K, T, (cfg.width, cfg.height), ann.ids, view.depth, cfg.min_area, MIN_SIDE)
+    view.instances = view.depth = None  # a long drive must not hold every depth map
+    return ann, vis
+
+
+def _trajectory(rng: np.random.Generator, k: int, spacing: float) -> dict[str, float]:
+    """Drive ``k``'s path: wobble phase, lane offset (m), yaw amplitude (deg), start offset along x (m).
+    Drive 1 draws only the phase (its path is the original one)."""
+    phase = float(rng.uniform(0, 2 * math.pi))
+    if k == 1:
+        return {"phase": phase, "lateral_m": 0.0, "yaw_amplitude_deg": 12.0, "start_x_m": 0.0}
+    return {"phase": phase, "lateral_m": float(rng.uniform(-0.6, 0.6)),
+            "yaw_amplitude_deg": float(rng.uniform(7.0, 15.0)),
+            "start_x_m": float(rng.uniform(-0.4, 0.4) * spacing)}
+
+
+def _render_drive(cfg: BagConfig, scene, placed, truth: SceneTruth, K: np.ndarray, keys: list,
+                  rng: np.random.Generator, k: int, y_map: float) -> dict[str, Any]:
+    """Render drive ``k`` (1-based, a day after the previous one) and its bad frames."""
+    size = (cfg.width, cfg.height)
+    traj = _trajectory(rng, k, cfg.keyframe_spacing)
+    phase, amp = traj["phase"], traj["yaw_amplitude_deg"]
+    start_ns = LIVE_START_NS + (k - 1) * DRIVE_GAP_NS
+    lives = []
+    for i in range(cfg.live_frames):
+        t = i * LIVE_PERIOD_NS / 1e9
+        x = traj["start_x_m"] + cfg.speed * t
+        yaw = math.radians(amp * math.sin(0.9 * t + phase))
+        T = camera_pose(x, y_map + traj["lateral_m"] + 0.8 * math.sin(0.5 * t + phase),
+                        1.45 + 0.05 * math.sin(3 * t), roll=math.radians(1.5 * math.sin(2.1 * t)),
+                        pitch=math.radians(1.0 * math.sin(1.7 * t)), yaw=yaw)
+        view = render_view(scene, 1, K, T, size, rng, placed=placed)
+        key = min(keys, key=lambda kf: abs(kf["T"][0, 3] - x))
+        ann, vis = _slim(view, truth, 1, K, T, cfg)
+        lives.append({"ns": start_ns + i * LIVE_PERIOD_NS, "T": T, "view": view, "key": key, "ann": ann,
+                      "visibility": vis})
+    bad = []
+    if cfg.bad_frames:  # half-way between good frames, spread over the drive
+        n = len(lives)
+        for j, kind in enumerate(BAD_KINDS):
+            src = lives[min(n - 1, (j + 1) * n // (len(BAD_KINDS) + 1))]
+            T = src["T"].copy()
+            if kind == "no_keyframe":
+                T[0, 3] += 500.0  # far beyond the map's last keyframe
+            bad.append({"ns": src["ns"] + LIVE_PERIOD_NS // 2, "T": T, "view": src["view"], "kind": kind,
+                        "ann": src["ann"]})
+    name = "drive" if cfg.drives == 1 else f"drive_{k}"
+    return {"name": name, "start_ns": start_ns, "lighting": scene.lighting[1].as_dict(), "trajectory": traj,
+            "lives": lives, "bad": bad}
 
 
 def _render(cfg: BagConfig) -> _Drive:
-    """Render the map run, the drive and (optionally) the bad frames."""
+    """Render the map run, the drive(s) and (optionally) the bad frames.
+
+    The map run and drive 1 draw from one random stream (so a seed gives the same bags as
+    before ``drives`` existed); drive k >= 2 has its own stream: lighting, path and noise."""
     cfg.check()
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7]))
     drive = (cfg.live_frames - 1) * cfg.speed * LIVE_PERIOD_NS / 1e9
     scene = generate_scene(rng, (-2.0, drive + 75.0))
     placed = place_scene(scene)
+    truth = SceneTruth(scene, placed)
     K = intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
     size = (cfg.width, cfg.height)
     r = scene.layout.road_half
@@ -219,32 +292,15 @@ def _render(cfg: BagConfig) -> _Drive:
         T = camera_pose(float(x), y_map + rng.normal(0, 0.1), 1.5, yaw=math.radians(rng.normal(0, 1.0)))
         ns = MAP_START_NS + int(k * cfg.keyframe_spacing / 8.0 * 1e9)  # map car drove at 8 m/s
         view = render_view(scene, 0, K, T, size, rng, placed=placed)
-        keys.append({"ns": ns, "T": T, "view": view, "ann": annotate_view(view.instances, cfg.min_area, 3)})
-    # drive: another lane position, yaw/pitch/roll wobble
-    phase = rng.uniform(0, 2 * math.pi)
-    lives = []
-    for i in range(cfg.live_frames):
-        t = i * LIVE_PERIOD_NS / 1e9
-        x = cfg.speed * t
-        yaw = math.radians(12.0 * math.sin(0.9 * t + phase))
-        T = camera_pose(x, y_map + 0.8 * math.sin(0.5 * t + phase), 1.45 + 0.05 * math.sin(3 * t),
-                        roll=math.radians(1.5 * math.sin(2.1 * t)), pitch=math.radians(1.0 * math.sin(1.7 * t)),
-                        yaw=yaw)
-        view = render_view(scene, 1, K, T, size, rng, placed=placed)
-        key = min(keys, key=lambda kf: abs(kf["T"][0, 3] - x))
-        lives.append({"ns": LIVE_START_NS + i * LIVE_PERIOD_NS, "T": T, "view": view, "key": key,
-                      "ann": annotate_view(view.instances, cfg.min_area, 3)})
-    bad = []
-    if cfg.bad_frames:  # half-way between good frames, spread over the drive
-        n = len(lives)
-        for j, kind in enumerate(BAD_KINDS):
-            src = lives[min(n - 1, (j + 1) * n // (len(BAD_KINDS) + 1))]
-            T = src["T"].copy()
-            if kind == "no_keyframe":
-                T[0, 3] += 500.0  # far beyond the map's last keyframe
-            bad.append({"ns": src["ns"] + LIVE_PERIOD_NS // 2, "T": T, "view": src["view"], "kind": kind,
-                        "ann": src["ann"]})
-    return _Drive(cfg, K, scene, keys, lives, bad)
+        ann, vis = _slim(view, truth, 0, K, T, cfg)
+        keys.append({"ns": ns, "T": T, "view": view, "ann": ann, "visibility": vis})
+    # drives: other lane positions, yaw/pitch/roll wobble; drive k >= 2 another day's light
+    runs = [_render_drive(cfg, scene, placed, truth, K, keys, rng, 1, y_map)]
+    for k in range(2, cfg.drives + 1):
+        rk = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7, k]))
+        day = replace(scene, lighting=(scene.lighting[0], sample_lighting(rk)))
+        runs.append(_render_drive(cfg, day, placed, truth, K, keys, rk, k, y_map))
+    return _Drive(cfg, K, scene, keys, runs[0]["lives"], runs[0]["bad"], runs, truth)
 
 
 def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d: _Drive, epoch: int) -> int:
@@ -278,24 +334,42 @@ def _write_run(writer, msgs: _Msgs, topics: dict, frame_id: str, frames: list, d
     return count
 
 
+def _ignored(ann) -> list[dict[str, Any]]:
+    """Objects with visible pixels below the annotation thresholds (no ground-truth box, an ignore region)."""
+    return [{"id": int(i), "box": _box(b)} for i, b in zip(ann.ignore_ids, ann.ignore_boxes)]
+
+
+def _frames(scene, run: dict[str, Any]) -> list[dict[str, Any]]:
+    return [{"stamp": _stamp(f["ns"]), "stamp_ns": f["ns"], "drive": run["name"], "keyframe_stamp_ns": f["key"]["ns"],
+             "T_map_cam": np.round(f["T"], 9).tolist(), "objects": _objects(scene, f["key"]["ann"], f["ann"]),
+             "ignored": _ignored(f["ann"]), "visibility": f["visibility"]} for f in run["lives"]]
+
+
 def _ground_truth(d: _Drive, **extra) -> dict[str, Any]:
     scene = d.scene
+    runs = [{"name": r["name"], "bag": r["name"], "start_ns": r["start_ns"], "lighting": r["lighting"],
+             "trajectory": {k: round(v, 4) for k, v in r["trajectory"].items()}, "frames": _frames(scene, r),
+             "bad_frames": [{"stamp_ns": b["ns"], "kind": b["kind"]} for b in r["bad"]]} for r in d.runs]
     return {
         **extra, "config": asdict(d.cfg),
         "topics": {k: {n: t for n, t in v.items() if n != "detections" or d.cfg.detections}
                    for k, v in (("map", MAP_TOPICS), ("live", LIVE_TOPICS))},
         "frame_ids": {"map": MAP_FRAME_ID, "live": LIVE_FRAME_ID, "pose": "map"},
         "statuses": [UNCHANGED, CHANGED, APPEARED, DISAPPEARED],
+        "visibility_states": list(VISIBILITY),
+        "visibility_thresholds": {"min_area_px": d.cfg.min_area, "min_side_px": MIN_SIDE},
         "K": d.K.tolist(),
+        "lighting": {"map": scene.lighting[0].as_dict()},
+        "objects": d.truth.objects(),
         "keyframes": [{"stamp": _stamp(k["ns"]), "stamp_ns": k["ns"], "T_map_cam": np.round(k["T"], 9).tolist(),
                        "objects": [{"id": int(i), "category": scene.slot(int(i)).categories[0], "box": _box(b),
                                     "status": _STATUS[scene.slot(int(i)).status]}
-                                   for i, b in zip(k["ann"].ids, k["ann"].boxes)]}
+                                   for i, b in zip(k["ann"].ids, k["ann"].boxes)],
+                       "ignored": _ignored(k["ann"]), "visibility": k["visibility"]}
                       for k in d.keys],
-        "frames": [{"stamp": _stamp(f["ns"]), "stamp_ns": f["ns"], "keyframe_stamp_ns": f["key"]["ns"],
-                    "T_map_cam": np.round(f["T"], 9).tolist(),
-                    "objects": _objects(scene, f["key"]["ann"], f["ann"])} for f in d.lives],
-        "bad_frames": [{"stamp_ns": b["ns"], "kind": b["kind"]} for b in d.bad],
+        "frames": runs[0]["frames"],  # drive 1 (what `objcd report --ground-truth` scored before drives)
+        "bad_frames": runs[0]["bad_frames"],
+        "drives": runs,
     }
 
 
@@ -315,6 +389,8 @@ def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
     from rosbags.rosbag2 import Writer
 
     cfg = cfg or BagConfig()
+    if cfg.drives != 1:
+        raise ValueError("several drives need the two-bag layout (OUT/map, OUT/drive_N), not a single bag")
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} exists already; rosbag2 output must be a new folder")
@@ -331,12 +407,14 @@ def write_demo_bag(out: str | Path, cfg: Optional[BagConfig] = None,
 
 def write_demo_bags(out_dir: str | Path, cfg: Optional[BagConfig] = None,
                     sidecar: Optional[str | Path] = None) -> dict[str, Any]:
-    """``out_dir/map`` (keyframes), ``out_dir/drive`` (live frames) and the ground truth; returns a summary."""
+    """``out_dir/map`` (keyframes), ``out_dir/drive`` (live frames; ``drive_1`` ... ``drive_N`` with
+    ``cfg.drives`` > 1) and the ground truth; returns a summary."""
     from rosbags.rosbag2 import Writer
 
     cfg = cfg or BagConfig()
     out = Path(out_dir)
-    paths = {"map": out / "map", "drive": out / "drive"}
+    names = ["drive"] if cfg.drives == 1 else [f"drive_{k}" for k in range(1, cfg.drives + 1)]
+    paths = {"map": out / "map", **{n: out / n for n in names}}
     for p in paths.values():
         if p.exists():
             raise FileExistsError(f"{p} exists already; rosbag2 output must be a new folder")
@@ -345,12 +423,17 @@ def write_demo_bags(out_dir: str | Path, cfg: Optional[BagConfig] = None,
     out.mkdir(parents=True, exist_ok=True)
     with Writer(paths["map"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
         n_map = _write_run(writer, msgs, MAP_TOPICS, MAP_FRAME_ID, d.keys, d, 0)
-    with Writer(paths["drive"], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
-        n_drive = _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, d.lives + d.bad, d, 1)
+    n_drive = 0
+    for run in d.runs:
+        with Writer(paths[run["name"]], version=9, storage_plugin=_plugin(cfg.storage)) as writer:
+            n_drive += _write_run(writer, msgs, LIVE_TOPICS, LIVE_FRAME_ID, run["lives"] + run["bad"], d, 1)
     side = Path(sidecar) if sidecar else out / GROUND_TRUTH
-    side.write_text(json.dumps(_ground_truth(d, bags={"map": "map", "drive": "drive"}, storage=cfg.storage),
-                               indent=1) + "\n")
+    bags: dict[str, Any] = {"map": "map", "drive": names[0]}
+    if cfg.drives > 1:
+        bags["drives"] = names
+    side.write_text(json.dumps(_ground_truth(d, bags=bags, storage=cfg.storage), indent=1) + "\n")
     return {"messages": n_map + n_drive, "map_messages": n_map, "drive_messages": n_drive,
             "keyframes": len(d.keys), "live_frames": len(d.lives), "bad_frames": len(d.bad),
-            "bytes": _nbytes(paths["map"]) + _nbytes(paths["drive"]), "sidecar": str(side),
-            "map": str(paths["map"]), "drive": str(paths["drive"])}
+            "drives": [str(paths[n]) for n in names],
+            "bytes": sum(_nbytes(p) for p in paths.values()), "sidecar": str(side),
+            "map": str(paths["map"]), "drive": str(paths[names[0]])}

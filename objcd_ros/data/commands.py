@@ -36,7 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth-bag", help="write rosbag2 bags of a map run and a later drive with changes",
                        description="Render a drive along a synthetic street: a map run (keyframes) in "
                                    "DIR/map and a drive a day later at 10 Hz in DIR/drive, plus the ground "
-                                   "truth DIR/ground_truth.json. --single writes both runs into one bag DIR.")
+                                   "truth DIR/ground_truth.json (with each object's 3D position and size and its "
+                                   "visibility in every frame). --drives N writes N drives a day apart. --single "
+                                   "writes both runs into one bag DIR.")
     p.add_argument("--out", required=True, help="output folder (its map/ and drive/ must not exist)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--seed", type=int, default=0)
@@ -48,6 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="mix in drive frames to be skipped: unknown encoding, truncated data, no keyframe nearby")
     p.add_argument("--detections", action="store_true",
                    help="also write the ground-truth boxes as vision_msgs/Detection2DArray (external detections)")
+    p.add_argument("--drives", type=int, default=1, metavar="N",
+                   help="N drives over the same street, a day apart (other light and paths, the same changes): "
+                        "DIR/drive_1 ... DIR/drive_N; default 1 (DIR/drive)")
     p.add_argument("--single", action="store_true",
                    help="one bag OUT with both runs (the map run a day earlier) instead of OUT/map + OUT/drive")
     p.add_argument("--sidecar", default=None,
@@ -121,14 +126,17 @@ def _synth_bag(args: argparse.Namespace) -> int:
             raise ValueError(f"{what} {path}: folder {Path(path).resolve().parent} does not exist")
     cfg = BagConfig(width=w, height=h, live_frames=args.live_frames, keyframe_spacing=args.keyframe_spacing,
                     speed=args.speed, seed=args.seed, storage=args.storage, bad_frames=args.bad_frames,
-                    detections=args.detections)
+                    detections=args.detections, drives=args.drives)
+    if args.single and args.drives != 1:
+        raise ValueError("--drives needs the two-bag layout (OUT/map, OUT/drive_N); drop --single")
     try:
         info = (write_demo_bag if args.single else write_demo_bags)(args.out, cfg, args.sidecar)
     except FileExistsError as exc:
         raise ValueError(str(exc)) from None
-    where = args.out if args.single else f"{info['map']} and {info['drive']}"
+    where = args.out if args.single else f"{info['map']} and {', '.join(info['drives'])}"
     bad = f", {info['bad_frames']} bad frames" if info["bad_frames"] else ""
-    print(f"wrote {info['messages']} messages ({info['keyframes']} keyframes, {info['live_frames']} live frames"
+    per = " per drive" if args.drives > 1 else ""
+    print(f"wrote {info['messages']} messages ({info['keyframes']} keyframes, {info['live_frames']} live frames{per}"
           f"{bad}) to {where} ({info['bytes'] / 1e6:.1f} MB, {args.storage}); ground truth: {info['sidecar']}")
     return 0
 

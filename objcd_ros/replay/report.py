@@ -316,8 +316,12 @@ def evaluate(records: list[dict[str, Any]], gt: dict[str, Any], min_iou: float =
     A map-object record is the ground-truth instance whose keyframe box (same keyframe
     stamp) overlaps its keyframe box best (IoU >= min_iou); a new object the instance
     whose live box overlaps its last live box best in that frame. ``change`` counts a
-    hit when both say "changed" in any way; ``status`` also needs the same status.
+    hit when both say "changed" in any way; ``status`` also needs the same status. With
+    several drives in the ground truth, the drive holding the records' stamps is scored.
     """
+    from ..data.ground_truth import for_stamps
+
+    gt = for_stamps(gt, (f["stamp_ns"] for r in records for f in r.get("frames", [])))
     keys = {k["stamp_ns"]: k["objects"] for k in gt["keyframes"]}
     frames = {f["stamp_ns"]: f["objects"] for f in gt["frames"]}
     status_of: dict[int, str] = {}
