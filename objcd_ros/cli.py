@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "objcd_ros.model.commands",
     "objcd_ros.replay.commands",
     "objcd_ros.train.commands",
+    "objcd_ros.mapping.commands",
 ]
 
 

@@ -1,0 +1,156 @@
+"""``objcd map build``: landmarks from the posed keyframes of a survey (map) bag.
+
+Every keyframe is detected (the shipped model, or external boxes) and encoded by the
+``ChangePipeline``; the ``Tracker`` associates detections across keyframes into
+physical objects (multi-view triangulation, reprojection gating, category, RoI
+appearance), and the survey is written to a new store in one transaction: the survey
+drive, its keyframes (pose, K, size), every landmark (triangulated, or tentative with
+no position) with its keyframe observations, and a creation event per landmark.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from . import seams
+from .config import MapConfig
+from .evidence import Landmark, Observation
+from .store import MapStore
+from .tracks import Detection, Track, Tracker, View
+
+
+class MapInputError(ValueError):
+    """A map bag the map cannot be built from (exit 2)."""
+
+
+@dataclass
+class BuildSummary:
+    keyframes: int = 0
+    keyframes_skipped: Counter = field(default_factory=Counter)
+    detections: int = 0
+    landmarks: int = 0
+    tentative: int = 0
+    tentative_views: Counter = field(default_factory=Counter)
+    categories: Counter = field(default_factory=Counter)
+    seconds: float = 0.0
+
+    def format(self, db: str) -> str:
+        sk = f", skipped {dict(self.keyframes_skipped)}" if self.keyframes_skipped else ""
+        cats = ", ".join(f"{k} {v}" for k, v in self.categories.most_common())
+        tv = ", ".join(f"{k} view(s) {v}" for k, v in sorted(self.tentative_views.items()))
+        return (f"{db}: {self.landmarks} landmarks ({self.landmarks - self.tentative} triangulated, "
+                f"{self.tentative} tentative: {tv or 'none'}) from {self.detections} detections in "
+                f"{self.keyframes} keyframes{sk}; {cats}; {self.seconds:.1f} s")
+
+
+def _detections(kf: Any, model: Any) -> List[Detection]:
+    enc = kf.encoded
+    boxes = enc.boxes.detach().cpu().numpy().astype(np.float64)
+    scores = enc.scores.detach().cpu().numpy().astype(np.float64)
+    names = kf.class_names or [model.cfg.classes[int(i)] for i in enc.labels.tolist()]
+    emb = seams.embeddings(enc)
+    return [Detection(boxes[i], names[i], float(scores[i]), emb[i], i) for i in range(len(boxes))]
+
+
+def read_survey(pipe: Any, bag: str, values: Dict[str, Any], summ: Optional[BuildSummary] = None
+                ) -> List[Tuple[View, str, List[Detection]]]:
+    """(view, frame_id, detections) per usable keyframe, each added to the pipeline's keyframe store."""
+    summ = summ or BuildSummary()
+    external = values["detection_source"] == "external"
+    if external and not values["map_detections_topic"]:
+        raise ValueError("detection_source is external: name the map bag's detections topic "
+                         "(--detections-topic or --set map_detections_topic=TOPIC)")
+    out = []
+    for fr, err in seams.keyframe_frames(bag, values, external):
+        if err is not None:
+            summ.keyframes_skipped[err.reason.value] += 1
+            continue
+        if fr.pose is None or fr.K is None:
+            summ.keyframes_skipped["no pose" if fr.pose is None else "no camera_info"] += 1
+            continue
+        kf = pipe.add_keyframe(fr)
+        if not kf.ok:
+            summ.keyframes_skipped[kf.reason.value] += 1
+            continue
+        view = View(fr.stamp_ns, fr.K, fr.pose, fr.size, len(out))
+        out.append((view, fr.frame_id, _detections(kf, pipe.model)))
+    if not out:
+        why = ", ".join(f"{k} {v}" for k, v in summ.keyframes_skipped.items()) or "no keyframe images"
+        raise MapInputError(f"map bag {bag}: no keyframe with a pose ({values['map_pose_topic']}) and camera_info "
+                            f"({values['map_camera_info_topic']}) ({why}); landmarks need both")
+    summ.keyframes = len(out)
+    return out
+
+
+def load_survey_keyframes(pipe: Any, bag: str, values: Dict[str, Any]) -> int:
+    """Keyframes of the survey bag into the pipeline (for EGMNet at update)."""
+    return len(read_survey(pipe, bag, values))
+
+
+def landmarks_from_tracks(tracks: List[Track]) -> List[Landmark]:
+    """Landmarks (tentative ones included) with their survey observations, in survey order."""
+    out = []
+    for t in sorted(tracks, key=lambda t: (t.views[0].stamp_ns, t.dets[0].det_index)):
+        size = t.size_m if t.size_m is not None else np.zeros(2)
+        lm = Landmark(t.category, t.X if t.ok else None, size, t.sigma_m if t.ok else float("inf"), t.embedding(),
+                      views=len(t.views))
+        lm.observations = [Observation("map", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score)
+                           for v, d in zip(t.views, t.dets)]
+        out.append(lm)
+    return out
+
+
+def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: Any = None,
+              log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> BuildSummary:
+    """Build a new store at ``db`` from the survey bag."""
+    t0 = time.perf_counter()
+    if not Path(bag).exists():
+        raise FileNotFoundError(f"map bag {bag} does not exist")
+    if Path(db).exists():
+        raise ValueError(f"{db} exists already; give a new map store path")
+    summ = BuildSummary()
+    pipe = seams.open_pipeline(values, model, log)
+    try:
+        survey = read_survey(pipe, bag, values, summ)
+    finally:
+        pipe.close()
+    tracker = Tracker(cfg)
+    for k, (view, _fid, dets) in enumerate(survey):
+        summ.detections += len(dets)
+        tracker.add(view, dets, [(v, d) for v, _f, d in survey[k + 1:k + 3]])
+    lms = landmarks_from_tracks(tracker.finish())
+    fp = seams.bag_fingerprint(bag)
+    store = MapStore(db, create=True)
+    ok = False
+    try:
+        with store.transaction() as con:
+            did = store.add_drive(con, "survey", str(Path(bag).resolve()), fp, [v.stamp_ns for v, _, _ in survey],
+                                  len(survey) + sum(summ.keyframes_skipped.values()), len(survey),
+                                  {"detection_source": values["detection_source"],
+                                   "map_detections_topic": values["map_detections_topic"],
+                                   "keyframes_skipped": dict(summ.keyframes_skipped)})
+            for view, fid, _ in survey:
+                store.add_keyframe(con, did, view.stamp_ns, fid, view.size, view.K, view.T)
+            for lm in lms:
+                lid = store.insert_landmark(con, lm, did)
+                store.add_observations(con, lid, did, lm.observations)
+                s = [o.stamp_ns for o in lm.observations]
+                store.add_event(con, lid, did, None, lm.status, 0.0, (min(s), max(s)))
+        ok = True
+    finally:
+        store.close()
+        if not ok:  # a half-made store is no store: remove it
+            for suffix in ("", "-wal", "-shm"):
+                Path(db + suffix).unlink(missing_ok=True)
+    summ.landmarks = len(lms)
+    summ.tentative = sum(lm.tentative for lm in lms)
+    summ.tentative_views.update(lm.views for lm in lms if lm.tentative)
+    summ.categories.update(lm.category for lm in lms)
+    summ.seconds = time.perf_counter() - t0
+    return summ

@@ -1,0 +1,185 @@
+"""One live frame against the map: visible landmarks, association, evidence, candidates.
+
+``Observer.step(live)`` takes a ``LiveFrame`` (the pipeline's live detections, their
+embeddings, the EGMNet match probabilities against the nearest keyframe) and:
+1. finds the landmarks the camera could see (R*Tree box of the frustum, then
+   ``visibility``);
+2. assigns live detections to them (Hungarian) by the cost
+   ``e + 0.5 |log(size ratio)| + category_mismatch_cost [categories differ]
+   + appearance_weight (1 - cos) + egmnet_weight (1 - p)`` where e is the distance of
+   the detection's centre from the landmark's projection in box sizes (gated at
+   ``assoc_gate``, size ratio at 3) and p the EGMNet match probability of the detection
+   with the landmark's own box in the nearest keyframe (0 when the landmark has none there);
+3. adds evidence: *same* / *changed* (another category, or the change net's distance
+   between the landmark's keyframe RoI and the live RoI above the model's threshold) for
+   associated landmarks, *missed* for visible ones left without a detection;
+4. hands the detections left over to a ``Tracker`` over the drive's frames: candidate
+   new objects, triangulated at ``finish``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from .config import MapConfig
+from .evidence import Counts, Landmark, Observation
+from .geometry import box_size, centre, iou
+from .tracks import Detection, Tracker, View
+from .visibility import frustum_aabb, visibility
+
+_INF = 1e9
+_MAX_LOG_SIZE = math.log(3.0)
+
+
+@dataclass
+class LiveFrame:
+    """What the map needs of one processed live frame."""
+
+    view: View
+    boxes: np.ndarray  # (m, 4) live detections
+    categories: List[str]
+    scores: np.ndarray
+    emb: Optional[np.ndarray]  # (m, C) unit embeddings
+    kf_stamp_ns: Optional[int] = None  # the nearest keyframe the pipeline compared with
+    kf_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    P: Optional[np.ndarray] = None  # (n_kf, m) EGMNet match probability
+    change_distance: Optional[Callable[[List[int], List[int]], np.ndarray]] = None
+    change_threshold: float = 0.05
+
+
+@dataclass
+class FrameStats:
+    visible: int = 0
+    associated: int = 0
+    missed: int = 0
+    unassociated: int = 0
+    far: bool = False
+    ms: float = 0.0
+
+
+class Observer:
+    """Evidence of one drive, kept in memory until the drive is written (one transaction)."""
+
+    def __init__(self, cfg: MapConfig, query: Callable[[np.ndarray, np.ndarray], List[Landmark]],
+                 live_max_gap: int = 10) -> None:
+        self.cfg = cfg
+        self.query = query  # landmarks whose R*Tree box meets [lo, hi] (with their survey observations)
+        self.evidence: Dict[int, Counts] = {}
+        self.observations: Dict[int, List[Observation]] = {}
+        self.stamps: Dict[int, Tuple[int, int]] = {}
+        self.landmarks: Dict[int, Landmark] = {}
+        self.tracker = Tracker(cfg, max_gap=live_max_gap)
+        self.frames = 0
+
+    def _count(self, lid: int, kind: str, stamp: int, obs: Optional[Observation] = None) -> None:
+        c = self.evidence.setdefault(lid, Counts())
+        setattr(c, kind, getattr(c, kind) + 1)
+        a, b = self.stamps.get(lid, (stamp, stamp))
+        self.stamps[lid] = (min(a, stamp), max(b, stamp))
+        if obs is not None:
+            self.observations.setdefault(lid, []).append(obs)
+
+    def step(self, live: LiveFrame) -> FrameStats:
+        """Fold one live frame into the drive's evidence."""
+        import time
+
+        t0 = time.perf_counter()
+        cfg, v = self.cfg, live.view
+        st = FrameStats()
+        lo, hi = frustum_aabb(v.K, v.T, v.size, cfg.far_m)
+        lms = [lm for lm in self.query(lo, hi) if lm.X is not None]
+        for lm in lms:
+            self.landmarks.setdefault(lm.id, lm)
+        st.far = not lms
+        m = len(live.boxes)
+        vis_idx: np.ndarray = np.zeros(0, int)
+        pairs: List[Tuple[int, int]] = []
+        if lms:
+            X = np.array([lm.X for lm in lms])
+            S = np.array([lm.size_m for lm in lms])
+            vis = visibility(X, S, v.K, v.T, v.size, cfg)
+            vis_idx = np.flatnonzero(vis.visible)
+            st.visible = len(vis_idx)
+            if len(vis_idx) and m:
+                C = self._costs([lms[i] for i in vis_idx], vis.boxes[vis_idx], live)
+                from scipy.optimize import linear_sum_assignment
+
+                rows, cols = linear_sum_assignment(C)
+                pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if C[r, c] < _INF]
+        used = {c for _, c in pairs}
+        self._evidence([lms[i] for i in vis_idx], pairs, live, st)
+        left = [j for j in range(m) if j not in used]
+        st.unassociated = len(left)
+        if left:
+            dets = [Detection(live.boxes[j], live.categories[j], float(live.scores[j]),
+                              None if live.emb is None else live.emb[j], j) for j in left]
+            self.tracker.add(View(v.stamp_ns, v.K, v.T, v.size, self.frames), dets)
+        self.frames += 1
+        st.ms = (time.perf_counter() - t0) * 1000
+        return st
+
+    def _kf_index(self, lms: List[Landmark], live: LiveFrame) -> np.ndarray:
+        """Per landmark, the index of its own box among the nearest keyframe's detections (-1: none)."""
+        out = np.full(len(lms), -1, int)
+        if live.kf_stamp_ns is None or not len(live.kf_boxes):
+            return out
+        for a, lm in enumerate(lms):
+            boxes = [o.box for o in lm.observations if o.source == "map" and o.stamp_ns == live.kf_stamp_ns]
+            if boxes:
+                ov = iou(np.array(boxes[:1]), live.kf_boxes)[0]
+                if ov.max() >= 0.5:
+                    out[a] = int(ov.argmax())
+        return out
+
+    def _costs(self, lms: List[Landmark], proj: np.ndarray, live: LiveFrame) -> np.ndarray:
+        cfg = self.cfg
+        dc = centre(live.boxes)  # (m, 2)
+        ds = box_size(live.boxes)  # (m,)
+        e = np.linalg.norm(centre(proj)[:, None, :] - dc[None], axis=2) / ds[None]
+        logs = np.abs(np.log(ds[None] / box_size(proj)[:, None]))
+        cats = np.array([[0.0 if lm.category == c else cfg.category_mismatch_cost for c in live.categories]
+                         for lm in lms])
+        C = e + 0.5 * logs + cats
+        if live.emb is not None:
+            E = np.array([lm.emb if lm.emb is not None and len(lm.emb) == live.emb.shape[1]
+                          else np.zeros(live.emb.shape[1]) for lm in lms])
+            cos = np.where(np.linalg.norm(E, axis=1, keepdims=True) > 0, E @ live.emb.T, 1.0)
+            C += cfg.appearance_weight * (1.0 - cos)
+        p = np.zeros_like(C)
+        if live.P is not None:
+            ki = self._kf_index(lms, live)
+            ok = ki >= 0
+            p[ok] = live.P[ki[ok]]
+        C += cfg.egmnet_weight * (1.0 - p)
+        C[(e > cfg.assoc_gate) | (logs > _MAX_LOG_SIZE)] = _INF
+        self._p = p
+        return C
+
+    def _evidence(self, vis_lms: List[Landmark], pairs: List[Tuple[int, int]], live: LiveFrame,
+                  st: FrameStats) -> None:
+        stamp = live.view.stamp_ns
+        dist: Dict[int, float] = {}
+        if pairs and self.cfg.use_change_net and live.change_distance is not None:
+            ki = self._kf_index([vis_lms[r] for r, _ in pairs], live)
+            todo = [(k, int(ki[k]), c) for k, (_, c) in enumerate(pairs) if ki[k] >= 0]
+            if todo:
+                d = live.change_distance([t[1] for t in todo], [t[2] for t in todo])
+                dist = {t[0]: float(x) for t, x in zip(todo, d)}
+        seen = set()
+        for k, (r, c) in enumerate(pairs):
+            lm = vis_lms[r]
+            seen.add(r)
+            d = dist.get(k)
+            changed = live.categories[c] != lm.category or (d is not None and d > live.change_threshold)
+            kind = "changed" if changed else "same"
+            self._count(lm.id, kind, stamp, Observation(
+                "drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c], float(live.scores[c]),
+                kind, float(self._p[r, c]), d))
+        st.associated = len(pairs)
+        for r, lm in enumerate(vis_lms):
+            if r not in seen:
+                self._count(lm.id, "missed", stamp)
+                st.missed += 1

@@ -1,0 +1,89 @@
+"""The map store's SQLite schema (stdlib ``sqlite3``), its version and migrations.
+
+``PRAGMA application_id`` marks an objcd map; ``PRAGMA user_version`` is the schema
+version. ``MIGRATIONS[v]`` takes a store from version v - 1 to v (``MIGRATIONS[1]``
+creates it); ``migrate`` applies the missing ones in one transaction. A store of a
+newer version than this code is refused, not touched.
+"""
+from __future__ import annotations
+
+import sqlite3
+from typing import Dict, List
+
+APPLICATION_ID = 0x6F626A6D  # "objm"
+SCHEMA_VERSION = 1
+
+MIGRATIONS: Dict[int, List[str]] = {
+    1: [
+        """CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
+        # one row per bag folded into the map: the survey (kind 'survey') and every drive
+        """CREATE TABLE drives(
+            id INTEGER PRIMARY KEY, kind TEXT NOT NULL CHECK (kind IN ('survey', 'drive')),
+            bag TEXT NOT NULL, fingerprint TEXT NOT NULL UNIQUE,
+            first_stamp_ns INTEGER, last_stamp_ns INTEGER,
+            frames INTEGER NOT NULL, used_frames INTEGER NOT NULL,
+            stats TEXT NOT NULL, created_utc TEXT NOT NULL)""",
+        # the survey's posed keyframes (visibility of new objects from the survey)
+        """CREATE TABLE keyframes(
+            id INTEGER PRIMARY KEY, drive_id INTEGER NOT NULL REFERENCES drives(id),
+            stamp_ns INTEGER NOT NULL, frame_id TEXT NOT NULL, width INTEGER NOT NULL, height INTEGER NOT NULL,
+            K TEXT NOT NULL, T_map_cam TEXT NOT NULL, UNIQUE (drive_id, stamp_ns))""",
+        # physical objects; x, y, z NULL while tentative (not triangulated)
+        """CREATE TABLE landmarks(
+            id INTEGER PRIMARY KEY, origin TEXT NOT NULL CHECK (origin IN ('map', 'drive')),
+            drive_id INTEGER NOT NULL REFERENCES drives(id), category TEXT NOT NULL,
+            x REAL, y REAL, z REAL, sigma_m REAL, width_m REAL, height_m REAL,
+            tentative INTEGER NOT NULL, views INTEGER NOT NULL, survey_views INTEGER NOT NULL DEFAULT 0,
+            embedding BLOB, status TEXT NOT NULL, confidence REAL NOT NULL,
+            n_same INTEGER NOT NULL DEFAULT 0, n_changed INTEGER NOT NULL DEFAULT 0,
+            n_missed INTEGER NOT NULL DEFAULT 0, n_appeared INTEGER NOT NULL DEFAULT 0,
+            updated_drive_id INTEGER REFERENCES drives(id))""",
+        """CREATE VIRTUAL TABLE landmark_rtree USING rtree(id, min_x, max_x, min_y, max_y, min_z, max_z)""",
+        # every detection associated with a landmark (survey keyframes: source 'map'; drives: 'drive')
+        """CREATE TABLE observations(
+            id INTEGER PRIMARY KEY, landmark_id INTEGER NOT NULL REFERENCES landmarks(id),
+            drive_id INTEGER NOT NULL REFERENCES drives(id), source TEXT NOT NULL CHECK (source IN ('map', 'drive')),
+            stamp_ns INTEGER NOT NULL, x1 REAL NOT NULL, y1 REAL NOT NULL, x2 REAL NOT NULL, y2 REAL NOT NULL,
+            category TEXT NOT NULL, score REAL NOT NULL, kind TEXT NOT NULL, match_p REAL, change_distance REAL)""",
+        """CREATE INDEX observations_landmark ON observations(landmark_id)""",
+        # evidence counts of one drive for one landmark (sums over drives decide the status)
+        """CREATE TABLE evidence(
+            landmark_id INTEGER NOT NULL REFERENCES landmarks(id), drive_id INTEGER NOT NULL REFERENCES drives(id),
+            same INTEGER NOT NULL, changed INTEGER NOT NULL, missed INTEGER NOT NULL, appeared INTEGER NOT NULL,
+            first_stamp_ns INTEGER, last_stamp_ns INTEGER, PRIMARY KEY (landmark_id, drive_id))""",
+        # every status change of a landmark (creation included: old_status NULL)
+        """CREATE TABLE events(
+            id INTEGER PRIMARY KEY, landmark_id INTEGER NOT NULL REFERENCES landmarks(id),
+            drive_id INTEGER NOT NULL REFERENCES drives(id), old_status TEXT, new_status TEXT NOT NULL,
+            confidence REAL NOT NULL, first_stamp_ns INTEGER, last_stamp_ns INTEGER, created_utc TEXT NOT NULL)""",
+        """CREATE INDEX events_landmark ON events(landmark_id)""",
+    ],
+}
+TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events")
+
+
+def migrate(con: sqlite3.Connection, path: str) -> None:
+    """Bring a store (new and empty, or older) to ``SCHEMA_VERSION``; ValueError for foreign or newer files."""
+    app = con.execute("PRAGMA application_id").fetchone()[0]
+    version = con.execute("PRAGMA user_version").fetchone()[0]
+    tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    if app != APPLICATION_ID:
+        if app != 0 or tables:
+            raise ValueError(f"{path}: not an objcd map store (a foreign SQLite database"
+                             + (f" with tables {', '.join(sorted(tables)[:5])}" if tables else "") + ")")
+    if version > SCHEMA_VERSION:
+        raise ValueError(f"{path}: map store schema version {version} is newer than this objcd's "
+                         f"({SCHEMA_VERSION}); update objcd_ros")
+    if version == SCHEMA_VERSION:
+        return
+    con.execute("BEGIN IMMEDIATE")
+    try:
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            for sql in MIGRATIONS[v]:
+                con.execute(sql)
+        con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+        con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise

@@ -1,0 +1,110 @@
+"""The one place where the map imports the rest of objcd_ros (pipeline, bag readers, replay).
+
+Everything the map needs from the detector / matcher / bag side goes through here:
+parameter loading (as ``objcd replay``), the model and ``ChangePipeline``, map
+keyframes (``map_bag.read_keyframes``), drive frames paired by stamp (replay's
+``_FrameSource`` over the damage-tolerant ``BagReader``), RoI embeddings and the
+change net on given pairs. No rclpy.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+
+import numpy as np
+
+from ..pipeline import ChangePipeline, load_model
+from ..pipeline import params as P
+from ..pipeline.frame import Frame
+from ..pipeline.skip import SkipReason
+from ..replay.offline import LIVE_DEFAULTS, ReplayOptions, _FrameSource, load_values
+from ..ros.map_bag import read_keyframes
+
+__all__ = ["LIVE_DEFAULTS", "MapPipeline", "SkipReason", "bag_fingerprint", "drive_frames", "embeddings",
+           "keyframe_frames", "load_params", "open_pipeline"]
+
+
+def load_params(params: Optional[str], overrides: Dict[str, Any]) -> Dict[str, Any]:
+    """change_node parameter values from a YAML file and NAME=VALUE overrides (validated, as replay)."""
+    return load_values(ReplayOptions(drive="", out="", params=params, overrides=overrides))
+
+
+class MapPipeline(ChangePipeline):
+    """``ChangePipeline`` that also keeps the live frame's ``EncodedView`` of the last ``process``
+    (``last_live_view``): the map needs its RoI features and embeddings."""
+
+    last_live_view: Any = None
+
+    def _encode(self, frame: Frame, count_unknown: bool = True):  # type: ignore[override]
+        view, names = super()._encode(frame, count_unknown)
+        self.last_live_view = view
+        return view, names
+
+    def process_live(self, frame: Frame) -> Tuple[Any, Any]:
+        """(PipelineResult or Skip, the live EncodedView or None)."""
+        with self._lock:
+            self.last_live_view = None
+            res = self._process(frame)
+            return res, (self.last_live_view if res.ok else None)
+
+
+def open_pipeline(values: Dict[str, Any], model: Any = None, log: Callable[[str], None] = print) -> MapPipeline:
+    """The model (the node's loading rules, or a given one) in a MapPipeline with the parameters."""
+    if model is None:
+        model = load_model(values["model_path"], values["model_config"], values["device"], values["method"],
+                           warn=log).model
+    elif values["method"]:
+        model.cfg.method = model.matcher.method = values["method"]
+    pipe = MapPipeline(model, P.pipeline_config(values))
+    pipe.set_thresholds(**P.threshold_kwargs(values))
+    return pipe
+
+
+def embeddings(view: Any) -> np.ndarray:
+    """(N, C) unit appearance embeddings (the attended RoI features) of an EncodedView."""
+    a = view.graph.appearance if view.graph.appearance is not None else view.graph.node_feat
+    a = a.detach().cpu().numpy().astype(np.float64)
+    return a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+
+
+def change_distances(model: Any, kv: Any, ki: List[int], lv: Any, li: List[int]) -> np.ndarray:
+    """The change net's distance d for keyframe objects ki[k] vs live objects li[k] (one batch)."""
+    import torch
+
+    if not ki:
+        return np.zeros(0)
+    with torch.no_grad():
+        out = model.change_net(kv.O[torch.as_tensor(ki)], lv.O[torch.as_tensor(li)])
+    return out.distance.detach().cpu().numpy().astype(np.float64)
+
+
+def keyframe_frames(path: str, values: Dict[str, Any], external: bool
+                    ) -> Iterator[Tuple[Optional[Frame], Optional[Exception]]]:
+    """Map keyframes of a bag (image + camera_info + pose [+ detections]) paired by stamp."""
+    tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
+    return read_keyframes(path, values["map_image_topic"], values["map_camera_info_topic"],
+                          values["map_pose_topic"], values["map_detections_topic"] if external else "", tol)
+
+
+def drive_frames(path: str, values: Dict[str, Any], detections_topic: str, problems: List[str]
+                 ) -> Tuple[int, Iterator[Tuple[int, Any]]]:
+    """(image count, iterator of (stamp_ns, Frame or (SkipReason, detail))) of a drive bag."""
+    image = LIVE_DEFAULTS[0] + ("/compressed" if values["input_transport"] == "compressed" else "")
+    src = _FrameSource(path, image, LIVE_DEFAULTS[1], LIVE_DEFAULTS[2], detections_topic, values, problems,
+                       required=("detections",) if detections_topic else ())
+    return src.count, ((ns, fr) for ns, fr, _img in src.frames())
+
+
+def bag_fingerprint(path: str) -> str:
+    """sha256 of a bag's storage files (name-independent: the same drive copied elsewhere is the same drive)."""
+    p = Path(path)
+    files = sorted(f for f in (p.rglob("*") if p.is_dir() else [p]) if f.is_file() and f.suffix in (".mcap", ".db3"))
+    if not files:
+        raise ValueError(f"{path}: no .mcap or .db3 file (not a rosbag2 bag)")
+    h = hashlib.sha256()
+    for f in files:
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,206 @@
+"""MAP.db: the object map in SQLite (stdlib ``sqlite3``, WAL, an R*Tree on positions).
+
+``MapStore(path)`` opens (``create=True``: creates) a store, checks that it is an objcd
+map and migrates it (``schema``). Writes happen in one ``BEGIN IMMEDIATE`` transaction
+per bag (``transaction()``): the survey at build, each drive at update. A busy store
+is waited for (``busy_timeout``), so two updates of one store both land, one after
+the other; any error inside (a full disk included) rolls the whole bag back and the
+store is as it was. Every problem opening the file is a ``ValueError`` with one line.
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import sqlite3
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .evidence import Counts, Landmark, Observation
+from .schema import TABLES, migrate
+
+BUSY_TIMEOUT_MS = 120_000
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+class MapStore:
+    """One connection to a map store (not shared between threads)."""
+
+    def __init__(self, path: str, create: bool = False, busy_timeout_ms: int = BUSY_TIMEOUT_MS) -> None:
+        self.path = str(path)
+        p = Path(path)
+        if create and p.exists():
+            raise ValueError(f"{path} exists already; give a new map store path")
+        if not create and not p.is_file():
+            raise FileNotFoundError(f"{path}: no such map store")
+        try:
+            self.con = sqlite3.connect(self.path, timeout=busy_timeout_ms / 1000, isolation_level=None)
+            self.con.execute(f"PRAGMA busy_timeout = {int(busy_timeout_ms)}")
+            self.con.execute("PRAGMA foreign_keys = ON")
+            mode = self.con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise ValueError(f"{path}: cannot switch the map store to WAL (journal mode {mode})")
+            migrate(self.con, self.path)
+            self.con.execute("PRAGMA synchronous = NORMAL")
+            self._check()
+        except sqlite3.DatabaseError as exc:
+            raise ValueError(f"{path}: not a usable map store ({exc})") from None
+
+    def _check(self) -> None:
+        have = {r[0] for r in self.con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        missing = [t for t in TABLES if t not in have]
+        if missing:
+            raise ValueError(f"{self.path}: damaged map store (missing tables {', '.join(missing)})")
+
+    def close(self) -> None:
+        self.con.close()
+
+    def __enter__(self) -> "MapStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; rolled back on any error (the error goes on as a ValueError
+        naming the store when it is SQLite's)."""
+        con = self.con
+        con.execute("BEGIN IMMEDIATE")
+        try:
+            yield con
+            con.execute("COMMIT")
+        except BaseException as exc:
+            with contextlib.suppress(sqlite3.Error):
+                con.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.OperationalError) and "full" in str(exc).lower():
+                raise ValueError(f"{self.path}: disk full ({exc}); the update was rolled back, the store "
+                                 f"is unchanged") from None
+            if isinstance(exc, sqlite3.DatabaseError):
+                raise ValueError(f"{self.path}: {exc}; the update was rolled back") from None
+            raise
+
+    # ------------------------------------------------------------------ drives and keyframes
+    def drive_id(self, fingerprint: str) -> Optional[int]:
+        r = self.con.execute("SELECT id FROM drives WHERE fingerprint = ?", (fingerprint,)).fetchone()
+        return None if r is None else int(r[0])
+
+    def add_drive(self, con: sqlite3.Connection, kind: str, bag: str, fingerprint: str, stamps: Sequence[int],
+                  frames: int, used: int, stats: dict) -> int:
+        cur = con.execute(
+            "INSERT INTO drives(kind, bag, fingerprint, first_stamp_ns, last_stamp_ns, frames, used_frames, stats,"
+            " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (kind, bag, fingerprint, min(stamps) if stamps else None, max(stamps) if stamps else None, frames, used,
+             json.dumps(stats, sort_keys=True), utc_now()))
+        return int(cur.lastrowid)
+
+    def survey(self) -> Optional[Tuple[int, str]]:
+        """(drive id, bag path) of the survey."""
+        r = self.con.execute("SELECT id, bag FROM drives WHERE kind = 'survey' ORDER BY id LIMIT 1").fetchone()
+        return None if r is None else (int(r[0]), str(r[1]))
+
+    def add_keyframe(self, con: sqlite3.Connection, drive_id: int, stamp_ns: int, frame_id: str,
+                     size: Tuple[int, int], K: np.ndarray, T: np.ndarray) -> None:
+        con.execute("INSERT INTO keyframes(drive_id, stamp_ns, frame_id, width, height, K, T_map_cam) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?)", (drive_id, int(stamp_ns), frame_id, int(size[1]), int(size[0]),
+                                                     json.dumps(np.asarray(K).tolist()),
+                                                     json.dumps(np.asarray(T).tolist())))
+
+    def keyframes(self) -> List[Tuple[int, str, Tuple[int, int], np.ndarray, np.ndarray]]:
+        """(stamp_ns, frame_id, (h, w), K, T_map_cam) of the survey keyframes, by stamp."""
+        return [(int(s), f, (int(h), int(w)), np.array(json.loads(k)), np.array(json.loads(t)))
+                for s, f, w, h, k, t in self.con.execute(
+                    "SELECT stamp_ns, frame_id, width, height, K, T_map_cam FROM keyframes ORDER BY stamp_ns")]
+
+    # ------------------------------------------------------------------ landmarks
+    def insert_landmark(self, con: sqlite3.Connection, lm: Landmark, drive_id: int) -> int:
+        X = lm.X
+        emb = None if lm.emb is None else np.asarray(lm.emb, np.float32).tobytes()
+        sig = None if not np.isfinite(lm.sigma_m) else float(lm.sigma_m)
+        cur = con.execute(
+            "INSERT INTO landmarks(origin, drive_id, category, x, y, z, sigma_m, width_m, height_m, tentative, views,"
+            " survey_views, embedding, status, confidence, updated_drive_id)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (lm.origin, drive_id, lm.category, *((None,) * 3 if X is None else (float(v) for v in X)), sig, float(lm.size_m[0]), float(lm.size_m[1]), int(X is None), int(lm.views), int(lm.survey_views),
+             emb, lm.status, float(lm.confidence), drive_id))
+        lm.id = int(cur.lastrowid)
+        self.index(con, lm)
+        return lm.id
+
+    def index(self, con: sqlite3.Connection, lm: Landmark) -> None:
+        """(Re)place a landmark's R*Tree box: its position +- half its largest side (at least 0.1 m)."""
+        con.execute("DELETE FROM landmark_rtree WHERE id = ?", (lm.id,))
+        if lm.X is None:
+            return
+        r = max(0.1, 0.5 * float(np.max(lm.size_m)))
+        x, y, z = (float(v) for v in lm.X)
+        con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r))
+
+    def add_observations(self, con: sqlite3.Connection, landmark_id: int, drive_id: int,
+                         obs: Sequence[Observation]) -> None:
+        con.executemany(
+            "INSERT INTO observations(landmark_id, drive_id, source, stamp_ns, x1, y1, x2, y2, category, score, kind,"
+            " match_p, change_distance) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [(landmark_id, drive_id, o.source, int(o.stamp_ns), *(float(v) for v in o.box), o.category,
+              float(o.score), o.kind, o.match_p, o.change_distance) for o in obs])
+
+    def add_event(self, con: sqlite3.Connection, landmark_id: int, drive_id: int, old: Optional[str], new: str,
+                  confidence: float, stamps: Tuple[Optional[int], Optional[int]]) -> None:
+        con.execute("INSERT INTO events(landmark_id, drive_id, old_status, new_status, confidence, first_stamp_ns,"
+                    " last_stamp_ns, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (landmark_id, drive_id, old, new, float(confidence), stamps[0], stamps[1], utc_now()))
+
+    def ids_in_box(self, lo: np.ndarray, hi: np.ndarray) -> List[int]:
+        """Ids of the positioned landmarks whose R*Tree box meets [lo, hi]."""
+        return [int(r[0]) for r in self.con.execute(
+            "SELECT id FROM landmark_rtree WHERE max_x >= ? AND min_x <= ? AND max_y >= ? AND min_y <= ?"
+            " AND max_z >= ? AND min_z <= ?", (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]),
+                                               float(lo[2]), float(hi[2])))]
+
+    _COLS = ("id, origin, category, x, y, z, sigma_m, width_m, height_m, views, survey_views, embedding, status,"
+             " confidence, n_same, n_changed, n_missed, n_appeared")
+
+    def _landmark(self, r: tuple) -> Landmark:
+        (i, origin, cat, x, y, z, sig, w, h, views, sv, emb, status, conf, s, c, m, a) = r
+        return Landmark(category=cat, X=None if x is None else np.array([x, y, z], np.float64),
+                        size_m=np.array([w, h], np.float64), sigma_m=float("inf") if sig is None else float(sig),
+                        emb=None if emb is None else np.frombuffer(emb, np.float32).astype(np.float64),
+                        origin=origin, id=int(i), views=int(views), survey_views=int(sv), status=status,
+                        confidence=float(conf), counts=Counts(int(s), int(c), int(m), int(a)))
+
+    def landmarks(self, ids: Optional[Sequence[int]] = None, with_survey_obs: bool = False) -> List[Landmark]:
+        """Landmarks by id (all when None), optionally with their survey observations."""
+        if ids is None:
+            rows = self.con.execute(f"SELECT {self._COLS} FROM landmarks ORDER BY id").fetchall()
+        else:
+            rows = []
+            ids = list(ids)
+            for k in range(0, len(ids), 500):
+                part = ids[k:k + 500]
+                rows += self.con.execute(f"SELECT {self._COLS} FROM landmarks WHERE id IN "
+                                         f"({','.join('?' * len(part))}) ORDER BY id", part).fetchall()
+        out = [self._landmark(r) for r in rows]
+        if with_survey_obs and out:
+            by_id = {lm.id: lm for lm in out}
+            for k in range(0, len(out), 500):
+                part = [lm.id for lm in out[k:k + 500]]
+                for lid, s, x1, y1, x2, y2, cat, sc in self.con.execute(
+                        "SELECT landmark_id, stamp_ns, x1, y1, x2, y2, category, score FROM observations "
+                        f"WHERE source = 'map' AND landmark_id IN ({','.join('?' * len(part))})", part):
+                    by_id[lid].observations.append(Observation("map", int(s), (x1, y1, x2, y2), cat, float(sc)))
+        return out
+
+    def evidence_totals(self, con: sqlite3.Connection, landmark_id: int) -> Counts:
+        r = con.execute("SELECT COALESCE(SUM(same), 0), COALESCE(SUM(changed), 0), COALESCE(SUM(missed), 0),"
+                        " COALESCE(SUM(appeared), 0) FROM evidence WHERE landmark_id = ?", (landmark_id,)).fetchone()
+        return Counts(*(int(v) for v in r))
+
+    def counts(self) -> Dict[str, int]:
+        """Rows per table (for summaries and tests)."""
+        return {t: int(self.con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]) for t in TABLES}

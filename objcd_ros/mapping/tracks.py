@@ -1,0 +1,228 @@
+"""Detections of posed views tracked into physical objects and triangulated.
+
+The same tracker builds the survey's landmarks (views = map keyframes) and the
+drive's candidate new objects (views = live frames). Per new view, detections are
+assigned to tracks (Hungarian, scipy) by a cost that is finite only when the pair
+is geometrically consistent: the track's point re-triangulated with the new box
+reprojects within ``track_gate`` box sizes into every view, lies ``near_m..far_m``
+in front of every camera, and gives metric sizes that agree within
+``size_ratio_gate``; the same category; plus ``appearance_weight * (1 - cos)`` of
+the RoI embeddings to break ties. ``finish()`` re-triangulates every track with
+all its views, removes views that fail the reprojection gate (each becomes a
+single-view track: kept, never dropped) and says which tracks are triangulated
+(>= ``min_views`` views, parallax >= ``min_parallax_deg``).
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .config import MapConfig
+from .geometry import (box_size, centre, metric_size, parallax_deg, position_sigma, project, projection_matrix,
+                       touches_border, triangulate)
+
+_INF = 1e9
+BORDER_SLACK = 3.0
+LOOKAHEAD_PENALTY = 2.0
+
+
+@dataclass
+class View:
+    """A posed image: stamp, K, ``T_map_cam``, (height, width) and its order in the sequence."""
+
+    stamp_ns: int
+    K: np.ndarray
+    T: np.ndarray
+    size: Tuple[int, int]
+    index: int = 0
+
+    @property
+    def P(self) -> np.ndarray:
+        if not hasattr(self, "_P"):
+            self._P = projection_matrix(self.K, self.T)
+        return self._P
+
+
+@dataclass
+class Detection:
+    """One detected box of a view: category, score, unit RoI embedding (or None), index in its view."""
+
+    box: np.ndarray
+    category: str
+    score: float = 1.0
+    emb: Optional[np.ndarray] = None
+    det_index: int = -1
+
+
+@dataclass
+class Track:
+    """Views of one object. ``X`` (map frame) once triangulated; ``err`` mean reprojection error in
+    box sizes; ``ok`` after ``finish``: triangulated with enough views and parallax."""
+
+    views: List[View] = field(default_factory=list)
+    dets: List[Detection] = field(default_factory=list)
+    X: Optional[np.ndarray] = None
+    err: float = math.inf
+    ok: bool = False
+    sigma_m: float = math.inf
+    size_m: Optional[np.ndarray] = None
+    parallax: float = 0.0
+
+    @property
+    def last_index(self) -> int:
+        return self.views[-1].index
+
+    @property
+    def category(self) -> str:
+        return Counter(d.category for d in self.dets).most_common(1)[0][0]
+
+    def embedding(self) -> Optional[np.ndarray]:
+        embs = [d.emb for d in self.dets if d.emb is not None]
+        if not embs:
+            return None
+        m = np.mean(embs, 0)
+        return m / max(float(np.linalg.norm(m)), 1e-12)
+
+
+def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
+        ) -> Tuple[Optional[np.ndarray], np.ndarray, float]:
+    """(X, per-view reprojection errors in box sizes, size ratio) of a point seen in these views;
+    X None when degenerate or behind / outside ``near_m..far_m`` of some camera. A box cut by the
+    image border has a biased centre and size: it weighs 0.2 in the triangulation, its error counts
+    at 1 / BORDER_SLACK and it is left out of the size ratio."""
+    boxes = np.array([d.box for d in dets], np.float64)
+    uv = centre(boxes)
+    cut = np.array([touches_border(d.box, v.size) for v, d in zip(views, dets)])
+    X = triangulate(uv, [v.P for v in views], np.where(cut, 0.2, 1.0) / box_size(boxes))
+    n = len(views)
+    if X is None:
+        return None, np.full(n, _INF), _INF
+    errs = np.empty(n)
+    sizes = []
+    for i, (v, d) in enumerate(zip(views, dets)):
+        p, z = project(X[None], v.K, v.T)
+        if not cfg.near_m <= z[0] <= cfg.far_m:
+            return None, np.full(n, _INF), _INF
+        errs[i] = float(np.linalg.norm(p[0] - uv[i])) / float(box_size(boxes[i])) / (BORDER_SLACK if cut[i] else 1)
+        if not cut[i]:
+            sizes.append(float(np.sqrt(np.prod(np.maximum(metric_size(d.box, z[0], v.K), 1e-6)))))
+    ratio = max(sizes) / max(min(sizes), 1e-9) if sizes else 1.0
+    return X, errs, float(ratio)
+
+
+def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
+    """Cosine similarity of unit embeddings; 1 when either is missing (no information)."""
+    if a is None or b is None:
+        return 1.0
+    return float(np.dot(a, b))
+
+
+class Tracker:
+    """Tracks detections over a sequence of views (``add``), then ``finish``."""
+
+    def __init__(self, cfg: MapConfig, max_gap: Optional[int] = None) -> None:
+        self.cfg = cfg
+        self.max_gap = cfg.max_gap_views if max_gap is None else int(max_gap)
+        self.tracks: List[Track] = []
+
+    def _cost(self, t: Track, view: View, det: Detection, ahead: Sequence[Tuple[View, Sequence[Detection]]]
+              ) -> float:
+        cfg = self.cfg
+        if det.category != t.category or view.index - t.last_index > self.max_gap:
+            return _INF
+        if t.X is not None:  # cheap pre-check with the current point
+            p, z = project(t.X[None], view.K, view.T)
+            if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box)) > 3 * cfg.track_gate * box_size(det.box):
+                return _INF
+        views, dets = t.views[-3:] + [view], t.dets[-3:] + [det]
+        X, errs, ratio = fit(views, dets, cfg)
+        if X is None or errs.max() > cfg.track_gate or ratio > cfg.size_ratio_gate:
+            return _INF
+        cost = errs.mean() + 2.0 * math.log(ratio) + cfg.appearance_weight * (1 - cosine(t.embedding(), det.emb))
+        if len(t.views) == 1:  # two views always agree along the epipolar line: ask the views ahead
+            cost += self._lookahead(X, t.category, ahead)
+        return float(cost)
+
+    def _lookahead(self, X: np.ndarray, category: str, ahead: Sequence[Tuple[View, Sequence[Detection]]]) -> float:
+        """0 when the next views that should see X have a same-category box there, else LOOKAHEAD_PENALTY
+        (scaled by the share of those views without one)."""
+        tried = hits = 0
+        for v, dets in ahead:
+            p, z = project(X[None], v.K, v.T)
+            h, w = v.size
+            if not (self.cfg.near_m <= z[0] <= self.cfg.far_m and 0 <= p[0, 0] < w and 0 <= p[0, 1] < h):
+                continue
+            tried += 1
+            boxes = np.array([d.box for d in dets if d.category == category]).reshape(-1, 4)
+            if len(boxes) and (np.linalg.norm(centre(boxes) - p[0], axis=1) / box_size(boxes)).min() \
+                    <= self.cfg.track_gate:
+                hits += 1
+        return 0.0 if tried == 0 else LOOKAHEAD_PENALTY * (1 - hits / tried)
+
+    def add(self, view: View, dets: Sequence[Detection],
+            ahead: Sequence[Tuple[View, Sequence[Detection]]] = ()) -> List[int]:
+        """Assign the view's detections to tracks (new ones where none fits); track index per detection.
+        ``ahead``: the next views and their detections when known (the survey): a two-view pairing
+        must then be confirmed by them."""
+        from scipy.optimize import linear_sum_assignment
+
+        live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]
+        out = [-1] * len(dets)
+        if live and dets:
+            C = np.array([[self._cost(self.tracks[i], view, d, ahead) for d in dets] for i in live])
+            rows, cols = linear_sum_assignment(C)
+            for r, c in zip(rows, cols):
+                if C[r, c] < _INF:
+                    out[c] = live[r]
+        for j, d in enumerate(dets):
+            if out[j] < 0:
+                self.tracks.append(Track())
+                out[j] = len(self.tracks) - 1
+            t = self.tracks[out[j]]
+            t.views.append(view)
+            t.dets.append(d)
+            if len(t.views) >= 2:
+                X, errs, _ = fit(t.views[-4:], t.dets[-4:], self.cfg)
+                if X is not None:
+                    t.X = X
+        return out
+
+    def finish(self) -> List[Track]:
+        """Final triangulation with reprojection gating; returns all tracks (split-off views included)."""
+        done: List[Track] = []
+        queue = list(self.tracks)
+        while queue:
+            t = queue.pop()
+            split = self._refine(t)
+            done.append(t)
+            queue.extend(split)
+        self.tracks = done
+        return done
+
+    def _refine(self, t: Track) -> List[Track]:
+        """Gate t's views (worst first); returns the removed views as single-view tracks."""
+        cfg = self.cfg
+        removed: List[Track] = []
+        while len(t.views) >= 2:
+            X, errs, ratio = fit(t.views, t.dets, cfg)
+            if X is not None and errs.max() <= cfg.track_gate and ratio <= cfg.size_ratio_gate:
+                break
+            worst = int(np.argmax(errs)) if X is not None else len(t.views) - 1
+            removed.append(Track([t.views.pop(worst)], [t.dets.pop(worst)]))
+        t.X, t.ok = None, False
+        if len(t.views) >= max(2, cfg.min_views):
+            X, errs, _ = fit(t.views, t.dets, cfg)
+            if X is not None:
+                t.parallax = parallax_deg(X, np.array([v.T[:3, 3] for v in t.views]))
+                if t.parallax >= cfg.min_parallax_deg:
+                    t.X, t.err, t.ok = X, float(errs.mean()), True
+                    px = errs * box_size(np.array([d.box for d in t.dets]))
+                    t.sigma_m = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
+                                               max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                    t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
+                                          for v, d in zip(t.views, t.dets)], 0)
+        return removed

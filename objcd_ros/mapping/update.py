@@ -1,0 +1,265 @@
+"""``objcd map update``: drives folded into a map store, one transaction per drive.
+
+Per drive bag: its fingerprint (sha256 of the storage files) is looked up first: a
+drive already in the store changes nothing. Each live frame goes through the
+``ChangePipeline`` (detections, EGMNet against the nearest survey keyframe) and the
+``Observer`` (visibility, association, evidence, candidates); nothing is written
+while the drive is read. Then, in one ``BEGIN IMMEDIATE`` transaction: the drive row,
+evidence and observations per landmark, candidate new objects (APPEARED where the
+survey should have seen them), each touched landmark's status re-decided from its
+evidence summed over all drives, and an event per status change. A drive that saw
+no landmark and found nothing new (far from the map) is counted, reported, and the
+store is left unchanged.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+
+from . import seams
+from .config import MapConfig
+from .evidence import Counts, Landmark, Observation, decide
+from .observe import LiveFrame, Observer
+from .store import MapStore
+from .tracks import Track, View
+from .visibility import VISIBLE, visibility
+
+
+@dataclass
+class DriveSummary:
+    bag: str
+    outcome: str = ""  # written | already in the map | far from the map | nothing to add
+    frames_read: int = 0
+    processed: int = 0
+    skipped: Counter = field(default_factory=Counter)
+    far_frames: int = 0
+    visible: int = 0
+    associated: int = 0
+    missed: int = 0
+    unassociated: int = 0
+    candidates: Counter = field(default_factory=Counter)
+    evidence: Counts = field(default_factory=Counts)
+    landmarks_touched: int = 0
+    events: Counter = field(default_factory=Counter)
+    map_ms: List[float] = field(default_factory=list)
+    problems: List[str] = field(default_factory=list)
+
+    def format(self) -> str:
+        ms = f"{np.mean(self.map_ms):.1f} ms/frame (p50 {np.median(self.map_ms):.1f})" if self.map_ms else "-"
+        sk = ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())) or "none"
+        cand = ", ".join(f"{k} {v}" for k, v in sorted(self.candidates.items())) or "none"
+        ev = ", ".join(f"{k} {v}" for k, v in sorted(self.events.items())) or "none"
+        lines = [f"drive {self.bag}: {self.outcome}",
+                 f"  frames read {self.frames_read}: processed {self.processed}, skipped "
+                 f"{sum(self.skipped.values())} ({sk}); far from every landmark {self.far_frames}",
+                 f"  landmark views: visible {self.visible}, associated {self.associated}, missed {self.missed}; "
+                 f"unassociated detections {self.unassociated}",
+                 f"  evidence: {self.evidence.as_dict()}; landmarks touched {self.landmarks_touched}",
+                 f"  candidate new objects: {cand}",
+                 f"  status changes: {ev}",
+                 f"  mapping step {ms}"]
+        return "\n".join(lines + [f"  problem: {p}" for p in self.problems])
+
+
+def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
+    """The map's view of one pipeline result."""
+    ch = res.change
+    n, m = len(ch.keyframe), len(ch.live)
+    P = ch.extras.get("P")
+    if P is None or np.shape(P) != (n, m):
+        P = np.zeros((n, m))
+        for (i, j), c in zip(ch.matches, ch.match_confidence):
+            P[int(i), int(j)] = float(c)
+    kf = pipe.store.get(res.keyframe.keyframe_id)
+    model = pipe.model
+
+    def dist(ki: List[int], li: List[int]) -> np.ndarray:
+        return seams.change_distances(model, kf.encoded, ki, live_view, li)
+
+    return LiveFrame(View(frame.stamp_ns, frame.K, frame.pose, frame.size), ch.live.boxes,
+                     [ch.live.name(i) for i in range(m)], ch.live.scores, seams.embeddings(live_view),
+                     res.keyframe.stamp_ns, ch.keyframe.boxes, np.asarray(P, np.float64),
+                     dist if kf is not None else None, float(model.cfg.change_threshold))
+
+
+class LandmarkCache:
+    """Landmarks read from the store by R*Tree box, each once per drive (with survey observations)."""
+
+    def __init__(self, store: MapStore) -> None:
+        self.store = store
+        self.by_id: Dict[int, Landmark] = {}
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray) -> List[Landmark]:
+        ids = self.store.ids_in_box(lo, hi)
+        new = [i for i in ids if i not in self.by_id]
+        if new:
+            for lm in self.store.landmarks(new, with_survey_obs=True):
+                self.by_id[lm.id] = lm
+        return [self.by_id[i] for i in ids if i in self.by_id]
+
+
+def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occluders: List[Landmark],
+                 cfg: MapConfig) -> int:
+    """Survey keyframes that could have seen an object at X (survey landmarks as occluders)."""
+    pts = np.vstack([X[None]] + [o.X[None] for o in occluders if o.X is not None])
+    sz = np.vstack([size_m[None]] + [o.size_m[None] for o in occluders if o.X is not None])
+    return sum(int(visibility(pts, sz, K, T, size, cfg).reason[0] == VISIBLE) for _s, _f, size, K, T in keyframes)
+
+
+def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary
+                  ) -> Optional[Landmark]:
+    """A triangulated candidate: None when a survey landmark explains it, else a drive-born landmark."""
+    r = np.full(3, cfg.explain_radius_m)
+    near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5)) if lm.X is not None]
+    if any(np.linalg.norm(lm.X - t.X) <= cfg.explain_radius_m for lm in near):
+        summ.candidates["explained by a survey landmark"] += 1
+        return None
+    sv = survey_views(t.X, t.size_m, keyframes, near, cfg)
+    summ.candidates["new, survey should have seen it" if sv >= cfg.appeared_survey_views
+                    else "new, survey could not see it"] += 1
+    lm = Landmark(t.category, t.X, t.size_m, t.sigma_m, t.embedding(), origin="drive", views=len(t.views),
+                  survey_views=sv)
+    lm.observations = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score,
+                                   "appeared") for v, d in zip(t.views, t.dets)]
+    lm.counts = Counts(appeared=len(t.views))
+    return lm
+
+
+def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
+    keyframes = store.keyframes()
+    out = []
+    for t in obs.tracker.finish():
+        if not t.ok or len(t.views) < cfg.appeared_min_views:
+            summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
+            continue
+        lm = _new_landmark(t, store, keyframes, cfg, summ)
+        if lm is not None:
+            out.append(lm)
+    return out
+
+
+def _write(store: MapStore, drive: str, fp: str, obs: Observer, new: List[Landmark], cfg: MapConfig,
+           summ: DriveSummary, stamps: List[int]) -> None:
+    stats = {"frames_read": summ.frames_read, "processed": summ.processed, "skipped": dict(summ.skipped),
+             "far_frames": summ.far_frames, "candidates": dict(summ.candidates)}
+    with store.transaction() as con:
+        if store.drive_id(fp) is not None:  # a concurrent update of the same drive landed first
+            summ.outcome = "already in the map (written by a concurrent update)"
+            return
+        did = store.add_drive(con, "drive", str(Path(drive).resolve()), fp, stamps, summ.frames_read,
+                              summ.processed, stats)
+        r = np.full(3, cfg.explain_radius_m)
+        for lm in new:  # a concurrent drive may have added the same new object meanwhile
+            twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
+                    if o.X is not None and np.linalg.norm(o.X - lm.X) <= cfg.explain_radius_m]
+            if twin:
+                lid = twin[0].id
+            else:
+                lid = store.insert_landmark(con, lm, did)
+                store.add_event(con, lid, did, None, lm.status, lm.confidence, (None, None))
+            c = obs.evidence.setdefault(lid, Counts())
+            obs.evidence[lid] = c.add(lm.counts)
+            obs.observations.setdefault(lid, []).extend(lm.observations)
+            s = [o.stamp_ns for o in lm.observations]
+            obs.stamps[lid] = (min(s), max(s))
+        for lid, c in obs.evidence.items():
+            a, b = obs.stamps.get(lid, (None, None))
+            con.execute("INSERT INTO evidence VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                        (lid, did, c.same, c.changed, c.missed, c.appeared, a, b))
+            store.add_observations(con, lid, did, obs.observations.get(lid, []))
+            lm = store.landmarks([lid])[0]
+            total = store.evidence_totals(con, lid)
+            status, conf = decide(lm, total, cfg)
+            con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
+                        " confidence = ?, updated_drive_id = ? WHERE id = ?",
+                        (total.same, total.changed, total.missed, total.appeared, status, conf, did, lid))
+            if status != lm.status:
+                store.add_event(con, lid, did, lm.status, status, conf, (a, b))
+                summ.events[f"{lm.status} -> {status}"] += 1
+            summ.evidence = summ.evidence.add(c)
+        summ.landmarks_touched = len(obs.evidence)
+        summ.outcome = "written"
+
+
+def update_drive(store: MapStore, pipe: Any, drive: str, values: Dict[str, Any], cfg: MapConfig,
+                 detections_topic: str, progress: bool = False) -> DriveSummary:
+    """Read one drive through the pipeline and the observer, then write it (one transaction)."""
+    summ = DriveSummary(bag=drive)
+    if not Path(drive).exists():
+        raise FileNotFoundError(f"{drive}: no such bag")
+    fp = seams.bag_fingerprint(drive)
+    if store.drive_id(fp) is not None:
+        summ.outcome = "already in the map (same fingerprint): nothing changed"
+        return summ
+    obs = Observer(cfg, LandmarkCache(store), cfg.live_max_gap)
+    count, frames = seams.drive_frames(drive, values, detections_topic, summ.problems)
+    stamps: List[int] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(0, count), unit="frame", file=sys.stderr, desc="map update", leave=False)
+    for ns, fr in frames:
+        summ.frames_read += 1
+        if bar is not None:
+            bar.update(1)
+        if isinstance(fr, tuple):
+            summ.skipped[fr[0].value] += 1
+            continue
+        if fr.pose is None or fr.K is None:
+            summ.skipped["no pose or camera_info"] += 1
+            continue
+        res, lv = pipe.process_live(fr)
+        if not res.ok:
+            summ.skipped[res.reason.value] += 1
+            continue
+        summ.processed += 1
+        stamps.append(ns)
+        st = obs.step(live_frame(fr, res, lv, pipe))
+        summ.far_frames += int(st.far)
+        summ.visible += st.visible
+        summ.associated += st.associated
+        summ.missed += st.missed
+        summ.unassociated += st.unassociated
+        summ.map_ms.append(st.ms)
+    if bar is not None:
+        bar.close()
+    new = _candidates(obs, store, cfg, summ)
+    if not obs.evidence and not new:
+        summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
+                        else "no frame could be used: the store is unchanged")
+        return summ
+    _write(store, drive, fp, obs, new, cfg, summ, stamps)
+    return summ
+
+
+def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfig, detections_topic: str = "",
+               map_bag: Optional[str] = None, model: Any = None, progress: bool = False,
+               log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> List[DriveSummary]:
+    """Fold drives into the store at ``db`` (each its own transaction)."""
+    from .build import load_survey_keyframes
+
+    store = MapStore(db)
+    try:
+        survey = store.survey()
+        if survey is None:
+            raise ValueError(f"{db}: the map store has no survey (build it with objcd map build)")
+        bag = map_bag or survey[1]
+        if not Path(bag).exists():
+            raise FileNotFoundError(f"{db}: its survey bag {bag} is gone; give it with --map MAP_BAG")
+        t0 = time.perf_counter()
+        pipe = seams.open_pipeline(values, model, log)
+        try:
+            n = load_survey_keyframes(pipe, bag, values)
+            log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
+            return [update_drive(store, pipe, d, values, cfg, detections_topic, progress) for d in drives]
+        finally:
+            pipe.close()
+    finally:
+        store.close()

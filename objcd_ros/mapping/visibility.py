@@ -1,0 +1,88 @@
+"""Which landmarks could a camera (pose + K + image size) see?
+
+Per landmark (position X, metric size w x h): in front and within ``near_m..far_m``
+(depth along the optical axis); its projected box (centre = projection of X, sides =
+size * f / depth) at least ``min_inside`` inside the image; projected sqrt(w h) at
+least ``min_box_px`` (smaller is below what a detector finds); not occluded: the
+projected boxes of nearer landmarks (more than 1 m nearer) cover less than
+``occlusion_cover`` of its box (the sum of the pairwise overlaps, capped at 1, which
+over-counts where occluders overlap each other).
+
+What it cannot know: occluders that are not landmarks (buildings, trees, hedges,
+parked or moving traffic, people, anything not mapped or not detected), the true
+shape of an object (a landmark is a front-facing box, so a thin pole's box is
+taken as solid and a car's length is ignored), lighting, weather and blur, and the
+detector's own misses. The same test runs both ways: map landmarks in a live frame,
+and a new live object against the survey's keyframes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+
+from .config import MapConfig
+from .geometry import to_camera
+
+VISIBLE, BEHIND, OUT_OF_RANGE, OUT_OF_FRAME, TOO_SMALL, OCCLUDED = range(6)
+REASONS = ("visible", "behind", "out_of_range", "out_of_frame", "too_small", "occluded")
+OCCLUDER_MARGIN_M = 1.0
+
+
+@dataclass
+class Visibility:
+    """Per landmark: ``reason`` (VISIBLE .. OCCLUDED), ``boxes`` (N, 4) projected xyxy, ``depth`` (N,)."""
+
+    reason: np.ndarray
+    boxes: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def visible(self) -> np.ndarray:
+        return self.reason == VISIBLE
+
+
+def visibility(X: np.ndarray, size_m: np.ndarray, K: np.ndarray, T_map_cam: np.ndarray,
+               image_size: Tuple[int, int], cfg: MapConfig) -> Visibility:
+    """Visibility of N landmarks (``X`` (N, 3), ``size_m`` (N, 2)) from one camera."""
+    X = np.asarray(X, np.float64).reshape(-1, 3)
+    size_m = np.asarray(size_m, np.float64).reshape(-1, 2)
+    n = len(X)
+    h, w = image_size
+    Xc = to_camera(X, T_map_cam)
+    z = Xc[:, 2]
+    reason = np.full(n, VISIBLE, np.int8)
+    reason[z <= 1e-3] = BEHIND
+    reason[(reason == VISIBLE) & ((z < cfg.near_m) | (z > cfg.far_m))] = OUT_OF_RANGE
+    zs = np.maximum(z, 1e-3)
+    cx = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
+    cy = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
+    hw = 0.5 * size_m[:, 0] * K[0, 0] / zs
+    hh = 0.5 * size_m[:, 1] * K[1, 1] / zs
+    boxes = np.stack([cx - hw, cy - hh, cx + hw, cy + hh], 1)
+    boxes[reason == BEHIND] = 0.0
+    area = np.maximum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), 1e-9)
+    ix = np.clip(np.minimum(boxes[:, 2], w) - np.maximum(boxes[:, 0], 0), 0, None)
+    iy = np.clip(np.minimum(boxes[:, 3], h) - np.maximum(boxes[:, 1], 0), 0, None)
+    reason[(reason == VISIBLE) & (ix * iy / area < cfg.min_inside)] = OUT_OF_FRAME
+    reason[(reason == VISIBLE) & (np.sqrt(area) < cfg.min_box_px)] = TOO_SMALL
+    cand = np.flatnonzero(reason == VISIBLE)
+    if len(cand) > 1:
+        b = boxes[cand]
+        ox = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+        oy = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+        nearer = z[cand][None, :] < z[cand][:, None] - OCCLUDER_MARGIN_M  # [i, j]: j is in front of i
+        cover = np.minimum((ox * oy * nearer).sum(1) / area[cand], 1.0)
+        reason[cand[cover >= cfg.occlusion_cover]] = OCCLUDED
+    return Visibility(reason, boxes, z)
+
+
+def frustum_aabb(K: np.ndarray, T_map_cam: np.ndarray, image_size: Tuple[int, int], far_m: float
+                 ) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) map-frame axis-aligned bounds of the viewing frustum up to ``far_m`` (R*Tree query box)."""
+    h, w = image_size
+    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64)
+    rays = np.linalg.solve(K, np.concatenate([corners, np.ones((4, 1))], 1).T).T * far_m
+    pts = np.vstack([np.zeros((1, 3)), rays]) @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
+    return pts.min(0), pts.max(0)
