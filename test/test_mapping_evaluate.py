@@ -12,6 +12,7 @@ Keyframes 100 / 200 / 300, drive frames 1000 / 1100 (drive "drive").
   6  DISAPPEARED  100               -             (never in drive)  yes / no
   7  UNCHANGED    never visible                                     no
   8  CHANGED      never visible                                     no
+  9  CHANGED      below the threshold in keyframe 100 (ignored)     no
 
 Landmarks (votes = observations whose box hits the object's box with IoU >= 0.5):
   A UNCHANGED (0.3, 0, 0.4)   obj 1: 4 votes                    error 0.5
@@ -23,10 +24,13 @@ Landmarks (votes = observations whose box hits the object's box with IoU >= 0.5)
   H UNCHANGED (40, 0, 0.2)    obj 5: 2 votes                    error 0.2
   I UNCHANGED (39, 0, 0)      obj 1: 1 vote, obj 5: 1 vote      tie -> nearer object 5; duplicate
   G CHANGED   (80, 0, 0)      no box (and one stamp in no image) unmatched -> false change
+  J CHANGED   tentative       obj 9: 1 vote (ignored box)       right, but outside recall
 
-Confirmed changes: B C D E G = 5. Changed objects in scope: 2 3 4 6 = 4 (decidable 2 3 4).
-Any change: found 2 3 4 -> P 3/5, R 3/4, F1 2/3; decidable recall 3/3.
-Exact status: found 2 (B CHANGED) and 4 (E APPEARED), not 3 (D says CHANGED) -> P 2/5, R 2/4, F1 4/9.
+Confirmed changes: B C D E G J = 6. Changed objects in scope: 2 3 4 6 = 4 (decidable 2 3 4).
+Any change: found 2 3 4 9 -> P 4/6; in scope 2 3 4 -> R 3/4; F1 2 (2/3)(3/4) / (2/3 + 3/4) = 12/17;
+decidable recall 3/3.
+Exact status: found 2 (B CHANGED), 4 (E APPEARED), 9 (J CHANGED), not 3 (D says CHANGED)
+-> P 3/6, R 2/4, F1 1/2.
 Position errors: 1: 0.5, 2: 1.0, 3: 3.0, 5: 0.2 -> median 0.75, p90 1.0 + 0.7 * 2.0 = 2.4;
 objects in >= 3 keyframes (1, 3, 5): 0.2 0.5 3.0 -> median 0.5, p90 0.5 + 0.8 * 2.5 = 2.5.
 """
@@ -50,7 +54,7 @@ def obj(i, status, with_map=True, with_drive=True):
 
 
 STATUS = {1: "UNCHANGED", 2: "CHANGED", 3: "DISAPPEARED", 4: "APPEARED", 5: "UNCHANGED", 6: "DISAPPEARED",
-          7: "UNCHANGED", 8: "CHANGED"}
+          7: "UNCHANGED", 8: "CHANGED", 9: "CHANGED"}
 
 
 def keyframe(stamp, ids, visible, rest):
@@ -69,10 +73,12 @@ def frame(stamp, ids, visible, small, rest):
 def ground_truth():
     objects = [obj(i, s, with_map=s != "APPEARED", with_drive=s != "DISAPPEARED") for i, s in STATUS.items()]
     keyframes = [keyframe(100, [1, 2, 3, 5, 6], [1, 2, 3, 4, 5, 6], [7, 8]),
-                 keyframe(200, [1, 2, 3, 5], [1, 2, 3, 5], [4, 6, 7, 8]),
-                 keyframe(300, [1, 3, 5], [1, 3, 5], [2, 4, 6, 7, 8])]
-    frames = [frame(1000, [1, 2, 4, 5], [1, 2, 3, 4, 5], [], [6, 7, 8]),
-              frame(1100, [1, 4, 5], [1, 3, 4, 5], [2], [6, 7, 8])]
+                 keyframe(200, [1, 2, 3, 5], [1, 2, 3, 5], [4, 6, 7, 8, 9]),
+                 keyframe(300, [1, 3, 5], [1, 3, 5], [2, 4, 6, 7, 8, 9])]
+    keyframes[0]["ignored"] = [{"id": 9, "box": [20, 10, 22, 12]}]
+    keyframes[0]["visibility"]["occluded"] = [9]
+    frames = [frame(1000, [1, 2, 4, 5], [1, 2, 3, 4, 5], [], [6, 7, 8, 9]),
+              frame(1100, [1, 4, 5], [1, 3, 4, 5], [2], [6, 7, 8, 9])]
     return {"objects": objects, "keyframes": keyframes, "frames": frames, "bad_frames": [],
             "drives": [{"name": "drive", "frames": frames, "bad_frames": []}]}
 
@@ -94,6 +100,7 @@ def landmarks():
         lm("H", "UNCHANGED", [40, 0, 0.2], [("map", 200, box(5)), ("map", 300, box(5))]),
         lm("I", "UNCHANGED", [39, 0, 0], [("map", 300, box(1, 4)), ("drive", 1100, box(5))]),
         lm("G", "CHANGED", [80, 0, 0], [("map", 100, box(7)), ("drive", 999, box(5))]),
+        lm("J", "CHANGED", None, [("map", 100, [20, 10, 22, 12.5])]),
     ]
 
 
@@ -101,21 +108,20 @@ def test_hand_built_case():
     ev = evaluate_map(landmarks(), ground_truth())
     rows = {r["id"]: r for r in ev["rows"]}
     assert {k: r["object_id"] for k, r in rows.items()} == {"A": 1, "B": 2, "C": 2, "D": 3, "E": 4, "F": 5, "H": 5,
-                                                             "I": 5, "G": None}
-    assert [rows[k]["votes"] for k in "ABCDEFHIG"] == [4, 3, 1, 3, 2, 1, 2, 1, 0]
-    assert (ev["landmarks"], ev["tentative"], ev["matched_landmarks"], ev["unmatched_landmarks"]) == (9, 1, 8, 1)
+                                                             "I": 5, "G": None, "J": 9}
+    assert [rows[k]["votes"] for k in "ABCDEFHIGJ"] == [4, 3, 1, 3, 2, 1, 2, 1, 0, 1]
+    assert (ev["landmarks"], ev["tentative"], ev["matched_landmarks"], ev["unmatched_landmarks"]) == (10, 2, 9, 1)
     assert ev["unmatched_by_status"] == {"CHANGED": 1}
     assert ev["duplicate_landmarks"] == 3
     assert ev["duplicates_by_status"] == {"APPEARED": 1, "UNCHANGED": 1, "UNOBSERVED": 1}
     assert ev["observations_without_truth"] == 1
     assert (ev["objects_in_scope"], ev["changed_objects"], ev["decidable_changed_objects"]) == (6, 4, 3)
     assert ev["changed_by_status"] == {"CHANGED": 1, "DISAPPEARED": 2, "APPEARED": 1}
-    assert ev["confirmed_changes"] == 5
+    assert ev["confirmed_changes"] == 6
     a, s = ev["any_change"], ev["exact_status"]
-    assert (a["found"], a["precision"], a["recall"], a["decidable_recall"]) == (3, 0.6, 0.75, 1.0)
-    assert a["f1"] == pytest.approx(2 / 3)
-    assert (s["found"], s["precision"], s["recall"]) == (2, 0.4, 0.5)
-    assert s["f1"] == pytest.approx(4 / 9)
+    assert (a["found"], a["recall"], a["decidable_recall"]) == (4, 0.75, 1.0)
+    assert a["precision"] == pytest.approx(4 / 6) and a["f1"] == pytest.approx(12 / 17)
+    assert (s["found"], s["precision"], s["recall"], s["f1"]) == (3, 0.5, 0.5, 0.5)
     assert ev["confusion"] == {"UNCHANGED": {"UNCHANGED": 2}, "CHANGED": {"CHANGED": 1}, "APPEARED": {"APPEARED": 1},
                                "DISAPPEARED": {"CHANGED": 1, "missing": 1}}
     pe = ev["position_error_m"]
@@ -162,10 +168,10 @@ def test_cli_with_jsonl_and_report(tmp_path, capsys):
                                  "--json", str(tmp_path / "ev.json")])
     assert args.func(args) == 0
     out = capsys.readouterr().out
-    assert "map, any change" in out and "60.0 %" in out and "75.0 %" in out
+    assert "map, any change" in out and "66.7 %" in out and "75.0 %" in out
     assert "report, any change" in out and "50.0 %" in out  # 1 of 2 records right, 1 of 2 changed objects found
     ev = json.loads((tmp_path / "ev.json").read_text())
-    assert ev["report"]["precision"] == 0.5 and ev["report"]["recall"] == 0.5 and ev["any_change"]["found"] == 3
+    assert ev["report"]["precision"] == 0.5 and ev["report"]["recall"] == 0.5 and ev["any_change"]["found"] == 4
 
 
 @pytest.mark.parametrize("line, words", [
@@ -191,3 +197,32 @@ def test_ground_truth_without_3d_objects_is_refused(tmp_path):
     del gt["objects"]
     with pytest.raises(ValueError, match="no 'objects'"):
         evaluate_map(landmarks(), gt)
+
+
+def test_real_map_store_and_its_export_score_the_same(tmp_path, capsys):
+    """objcd map build + update on a small synth street (ground-truth boxes as detections), then
+    objcd map eval on MAP.db and on its jsonl export: the same figures, every landmark associated."""
+    from objcd_ros.cli import main
+
+    street, db, exp = tmp_path / "street", tmp_path / "street.db", tmp_path / "street.jsonl"
+    assert main(["synth-bag", "--out", str(street), "--size", "256x128", "--live-frames", "8", "--detections",
+                 "--seed", "4"]) == 0
+    ext = ["--set", "detection_source=external", "--no-progress"]
+    assert main(["map", "build", str(street / "map"), "-o", str(db), "--detections-topic",
+                 "/map/camera/detections", *ext]) == 0
+    assert main(["map", "update", str(db), str(street / "drive"), "--detections-topic", "/camera/detections",
+                 *ext]) == 0
+    assert main(["map", "export", str(db), "--format", "jsonl", "-o", str(exp)]) == 0
+    capsys.readouterr()
+    gt = str(street / "ground_truth.json")
+    assert main(["map", "eval", str(db), "--ground-truth", gt, "--json", str(tmp_path / "a.json")]) == 0
+    assert main(["map", "eval", str(exp), "--ground-truth", gt, "--json", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / n).read_text()) for n in ("a.json", "b.json"))
+    assert a == b and a["landmarks"] > 5 and a["drives"] == ["drive"]
+    # ground-truth boxes as detections: every landmark's observations are ground-truth boxes
+    assert a["unmatched_landmarks"] == 0 and a["observations_without_truth"] == 0
+    assert "map, any change" in capsys.readouterr().out
+    (tmp_path / "foreign.db").write_bytes(b"SQLite format 3\x00" + bytes(200))
+    assert main(["map", "eval", str(tmp_path / "foreign.db"), "--ground-truth", gt]) == 1
+    err = capsys.readouterr().err
+    assert "foreign.db" in err and "Traceback" not in err

@@ -60,9 +60,15 @@ def _register_views(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_export)
 
 
-#: each adds subcommands to the ``objcd map`` group (the evaluation adds ``eval`` here)
+def _register_eval(sub: argparse._SubParsersAction) -> None:
+    from .evaluate import add_eval_parser
+
+    add_eval_parser(sub)
+
+
+#: each adds subcommands to the ``objcd map`` group
 SUBCOMMAND_REGISTRARS: List[Callable[[argparse._SubParsersAction], None]] = [
-    _register_build, _register_update, _register_views,
+    _register_build, _register_update, _register_views, _register_eval,
 ]
 
 

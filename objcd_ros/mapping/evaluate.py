@@ -25,11 +25,12 @@ object, every change on an unchanged object and every unmatched change is a fals
 - ``exact status``: as above, but an object counts as found only when its representative
   change landmark (most votes, then most observations, then lower id) has its true status.
 
-In scope are the objects visible (``visibility``, the place of an absent object included)
-in at least one keyframe or in at least one frame of the scored drives (those whose frame
-stamps occur in the landmarks' drive observations; the first drive when none). Changed
-objects whose change could be seen at all (visible in a keyframe and in a scored drive
-frame) give a second recall, ``decidable``.
+Recall is over the changed objects in scope: those visible (``visibility``, the place of an
+absent object included) in at least one keyframe or in at least one frame of the scored
+drives (those whose frame stamps occur in the landmarks' drive observations; the first drive
+when none). A found change on an object out of scope (only below-threshold boxes) is right
+for precision and not part of recall. Changed objects whose change could be seen at all
+(visible in a keyframe and in a scored drive frame) give a second recall, ``decidable``.
 
 Confusion: per object in scope, its true status against its predicted status: the
 representative change landmark's status if any, else the status of its most-voted landmark,
@@ -129,12 +130,17 @@ def load_landmarks(path: str | Path) -> list[dict[str, Any]]:
         from .export import iter_records
     except ImportError:
         raise ValueError(f"{p}: reading MAP.db needs objcd_ros.mapping.export; pass an export .jsonl") from None
+    import sqlite3
+
     out = []
-    for r in iter_records(str(p)):
-        problem = landmark_problem(r)
-        if problem:
-            raise ValueError(f"{p}: landmark {r.get('id')!r}: {problem}")
-        out.append(r)
+    try:
+        for r in iter_records(str(p)):
+            problem = landmark_problem(r)
+            if problem:
+                raise ValueError(f"{p}: landmark {r.get('id')!r}: {problem}")
+            out.append(r)
+    except sqlite3.Error as exc:
+        raise ValueError(f"{p}: not a readable map store ({exc})") from None
     return out
 
 
@@ -183,8 +189,7 @@ def truth_from(gt: dict[str, Any], landmarks: list[dict[str, Any]], drive_names:
             live = [(int(o["id"]), o["box_live"]) for o in f["objects"] if o.get("box_live")]
             boxes[("drive", f["stamp_ns"])] = live + [(int(o["id"]), o["box"]) for o in f.get("ignored", [])]
             seen_drive.update(f.get("visibility", {}).get("visible", [i for i, _ in live]))
-    boxed = {i for cands in boxes.values() for i, _ in cands}  # below-threshold boxes are seen, too
-    scope = ({int(i) for i in seen_key | seen_drive} | boxed) & set(objects)
+    scope = {int(i) for i in seen_key | seen_drive} & set(objects)
     decidable = {int(i) for i in seen_key & seen_drive} & set(objects)
     return Truth(objects, boxes, scope, decidable, kf_views, [d["name"] for d in used])
 
@@ -246,9 +251,10 @@ def associate(r: dict[str, Any], truth: Truth, min_iou: float = 0.5) -> Assigned
 
 
 # ----------------------------------------------------------------------------- scoring
-def _prf(hits: int, n_pred: int, n_true: int) -> dict[str, Optional[float]]:
+def _prf(hits: int, n_pred: int, n_true: int, hits_true: int) -> dict[str, Optional[float]]:
+    """Precision over the predictions (``hits`` right), recall over the truth (``hits_true`` of it found)."""
     p = hits / n_pred if n_pred else None
-    rc = hits / n_true if n_true else None
+    rc = hits_true / n_true if n_true else None
     f1 = 2 * p * rc / (p + rc) if p and rc else (0.0 if p is not None and rc is not None else None)
     return {"precision": p, "recall": rc, "f1": f1}
 
@@ -321,10 +327,11 @@ def evaluate_map(landmarks: Iterable[dict[str, Any]], gt: dict[str, Any], min_io
         "changed_objects": len(changed), "changed_by_status": dict(Counter(status_of[i] for i in changed)),
         "decidable_changed_objects": len(changed & truth.decidable),
         "confirmed_changes": len(preds), "drives": truth.drives,
-        "any_change": {**_prf(len(found), len(preds), len(changed)), "found": len(found),
+        "any_change": {**_prf(len(found), len(preds), len(changed), len(found & changed)), "found": len(found),
                        "decidable_recall": (len(found & truth.decidable) / len(changed & truth.decidable)
                                             if changed & truth.decidable else None)},
-        "exact_status": {**_prf(len(found_status), len(preds), len(changed)), "found": len(found_status)},
+        "exact_status": {**_prf(len(found_status), len(preds), len(changed), len(found_status & changed)),
+                         "found": len(found_status)},
         "confusion": {s: dict(c) for s, c in confusion.items()},
         "position_error_m": {"all": _stats([e for _, e in errors.values()]),
                              f"keyframes_ge_{min_keyframes}": _stats(multi)},
