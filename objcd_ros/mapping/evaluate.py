@@ -59,6 +59,7 @@ TRUE_STATUSES = ("UNCHANGED", "CHANGED", "APPEARED", "DISAPPEARED")
 SOURCES = ("map", "drive")
 MAX_LINE_BYTES = 16 << 20  # one landmark line; a longer one is refused, not read
 MAX_OBSERVATIONS = 100_000  # per landmark
+MAX_GROUND_TRUTH_BYTES = 1 << 30  # 100 drives x 1000 frames is about 250 MB
 
 
 # ----------------------------------------------------------------------------- input
@@ -409,9 +410,12 @@ def add_eval_parser(map_subparsers: Any) -> None:
 
 
 def load_ground_truth(path: str | Path) -> dict[str, Any]:
+    """A synth-bag ground truth (ValueError naming the file when it is not one)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such ground-truth file")
+    if p.stat().st_size > MAX_GROUND_TRUTH_BYTES:
+        raise ValueError(f"{p}: larger than {MAX_GROUND_TRUTH_BYTES >> 20} MB, not a synth-bag ground truth")
     try:
         gt = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
