@@ -200,25 +200,24 @@ def test_ground_truth_without_3d_objects_is_refused(tmp_path):
 
 
 def test_real_map_store_and_its_export_score_the_same(tmp_path, capsys):
-    """objcd map build + update on a small synth street (ground-truth boxes as detections), then
-    objcd map eval on MAP.db and on its jsonl export: the same figures, every landmark associated."""
+    """objcd map build + update on a small synth street (ground-truth boxes as detections, through the
+    demo's scorecard), then objcd map eval on MAP.db and on its jsonl export: the same figures."""
     from objcd_ros.cli import main
+    from objcd_ros.mapping.scorecard import score_street
 
     street, db, exp = tmp_path / "street", tmp_path / "street.db", tmp_path / "street.jsonl"
     assert main(["synth-bag", "--out", str(street), "--size", "256x128", "--live-frames", "8", "--detections",
                  "--seed", "4"]) == 0
-    ext = ["--set", "detection_source=external", "--no-progress"]
-    assert main(["map", "build", str(street / "map"), "-o", str(db), "--detections-topic",
-                 "/map/camera/detections", *ext]) == 0
-    assert main(["map", "update", str(db), str(street / "drive"), "--detections-topic", "/camera/detections",
-                 *ext]) == 0
+    gt = str(street / "ground_truth.json")
+    card = score_street(street / "map", [street / "drive"], gt, db, external=True)
+    assert card.db == db and "objcd map build" not in card.text and card.seconds > 0
+    assert "landmarks" in card.log.read_text()  # the commands' own output went to the log
     assert main(["map", "export", str(db), "--format", "jsonl", "-o", str(exp)]) == 0
     capsys.readouterr()
-    gt = str(street / "ground_truth.json")
     assert main(["map", "eval", str(db), "--ground-truth", gt, "--json", str(tmp_path / "a.json")]) == 0
     assert main(["map", "eval", str(exp), "--ground-truth", gt, "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / n).read_text()) for n in ("a.json", "b.json"))
-    assert a == b and a["landmarks"] > 5 and a["drives"] == ["drive"]
+    assert a == b == json.loads(json.dumps(card.scores)) and a["landmarks"] > 5 and a["drives"] == ["drive"]
     # ground-truth boxes as detections: every landmark's observations are ground-truth boxes
     assert a["unmatched_landmarks"] == 0 and a["observations_without_truth"] == 0
     assert "map, any change" in capsys.readouterr().out
@@ -226,3 +225,5 @@ def test_real_map_store_and_its_export_score_the_same(tmp_path, capsys):
     assert main(["map", "eval", str(tmp_path / "foreign.db"), "--ground-truth", gt]) == 1
     err = capsys.readouterr().err
     assert "foreign.db" in err and "Traceback" not in err
+    with pytest.raises(ValueError, match="objcd map build failed"):
+        score_street(street / "drive", [street / "drive"], gt, tmp_path / "x.db", external=True)

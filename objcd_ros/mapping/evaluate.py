@@ -425,19 +425,25 @@ def load_ground_truth(path: str | Path) -> dict[str, Any]:
     return gt
 
 
+def score_map(map_path: str | Path, gt: dict[str, Any], report: Optional[str | Path] = None, min_iou: float = 0.5,
+              drive_names: Optional[list[str]] = None) -> tuple[dict[str, Any], Optional[dict[str, Any]]]:
+    """(map scores, today's per-record report scores or None) of MAP.db / an export against ``gt``;
+    the map scores hold the report's under ``report`` (without its rows)."""
+    ev = evaluate_map(load_landmarks(map_path), gt, min_iou, drive_names)
+    rev = None
+    if report:
+        from ..replay.report import evaluate, read_report
+
+        rev = evaluate(read_report(report)[1], gt)
+        ev["report"] = {k: v for k, v in rev.items() if k != "rows"}
+    return ev, rev
+
+
 def run_eval(args: Any) -> int:
     """``objcd map eval``: print (and optionally write) the map's scores."""
     if not 0.0 < args.min_iou <= 1.0:
         raise ValueError(f"--min-iou must be in (0, 1], got {args.min_iou}")
-    gt = load_ground_truth(args.ground_truth)
-    ev = evaluate_map(load_landmarks(args.map), gt, args.min_iou, args.drive)
-    rev = None
-    if args.report:
-        from ..replay.report import evaluate, read_report
-
-        _, records = read_report(args.report)
-        rev = evaluate(records, gt)
-        ev["report"] = {k: v for k, v in rev.items() if k != "rows"}
+    ev, rev = score_map(args.map, load_ground_truth(args.ground_truth), args.report, args.min_iou, args.drive)
     print(format_scores(ev, rev))
     if args.json:
         Path(args.json).write_text(json.dumps(ev, indent=1) + "\n")
