@@ -221,7 +221,7 @@ def _centre(obj: dict[str, Any], epoch: str = "map") -> Optional[np.ndarray]:
 
 def associate(r: dict[str, Any], truth: Truth, min_iou: float = 0.5) -> Assigned:
     """The ground-truth object of one landmark (module docstring: majority of box votes, position tie-break)."""
-    from ..replay.report import iou
+    from ..report.changes import iou
 
     votes: Counter = Counter()
     by_source: dict[int, Counter] = defaultdict(Counter)
@@ -432,7 +432,7 @@ def score_map(map_path: str | Path, gt: dict[str, Any], report: Optional[str | P
     ev = evaluate_map(load_landmarks(map_path), gt, min_iou, drive_names)
     rev = None
     if report:
-        from ..replay.report import evaluate, read_report
+        from ..report.changes import evaluate, read_report
 
         rev = evaluate(read_report(report)[1], gt)
         ev["report"] = {k: v for k, v in rev.items() if k != "rows"}
