@@ -19,7 +19,7 @@ from ..pipeline import params as P
 from ..pipeline.frame import Frame
 from ..pipeline.skip import SkipReason
 from ..replay.offline import LIVE_DEFAULTS, ReplayOptions, _FrameSource, load_values
-from ..ros.map_bag import read_keyframes
+from ..pipeline.map_bag import read_keyframes
 
 __all__ = ["LIVE_DEFAULTS", "MapPipeline", "SkipReason", "bag_fingerprint", "drive_frames", "embeddings",
            "keyframe_frames", "load_params", "open_pipeline"]
