@@ -37,6 +37,7 @@ class BuildSummary:
     landmarks: int = 0
     tentative: int = 0
     tentative_views: Counter = field(default_factory=Counter)
+    demoted: int = 0  # triangulated, but the survey's own keyframes contradict them
     categories: Counter = field(default_factory=Counter)
     seconds: float = 0.0
 
@@ -45,7 +46,7 @@ class BuildSummary:
         cats = ", ".join(f"{k} {v}" for k, v in self.categories.most_common())
         tv = ", ".join(f"{k} view(s) {v}" for k, v in sorted(self.tentative_views.items()))
         return (f"{db}: {self.landmarks} landmarks ({self.landmarks - self.tentative} triangulated, "
-                f"{self.tentative} tentative: {tv or 'none'}) from {self.detections} detections in "
+                f"{self.tentative} tentative: {tv or 'none'}; {self.demoted} of them contradicted by the survey) from {self.detections} detections in "
                 f"{self.keyframes} keyframes{sk}; {cats}; {self.seconds:.1f} s")
 
 
@@ -106,6 +107,54 @@ def landmarks_from_tracks(tracks: List[Track]) -> List[Landmark]:
     return out
 
 
+def write_survey(db: str, bag: str, fingerprint: str, views: List[Tuple[View, str]], lms: List[Landmark],
+                 stats: Dict[str, Any], skipped: int = 0) -> None:
+    """A new store at ``db`` with the survey (drive row, keyframes, landmarks, observations, creation
+    events) in one transaction; on any error the half-made file is removed."""
+    store = MapStore(db, create=True)
+    ok = False
+    try:
+        with store.transaction() as con:
+            did = store.add_drive(con, "survey", str(Path(bag).resolve()), fingerprint, [v.stamp_ns for v, _ in views],
+                                  len(views) + skipped, len(views), stats)
+            for view, fid in views:
+                store.add_keyframe(con, did, view.stamp_ns, fid, view.size, view.K, view.T)
+            for lm in lms:
+                lid = store.insert_landmark(con, lm, did)
+                store.add_observations(con, lid, did, lm.observations)
+                s = [o.stamp_ns for o in lm.observations]
+                store.add_event(con, lid, did, None, lm.status, 0.0, (min(s), max(s)))
+        ok = True
+    finally:
+        store.close()
+        if not ok:  # a half-made store is no store: remove it
+            for suffix in ("", "-wal", "-shm"):
+                Path(db + suffix).unlink(missing_ok=True)
+
+
+def check_support(lms: List[Landmark], views: List[View], cfg: MapConfig) -> int:
+    """Landmarks the survey itself contradicts become tentative: of the keyframes that should see a
+    triangulated landmark (``visibility``, the other landmarks as occluders), fewer than
+    ``min_survey_support`` have its detection (a wrong cross-view association puts a "scaled copy" of
+    a row of objects where nothing is). Returns how many were demoted."""
+    from .visibility import visibility
+
+    pos = [lm for lm in lms if lm.X is not None]
+    if not pos:
+        return 0
+    X = np.array([lm.X for lm in pos])
+    S = np.array([lm.size_m for lm in pos])
+    expected = np.zeros(len(pos), int)
+    for v in views:
+        expected += visibility(X, S, v.K, v.T, v.size, cfg).visible
+    demoted = 0
+    for lm, e in zip(pos, expected):
+        if e > 0 and lm.views / e < cfg.min_survey_support:
+            lm.X, lm.sigma_m = None, float("inf")
+            demoted += 1
+    return demoted
+
+
 def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: Any = None,
               log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> BuildSummary:
     """Build a new store at ``db`` from the survey bag."""
@@ -123,31 +172,13 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
     tracker = Tracker(cfg)
     for k, (view, _fid, dets) in enumerate(survey):
         summ.detections += len(dets)
-        tracker.add(view, dets, [(v, d) for v, _f, d in survey[k + 1:k + 3]])
+        tracker.add(view, dets, [(v, d) for v, _f, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
     lms = landmarks_from_tracks(tracker.finish())
-    fp = seams.bag_fingerprint(bag)
-    store = MapStore(db, create=True)
-    ok = False
-    try:
-        with store.transaction() as con:
-            did = store.add_drive(con, "survey", str(Path(bag).resolve()), fp, [v.stamp_ns for v, _, _ in survey],
-                                  len(survey) + sum(summ.keyframes_skipped.values()), len(survey),
-                                  {"detection_source": values["detection_source"],
-                                   "map_detections_topic": values["map_detections_topic"],
-                                   "keyframes_skipped": dict(summ.keyframes_skipped)})
-            for view, fid, _ in survey:
-                store.add_keyframe(con, did, view.stamp_ns, fid, view.size, view.K, view.T)
-            for lm in lms:
-                lid = store.insert_landmark(con, lm, did)
-                store.add_observations(con, lid, did, lm.observations)
-                s = [o.stamp_ns for o in lm.observations]
-                store.add_event(con, lid, did, None, lm.status, 0.0, (min(s), max(s)))
-        ok = True
-    finally:
-        store.close()
-        if not ok:  # a half-made store is no store: remove it
-            for suffix in ("", "-wal", "-shm"):
-                Path(db + suffix).unlink(missing_ok=True)
+    summ.demoted = check_support(lms, [v for v, _, _ in survey], cfg)
+    write_survey(db, bag, seams.bag_fingerprint(bag), [(v, f) for v, f, _ in survey], lms,
+                 {"detection_source": values["detection_source"],
+                  "map_detections_topic": values["map_detections_topic"],
+                  "keyframes_skipped": dict(summ.keyframes_skipped)}, sum(summ.keyframes_skipped.values()))
     summ.landmarks = len(lms)
     summ.tentative = sum(lm.tentative for lm in lms)
     summ.tentative_views.update(lm.views for lm in lms if lm.tentative)

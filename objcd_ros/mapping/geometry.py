@@ -55,14 +55,11 @@ def triangulate(uv: np.ndarray, Ps: Sequence[np.ndarray], weights: Optional[np.n
     if len(uv) < 2:
         return None
     w = np.ones(len(uv)) if weights is None else np.asarray(weights, np.float64)
-    rows = []
-    for (u, v), P, wi in zip(uv, Ps, w):
-        for r in (u * P[2] - P[0], v * P[2] - P[1]):
-            n = np.linalg.norm(r[:3])
-            rows.append(wi * r / max(n, 1e-12))
-    A = np.asarray(rows)
+    P = np.asarray(Ps, np.float64)  # (n, 3, 4)
+    A = np.concatenate([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]], 0)  # (2n, 4)
+    A *= (np.concatenate([w, w]) / np.maximum(np.linalg.norm(A[:, :3], axis=1), 1e-12))[:, None]
     try:
-        _, s, vt = np.linalg.svd(A)
+        _, _, vt = np.linalg.svd(A)
     except np.linalg.LinAlgError:
         return None
     Xh = vt[-1]

@@ -48,6 +48,7 @@ class LiveFrame:
     P: Optional[np.ndarray] = None  # (n_kf, m) EGMNet match probability
     change_distance: Optional[Callable[[List[int], List[int]], np.ndarray]] = None
     change_threshold: float = 0.05
+    known_distances: Dict[Tuple[int, int], float] = field(default_factory=dict)  # (kf i, live j): the pipeline's
 
 
 @dataclass
@@ -110,6 +111,10 @@ class Observer:
                 rows, cols = linear_sum_assignment(C)
                 pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if C[r, c] < _INF]
         used = {c for _, c in pairs}
+        self._certain = np.ones(len(vis_idx), bool)
+        if len(vis_idx):  # a landmark placed less well than a box size here cannot be "missed"
+            sig = np.array([lms[i].sigma_m for i in vis_idx]) * v.K[0, 0] / np.maximum(vis.depth[vis_idx], 1e-3)
+            self._certain = sig <= cfg.assoc_gate * box_size(vis.boxes[vis_idx])
         self._evidence([lms[i] for i in vis_idx], pairs, live, st)
         left = [j for j in range(m) if j not in used]
         st.unassociated = len(left)
@@ -154,7 +159,10 @@ class Observer:
             ok = ki >= 0
             p[ok] = live.P[ki[ok]]
         C += cfg.egmnet_weight * (1.0 - p)
-        C[(e > cfg.assoc_gate) | (logs > _MAX_LOG_SIZE)] = _INF
+        # the reprojection gate; a pair EGMNet matches (p > 0.5) against the landmark's own keyframe box
+        # may be up to three gates off (a landmark placed less well)
+        gate = np.where(p > 0.5, 3 * cfg.assoc_gate, cfg.assoc_gate)
+        C[(e > gate) | (logs > _MAX_LOG_SIZE)] = _INF
         self._p = p
         return C
 
@@ -164,10 +172,18 @@ class Observer:
         dist: Dict[int, float] = {}
         if pairs and self.cfg.use_change_net and live.change_distance is not None:
             ki = self._kf_index([vis_lms[r] for r, _ in pairs], live)
-            todo = [(k, int(ki[k]), c) for k, (_, c) in enumerate(pairs) if ki[k] >= 0]
+            todo = []
+            for k, (_, c) in enumerate(pairs):
+                if ki[k] < 0:
+                    continue
+                known = live.known_distances.get((int(ki[k]), c))
+                if known is None:
+                    todo.append((k, int(ki[k]), c))
+                else:
+                    dist[k] = known
             if todo:
                 d = live.change_distance([t[1] for t in todo], [t[2] for t in todo])
-                dist = {t[0]: float(x) for t, x in zip(todo, d)}
+                dist.update({t[0]: float(x) for t, x in zip(todo, d)})
         seen = set()
         for k, (r, c) in enumerate(pairs):
             lm = vis_lms[r]
@@ -180,6 +196,6 @@ class Observer:
                 kind, float(self._p[r, c]), d))
         st.associated = len(pairs)
         for r, lm in enumerate(vis_lms):
-            if r not in seen:
+            if r not in seen and self._certain[r]:
                 self._count(lm.id, "missed", stamp)
                 st.missed += 1

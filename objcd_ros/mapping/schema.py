@@ -46,6 +46,7 @@ MIGRATIONS: Dict[int, List[str]] = {
             stamp_ns INTEGER NOT NULL, x1 REAL NOT NULL, y1 REAL NOT NULL, x2 REAL NOT NULL, y2 REAL NOT NULL,
             category TEXT NOT NULL, score REAL NOT NULL, kind TEXT NOT NULL, match_p REAL, change_distance REAL)""",
         """CREATE INDEX observations_landmark ON observations(landmark_id)""",
+        """CREATE INDEX observations_stamp ON observations(stamp_ns)""",
         # evidence counts of one drive for one landmark (sums over drives decide the status)
         """CREATE TABLE evidence(
             landmark_id INTEGER NOT NULL REFERENCES landmarks(id), drive_id INTEGER NOT NULL REFERENCES drives(id),

@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import MapConfig
 from .geometry import (box_size, centre, metric_size, parallax_deg, position_sigma, project, projection_matrix,
-                       touches_border, triangulate)
+                       ray_directions, touches_border, triangulate)
 
 _INF = 1e9
 BORDER_SLACK = 3.0
@@ -78,7 +78,11 @@ class Track:
 
     @property
     def category(self) -> str:
-        return Counter(d.category for d in self.dets).most_common(1)[0][0]
+        """The majority category of its detections (cached per detection count)."""
+        if getattr(self, "_cat_n", -1) != len(self.dets):
+            self._cat = Counter(d.category for d in self.dets).most_common(1)[0][0]
+            self._cat_n = len(self.dets)
+        return self._cat
 
     def embedding(self) -> Optional[np.ndarray]:
         embs = [d.emb for d in self.dets if d.emb is not None]
@@ -101,17 +105,41 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     n = len(views)
     if X is None:
         return None, np.full(n, _INF), _INF
-    errs = np.empty(n)
-    sizes = []
-    for i, (v, d) in enumerate(zip(views, dets)):
-        p, z = project(X[None], v.K, v.T)
-        if not cfg.near_m <= z[0] <= cfg.far_m:
-            return None, np.full(n, _INF), _INF
-        errs[i] = float(np.linalg.norm(p[0] - uv[i])) / float(box_size(boxes[i])) / (BORDER_SLACK if cut[i] else 1)
-        if not cut[i]:
-            sizes.append(float(np.sqrt(np.prod(np.maximum(metric_size(d.box, z[0], v.K), 1e-6)))))
-    ratio = max(sizes) / max(min(sizes), 1e-9) if sizes else 1.0
-    return X, errs, float(ratio)
+    R = np.array([v.T[:3, :3] for v in views])
+    t = np.array([v.T[:3, 3] for v in views])
+    Ks = np.array([v.K for v in views])
+    Xc = np.einsum("nij,ni->nj", R, X[None] - t)  # (n, 3) in each camera
+    z = Xc[:, 2]
+    if np.any(z < cfg.near_m) or np.any(z > cfg.far_m):
+        return None, np.full(n, _INF), _INF
+    p = Xc[:, :2] / z[:, None] * Ks[:, [0, 1], [0, 1]] + Ks[:, [0, 1], [2, 2]]
+    errs = np.linalg.norm(p - uv, axis=1) / box_size(boxes) / np.where(cut, BORDER_SLACK, 1.0)
+    wh = np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-6) * z[:, None] / Ks[:, [0, 1], [0, 1]]
+    sizes = np.sqrt(wh.prod(1))[~cut]
+    ratio = float(sizes.max() / max(sizes.min(), 1e-9)) if len(sizes) else 1.0
+    return X, errs, ratio
+
+
+def _near_ray(va: View, da: Detection, vb: View, db: Detection, cfg: MapConfig) -> bool:
+    """Cheap epipolar pre-check: db's centre lies within 2 gates (box sizes) of the image in vb of
+    da's viewing ray between near_m and far_m."""
+    ray = ray_directions(centre(da.box)[None], va.K, va.T)[0]
+    o = va.T[:3, 3]
+    pts = o + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
+    Xc = (pts - vb.T[:3, 3]) @ vb.T[:3, :3]
+    if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
+        return False
+    if Xc[0, 2] < 1e-3:  # clip the segment to the front of vb
+        s = (1e-3 - Xc[0, 2]) / (Xc[1, 2] - Xc[0, 2])
+        Xc[0] = Xc[0] + s * (Xc[1] - Xc[0])
+    elif Xc[1, 2] < 1e-3:
+        s = (1e-3 - Xc[1, 2]) / (Xc[0, 2] - Xc[1, 2])
+        Xc[1] = Xc[1] + s * (Xc[0] - Xc[1])
+    a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([vb.K[0, 0], vb.K[1, 1]]) + vb.K[:2, 2]
+    c = centre(db.box)
+    d = b - a
+    u = float(np.clip(np.dot(c - a, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(a + u * d - c)) <= 2 * cfg.track_gate * float(box_size(db.box))
 
 
 def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
@@ -134,9 +162,11 @@ class Tracker:
         cfg = self.cfg
         if det.category != t.category or view.index - t.last_index > self.max_gap:
             return _INF
+        if len(t.views) == 1 and not _near_ray(t.views[0], t.dets[0], view, det, cfg):
+            return _INF
         if t.X is not None:  # cheap pre-check with the current point
             p, z = project(t.X[None], view.K, view.T)
-            if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box)) > 3 * cfg.track_gate * box_size(det.box):
+            if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box)) > 2 * cfg.track_gate * box_size(det.box):
                 return _INF
         views, dets = t.views[-3:] + [view], t.dets[-3:] + [det]
         X, errs, ratio = fit(views, dets, cfg)
@@ -144,30 +174,40 @@ class Tracker:
             return _INF
         cost = errs.mean() + 2.0 * math.log(ratio) + cfg.appearance_weight * (1 - cosine(t.embedding(), det.emb))
         if len(t.views) == 1:  # two views always agree along the epipolar line: ask the views ahead
-            cost += self._lookahead(X, t.category, ahead)
+            cost += self._lookahead(X, det, view, [a for a in ahead if a[0].index != t.views[0].index])
         return float(cost)
 
-    def _lookahead(self, X: np.ndarray, category: str, ahead: Sequence[Tuple[View, Sequence[Detection]]]) -> float:
-        """0 when the next views that should see X have a same-category box there, else LOOKAHEAD_PENALTY
-        (scaled by the share of those views without one)."""
+    def _lookahead(self, X: np.ndarray, det: Detection, view: View,
+                   ahead: Sequence[Tuple[View, Sequence[Detection]]]) -> float:
+        """0 when the neighbouring views that should see X (its box, at the size ``det`` gives it, well
+        inside the image and large enough) have a same-category box of that size there; else
+        LOOKAHEAD_PENALTY times the share of those views without one."""
+        cfg = self.cfg
+        z0 = float(project(X[None], view.K, view.T)[1][0])
+        size = float(box_size(det.box)) * z0 / view.K[0, 0]  # metric sqrt(w h)
         tried = hits = 0
         for v, dets in ahead:
             p, z = project(X[None], v.K, v.T)
             h, w = v.size
-            if not (self.cfg.near_m <= z[0] <= self.cfg.far_m and 0 <= p[0, 0] < w and 0 <= p[0, 1] < h):
+            if not cfg.near_m <= z[0] <= cfg.far_m:
+                continue
+            px = size * v.K[0, 0] / z[0]
+            if px < cfg.min_box_px or not (px <= p[0, 0] <= w - px and px <= p[0, 1] <= h - px):
                 continue
             tried += 1
-            boxes = np.array([d.box for d in dets if d.category == category]).reshape(-1, 4)
-            if len(boxes) and (np.linalg.norm(centre(boxes) - p[0], axis=1) / box_size(boxes)).min() \
-                    <= self.cfg.track_gate:
-                hits += 1
+            boxes = np.array([d.box for d in dets if d.category == det.category]).reshape(-1, 4)
+            if len(boxes):
+                bs = box_size(boxes)
+                ok = (np.linalg.norm(centre(boxes) - p[0], axis=1) / bs <= cfg.track_gate) & \
+                     (np.abs(np.log(bs / px)) <= math.log(cfg.size_ratio_gate))
+                hits += bool(ok.any())
         return 0.0 if tried == 0 else LOOKAHEAD_PENALTY * (1 - hits / tried)
 
     def add(self, view: View, dets: Sequence[Detection],
             ahead: Sequence[Tuple[View, Sequence[Detection]]] = ()) -> List[int]:
         """Assign the view's detections to tracks (new ones where none fits); track index per detection.
-        ``ahead``: the next views and their detections when known (the survey): a two-view pairing
-        must then be confirmed by them."""
+        ``ahead``: neighbouring views and their detections when known (the survey: the views before
+        and after): a two-view pairing must then be confirmed by them."""
         from scipy.optimize import linear_sum_assignment
 
         live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]

@@ -28,6 +28,7 @@ from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
 from .store import MapStore
 from .tracks import Track, View
+from .geometry import box_size, centre, project
 from .visibility import VISIBLE, visibility
 
 
@@ -85,7 +86,8 @@ def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
     return LiveFrame(View(frame.stamp_ns, frame.K, frame.pose, frame.size), ch.live.boxes,
                      [ch.live.name(i) for i in range(m)], ch.live.scores, seams.embeddings(live_view),
                      res.keyframe.stamp_ns, ch.keyframe.boxes, np.asarray(P, np.float64),
-                     dist if kf is not None else None, float(model.cfg.change_threshold))
+                     dist if kf is not None else None, float(model.cfg.change_threshold),
+                     {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, ch.distances)})
 
 
 class LandmarkCache:
@@ -112,13 +114,40 @@ def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occl
     return sum(int(visibility(pts, sz, K, T, size, cfg).reason[0] == VISIBLE) for _s, _f, size, K, T in keyframes)
 
 
+def survey_detection_near(X: np.ndarray, category: str, store: MapStore, keyframes: List[tuple],
+                          cfg: MapConfig) -> bool:
+    """Some survey keyframe has a same-category detection where X projects (within two gates): the
+    survey saw the object, though it may not have triangulated it (a tentative landmark)."""
+    for stamp, _f, size, K, T in keyframes:
+        p, z = project(X[None], K, T)
+        h, w = size
+        if not (cfg.near_m <= z[0] <= cfg.far_m and 0 <= p[0, 0] < w and 0 <= p[0, 1] < h):
+            continue
+        rows = store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND stamp_ns = ?"
+                                 " AND category = ?", (stamp, category)).fetchall()
+        if rows:
+            b = np.array(rows, np.float64)
+            if (np.linalg.norm(centre(b) - p[0], axis=1) / box_size(b)).min() <= 2 * cfg.track_gate:
+                return True
+    return False
+
+
+def explain_radius(size_m: np.ndarray, cfg: MapConfig) -> float:
+    return max(cfg.explain_radius_m, 0.75 * float(np.max(size_m)))
+
+
 def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary
                   ) -> Optional[Landmark]:
-    """A triangulated candidate: None when a survey landmark explains it, else a drive-born landmark."""
-    r = np.full(3, cfg.explain_radius_m)
+    """A triangulated candidate: None when a survey landmark or survey detection explains it, else a
+    drive-born landmark."""
+    rad = explain_radius(t.size_m, cfg)
+    r = np.full(3, rad)
     near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5)) if lm.X is not None]
-    if any(np.linalg.norm(lm.X - t.X) <= cfg.explain_radius_m for lm in near):
+    if any(np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)) for lm in near):
         summ.candidates["explained by a survey landmark"] += 1
+        return None
+    if survey_detection_near(t.X, t.category, store, keyframes, cfg):
+        summ.candidates["explained by a survey detection"] += 1
         return None
     sv = survey_views(t.X, t.size_m, keyframes, near, cfg)
     summ.candidates["new, survey should have seen it" if sv >= cfg.appeared_survey_views
@@ -144,7 +173,7 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
     return out
 
 
-def _write(store: MapStore, drive: str, fp: str, obs: Observer, new: List[Landmark], cfg: MapConfig,
+def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[Landmark], cfg: MapConfig,
            summ: DriveSummary, stamps: List[int]) -> None:
     stats = {"frames_read": summ.frames_read, "processed": summ.processed, "skipped": dict(summ.skipped),
              "far_frames": summ.far_frames, "candidates": dict(summ.candidates)}
@@ -154,10 +183,11 @@ def _write(store: MapStore, drive: str, fp: str, obs: Observer, new: List[Landma
             return
         did = store.add_drive(con, "drive", str(Path(drive).resolve()), fp, stamps, summ.frames_read,
                               summ.processed, stats)
-        r = np.full(3, cfg.explain_radius_m)
-        for lm in new:  # a concurrent drive may have added the same new object meanwhile
+        for lm in new:  # the same new object twice (this drive, or a concurrent one meanwhile): one landmark
+            rad = explain_radius(lm.size_m, cfg)
+            r = np.full(3, rad)
             twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
-                    if o.X is not None and np.linalg.norm(o.X - lm.X) <= cfg.explain_radius_m]
+                    if o.X is not None and np.linalg.norm(o.X - lm.X) <= rad]
             if twin:
                 lid = twin[0].id
             else:
@@ -235,7 +265,7 @@ def update_drive(store: MapStore, pipe: Any, drive: str, values: Dict[str, Any],
         summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
                         else "no frame could be used: the store is unchanged")
         return summ
-    _write(store, drive, fp, obs, new, cfg, summ, stamps)
+    write_drive(store, drive, fp, obs, new, cfg, summ, stamps)
     return summ
 
 
@@ -253,12 +283,21 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
         bag = map_bag or survey[1]
         if not Path(bag).exists():
             raise FileNotFoundError(f"{db}: its survey bag {bag} is gone; give it with --map MAP_BAG")
+        known: Dict[str, DriveSummary] = {}
+        for d in drives:  # drives already in the store need neither the model nor the keyframes
+            if not Path(d).exists():
+                raise FileNotFoundError(f"{d}: no such bag")
+            if store.drive_id(seams.bag_fingerprint(d)) is not None:
+                known[d] = DriveSummary(bag=d, outcome="already in the map (same fingerprint): nothing changed")
+        if len(known) == len(drives):
+            return [known[d] for d in drives]
         t0 = time.perf_counter()
         pipe = seams.open_pipeline(values, model, log)
         try:
             n = load_survey_keyframes(pipe, bag, values)
             log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
-            return [update_drive(store, pipe, d, values, cfg, detections_topic, progress) for d in drives]
+            return [known.get(d) or update_drive(store, pipe, d, values, cfg, detections_topic, progress)
+                    for d in drives]
         finally:
             pipe.close()
     finally:
