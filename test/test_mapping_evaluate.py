@@ -209,9 +209,15 @@ def test_real_map_store_and_its_export_score_the_same(tmp_path, capsys):
     assert main(["synth-bag", "--out", str(street), "--size", "256x128", "--live-frames", "8", "--detections",
                  "--seed", "4"]) == 0
     gt = str(street / "ground_truth.json")
-    card = score_street(street / "map", [street / "drive"], gt, db, external=True)
-    assert card.db == db and "objcd map build" not in card.text and card.seconds > 0
+    cache = tmp_path / "survey.db"
+    card = score_street(street / "map", [street / "drive"], gt, db, external=True, survey_cache=cache)
+    assert card.db == db and "objcd map build" not in card.text and card.seconds > 0 and not card.survey_cached
     assert "landmarks" in card.log.read_text()  # the commands' own output went to the log
+    again = score_street(street / "map", [street / "drive"], gt, tmp_path / "again.db", external=True,
+                         survey_cache=cache)  # the survey map from the cache, the same figures
+    assert again.survey_cached and again.scores == card.scores
+    assert not score_street(street / "map", [street / "drive"], gt, tmp_path / "other.db", external=True,
+                            survey_cache=cache, settings=["min_views=3"]).survey_cached  # other settings
     assert main(["map", "export", str(db), "--format", "jsonl", "-o", str(exp)]) == 0
     capsys.readouterr()
     assert main(["map", "eval", str(db), "--ground-truth", gt, "--json", str(tmp_path / "a.json")]) == 0

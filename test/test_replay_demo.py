@@ -24,6 +24,9 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
     assert "against the ground truth: precision" in out and "recall" in out
     for line in ("output bag:", "change report:", "contact sheets:"):
         assert line in out
+    # the object map of the same bags, its per-object figures beside the report's
+    assert "object map (one status per physical object;" in out and "map, any change" in out
+    assert "report, any change" in out and (tmp_path / "run" / "map.db").is_file()
     run = tmp_path / "run"
     from objcd_ros.report.changes import frames_from_bag, read_report
 

@@ -12,10 +12,11 @@ DEMO_BAG = BagConfig(width=640, height=360, live_frames=40, keyframe_spacing=3.0
 
 
 def ensure_demo_bags(folder: str | Path, cfg: BagConfig = DEMO_BAG) -> dict[str, Path]:
-    """``folder/map``, ``folder/drive`` and ``folder/ground_truth.json``, written if any is missing."""
+    """``folder/map``, ``folder/drive`` and ``folder/ground_truth.json``, written if any is missing
+    (or if the ground truth predates its 3D objects, which the map figures need)."""
     folder = Path(folder)
     paths = {"map": folder / "map", "drive": folder / "drive", "ground_truth": folder / GROUND_TRUTH}
-    if not all(p.exists() for p in paths.values()):
+    if not all(p.exists() for p in paths.values()) or not _has_objects(paths["ground_truth"]):
         import shutil
 
         for key in ("map", "drive"):
@@ -23,3 +24,12 @@ def ensure_demo_bags(folder: str | Path, cfg: BagConfig = DEMO_BAG) -> dict[str,
                 shutil.rmtree(paths[key])
         write_demo_bags(folder, cfg)
     return paths
+
+
+def _has_objects(gt: Path) -> bool:
+    import json
+
+    try:
+        return "objects" in json.loads(gt.read_text())
+    except (OSError, ValueError):
+        return False

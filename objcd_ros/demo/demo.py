@@ -6,7 +6,9 @@
 3. plays the drive bag into it with ``objcd play`` (waiting until the node subscribes);
 4. builds the change report from the recorded ``/changes`` (temporal voting), prints
    the summary and the confirmed changes against the ground truth (precision and
-   recall), writes contact sheets, and says where everything is.
+   recall), writes contact sheets, and says where everything is;
+5. builds the object map of the same bags (``objcd map build`` + ``update``, in this
+   process) and prints its per-object figures beside the report's (``--no-map`` skips it).
 While no trained model is shipped, the node runs the seeded untrained stand-in, whose
 own detections mean nothing; the demo then feeds it the bag's ground-truth boxes as
 external detections (change_node's bring-your-own-detector input) and says so.
@@ -91,6 +93,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--vote", default="3/5", metavar="K/N", help="confirm a change when K of the last N agree")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads of the node (default 1: faster than 2 on a busy 2-core machine)")
+    ap.add_argument("--no-map", action="store_true",
+                    help="skip the object map figures (objcd map build + update + eval on the same bags)")
     ap.add_argument("--node-arg", action="append", default=[], metavar="ARG",
                     help="extra change_node --ros-args argument, e.g. --node-arg=-p --node-arg=gamma:=0.4")
     a = ap.parse_args(argv)
@@ -184,6 +188,24 @@ def main(argv: Optional[list[str]] = None) -> int:
     return _report(a, bags, out_bag, run, source, t_start)
 
 
+def _map_figures(bags, run: Path, source: str, report: Path) -> None:
+    """The object map of the same bags (objcd map build + update + eval) beside the report's figures."""
+    from ..mapping.scorecard import score_street
+
+    _say(f"object map: objcd map build {bags['map']} + update with {bags['drive']} (log: {run / 'map.log'})")
+    try:
+        card = score_street(bags["map"], [bags["drive"]], bags["ground_truth"], run / "map.db",
+                            external=source == "external", report=report, log=run / "map.log",
+                            survey_cache=bags["map"].parent / f"survey_map_{source}.db")
+    except (OSError, ValueError) as exc:
+        _say(f"object map: {exc}")
+        return
+    print()
+    steps = "update (survey map built before) and eval" if card.survey_cached else "build, update and eval"
+    print(f"object map (one status per physical object; {card.seconds:.0f} s for {steps}; map store {card.db}):")
+    print(card.text)
+
+
 def _report(a, bags, out_bag: Path, run: Path, source: str, t_start: float) -> int:
     from ..report.changes import ReportBuilder, evaluate, frames_from_bag, write_report
     from ..report.sheets import format_summary, write_contact_sheets
@@ -213,6 +235,8 @@ def _report(a, bags, out_bag: Path, run: Path, source: str, t_start: float) -> i
           f"skipped {diag.get('skipped_total', '?')} {skipped or ''}; latency p50 {diag.get('latency_p50_ms', '?')} "
           f"ms, p95 {diag.get('latency_p95_ms', '?')} ms; keyframes held {diag.get('keyframes_held', '?')}")
     print(format_summary(header, records, evaluate(records, gt)))
+    if not a.no_map:
+        _map_figures(bags, run, source, report)
     sheets = write_contact_sheets(header, records, run / "sheets")
     print()
     print(f"output bag:     {out_bag}  (MCAP; objcd report {report} re-prints this)")
