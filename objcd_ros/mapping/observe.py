@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .config import MapConfig
 from .evidence import Counts, Landmark, Observation
 from .geometry import box_size, centre, iou
 from .tracks import Detection, Tracker, View
-from .visibility import frustum_aabb, visibility
+from .visibility import Visibility, frustum_aabb, visibility
 
 _INF = 1e9
 _MAX_LOG_SIZE = math.log(3.0)
@@ -61,6 +61,28 @@ class FrameStats:
     ms: float = 0.0
 
 
+def visible_landmarks(query: Callable[[np.ndarray, np.ndarray], List[Landmark]], view: View, cfg: MapConfig
+                      ) -> Tuple[List[Landmark], Optional[Visibility]]:
+    """The positioned landmarks in the R*Tree box of the view's frustum and their ``Visibility``."""
+    lo, hi = frustum_aabb(view.K, view.T, view.size, cfg.far_m)
+    lms = [lm for lm in query(lo, hi) if lm.X is not None]
+    if not lms:
+        return [], None
+    vis = visibility(np.array([lm.X for lm in lms]), np.array([lm.size_m for lm in lms]), view.K, view.T,
+                     view.size, cfg)
+    return lms, vis
+
+
+def visible_ids(store: Any, view: View, cfg: MapConfig) -> Tuple[np.ndarray, Optional[Visibility]]:
+    """Ids of the landmarks a view could see, straight from a ``MapStore`` (R*Tree + visibility)."""
+    lo, hi = frustum_aabb(view.K, view.T, view.size, cfg.far_m)
+    ids, X, S = store.positions_in_box(lo, hi)
+    if not len(ids):
+        return ids, None
+    vis = visibility(X, S, view.K, view.T, view.size, cfg)
+    return ids[vis.visible], vis
+
+
 class Observer:
     """Evidence of one drive, kept in memory until the drive is written (one transaction)."""
 
@@ -90,8 +112,7 @@ class Observer:
         t0 = time.perf_counter()
         cfg, v = self.cfg, live.view
         st = FrameStats()
-        lo, hi = frustum_aabb(v.K, v.T, v.size, cfg.far_m)
-        lms = [lm for lm in self.query(lo, hi) if lm.X is not None]
+        lms, vis = visible_landmarks(self.query, v, cfg)
         for lm in lms:
             self.landmarks.setdefault(lm.id, lm)
         st.far = not lms
@@ -99,9 +120,6 @@ class Observer:
         vis_idx: np.ndarray = np.zeros(0, int)
         pairs: List[Tuple[int, int]] = []
         if lms:
-            X = np.array([lm.X for lm in lms])
-            S = np.array([lm.size_m for lm in lms])
-            vis = visibility(X, S, v.K, v.T, v.size, cfg)
             vis_idx = np.flatnonzero(vis.visible)
             st.visible = len(vis_idx)
             if len(vis_idx) and m:

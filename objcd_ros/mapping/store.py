@@ -163,6 +163,16 @@ class MapStore:
             " AND max_z >= ? AND min_z <= ?", (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]),
                                                float(lo[2]), float(hi[2])))]
 
+    def positions_in_box(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids (N,), positions (N, 3), sizes (N, 2)) of the landmarks whose R*Tree box meets [lo, hi]:
+        one join, no embeddings or observations (the visible-landmark query)."""
+        rows = self.con.execute(
+            "SELECT l.id, l.x, l.y, l.z, l.width_m, l.height_m FROM landmark_rtree r JOIN landmarks l ON l.id = r.id"
+            " WHERE r.max_x >= ? AND r.min_x <= ? AND r.max_y >= ? AND r.min_y <= ? AND r.max_z >= ? AND r.min_z <= ?",
+            (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))).fetchall()
+        a = np.array(rows, np.float64).reshape(-1, 6)
+        return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
+
     _COLS = ("id, origin, category, x, y, z, sigma_m, width_m, height_m, views, survey_views, embedding, status,"
              " confidence, n_same, n_changed, n_missed, n_appeared")
 

@@ -143,7 +143,16 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
     rad = explain_radius(t.size_m, cfg)
     r = np.full(3, rad)
     near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5)) if lm.X is not None]
-    if any(np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)) for lm in near):
+    close = sorted((float(np.linalg.norm(lm.X - t.X)), k) for k, lm in enumerate(near)
+                   if np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)))
+    if close:
+        lm = near[close[0][1]]
+        if lm.category != t.category and lm.origin == "map":  # another object where the survey had one
+            summ.candidates["another category at a survey landmark: changed evidence"] += 1
+            obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "changed")
+                   for v, d in zip(t.views, t.dets)]
+            return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
+                            observations=obs)
         summ.candidates["explained by a survey landmark"] += 1
         return None
     if survey_detection_near(t.X, t.category, store, keyframes, cfg):
@@ -184,6 +193,12 @@ def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[L
         did = store.add_drive(con, "drive", str(Path(drive).resolve()), fp, stamps, summ.frames_read,
                               summ.processed, stats)
         for lm in new:  # the same new object twice (this drive, or a concurrent one meanwhile): one landmark
+            if lm.id:  # evidence for an existing landmark (a replaced object)
+                obs.evidence[lm.id] = obs.evidence.get(lm.id, Counts()).add(lm.counts)
+                obs.observations.setdefault(lm.id, []).extend(lm.observations)
+                s = [o.stamp_ns for o in lm.observations] + list(obs.stamps.get(lm.id, ()))
+                obs.stamps[lm.id] = (min(s), max(s))
+                continue
             rad = explain_radius(lm.size_m, cfg)
             r = np.full(3, rad)
             twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))

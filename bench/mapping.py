@@ -1,0 +1,205 @@
+"""Benchmark of the object map (issue 15 targets; not a timed test).
+
+1. The mapping step per live frame (``Observer.step``: R*Tree query, visibility, association with
+   the EGMNet term, evidence, the change net on associated pairs, the candidate tracker) with
+   ``--landmarks`` (300) in the store, against the baseline measured in the same run: the change
+   pipeline's own step on the same kind of frame (``ChangePipeline.process``, 640x360, external
+   boxes, the shipped model). Target: the mapping step adds <= 10 ms per frame.
+2. The visible-landmark query from a pose with ``--big`` (100,000) landmarks in the store: R*Tree box
+   of the frustum + visibility, against a full scan in the same run (every position read, the same
+   visibility test). Target: <= 5 ms.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/mapping.py [--landmarks 300] [--big 100000] [--frames 60]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from objcd_ros.data.camera import camera_pose, intrinsics
+from objcd_ros.mapping.build import write_survey
+from objcd_ros.mapping.config import MapConfig
+from objcd_ros.mapping.evidence import Landmark, Observation
+from objcd_ros.mapping.geometry import project
+from objcd_ros.mapping.observe import LiveFrame, Observer, visible_ids, visible_landmarks
+from objcd_ros.mapping.store import MapStore
+from objcd_ros.mapping.tracks import View
+from objcd_ros.mapping.update import LandmarkCache
+from objcd_ros.mapping.visibility import visibility
+
+W, H = 640, 360
+K = intrinsics(W, H, 90.0)
+CATS = ("traffic_sign", "trash_bin", "bollard", "car", "street_light", "bench")
+EMB = 128
+
+
+def street(n: int, rng: np.random.Generator, spacing: float = 0.5):
+    """n landmarks along a street (x), both sides, and survey keyframes every 3 m."""
+    length = n * spacing
+    keys = [View(10**9 * k, K, camera_pose(3.0 * k, -1.5, 1.5), (H, W), k) for k in range(int(length / 3) + 2)]
+    lms = []
+    for i in range(n):
+        X = np.array([rng.uniform(0, length), rng.choice([-1, 1]) * rng.uniform(3, 10), rng.uniform(0.3, 3)])
+        e = rng.normal(size=EMB)
+        lm = Landmark(CATS[i % len(CATS)], X, np.array([rng.uniform(0.3, 2), rng.uniform(0.5, 2)]), 0.1,
+                      e / np.linalg.norm(e), views=3)
+        k = min(len(keys) - 1, max(0, int((X[0] - 12) / 3)))  # a keyframe ~12 m before it
+        p, z = project(X[None], K, keys[k].T)
+        hw = 0.5 * lm.size_m[0] * K[0, 0] / max(z[0], 1)
+        lm.observations = [Observation("map", keys[k].stamp_ns, (p[0, 0] - hw, p[0, 1] - hw, p[0, 0] + hw,
+                                                                  p[0, 1] + hw), lm.category)]
+        lms.append(lm)
+    return keys, lms, length
+
+
+def make_store(path: Path, n: int, seed: int = 0):
+    keys, lms, length = street(n, np.random.default_rng(seed))
+    write_survey(str(path), "bench", f"bench-{n}", [(v, "cam") for v in keys], lms, {})
+    return keys, length
+
+
+def live_frames(store: MapStore, keys, length: float, frames: int, change_net, C: int, seed: int = 1):
+    """Live frames along the street: detections at most visible landmarks' projections plus clutter."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    cfg = MapConfig()
+    cache = LandmarkCache(store)
+    out = []
+    for i in range(frames):
+        x = (i + 0.5) / frames * max(length - 20, 1)
+        v = View(10**9 * (10**6 + i), K, camera_pose(x, -1.5 + 0.5 * math.sin(i / 5), 1.5,
+                                                     yaw=math.radians(8 * math.sin(i / 7))), (H, W), i)
+        lms, vis = visible_landmarks(cache, v, cfg)
+        boxes, cats, embs = [], [], []
+        for lm, ok, b in zip(lms, vis.visible if vis is not None else [], vis.boxes if vis is not None else []):
+            if ok and rng.random() < 0.8:
+                boxes.append(b + rng.normal(0, 1.0, 4))
+                cats.append(lm.category)
+                embs.append(lm.emb)
+        for _ in range(5):  # clutter / new objects
+            x0, y0 = rng.uniform(0, W - 40), rng.uniform(0, H - 40)
+            s = rng.uniform(10, 40)
+            boxes.append(np.array([x0, y0, x0 + s, y0 + s]))
+            cats.append(CATS[int(rng.integers(len(CATS)))])
+            e = rng.normal(size=EMB)
+            embs.append(e / np.linalg.norm(e))
+        m = len(boxes)
+        k = min(len(keys) - 1, max(0, int(x / 3)))
+        kf_boxes = np.array([o.box for lm in lms for o in lm.observations if o.stamp_ns == keys[k].stamp_ns]
+                            ).reshape(-1, 4)
+        O_kf, O_live = torch.randn(max(1, len(kf_boxes)), C, 7, 7), torch.randn(max(1, m), C, 7, 7)
+
+        def dist(ki, li, O_kf=O_kf, O_live=O_live):
+            with torch.no_grad():
+                return change_net(O_kf[torch.as_tensor(ki)], O_live[torch.as_tensor(li)]).distance.numpy()
+
+        out.append(LiveFrame(v, np.array(boxes).reshape(-1, 4), cats, np.ones(m), np.array(embs).reshape(m, EMB),
+                             keys[k].stamp_ns, kf_boxes, rng.uniform(0, 1, (len(kf_boxes), m)), dist, 0.05))
+    return out
+
+
+def pipeline_baseline(model, repeat: int) -> float:
+    """ms of ChangePipeline.process on a 640x360 frame with 20 external boxes (the step the map adds to)."""
+    from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, PipelineConfig
+
+    rng = np.random.default_rng(2)
+    pipe = ChangePipeline(model, PipelineConfig(detection_source="external"))
+    boxes = np.array([[x, 150, x + 30, 200] for x in range(10, 610, 30)], np.float32)
+    dets = ExternalDetections(boxes, ["traffic_sign"] * len(boxes), np.ones(len(boxes)))
+    img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    pipe.add_keyframe(Frame(1, "map", img, K, camera_pose(0, -1.5, 1.5), dets))
+    ms = []
+    for i in range(repeat + 1):
+        t = time.perf_counter()
+        res = pipe.process(Frame(10 + i, "cam", img, K, camera_pose(1.0, -1.2, 1.5), dets))
+        assert res.ok, res
+        ms.append((time.perf_counter() - t) * 1000)
+    pipe.close()
+    return float(np.median(ms[1:]))
+
+
+def step_bench(n: int, frames: int, model) -> None:
+    C = model.detector.out_channels
+    with tempfile.TemporaryDirectory() as d:
+        db = Path(d) / "MAP.db"
+        keys, length = make_store(db, n)
+        store = MapStore(str(db))
+        lives = live_frames(store, keys, length, frames, model.change_net, C)
+        obs = Observer(MapConfig(), LandmarkCache(store))
+        obs.step(lives[0])  # imports, caches
+        ms, vis = [], []
+        for lf in lives[1:]:
+            st = obs.step(lf)
+            ms.append(st.ms)
+            vis.append(st.visible)
+        store.close()
+    base = pipeline_baseline(model, 5)
+    med = float(np.median(ms))
+    print(f"mapping step, {n} landmarks, {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
+          f"{np.mean([len(f.boxes) for f in lives]):.0f} detections per frame): median {med:.2f} ms, "
+          f"p90 {np.percentile(ms, 90):.2f} ms")
+    print(f"  baseline ChangePipeline.process (640x360, 20 external boxes): {base:.1f} ms/frame")
+    print(f"  ratio mapping / pipeline: {med / base:.3f}  (target: <= 10 ms absolute; "
+          f"{'met' if med <= 10 else 'NOT met'} on this machine now)")
+
+
+def query_bench(n: int, repeat: int) -> None:
+    cfg = MapConfig()
+    with tempfile.TemporaryDirectory() as d:
+        db = Path(d) / "MAP.db"
+        t0 = time.perf_counter()
+        keys, length = make_store(db, n)
+        build_s = time.perf_counter() - t0
+        store = MapStore(str(db))
+        rng = np.random.default_rng(3)
+        poses = [camera_pose(rng.uniform(0, length - 100), -1.5, 1.5, yaw=math.radians(rng.uniform(-20, 20)))
+                 for _ in range(repeat)]
+        rt, scan, counts = [], [], []
+        for T in poses:
+            v = View(0, K, T, (H, W))
+            t = time.perf_counter()
+            ids, _vis = visible_ids(store, v, cfg)
+            rt.append((time.perf_counter() - t) * 1000)
+            got = {int(i) for i in ids}
+            counts.append(len(ids))
+            t = time.perf_counter()  # baseline: every position from the store, the same visibility test
+            rows = np.array(store.con.execute("SELECT id, x, y, z, width_m, height_m FROM landmarks "
+                                              "WHERE x IS NOT NULL").fetchall())
+            full = visibility(rows[:, 1:4], rows[:, 4:6], K, T, (H, W), cfg)
+            scan.append((time.perf_counter() - t) * 1000)
+            want = {int(i) for i in rows[full.visible, 0]}
+            assert want == got, "the R*Tree query and the full scan disagree"
+        store.close()
+    a, b = float(np.median(rt)), float(np.median(scan))
+    print(f"visible-landmark query, {n} landmarks (store written in {build_s:.1f} s), {repeat} poses, "
+          f"{np.mean(counts):.0f} visible on average: R*Tree {a:.2f} ms (p90 {np.percentile(rt, 90):.2f})")
+    print(f"  baseline full scan + the same visibility test: {b:.1f} ms")
+    print(f"  ratio R*Tree / scan: {a / b:.4f}  (target: <= 5 ms absolute; {'met' if a <= 5 else 'NOT met'} "
+          f"on this machine now)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--landmarks", type=int, default=300)
+    ap.add_argument("--big", type=int, default=100_000)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--poses", type=int, default=30)
+    args = ap.parse_args()
+    import torch
+
+    from objcd_ros.pipeline import load_model
+
+    torch.set_num_threads(1)
+    model = load_model(warn=lambda s: None).model
+    step_bench(args.landmarks, args.frames, model)
+    query_bench(args.big, args.poses)
+
+
+if __name__ == "__main__":
+    main()
