@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from objcd_ros.cli import main
-from objcd_ros.data.bag import DRIVE_GAP_NS, MIN_SIDE, BagConfig, _render, write_demo_bags
+from objcd_ros.data.synth_bag import DRIVE_GAP_NS, MIN_SIDE, BagConfig, _render, write_demo_bags
 from objcd_ros.data.generator import annotate_view
 from objcd_ros.data.ground_truth import VISIBILITY, for_stamps
 from objcd_ros.data.render import PlacedScene, render_view
@@ -51,7 +51,7 @@ def test_drives_are_a_day_apart_with_their_own_light_and_path(two_drives):
                 assert o["status"] == status[o["id"]]
     # a report's stamps pick its drive: a drive-2 record is scored against drive 2's frames
     assert for_stamps(gt, [f["stamp_ns"] for f in d2["frames"][:2]])["frames"] == d2["frames"]
-    from objcd_ros.replay.report import evaluate
+    from objcd_ros.report.changes import evaluate
 
     f = d2["frames"][-1]
     o = next(o for o in f["objects"] if o["box_live"])

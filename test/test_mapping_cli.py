@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from objcd_ros.data.bag import BagConfig, typestore, write_demo_bags
+from objcd_ros.bags.typestore import typestore
+from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 
 EXT_MAP = ["--set", "detection_source=external", "--detections-topic", "/map/camera/detections"]
 EXT_DRIVE = ["--set", "detection_source=external", "--detections-topic", "/camera/detections"]
