@@ -120,26 +120,32 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     return X, errs, ratio
 
 
-def _near_ray(va: View, da: Detection, vb: View, db: Detection, cfg: MapConfig) -> bool:
-    """Cheap epipolar pre-check: db's centre lies within 2 gates (box sizes) of the image in vb of
-    da's viewing ray between near_m and far_m."""
-    ray = ray_directions(centre(da.box)[None], va.K, va.T)[0]
-    o = va.T[:3, 3]
-    pts = o + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
-    Xc = (pts - vb.T[:3, 3]) @ vb.T[:3, :3]
-    if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
-        return False
-    if Xc[0, 2] < 1e-3:  # clip the segment to the front of vb
-        s = (1e-3 - Xc[0, 2]) / (Xc[1, 2] - Xc[0, 2])
-        Xc[0] = Xc[0] + s * (Xc[1] - Xc[0])
-    elif Xc[1, 2] < 1e-3:
-        s = (1e-3 - Xc[1, 2]) / (Xc[0, 2] - Xc[1, 2])
-        Xc[1] = Xc[1] + s * (Xc[0] - Xc[1])
-    a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([vb.K[0, 0], vb.K[1, 1]]) + vb.K[:2, 2]
-    c = centre(db.box)
+def _segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N,) distances of points c (N, 2) from the segment a-b."""
     d = b - a
-    u = float(np.clip(np.dot(c - a, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
-    return float(np.linalg.norm(a + u * d - c)) <= 2 * cfg.track_gate * float(box_size(db.box))
+    u = np.clip((c - a) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(a + u[:, None] * d - c, axis=1)
+
+
+def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: MapConfig) -> np.ndarray:
+    """(N,) bool: detections (centres, box sizes) near enough to be worth a fit: within two gates of
+    the track's point, or (one view) of the image of its viewing ray between near_m and far_m."""
+    lim = 2 * cfg.track_gate * sizes
+    if t.X is not None:
+        p, z = project(t.X[None], view.K, view.T)
+        return (z[0] > 0) & (np.linalg.norm(centres - p[0], axis=1) <= lim)
+    if len(t.views) != 1:
+        return np.ones(len(centres), bool)
+    va = t.views[0]
+    ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
+    Xc = (va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]]) - view.T[:3, 3]) @ view.T[:3, :3]
+    if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
+        return np.zeros(len(centres), bool)
+    for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
+        if Xc[i, 2] < 1e-3:
+            Xc[i] = Xc[i] + (1e-3 - Xc[i, 2]) / (Xc[j, 2] - Xc[i, 2]) * (Xc[j] - Xc[i])
+    a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([view.K[0, 0], view.K[1, 1]]) + view.K[:2, 2]
+    return _segment_distance(a, b, centres) <= lim
 
 
 def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
@@ -160,14 +166,6 @@ class Tracker:
     def _cost(self, t: Track, view: View, det: Detection, ahead: Sequence[Tuple[View, Sequence[Detection]]]
               ) -> float:
         cfg = self.cfg
-        if det.category != t.category or view.index - t.last_index > self.max_gap:
-            return _INF
-        if len(t.views) == 1 and not _near_ray(t.views[0], t.dets[0], view, det, cfg):
-            return _INF
-        if t.X is not None:  # cheap pre-check with the current point
-            p, z = project(t.X[None], view.K, view.T)
-            if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box)) > 2 * cfg.track_gate * box_size(det.box):
-                return _INF
         views, dets = t.views[-3:] + [view], t.dets[-3:] + [det]
         X, errs, ratio = fit(views, dets, cfg)
         if X is None or errs.max() > cfg.track_gate or ratio > cfg.size_ratio_gate:
@@ -213,7 +211,14 @@ class Tracker:
         live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]
         out = [-1] * len(dets)
         if live and dets:
-            C = np.array([[self._cost(self.tracks[i], view, d, ahead) for d in dets] for i in live])
+            C = np.full((len(live), len(dets)), _INF)
+            cs = centre(np.array([d.box for d in dets]))
+            bs = box_size(np.array([d.box for d in dets]))
+            cats = np.array([d.category for d in dets])
+            for r, i in enumerate(live):
+                t = self.tracks[i]
+                for c in np.flatnonzero((cats == t.category) & _gate(t, view, cs, bs, self.cfg)):
+                    C[r, c] = self._cost(t, view, dets[c], ahead)
             rows, cols = linear_sum_assignment(C)
             for r, c in zip(rows, cols):
                 if C[r, c] < _INF:

@@ -28,7 +28,7 @@ from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
 from .store import MapStore
 from .tracks import Track, View
-from .geometry import box_size, centre, project
+from .geometry import box_size, centre
 from .visibility import VISIBLE, visibility
 
 
@@ -114,20 +114,22 @@ def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occl
     return sum(int(visibility(pts, sz, K, T, size, cfg).reason[0] == VISIBLE) for _s, _f, size, K, T in keyframes)
 
 
-def survey_detection_near(X: np.ndarray, category: str, store: MapStore, keyframes: List[tuple],
-                          cfg: MapConfig) -> bool:
-    """Some survey keyframe has a same-category detection where X projects (within two gates): the
-    survey saw the object, though it may not have triangulated it (a tentative landmark)."""
+def survey_detection_near(X: np.ndarray, size_m: np.ndarray, category: str, store: MapStore,
+                          keyframes: List[tuple], cfg: MapConfig) -> bool:
+    """Some survey keyframe that should see an object at X has a same-category detection there (within
+    two tracking gates, of the expected size): the survey saw it, though it may not have triangulated it
+    (a tentative landmark)."""
     for stamp, _f, size, K, T in keyframes:
-        p, z = project(X[None], K, T)
-        h, w = size
-        if not (cfg.near_m <= z[0] <= cfg.far_m and 0 <= p[0, 0] < w and 0 <= p[0, 1] < h):
+        vis = visibility(X[None], size_m[None], K, T, size, cfg)
+        if vis.reason[0] != VISIBLE:
             continue
         rows = store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND stamp_ns = ?"
                                  " AND category = ?", (stamp, category)).fetchall()
         if rows:
             b = np.array(rows, np.float64)
-            if (np.linalg.norm(centre(b) - p[0], axis=1) / box_size(b)).min() <= 2 * cfg.track_gate:
+            bs, ps = box_size(b), float(box_size(vis.boxes[0]))
+            near = np.linalg.norm(centre(b) - centre(vis.boxes[0]), axis=1) / bs <= 2 * cfg.track_gate
+            if np.any(near & (np.abs(np.log(bs / ps)) <= np.log(cfg.size_ratio_gate))):
                 return True
     return False
 
@@ -155,7 +157,7 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
                             observations=obs)
         summ.candidates["explained by a survey landmark"] += 1
         return None
-    if survey_detection_near(t.X, t.category, store, keyframes, cfg):
+    if survey_detection_near(t.X, t.size_m, t.category, store, keyframes, cfg):
         summ.candidates["explained by a survey detection"] += 1
         return None
     sv = survey_views(t.X, t.size_m, keyframes, near, cfg)
