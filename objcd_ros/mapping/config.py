@@ -37,7 +37,7 @@ class MapConfig:
     min_missed: int = 3
     changed_share: float = 0.6  # changed / seen at least this (and >= min_changed): CHANGED
     min_changed: int = 3
-    appeared_min_views: int = 2  # live views of a new object, triangulated consistently
+    appeared_min_views: int = 3  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
     explain_radius_m: float = 1.5  # a survey landmark this close explains a new object (not APPEARED)
     full_confidence_views: int = 10  # confidence saturates at this many expected observations
