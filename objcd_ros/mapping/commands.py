@@ -245,5 +245,11 @@ def _export(args: argparse.Namespace) -> int:
             tmp.unlink(missing_ok=True)
         print(f"{n} landmarks to {args.out}", file=sys.stderr)
     else:
-        export(args.db, args.format, sys.stdout)
+        try:
+            export(args.db, args.format, sys.stdout)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `| head`: the reader has what it wanted
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0

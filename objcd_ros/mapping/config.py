@@ -21,6 +21,7 @@ class MapConfig:
     min_parallax_deg: float = 1.5  # largest angle between the rays of a landmark's views
     near_m: float = 1.0  # depth range of a landmark in a view, m
     far_m: float = 120.0
+    max_sigma_m: float = 2.0  # a triangulated point less certain than this (1 sigma, m) stays tentative
     min_survey_support: float = 0.4  # survey keyframes with the landmark / keyframes that should see it
     # ---- visibility
     min_box_px: float = 10.0  # projected sqrt(w h) below this: too small to be detected

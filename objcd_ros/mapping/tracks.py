@@ -263,11 +263,11 @@ class Tracker:
             X, errs, _ = fit(t.views, t.dets, cfg)
             if X is not None:
                 t.parallax = parallax_deg(X, np.array([v.T[:3, 3] for v in t.views]))
-                if t.parallax >= cfg.min_parallax_deg:
-                    t.X, t.err, t.ok = X, float(errs.mean()), True
-                    px = errs * box_size(np.array([d.box for d in t.dets]))
-                    t.sigma_m = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
-                                               max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                px = errs * box_size(np.array([d.box for d in t.dets]))
+                sigma = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
+                                       max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                if t.parallax >= cfg.min_parallax_deg and sigma <= cfg.max_sigma_m:
+                    t.X, t.err, t.ok, t.sigma_m = X, float(errs.mean()), True, sigma
                     t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
                                           for v, d in zip(t.views, t.dets)], 0)
         return removed
