@@ -133,17 +133,19 @@ def step_bench(n: int, frames: int, model) -> None:
         lives = live_frames(store, keys, length, frames, model.change_net, C)
         obs = Observer(MapConfig(), LandmarkCache(store))
         obs.step(lives[0])  # imports, caches
-        ms, vis = [], []
+        ms, vis, cn = [], [], []
         for lf in lives[1:]:
             st = obs.step(lf)
             ms.append(st.ms)
             vis.append(st.visible)
+            cn.append(st.change_net_ms)
         store.close()
     base = pipeline_baseline(model, 5)
     med = float(np.median(ms))
     print(f"mapping step, {n} landmarks, {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
           f"{np.mean([len(f.boxes) for f in lives]):.0f} detections per frame): median {med:.2f} ms, "
-          f"p90 {np.percentile(ms, 90):.2f} ms")
+          f"p90 {np.percentile(ms, 90):.2f} ms; of which the change net on every associated pair "
+          f"(none matched by the pipeline here: the worst case) {np.median(cn):.2f} ms")
     print(f"  baseline ChangePipeline.process (640x360, 20 external boxes): {base:.1f} ms/frame")
     print(f"  ratio mapping / pipeline: {med / base:.3f}  (target: <= 10 ms absolute; "
           f"{'met' if med <= 10 else 'NOT met'} on this machine now)")

@@ -58,7 +58,8 @@ class FrameStats:
     missed: int = 0
     unassociated: int = 0
     far: bool = False
-    ms: float = 0.0
+    ms: float = 0.0  # the whole step
+    change_net_ms: float = 0.0  # of which the change net on associated pairs the pipeline did not match
 
 
 def visible_landmarks(query: Callable[[np.ndarray, np.ndarray], List[Landmark]], view: View, cfg: MapConfig
@@ -200,7 +201,11 @@ class Observer:
                 else:
                     dist[k] = known
             if todo:
+                import time
+
+                t0 = time.perf_counter()
                 d = live.change_distance([t[1] for t in todo], [t[2] for t in todo])
+                st.change_net_ms = (time.perf_counter() - t0) * 1000
                 dist.update({t[0]: float(x) for t, x in zip(todo, d)})
         seen = set()
         for k, (r, c) in enumerate(pairs):

@@ -71,6 +71,7 @@ class Track:
     sigma_m: float = math.inf
     size_m: Optional[np.ndarray] = None
     parallax: float = 0.0
+    ray_ends: Optional[np.ndarray] = None  # cache of _gate
 
     @property
     def last_index(self) -> int:
@@ -136,9 +137,11 @@ def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: Map
         return (z[0] > 0) & (np.linalg.norm(centres - p[0], axis=1) <= lim)
     if len(t.views) != 1:
         return np.ones(len(centres), bool)
-    va = t.views[0]
-    ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
-    Xc = (va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]]) - view.T[:3, 3]) @ view.T[:3, :3]
+    if t.ray_ends is None:  # the first view's ray between near_m and far_m, map frame (once per track)
+        va = t.views[0]
+        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
+        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
+    Xc = (t.ray_ends - view.T[:3, 3]) @ view.T[:3, :3]
     if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
         return np.zeros(len(centres), bool)
     for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
