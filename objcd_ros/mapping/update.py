@@ -309,7 +309,8 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
         if len(known) == len(drives):
             return [known[d] for d in drives]
         t0 = time.perf_counter()
-        pipe = seams.open_pipeline(values, model, log)
+        values = {**values, "keyframe_capacity": max(int(values["keyframe_capacity"]), len(store.keyframes()))}
+        pipe = seams.open_pipeline(values, model, log)  # every survey keyframe held (EGMNet's nearest one)
         try:
             n = load_survey_keyframes(pipe, bag, values)
             log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
