@@ -28,7 +28,7 @@ from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
 from .store import MapStore
 from .tracks import Track, View
-from .geometry import box_size, centre, project
+from .geometry import box_size, centre
 from .visibility import VISIBLE, visibility
 
 
@@ -114,20 +114,22 @@ def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occl
     return sum(int(visibility(pts, sz, K, T, size, cfg).reason[0] == VISIBLE) for _s, _f, size, K, T in keyframes)
 
 
-def survey_detection_near(X: np.ndarray, category: str, store: MapStore, keyframes: List[tuple],
-                          cfg: MapConfig) -> bool:
-    """Some survey keyframe has a same-category detection where X projects (within two gates): the
-    survey saw the object, though it may not have triangulated it (a tentative landmark)."""
+def survey_detection_near(X: np.ndarray, size_m: np.ndarray, category: str, store: MapStore,
+                          keyframes: List[tuple], cfg: MapConfig) -> bool:
+    """Some survey keyframe that should see an object at X has a same-category detection there (within
+    two tracking gates, of the expected size): the survey saw it, though it may not have triangulated it
+    (a tentative landmark)."""
     for stamp, _f, size, K, T in keyframes:
-        p, z = project(X[None], K, T)
-        h, w = size
-        if not (cfg.near_m <= z[0] <= cfg.far_m and 0 <= p[0, 0] < w and 0 <= p[0, 1] < h):
+        vis = visibility(X[None], size_m[None], K, T, size, cfg)
+        if vis.reason[0] != VISIBLE:
             continue
         rows = store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND stamp_ns = ?"
                                  " AND category = ?", (stamp, category)).fetchall()
         if rows:
             b = np.array(rows, np.float64)
-            if (np.linalg.norm(centre(b) - p[0], axis=1) / box_size(b)).min() <= 2 * cfg.track_gate:
+            bs, ps = box_size(b), float(box_size(vis.boxes[0]))
+            near = np.linalg.norm(centre(b) - centre(vis.boxes[0]), axis=1) / bs <= 2 * cfg.track_gate
+            if np.any(near & (np.abs(np.log(bs / ps)) <= np.log(cfg.size_ratio_gate))):
                 return True
     return False
 
@@ -143,10 +145,19 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
     rad = explain_radius(t.size_m, cfg)
     r = np.full(3, rad)
     near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5)) if lm.X is not None]
-    if any(np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)) for lm in near):
+    close = sorted((float(np.linalg.norm(lm.X - t.X)), k) for k, lm in enumerate(near)
+                   if np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)))
+    if close:
+        lm = near[close[0][1]]
+        if lm.category != t.category and lm.origin == "map":  # another object where the survey had one
+            summ.candidates["another category at a survey landmark: changed evidence"] += 1
+            obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "changed")
+                   for v, d in zip(t.views, t.dets)]
+            return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
+                            observations=obs)
         summ.candidates["explained by a survey landmark"] += 1
         return None
-    if survey_detection_near(t.X, t.category, store, keyframes, cfg):
+    if survey_detection_near(t.X, t.size_m, t.category, store, keyframes, cfg):
         summ.candidates["explained by a survey detection"] += 1
         return None
     sv = survey_views(t.X, t.size_m, keyframes, near, cfg)
@@ -184,6 +195,12 @@ def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[L
         did = store.add_drive(con, "drive", str(Path(drive).resolve()), fp, stamps, summ.frames_read,
                               summ.processed, stats)
         for lm in new:  # the same new object twice (this drive, or a concurrent one meanwhile): one landmark
+            if lm.id:  # evidence for an existing landmark (a replaced object)
+                obs.evidence[lm.id] = obs.evidence.get(lm.id, Counts()).add(lm.counts)
+                obs.observations.setdefault(lm.id, []).extend(lm.observations)
+                s = [o.stamp_ns for o in lm.observations] + list(obs.stamps.get(lm.id, ()))
+                obs.stamps[lm.id] = (min(s), max(s))
+                continue
             rad = explain_radius(lm.size_m, cfg)
             r = np.full(3, rad)
             twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
@@ -292,7 +309,8 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
         if len(known) == len(drives):
             return [known[d] for d in drives]
         t0 = time.perf_counter()
-        pipe = seams.open_pipeline(values, model, log)
+        values = {**values, "keyframe_capacity": max(int(values["keyframe_capacity"]), len(store.keyframes()))}
+        pipe = seams.open_pipeline(values, model, log)  # every survey keyframe held (EGMNet's nearest one)
         try:
             n = load_survey_keyframes(pipe, bag, values)
             log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
