@@ -1,0 +1,276 @@
+"""Detections of posed views tracked into physical objects and triangulated.
+
+The same tracker builds the survey's landmarks (views = map keyframes) and the
+drive's candidate new objects (views = live frames). Per new view, detections are
+assigned to tracks (Hungarian, scipy) by a cost that is finite only when the pair
+is geometrically consistent: the track's point re-triangulated with the new box
+reprojects within ``track_gate`` box sizes into every view, lies ``near_m..far_m``
+in front of every camera, and gives metric sizes that agree within
+``size_ratio_gate``; the same category; plus ``appearance_weight * (1 - cos)`` of
+the RoI embeddings to break ties. ``finish()`` re-triangulates every track with
+all its views, removes views that fail the reprojection gate (each becomes a
+single-view track: kept, never dropped) and says which tracks are triangulated
+(>= ``min_views`` views, parallax >= ``min_parallax_deg``).
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .config import MapConfig
+from .geometry import (box_size, centre, metric_size, parallax_deg, position_sigma, project, projection_matrix,
+                       ray_directions, touches_border, triangulate)
+
+_INF = 1e9
+BORDER_SLACK = 3.0
+LOOKAHEAD_PENALTY = 2.0
+
+
+@dataclass
+class View:
+    """A posed image: stamp, K, ``T_map_cam``, (height, width) and its order in the sequence."""
+
+    stamp_ns: int
+    K: np.ndarray
+    T: np.ndarray
+    size: Tuple[int, int]
+    index: int = 0
+
+    @property
+    def P(self) -> np.ndarray:
+        if not hasattr(self, "_P"):
+            self._P = projection_matrix(self.K, self.T)
+        return self._P
+
+
+@dataclass
+class Detection:
+    """One detected box of a view: category, score, unit RoI embedding (or None), index in its view."""
+
+    box: np.ndarray
+    category: str
+    score: float = 1.0
+    emb: Optional[np.ndarray] = None
+    det_index: int = -1
+
+
+@dataclass
+class Track:
+    """Views of one object. ``X`` (map frame) once triangulated; ``err`` mean reprojection error in
+    box sizes; ``ok`` after ``finish``: triangulated with enough views and parallax."""
+
+    views: List[View] = field(default_factory=list)
+    dets: List[Detection] = field(default_factory=list)
+    X: Optional[np.ndarray] = None
+    err: float = math.inf
+    ok: bool = False
+    sigma_m: float = math.inf
+    size_m: Optional[np.ndarray] = None
+    parallax: float = 0.0
+    ray_ends: Optional[np.ndarray] = None  # cache of _gate
+
+    @property
+    def last_index(self) -> int:
+        return self.views[-1].index
+
+    @property
+    def category(self) -> str:
+        """The majority category of its detections (cached per detection count)."""
+        if getattr(self, "_cat_n", -1) != len(self.dets):
+            self._cat = Counter(d.category for d in self.dets).most_common(1)[0][0]
+            self._cat_n = len(self.dets)
+        return self._cat
+
+    def embedding(self) -> Optional[np.ndarray]:
+        embs = [d.emb for d in self.dets if d.emb is not None]
+        if not embs:
+            return None
+        m = np.mean(embs, 0)
+        return m / max(float(np.linalg.norm(m)), 1e-12)
+
+
+def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
+        ) -> Tuple[Optional[np.ndarray], np.ndarray, float]:
+    """(X, per-view reprojection errors in box sizes, size ratio) of a point seen in these views;
+    X None when degenerate or behind / outside ``near_m..far_m`` of some camera. A box cut by the
+    image border has a biased centre and size: it weighs 0.2 in the triangulation, its error counts
+    at 1 / BORDER_SLACK and it is left out of the size ratio."""
+    boxes = np.array([d.box for d in dets], np.float64)
+    uv = centre(boxes)
+    cut = np.array([touches_border(d.box, v.size) for v, d in zip(views, dets)])
+    X = triangulate(uv, [v.P for v in views], np.where(cut, 0.2, 1.0) / box_size(boxes))
+    n = len(views)
+    if X is None:
+        return None, np.full(n, _INF), _INF
+    R = np.array([v.T[:3, :3] for v in views])
+    t = np.array([v.T[:3, 3] for v in views])
+    Ks = np.array([v.K for v in views])
+    Xc = np.einsum("nij,ni->nj", R, X[None] - t)  # (n, 3) in each camera
+    z = Xc[:, 2]
+    if np.any(z < cfg.near_m) or np.any(z > cfg.far_m):
+        return None, np.full(n, _INF), _INF
+    p = Xc[:, :2] / z[:, None] * Ks[:, [0, 1], [0, 1]] + Ks[:, [0, 1], [2, 2]]
+    errs = np.linalg.norm(p - uv, axis=1) / box_size(boxes) / np.where(cut, BORDER_SLACK, 1.0)
+    wh = np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-6) * z[:, None] / Ks[:, [0, 1], [0, 1]]
+    sizes = np.sqrt(wh.prod(1))[~cut]
+    ratio = float(sizes.max() / max(sizes.min(), 1e-9)) if len(sizes) else 1.0
+    return X, errs, ratio
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N,) distances of points c (N, 2) from the segment a-b."""
+    d = b - a
+    u = np.clip((c - a) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(a + u[:, None] * d - c, axis=1)
+
+
+def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: MapConfig) -> np.ndarray:
+    """(N,) bool: detections (centres, box sizes) near enough to be worth a fit: within two gates of
+    the track's point, or (one view) of the image of its viewing ray between near_m and far_m."""
+    lim = 2 * cfg.track_gate * sizes
+    if t.X is not None:
+        p, z = project(t.X[None], view.K, view.T)
+        return (z[0] > 0) & (np.linalg.norm(centres - p[0], axis=1) <= lim)
+    if len(t.views) != 1:
+        return np.ones(len(centres), bool)
+    if t.ray_ends is None:  # the first view's ray between near_m and far_m, map frame (once per track)
+        va = t.views[0]
+        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
+        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
+    Xc = (t.ray_ends - view.T[:3, 3]) @ view.T[:3, :3]
+    if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
+        return np.zeros(len(centres), bool)
+    for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
+        if Xc[i, 2] < 1e-3:
+            Xc[i] = Xc[i] + (1e-3 - Xc[i, 2]) / (Xc[j, 2] - Xc[i, 2]) * (Xc[j] - Xc[i])
+    a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([view.K[0, 0], view.K[1, 1]]) + view.K[:2, 2]
+    return _segment_distance(a, b, centres) <= lim
+
+
+def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
+    """Cosine similarity of unit embeddings; 1 when either is missing (no information)."""
+    if a is None or b is None:
+        return 1.0
+    return float(np.dot(a, b))
+
+
+class Tracker:
+    """Tracks detections over a sequence of views (``add``), then ``finish``."""
+
+    def __init__(self, cfg: MapConfig, max_gap: Optional[int] = None) -> None:
+        self.cfg = cfg
+        self.max_gap = cfg.max_gap_views if max_gap is None else int(max_gap)
+        self.tracks: List[Track] = []
+
+    def _cost(self, t: Track, view: View, det: Detection, ahead: Sequence[Tuple[View, Sequence[Detection]]]
+              ) -> float:
+        cfg = self.cfg
+        views, dets = t.views[-3:] + [view], t.dets[-3:] + [det]
+        X, errs, ratio = fit(views, dets, cfg)
+        if X is None or errs.max() > cfg.track_gate or ratio > cfg.size_ratio_gate:
+            return _INF
+        cost = errs.mean() + 2.0 * math.log(ratio) + cfg.appearance_weight * (1 - cosine(t.embedding(), det.emb))
+        if len(t.views) == 1:  # two views always agree along the epipolar line: ask the views ahead
+            cost += self._lookahead(X, det, view, [a for a in ahead if a[0].index != t.views[0].index])
+        return float(cost)
+
+    def _lookahead(self, X: np.ndarray, det: Detection, view: View,
+                   ahead: Sequence[Tuple[View, Sequence[Detection]]]) -> float:
+        """0 when the neighbouring views that should see X (its box, at the size ``det`` gives it, well
+        inside the image and large enough) have a same-category box of that size there; else
+        LOOKAHEAD_PENALTY times the share of those views without one."""
+        cfg = self.cfg
+        z0 = float(project(X[None], view.K, view.T)[1][0])
+        size = float(box_size(det.box)) * z0 / view.K[0, 0]  # metric sqrt(w h)
+        tried = hits = 0
+        for v, dets in ahead:
+            p, z = project(X[None], v.K, v.T)
+            h, w = v.size
+            if not cfg.near_m <= z[0] <= cfg.far_m:
+                continue
+            px = size * v.K[0, 0] / z[0]
+            if px < cfg.min_box_px or not (px <= p[0, 0] <= w - px and px <= p[0, 1] <= h - px):
+                continue
+            tried += 1
+            boxes = np.array([d.box for d in dets if d.category == det.category]).reshape(-1, 4)
+            if len(boxes):
+                bs = box_size(boxes)
+                ok = (np.linalg.norm(centre(boxes) - p[0], axis=1) / bs <= cfg.track_gate) & \
+                     (np.abs(np.log(bs / px)) <= math.log(cfg.size_ratio_gate))
+                hits += bool(ok.any())
+        return 0.0 if tried == 0 else LOOKAHEAD_PENALTY * (1 - hits / tried)
+
+    def add(self, view: View, dets: Sequence[Detection],
+            ahead: Sequence[Tuple[View, Sequence[Detection]]] = ()) -> List[int]:
+        """Assign the view's detections to tracks (new ones where none fits); track index per detection.
+        ``ahead``: neighbouring views and their detections when known (the survey: the views before
+        and after): a two-view pairing must then be confirmed by them."""
+        from scipy.optimize import linear_sum_assignment
+
+        live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]
+        out = [-1] * len(dets)
+        if live and dets:
+            C = np.full((len(live), len(dets)), _INF)
+            cs = centre(np.array([d.box for d in dets]))
+            bs = box_size(np.array([d.box for d in dets]))
+            cats = np.array([d.category for d in dets])
+            for r, i in enumerate(live):
+                t = self.tracks[i]
+                for c in np.flatnonzero((cats == t.category) & _gate(t, view, cs, bs, self.cfg)):
+                    C[r, c] = self._cost(t, view, dets[c], ahead)
+            rows, cols = linear_sum_assignment(C)
+            for r, c in zip(rows, cols):
+                if C[r, c] < _INF:
+                    out[c] = live[r]
+        for j, d in enumerate(dets):
+            if out[j] < 0:
+                self.tracks.append(Track())
+                out[j] = len(self.tracks) - 1
+            t = self.tracks[out[j]]
+            t.views.append(view)
+            t.dets.append(d)
+            if len(t.views) >= 2:
+                X, errs, _ = fit(t.views[-4:], t.dets[-4:], self.cfg)
+                if X is not None:
+                    t.X = X
+        return out
+
+    def finish(self) -> List[Track]:
+        """Final triangulation with reprojection gating; returns all tracks (split-off views included)."""
+        done: List[Track] = []
+        queue = list(self.tracks)
+        while queue:
+            t = queue.pop()
+            split = self._refine(t)
+            done.append(t)
+            queue.extend(split)
+        self.tracks = done
+        return done
+
+    def _refine(self, t: Track) -> List[Track]:
+        """Gate t's views (worst first); returns the removed views as single-view tracks."""
+        cfg = self.cfg
+        removed: List[Track] = []
+        while len(t.views) >= 2:
+            X, errs, ratio = fit(t.views, t.dets, cfg)
+            if X is not None and errs.max() <= cfg.track_gate and ratio <= cfg.size_ratio_gate:
+                break
+            worst = int(np.argmax(errs)) if X is not None else len(t.views) - 1
+            removed.append(Track([t.views.pop(worst)], [t.dets.pop(worst)]))
+        t.X, t.ok = None, False
+        if len(t.views) >= max(2, cfg.min_views):
+            X, errs, _ = fit(t.views, t.dets, cfg)
+            if X is not None:
+                t.parallax = parallax_deg(X, np.array([v.T[:3, 3] for v in t.views]))
+                px = errs * box_size(np.array([d.box for d in t.dets]))
+                sigma = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
+                                       max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                if t.parallax >= cfg.min_parallax_deg and sigma <= cfg.max_sigma_m:
+                    t.X, t.err, t.ok, t.sigma_m = X, float(errs.mean()), True, sigma
+                    t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
+                                          for v, d in zip(t.views, t.dets)], 0)
+        return removed
