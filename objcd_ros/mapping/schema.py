@@ -38,7 +38,9 @@ MIGRATIONS: Dict[int, List[str]] = {
             n_same INTEGER NOT NULL DEFAULT 0, n_changed INTEGER NOT NULL DEFAULT 0,
             n_missed INTEGER NOT NULL DEFAULT 0, n_appeared INTEGER NOT NULL DEFAULT 0,
             updated_drive_id INTEGER REFERENCES drives(id))""",
-        """CREATE VIRTUAL TABLE landmark_rtree USING rtree(id, min_x, max_x, min_y, max_y, min_z, max_z)""",
+        # the position and size ride along as auxiliary columns: the visible-landmark query needs no join
+        """CREATE VIRTUAL TABLE landmark_rtree USING rtree(id, min_x, max_x, min_y, max_y, min_z, max_z,
+            +x, +y, +z, +width_m, +height_m)""",
         # every detection associated with a landmark (survey keyframes: source 'map'; drives: 'drive')
         """CREATE TABLE observations(
             id INTEGER PRIMARY KEY, landmark_id INTEGER NOT NULL REFERENCES landmarks(id),

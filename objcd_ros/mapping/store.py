@@ -47,6 +47,7 @@ class MapStore:
                 raise ValueError(f"{path}: cannot switch the map store to WAL (journal mode {mode})")
             migrate(self.con, self.path)
             self.con.execute("PRAGMA synchronous = NORMAL")
+            self.con.execute("PRAGMA cache_size = -65536")  # 64 MiB of pages: R*Tree nodes stay in memory
             self._check()
         except sqlite3.DatabaseError as exc:
             raise ValueError(f"{path}: not a usable map store ({exc})") from None
@@ -139,8 +140,9 @@ class MapStore:
             return
         r = max(0.1, 0.5 * float(np.max(lm.size_m)))
         x, y, z = (float(v) for v in lm.X)
-        con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r))
+        con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r, x, y, z, float(lm.size_m[0]),
+                     float(lm.size_m[1])))
 
     def add_observations(self, con: sqlite3.Connection, landmark_id: int, drive_id: int,
                          obs: Sequence[Observation]) -> None:
@@ -167,8 +169,8 @@ class MapStore:
         """(ids (N,), positions (N, 3), sizes (N, 2)) of the landmarks whose R*Tree box meets [lo, hi]:
         one join, no embeddings or observations (the visible-landmark query)."""
         rows = self.con.execute(
-            "SELECT l.id, l.x, l.y, l.z, l.width_m, l.height_m FROM landmark_rtree r JOIN landmarks l ON l.id = r.id"
-            " WHERE r.max_x >= ? AND r.min_x <= ? AND r.max_y >= ? AND r.min_y <= ? AND r.max_z >= ? AND r.min_z <= ?",
+            "SELECT id, x, y, z, width_m, height_m FROM landmark_rtree"
+            " WHERE max_x >= ? AND min_x <= ? AND max_y >= ? AND min_y <= ? AND max_z >= ? AND min_z <= ?",
             (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))).fetchall()
         a = np.array(rows, np.float64).reshape(-1, 6)
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
