@@ -2,8 +2,8 @@
 
 Everything the map needs from the detector / matcher / bag side goes through here:
 parameter loading (as ``objcd replay``), the model and ``ChangePipeline``, map
-keyframes (``map_bag.read_keyframes``), drive frames paired by stamp (replay's
-``_FrameSource`` over the damage-tolerant ``BagReader``), RoI embeddings and the
+keyframes (``map_bag.read_keyframes``), drive frames paired by stamp (``map_bag.BagFrames``
+over the damage-tolerant ``BagReader``, as replay and the node), RoI embeddings and the
 change net on given pairs. No rclpy.
 """
 from __future__ import annotations
@@ -18,8 +18,8 @@ from ..pipeline import ChangePipeline, load_model
 from ..pipeline import params as P
 from ..pipeline.frame import Frame
 from ..pipeline.skip import SkipReason
-from ..replay.offline import LIVE_DEFAULTS, ReplayOptions, _FrameSource, load_values
-from ..pipeline.map_bag import read_keyframes
+from ..pipeline.map_bag import BagFrames, read_keyframes
+from ..replay.offline import LIVE_DEFAULTS, ReplayOptions, load_values
 
 __all__ = ["LIVE_DEFAULTS", "MapPipeline", "SkipReason", "bag_fingerprint", "drive_frames", "embeddings",
            "keyframe_frames", "load_params", "open_pipeline"]
@@ -45,17 +45,15 @@ class MapPipeline(ChangePipeline):
         """(PipelineResult or Skip, the live EncodedView or None)."""
         with self._lock:
             self.last_live_view = None
-            res = self._process(frame)
+            big = self._too_large(frame)
+            res = big if big is not None else self._process(frame)
             return res, (self.last_live_view if res.ok else None)
 
 
 def open_pipeline(values: Dict[str, Any], model: Any = None, log: Callable[[str], None] = print) -> MapPipeline:
     """The model (the node's loading rules, or a given one) in a MapPipeline with the parameters."""
     if model is None:
-        model = load_model(values["model_path"], values["model_config"], values["device"], values["method"],
-                           warn=log).model
-    elif values["method"]:
-        model.cfg.method = model.matcher.method = values["method"]
+        model = load_model(values["model_path"], values["model_config"], values["device"], warn=log).model
     pipe = MapPipeline(model, P.pipeline_config(values))
     pipe.set_thresholds(**P.threshold_kwargs(values))
     return pipe
@@ -83,16 +81,22 @@ def keyframe_frames(path: str, values: Dict[str, Any], external: bool
                     ) -> Iterator[Tuple[Optional[Frame], Optional[Exception]]]:
     """Map keyframes of a bag (image + camera_info + pose [+ detections]) paired by stamp."""
     tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
-    return read_keyframes(path, values["map_image_topic"], values["map_camera_info_topic"],
-                          values["map_pose_topic"], values["map_detections_topic"] if external else "", tol)
+    for item in read_keyframes(path, values["map_image_topic"], values["map_camera_info_topic"],
+                               values["map_pose_topic"], values["map_detections_topic"] if external else "", tol,
+                               max_pixels=int(values["max_image_pixels"]),
+                               max_chunk_bytes=int(values["max_chunk_bytes"])):
+        yield (item, None) if isinstance(item, Frame) else (None, item)
 
 
 def drive_frames(path: str, values: Dict[str, Any], detections_topic: str, problems: List[str]
                  ) -> Tuple[int, Iterator[Tuple[int, Any]]]:
     """(image count, iterator of (stamp_ns, Frame or (SkipReason, detail))) of a drive bag."""
     image = LIVE_DEFAULTS[0] + ("/compressed" if values["input_transport"] == "compressed" else "")
-    src = _FrameSource(path, image, LIVE_DEFAULTS[1], LIVE_DEFAULTS[2], detections_topic, values, problems,
-                       required=("detections",) if detections_topic else ())
+    tol = int(round(float(values["sync_tolerance_s"]) * 1e9))
+    src = BagFrames(path, image, LIVE_DEFAULTS[1] if values["use_camera_info"] else "",
+                    LIVE_DEFAULTS[2] if values["use_pose"] else "", detections_topic, tol, problems,
+                    required=("detections",) if detections_topic else (), max_pixels=int(values["max_image_pixels"]),
+                    max_chunk_bytes=int(values["max_chunk_bytes"]))
     return src.count, ((ns, fr) for ns, fr, _img in src.frames())
 
 

@@ -86,7 +86,7 @@ def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
     return LiveFrame(View(frame.stamp_ns, frame.K, frame.pose, frame.size), ch.live.boxes,
                      [ch.live.name(i) for i in range(m)], ch.live.scores, seams.embeddings(live_view),
                      res.keyframe.stamp_ns, ch.keyframe.boxes, np.asarray(P, np.float64),
-                     dist if kf is not None else None, float(model.cfg.change_threshold),
+                     dist if kf is not None else None, float(pipe.settings.change_threshold),
                      {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, ch.distances)})
 
 
