@@ -16,14 +16,14 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                    help="change_node parameters (e.g. detection_source=external) and map thresholds "
                         "(e.g. track_gate=0.5, see docs/map.md)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _register_build(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("build", help="landmarks from the posed keyframes of a map bag into a new MAP.db",
                        description="Detect every map keyframe, associate the detections across keyframes into "
                                    "physical landmarks by multi-view triangulation and write a new map store.")
-    p.add_argument("map_bag", metavar="MAP_BAG")
+    p.add_argument("map_bag", metavar="MAP_BAG", help="the survey bag: posed keyframes (image, camera_info, pose)")
     p.add_argument("-o", "--out", required=True, metavar="MAP.db", help="the new map store (must not exist)")
     _common(p)
     p.add_argument("--detections-topic", default="",
@@ -36,8 +36,8 @@ def _register_update(sub: argparse._SubParsersAction) -> None:
                        description="Run each drive through the change pipeline against the survey keyframes, "
                                    "gather evidence per landmark and candidate new objects, and write the drive "
                                    "in one transaction (the same drive twice changes nothing).")
-    p.add_argument("db", metavar="MAP.db")
-    p.add_argument("drives", nargs="+", metavar="DRIVE_BAG")
+    p.add_argument("db", metavar="MAP.db", help="the map store (from objcd map build)")
+    p.add_argument("drives", nargs="+", metavar="DRIVE_BAG", help="drive bags, applied in this order, one transaction each")
     _common(p)
     p.add_argument("--detections-topic", default="", help="the drive's external detections (as objcd replay)")
     p.add_argument("--map", default=None, metavar="MAP_BAG",
@@ -47,15 +47,15 @@ def _register_update(sub: argparse._SubParsersAction) -> None:
 
 def _register_views(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("show", help="counts per status and the confirmed changes of a map store")
-    p.add_argument("db", metavar="MAP.db")
+    p.add_argument("db", metavar="MAP.db", help="the map store")
     p.set_defaults(func=_show)
     p = sub.add_parser("history", help="a landmark: its observations per drive and every status change")
-    p.add_argument("db", metavar="MAP.db")
-    p.add_argument("id", metavar="ID")
+    p.add_argument("db", metavar="MAP.db", help="the map store")
+    p.add_argument("id", metavar="ID", help="a landmark id (objcd map show / export)")
     p.set_defaults(func=_history)
     p = sub.add_parser("export", help="landmarks as JSON Lines, GeoJSON or CSV")
-    p.add_argument("db", metavar="MAP.db")
-    p.add_argument("--format", choices=("jsonl", "geojson", "csv"), default="jsonl")
+    p.add_argument("db", metavar="MAP.db", help="the map store")
+    p.add_argument("--format", choices=("jsonl", "geojson", "csv"), default="jsonl", help="output format (default jsonl)")
     p.add_argument("-o", "--out", default=None, help="output file (default stdout)")
     p.set_defaults(func=_export)
 
@@ -77,7 +77,7 @@ def add_map_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p = subparsers.add_parser("map", help="the object map: landmarks, evidence over drives, one status per object",
                               description="The object map (docs/map.md): build it from a survey bag, update it "
                                           "with drives, inspect and export it.")
-    sub = p.add_subparsers(dest="map_command", metavar="SUBCOMMAND")
+    sub = p.add_subparsers(dest="map_command", metavar="SUBCOMMAND", help="what to do with the map")
     for reg in SUBCOMMAND_REGISTRARS:
         reg(sub)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
