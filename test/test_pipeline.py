@@ -292,19 +292,34 @@ def test_parameter_file_and_validation(tmp_path):
         params.load_yaml(bad)
 
 
-def test_load_model_falls_back_to_a_seeded_untrained_model_loudly():
+def test_load_model_falls_back_to_a_seeded_untrained_model_loudly(tmp_path):
+    """No model in the models folder (an empty one): a seeded, untrained model, said loudly;
+    two loads are the same network, and the method parameter still applies."""
     from objcd_ros.pipeline import load_model
 
     said = []
-    a = load_model("", warn=said.append, method="enn")
-    b = load_model("", warn=said.append)
-    import objcd_ros.model as M
-
-    if getattr(M, "load_default", None) is None:
-        assert not a.trained and "UNTRAINED" in said[0] and "seed" in a.source
-        sa, sb = a.model.state_dict(), b.model.state_dict()
-        assert all(np.array_equal(sa[k].numpy(), sb[k].numpy()) for k in sa)  # seeded: reproducible
+    a = load_model("", warn=said.append, method="enn", models_dir=str(tmp_path))
+    b = load_model("", warn=said.append, models_dir=str(tmp_path))
+    assert not a.trained and not b.trained
+    assert "UNTRAINED" in said[0] and "seed" in a.source and "UNTRAINED" in a.source
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert sa.keys() == sb.keys() and all(np.array_equal(sa[k].numpy(), sb[k].numpy()) for k in sa)
     assert a.model.cfg.method == "enn" and a.model.matcher.method == "enn"
+    assert b.model.cfg.method == "egmnet_dt"
+
+
+def test_load_model_says_the_shipped_model_is_trained_on_synthetic_streets():
+    """Domain honesty (issue 16): the node / replay start-up says where the shipped model comes from."""
+    from objcd_ros.model import default_weights_path
+    from objcd_ros.pipeline import load_model
+
+    if not default_weights_path().is_file():
+        pytest.skip("no shipped model in this tree")
+    said = []
+    lm = load_model("", warn=said.append)
+    assert lm.trained and "synthetic" in lm.source
+    assert any("synthetic street scenes" in m and "detection_source: external" in m and "objcd train" in m
+               for m in said), said
 
 
 def test_vectorized_visibility_agrees_with_a_dense_ray_sample():

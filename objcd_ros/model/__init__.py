@@ -17,7 +17,7 @@ _EXPORTS = {
     "OBJCDNet": "objcdnet", "EncodedView": "objcdnet", "image_to_tensor": "objcdnet",
     "ChangeResult": "result", "Detections": "result", "ObjectChange": "result",
     "ChangeStatus": "status", "WeightsError": "weights", "load": "weights", "save": "weights",
-    "load_default": "shipped", "default_weights_path": "shipped",
+    "load_default": "shipped", "default_weights_path": "shipped", "domain_note": "shipped",
 }
 __all__ = sorted(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

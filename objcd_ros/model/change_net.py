@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import Tensor, nn
@@ -9,13 +10,24 @@ from torch import Tensor, nn
 
 @dataclass
 class ChangeOutput:
-    """Per matched pair: change attention maps (K, h, w), unit-length attended features (K, C), distance (K,)."""
+    """Per matched pair: change attention maps (K, h, w), unit-length attended features (K, C), distance (K,)
+    and, for a head with a calibrated output, the probability that the pair changed (K,; NaN otherwise)."""
 
     beta1: Tensor
     beta2: Tensor
     c1: Tensor
     c2: Tensor
     distance: Tensor
+    probability: Optional[Tensor] = None
+
+    def score(self, kind: str) -> Tensor:
+        """What ``change_threshold`` is compared with: ``distance`` or ``probability``."""
+        if kind == "probability":
+            if self.probability is None:
+                raise ValueError("change_score: probability needs a change head with a calibrated output "
+                                 "(change_head: projection)")
+            return self.probability
+        return self.distance
 
 
 class ChangeNet(nn.Module):
@@ -24,11 +36,12 @@ class ChangeNet(nn.Module):
     whatever the feature scale, so the margin 0.1 and the threshold 0.05 keep one meaning).
 
     conv1 (3x3, then ReLU) and conv2 (1x1 to one channel) are shared by both views.
+    This is the paper's head (``change_head: paper``); ``ProjectionChangeNet`` is ours.
     """
 
-    def __init__(self, channels: int, hidden: int = 64) -> None:
+    def __init__(self, channels: int, hidden: int = 64, kernel: int = 3) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(2 * channels, hidden, 3, padding=1)
+        self.conv1 = nn.Conv2d(2 * channels, hidden, kernel, padding=kernel // 2)
         self.conv2 = nn.Conv2d(hidden, 1, 1)
 
     def _beta(self, O: Tensor, diff: Tensor) -> Tensor:
@@ -36,15 +49,92 @@ class ChangeNet(nn.Module):
         K, _, h, w = logits.shape
         return torch.softmax(logits.reshape(K, h * w), 1).reshape(K, h, w)
 
-    def forward(self, O1: Tensor, O2: Tensor) -> ChangeOutput:
-        if O1.shape != O2.shape:
-            raise ValueError(f"paired RoI features differ in shape: {tuple(O1.shape)} vs {tuple(O2.shape)}")
+    def _empty(self, O1: Tensor) -> ChangeOutput:
         K, C, h, w = O1.shape
-        if K == 0:
-            z = O1.new_zeros((0, h, w))
-            return ChangeOutput(z, z, O1.new_zeros((0, C)), O1.new_zeros((0, C)), O1.new_zeros((0,)))
+        z = O1.new_zeros((0, h, w))
+        return ChangeOutput(z, z, O1.new_zeros((0, C)), O1.new_zeros((0, C)), O1.new_zeros((0,)), O1.new_zeros((0,)))
+
+    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
+                ) -> ChangeOutput:
+        _check_shapes(O1, O2)
+        if O1.shape[0] == 0:
+            return self._empty(O1)
         diff = O1 - O2
         b1, b2 = self._beta(O1, diff), self._beta(O2, diff)
         c1 = nn.functional.normalize(torch.einsum("khw,kchw->kc", b1, O1), dim=1)
         c2 = nn.functional.normalize(torch.einsum("khw,kchw->kc", b2, O2), dim=1)
         return ChangeOutput(b1, b2, c1, c2, ((c1 - c2) ** 2).sum(1))
+
+
+class ProjectionChangeNet(ChangeNet):
+    """Ours (issue 16): the paper's change attention and distance on a LEARNED projection of the
+    RoI features, optionally with the object's own pixels, and a calibrated probability.
+
+    ``Q_v = proj(O_v)`` (1x1 conv C -> D, ReLU, 1x1 conv D -> D; the frozen detector's FPN
+    features are trained to tell categories apart, not two sign faces of one category);
+    ``beta_v`` as the paper's on ``[Q_v; Q_1 - Q_2]`` but with a 1x1 first convolution; ``c_v = sum beta_v Q_v``; with
+    ``pixels`` a small CNN embeds the object's RoIAligned, per-object contrast-normalised
+    RGB patch (``roi_pixels``) and its vector is concatenated before the unit-length scaling;
+    ``d = ||c_1 - c_2||^2`` in [0, 4]; ``p = sigmoid(w_d d + b_d)`` is the probability of a change
+    (``w_d``, ``b_d`` trained with a class-balanced BCE, refit on validation).
+    """
+
+    def __init__(self, channels: int, hidden: int = 64, dim: int = 128, pixels: bool = False) -> None:
+        super().__init__(dim, hidden, kernel=1)  # 1x1: the CPU budget of issue 16 (a 3x3 cost 5x the time)
+        self.proj = nn.Sequential(nn.Conv2d(channels, dim, 1), nn.ReLU(), nn.Conv2d(dim, dim, 1))
+        self.pixel_net = None
+        if pixels:
+            self.pixel_net = nn.Sequential(
+                nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(32, dim // 2, 3, padding=1), nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.w_d = nn.Parameter(torch.tensor(8.0))
+        self.b_d = nn.Parameter(torch.tensor(-4.0))
+
+    def logit(self, distance: Tensor) -> Tensor:
+        return self.w_d * distance + self.b_d
+
+    def _pixel_vector(self, P: Tensor) -> Tensor:
+        mu = P.mean((1, 2, 3), keepdim=True)
+        sd = P.std((1, 2, 3), keepdim=True).clamp_min(0.02)
+        return self.pixel_net((P - mu) / sd)
+
+    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
+                ) -> ChangeOutput:
+        _check_shapes(O1, O2)
+        if O1.shape[0] == 0:
+            return self._empty(self.proj(O1))
+        Q1, Q2 = self.proj(O1), self.proj(O2)
+        diff = Q1 - Q2
+        b1, b2 = self._beta(Q1, diff), self._beta(Q2, diff)
+        v1 = torch.einsum("khw,kchw->kc", b1, Q1)
+        v2 = torch.einsum("khw,kchw->kc", b2, Q2)
+        if self.pixel_net is not None:
+            if P1 is None or P2 is None:
+                raise ValueError("this change head needs the objects' pixels (roi_pixels of both views)")
+            v1 = torch.cat([v1, self._pixel_vector(P1)], 1)
+            v2 = torch.cat([v2, self._pixel_vector(P2)], 1)
+        c1, c2 = nn.functional.normalize(v1, dim=1), nn.functional.normalize(v2, dim=1)
+        d = ((c1 - c2) ** 2).sum(1)
+        return ChangeOutput(b1, b2, c1, c2, d, torch.sigmoid(self.logit(d)))
+
+
+def build_change_net(channels: int, cfg) -> ChangeNet:
+    """The change head a model config names (``change_head``)."""
+    if cfg.change_head == "paper":
+        return ChangeNet(channels, cfg.change_hidden)
+    return ProjectionChangeNet(channels, cfg.change_hidden, cfg.change_dim, cfg.change_pixels)
+
+
+def _check_shapes(O1: Tensor, O2: Tensor) -> None:
+    if O1.shape != O2.shape:
+        raise ValueError(f"paired RoI features differ in shape: {tuple(O1.shape)} vs {tuple(O2.shape)}")
+
+def roi_pixels(image: Tensor, boxes: Tensor, size: int = 16) -> Tensor:
+    """RoIAlign of the image itself (3xHxW, [0, 1]) at ``size`` x ``size`` per box (N, 4) xyxy pixels."""
+    from torchvision.ops import roi_align
+
+    if boxes.shape[0] == 0:
+        return image.new_zeros((0, 3, size, size))
+    return roi_align(image[None], [boxes.float()], output_size=size, spatial_scale=1.0, sampling_ratio=2,
+                     aligned=True)

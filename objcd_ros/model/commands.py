@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 
 import numpy as np
 
@@ -88,18 +89,23 @@ def _detect_changes(args: argparse.Namespace) -> int:
     _check_paths(args)
     F_file = _read_fundamental(args.fundamental) if args.fundamental else None
     live, key = read_image(args.live), read_image(args.keyframe)
+    from .shipped import domain_note
     from .weights import load  # imports torch: after the cheap checks
 
     model = load(args.weights, args.config)
+    note = domain_note(model.cfg)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     F, source = (F_file, "file") if F_file is not None else _estimated_fundamental(live, key)
     r = model.infer(live, key, F)
     num = lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else x  # noqa: E731
     box = lambda b: None if b is None else [round(float(v), 1) for v in b]  # noqa: E731
-    out = {"F_source": source, "method": r.method, "live_objects": len(r.live), "keyframe_objects": len(r.keyframe),
+    out = {"F_source": source, "method": r.method, "model_trained_on": model.cfg.training_data or None, "live_objects": len(r.live), "keyframe_objects": len(r.keyframe),
            "changes": [{"status": c.status.name, "live_index": c.live_index, "keyframe_index": c.keyframe_index,
                         "live_box": box(c.live_box), "keyframe_box": box(c.keyframe_box),
                         "live_class": c.live_class, "keyframe_class": c.keyframe_class,
-                        "confidence": round(c.confidence, 4), "distance": num(c.distance)} for c in r.changes]}
+                        "confidence": round(c.confidence, 4), "distance": num(c.distance),
+                        "change_score": num(c.change_score)} for c in r.changes]}
     for path, mask in ((args.live_mask, r.live_mask), (args.keyframe_mask, r.keyframe_mask)):
         if path and not cv2.imwrite(path, mask):
             raise ValueError(f"cannot write mask {path!r}")

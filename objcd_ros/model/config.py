@@ -25,6 +25,8 @@ CONFIDENCES = ("gate", "softmax", "raw")
 #: whose box normalises the epipolar residual in D: box j (the paper's text) or box i (image 0's box)
 EPIPOLAR_NORMS = ("box_j", "box_i")
 POSITION_PRIORS = ("none", "homography")
+CHANGE_HEADS = ("paper", "projection")
+CHANGE_SCORES = ("distance", "probability")
 
 
 @dataclass
@@ -68,9 +70,19 @@ class ModelConfig:
     train_box_jitter: float = 0.0  # training graphs: gt boxes jittered by N(0, this * box size) (ours)
     train_false_positives: float = 0.0  # training graphs: Poisson mean of random unmatched boxes per view
     change_hidden: int = 64
-    change_threshold: float = 0.05  # changed when d > this
+    # change head: "paper" (attention + distance on the frozen RoI features) | "projection" (ours,
+    # issue 16: a learned projection, optionally the object's pixels, and a calibrated probability)
+    change_head: str = "paper"
+    change_dim: int = 128  # projection head: width of the learned projection
+    change_pixels: bool = False  # projection head: also embed the object's RoIAligned pixels
+    # what change_threshold compares with: "distance" d in [0, 4] | "probability" (projection head)
+    change_score: str = "distance"
+    change_threshold: float = 0.05  # changed when the change score (d, or p) > this
     margin: float = 0.1  # contrastive margin tau_m
     mask_threshold: float = 0.5  # of the max-normalised per-object mask
+    # what the weights were trained on, shown where a user meets the model (node start-up, detect-changes);
+    # a value starting with "synthetic" adds the domain note of model.shipped.domain_note
+    training_data: str = ""
 
     def __post_init__(self) -> None:
         self.classes = [str(c) for c in self.classes]
@@ -99,6 +111,16 @@ class ModelConfig:
         for name in ("score_threshold", "gamma", "sinkhorn_threshold", "mask_threshold"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.change_head not in CHANGE_HEADS:
+            raise ValueError(f"change_head must be one of {CHANGE_HEADS}, got {self.change_head!r}")
+        if self.change_score not in CHANGE_SCORES:
+            raise ValueError(f"change_score must be one of {CHANGE_SCORES}, got {self.change_score!r}")
+        if self.change_score == "probability" and self.change_head == "paper":
+            raise ValueError("change_score: probability needs change_head: projection (the paper's head has no "
+                             "calibrated output)")
+        if self.change_score == "probability" and not float(self.change_threshold) <= 1.0:
+            raise ValueError(f"change_threshold is a probability with change_score: probability, got "
+                             f"{self.change_threshold}")
         if not float(self.change_threshold) >= 0.0:
             raise ValueError(f"change_threshold must be >= 0, got {self.change_threshold}")
         if int(self.detections_per_image) < 1:

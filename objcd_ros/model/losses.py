@@ -58,3 +58,27 @@ def contrastive_loss(distance: Tensor, unchanged: Tensor, margin: float = 0.1) -
     if t.shape != distance.shape:
         raise ValueError(f"{t.numel()} change labels for {distance.numel()} pairs")
     return (t * distance + (1 - t) * torch.clamp(margin - distance, min=0)).mean()
+
+
+def balanced_bce(logits: Tensor, positive: Tensor) -> Tensor:
+    """Class-balanced BCE with logits: mean over positives and mean over negatives, averaged."""
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    positive = positive.bool()
+    terms = [bce(logits[m], positive[m].to(logits.dtype)) for m in (positive, ~positive) if m.any()]
+    return torch.stack(terms).mean() if terms else logits.sum() * 0.0
+
+
+def change_loss(head, out, unchanged: Tensor, margin: float = 0.1) -> Tensor:
+    """L_cd of the paper's head; for a head with a calibrated output (``head.logit``) L_cd with
+    each class averaged apart (changed pairs are about 12 % of the matched ones) plus the class-
+    balanced BCE of its probability, so both terms see the rare changed pairs."""
+    if not hasattr(head, "logit"):
+        return contrastive_loss(out.distance, unchanged, margin)
+    t = torch.as_tensor(unchanged, dtype=out.distance.dtype, device=out.distance.device).reshape(-1)
+    if out.distance.numel() == 0:
+        return out.distance.sum() * 0.0
+    d = out.distance
+    terms = [d[t > 0.5].mean() if (t > 0.5).any() else None,
+             torch.clamp(margin - d[t < 0.5], min=0).mean() if (t < 0.5).any() else None]
+    l_cd = torch.stack([x for x in terms if x is not None]).mean()
+    return l_cd + balanced_bce(head.logit(d), t < 0.5)

@@ -17,12 +17,12 @@ import torch
 from torch import Tensor, nn
 
 from .attention import ObjectAttention
-from .change_net import ChangeNet
+from .change_net import build_change_net, roi_pixels
 from .config import ModelConfig
 from .detector import DetectorPass, ObjectDetector
 from .graphs import build_graph
 from .gate import gate_loss, gate_targets
-from .losses import contrastive_loss, dustbin_matching_loss, graph_matching_loss
+from .losses import change_loss, dustbin_matching_loss, graph_matching_loss
 from .masks import paste_masks
 from .matching import GraphMatcher, MatchOutput, ObjectGraph, match_confidence, mutual_matches
 from .result import ChangeResult, Detections, ObjectChange
@@ -60,6 +60,7 @@ class EncodedView:
     alpha: Tensor
     graph: ObjectGraph
     mask: Optional[Tensor] = None  # OBJ-CDSegNet: the mask branch's (N, 28, 28) masks for the change masks
+    pixels: Optional[Tensor] = None  # change_pixels: each object's RoIAligned RGB patch (N, 3, 16, 16)
 
     def detections(self, class_names: Sequence[str]) -> Detections:
         return Detections(self.boxes.detach().cpu().numpy().astype(np.float32),
@@ -77,11 +78,12 @@ class OBJCDNet(nn.Module):
         C = self.detector.out_channels
         self.attention = None if self.cfg.segnet else ObjectAttention(C)
         self.matcher = GraphMatcher(C, self.cfg)
-        self.change_net = ChangeNet(C, self.cfg.change_hidden)
+        self.change_net = build_change_net(C, self.cfg)
 
     # ------------------------------------------------------------------ shared
     def _encode(self, dpass: DetectorPass, index: int, boxes: Tensor, labels: Tensor,
-                scores: Tensor, backbone_grad: float = 1.0) -> EncodedView:
+                scores: Tensor, backbone_grad: float = 1.0, image: Optional[Tensor] = None) -> EncodedView:
+        """``image``: the 3xHxW input, needed when the change head embeds the objects' pixels."""
         boxes = boxes.float().reshape(-1, 4)
         H, W = dpass.original_sizes[index]
         O = _scale_grad(self.detector.roi_features(dpass, index, boxes), backbone_grad)
@@ -100,7 +102,13 @@ class OBJCDNet(nn.Module):
         h = _scale_grad(self.detector.roi_features(dpass, index, union), backbone_grad).mean((2, 3))  # union box
         graph = ObjectGraph(boxes, node_feat, torch.as_tensor(directed, device=boxes.device), torch.cat([h, h], 0),
                             appearance=attended)
-        return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph, mask)
+        pixels = None
+        if self.cfg.change_pixels:
+            if image is None:
+                raise ValueError("this model's change head embeds the objects' pixels: _encode needs the image")
+            pixels = roi_pixels(image, boxes)
+        return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph, mask,
+                           pixels)
 
     def _matching_losses(self, out: MatchOutput, matches: Tensor) -> Tuple[Tensor, Tensor]:
         """(L_gm, L_gate); the dustbin variant's NLL replaces both."""
@@ -116,13 +124,7 @@ class OBJCDNet(nn.Module):
         with ``train_false_positives`` random boxes appended (unmatched), like detections."""
         cfg = self.cfg
         H, W = size
-        b = boxes.clone()
-        if cfg.train_box_jitter > 0 and len(b):
-            wh = (b[:, 2:] - b[:, :2]).clamp_min(1.0).repeat(1, 2)
-            b = b + torch.as_tensor(rng.normal(0, cfg.train_box_jitter, b.shape), dtype=b.dtype) * wh
-            b = torch.stack([b[:, 0].clamp(0, W - 1), b[:, 1].clamp(0, H - 1),
-                             b[:, 2].clamp(1, W), b[:, 3].clamp(1, H)], 1)
-            b[:, 2:] = torch.maximum(b[:, 2:], b[:, :2] + 1.0)
+        b = jitter_boxes(boxes, size, cfg.train_box_jitter, rng)
         k = int(rng.poisson(cfg.train_false_positives)) if cfg.train_false_positives > 0 else 0
         if k == 0:
             return b, labels
@@ -183,7 +185,8 @@ class OBJCDNet(nn.Module):
             for s in (0, 1):
                 t = targets[2 * k + s]
                 b, lab = self._graph_boxes(t["boxes"], t["labels"], dpass.original_sizes[2 * k + s], rng)
-                views.append(self._encode(dpass, 2 * k + s, b, lab, torch.ones(len(lab)), backbone_grad))
+                views.append(self._encode(dpass, 2 * k + s, b, lab, torch.ones(len(lab)), backbone_grad,
+                                          images[2 * k + s]))
             F = p.get("F")
             H = p.get("H") if float(p.get("baseline", float("inf"))) <= self.cfg.homography_max_baseline else None
             out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F),
@@ -192,8 +195,8 @@ class OBJCDNet(nn.Module):
             l_gm, l_gate = self._matching_losses(out, matches)
             gm.append(l_gm)
             gate.append(l_gate)
-            ch = self.change_net(views[0].O[matches[:, 0]], views[1].O[matches[:, 1]])
-            cd.append(contrastive_loss(ch.distance, torch.as_tensor(p["unchanged"]).reshape(-1), self.cfg.margin))
+            ch = self.change_net(*_paired(views[0], views[1], matches))
+            cd.append(change_loss(self.change_net, ch, torch.as_tensor(p["unchanged"]).reshape(-1), self.cfg.margin))
         losses["loss_gm"] = torch.stack(gm).mean()
         losses["loss_gate"] = torch.stack(gate).mean()
         losses["loss_cd"] = torch.stack(cd).mean()
@@ -228,7 +231,7 @@ class OBJCDNet(nn.Module):
                     raise ValueError(f"{len(b)} boxes but {len(l)} labels and {len(s)} scores")
                 if len(l) and (l.min() < 0 or l.max() >= len(self.cfg.classes)):
                     raise ValueError(f"labels must index the {len(self.cfg.classes)} classes")
-            return self._encode(dpass, 0, b, l, s)
+            return self._encode(dpass, 0, b, l, s, image=x)
 
     def infer(self, live_image: Union[ImageLike, EncodedView], keyframe: Union[ImageLike, EncodedView],
               F: Optional[np.ndarray], H: Optional[np.ndarray] = None) -> ChangeResult:
@@ -250,15 +253,17 @@ class OBJCDNet(nn.Module):
         Ht = None if H is None else torch.as_tensor(np.asarray(H, np.float64))
         out = self.matcher(kv.graph, lv.graph, Ft, Ht)
         pairs, conf = self._match(out)
-        ch = self.change_net(kv.O[pairs[:, 0]], lv.O[pairs[:, 1]])
-        changed = ch.distance > self.cfg.change_threshold
+        ch = self.change_net(*_paired(kv, lv, pairs))
+        score = ch.score(self.cfg.change_score)
+        changed = score > self.cfg.change_threshold
         kd, ld = kv.detections(self.cfg.classes), lv.detections(self.cfg.classes)
         live_mask, key_mask = self._masks(kv, lv, pairs, changed, ch)
         return ChangeResult(
             live=ld, keyframe=kd, S=out.S.detach().cpu().numpy(), matches=pairs.cpu().numpy().astype(np.int64),
             match_confidence=conf.cpu().numpy().astype(np.float32),
             distances=ch.distance.cpu().numpy().astype(np.float32),
-            changes=self._changes(kd, ld, pairs, conf, ch.distance, changed), live_mask=live_mask,
+            change_scores=score.cpu().numpy().astype(np.float32),
+            changes=self._changes(kd, ld, pairs, conf, ch.distance, changed, score), live_mask=live_mask,
             keyframe_mask=key_mask, method=self.cfg.method,
             extras={} if out.P is None else {"P": out.P.detach().cpu().numpy()})
 
@@ -271,7 +276,7 @@ class OBJCDNet(nn.Module):
 
     @staticmethod
     def _changes(kd: Detections, ld: Detections, pairs: Tensor, conf: Tensor, dist: Tensor,
-                 changed: Tensor) -> list:
+                 changed: Tensor, score: Optional[Tensor] = None) -> list:
         """One ObjectChange per live object (in order), then one per unmatched keyframe object."""
         by_live = {int(j): k for k, j in enumerate(pairs[:, 1].tolist())}
         matched_key = set(pairs[:, 0].tolist())
@@ -289,7 +294,8 @@ class OBJCDNet(nn.Module):
                 status=ChangeStatus.CHANGED if bool(changed[k]) else ChangeStatus.UNCHANGED, live_index=j,
                 keyframe_index=i, live_box=ld.boxes[j], keyframe_box=kd.boxes[i], live_class=ld.name(j),
                 keyframe_class=kd.name(i), live_score=float(ld.scores[j]), keyframe_score=float(kd.scores[i]),
-                confidence=float(conf[k]), distance=float(dist[k])))
+                confidence=float(conf[k]), distance=float(dist[k]),
+                change_score=float(dist[k] if score is None else score[k])))
         for i in range(len(kd)):
             if i not in matched_key:
                 changes.append(ObjectChange(status=ChangeStatus.DISAPPEARED, live_index=-1, keyframe_index=i,
@@ -325,6 +331,27 @@ def _object_maps(view: EncodedView, idx: Tensor, beta: Optional[Tensor] = None) 
                                                    align_corners=False)[:, 0]
         maps = maps * beta
     return maps
+
+
+def jitter_boxes(boxes: Tensor, size: Tuple[int, int], sigma: float, rng: np.random.Generator) -> Tensor:
+    """Boxes moved by N(0, sigma * box size) per coordinate, clamped into the (H, W) image, at least 1 px."""
+    H, W = size
+    b = boxes.clone()
+    if sigma <= 0 or not len(b):
+        return b
+    wh = (b[:, 2:] - b[:, :2]).clamp_min(1.0).repeat(1, 2)
+    b = b + torch.as_tensor(rng.normal(0, sigma, b.shape), dtype=b.dtype) * wh
+    b = torch.stack([b[:, 0].clamp(0, W - 1), b[:, 1].clamp(0, H - 1), b[:, 2].clamp(1, W), b[:, 3].clamp(1, H)], 1)
+    b[:, 2:] = torch.maximum(b[:, 2:], b[:, :2] + 1.0)
+    return b
+
+
+def _paired(kv: EncodedView, lv: EncodedView, pairs: Tensor) -> tuple:
+    """The change head's inputs for (keyframe, live) index pairs: (O1, O2, pixels1, pixels2)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    if kv.pixels is None or lv.pixels is None:
+        return kv.O[i], lv.O[j], None, None
+    return kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j]
 
 
 def _scale_grad(x: Tensor, scale: float) -> Tensor:

@@ -33,7 +33,9 @@ class ObjectChange:
     Indices are -1 (and box/class/score None) for the side that has no object.
     ``confidence`` is the matching confidence that gamma was compared with (by
     default the match gate's probability, see ``match_confidence``; 0.0 when
-    unmatched); ``distance`` the change distance d (NaN when unmatched). Built with
+    unmatched); ``distance`` the change distance d (NaN when unmatched); ``change_score``
+    what the change threshold was compared with (d, or the change head's calibrated
+    probability with ``change_score: probability``). Built with
     keywords only.
     """
 
@@ -48,6 +50,7 @@ class ObjectChange:
     keyframe_score: Optional[float]
     confidence: float
     distance: float
+    change_score: float = float("nan")  # what change_threshold was compared with: d, or the change probability
 
 
 @dataclass
@@ -71,6 +74,7 @@ class ChangeResult:
     keyframe_mask: np.ndarray
     method: str = ""
     extras: dict = field(default_factory=dict)
+    change_scores: Optional[np.ndarray] = None  # (K,) what change_threshold was compared with (d, or p)
 
     def count(self, status: ChangeStatus) -> int:
         return sum(1 for c in self.changes if c.status == status)

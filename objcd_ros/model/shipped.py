@@ -32,3 +32,15 @@ def load_default(models_dir: Optional[Union[str, Path]] = None, map_location: st
         raise FileNotFoundError(f"no shipped default model: {missing} is missing (export one with "
                                 f"`objcd export-model RUN_DIR --out {path.parent}/`)")
     return load(path, map_location=map_location)
+
+
+DOMAIN_NOTE = ("this model was trained on synthetic street scenes only ({data}); on real camera images it misses "
+               "objects and invents others (a loudspeaker read as a traffic sign). For real images give it the "
+               "boxes of a detector trained on real data (the node's and replay's detection_source: external), or "
+               "train it on your own annotated pairs (objcd train); see docs/domain.md")
+
+
+def domain_note(cfg) -> str:
+    """The warning a user of a model trained on synthetic data must see ("" for other models)."""
+    data = str(getattr(cfg, "training_data", "") or "")
+    return DOMAIN_NOTE.format(data=data) if data.lower().startswith("synthetic") else ""

@@ -27,10 +27,12 @@ def default_config_path() -> Path:
 
 
 def load_model(path: str = "", config: str = "", device: str = "cpu", method: str = "",
-               warn: Callable[[str], None] = print) -> LoadedModel:
-    """``path`` empty: ``objcd_ros.model.load_default()`` when the package ships one, else
+               warn: Callable[[str], None] = print, models_dir: Optional[str] = None) -> LoadedModel:
+    """``path`` empty: ``objcd_ros.model.load_default(models_dir)`` when the package ships one
+    (``models_dir``: another folder than the package's, e.g. an empty one in tests), else
     a model built from the default config with ``torch.manual_seed(SEED)`` (``warn`` says
-    so loudly). ``method`` (non-empty) replaces the model's matching method."""
+    so loudly). ``method`` (non-empty) replaces the model's matching method. A model trained
+    on synthetic data is loaded with its domain note said through ``warn``."""
     import torch
 
     from .. import model as M
@@ -43,7 +45,7 @@ def load_model(path: str = "", config: str = "", device: str = "cpu", method: st
         model = None
         if load_default is not None:
             try:
-                model = load_default()
+                model = load_default(models_dir)
             except FileNotFoundError:
                 model = None
         if model is not None:
@@ -55,6 +57,10 @@ def load_model(path: str = "", config: str = "", device: str = "cpu", method: st
             loaded = LoadedModel(model, f"UNTRAINED model from {cfg_path} (seed {SEED})", False)
             warn(f"no shipped model exists yet: running an UNTRAINED model built from {cfg_path} with seed "
                  f"{SEED}; its detections and changes are meaningless (wiring only). Set model_path.")
+    note = M.domain_note(loaded.model.cfg)
+    if note:
+        loaded.source += f" (trained on {loaded.model.cfg.training_data})"
+        warn(f"model: {note}")
     if method:
         m = loaded.model
         m.cfg.method = method

@@ -59,11 +59,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nms", help="class-agnostic NMS IoUs, 0 = off (default 0,0.3,0.5)")
     p.add_argument("--gamma", help="match thresholds: gamma, or sinkhorn_threshold for dustbin models "
                                    "(default 0.5,0.7,0.9)")
-    p.add_argument("--change-threshold", help="change distance thresholds (default 0.05,0.2,0.5)")
+    p.add_argument("--change-threshold", help="change score thresholds (default 0.05,0.2,0.5 for a distance, "
+                                              "0.3,0.5,0.7,0.9 for a model whose change score is a probability)")
     p.add_argument("--out", default="tune", help="report folder (default ./tune)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_tune)
+
+    p = sub.add_parser("train-change", help="train the change head alone on a frozen model's cached RoI features",
+                       description="Pool every ground-truth object of the training and validation pairs once with "
+                                   "the frozen detector of WEIGHTS (the exact box and jittered copies), train the "
+                                   "projection change head on balanced batches of changed / unchanged matched "
+                                   "pairs, keep the step of the best validation ROC AUC, calibrate its "
+                                   "probability on validation, and write the model with the new head.")
+    p.add_argument("--weights", required=True, help="model .safetensors whose detector, attention and matcher are kept")
+    p.add_argument("--data", required=True, help="training dataset folder")
+    p.add_argument("--val", required=True, help="validation dataset folder (best step and calibration)")
+    p.add_argument("--out", required=True, help="run folder: cache/, log.jsonl, model/default.safetensors")
+    p.add_argument("--limit", type=int, help="use the first N training pairs")
+    p.add_argument("--variants", type=int, default=3, help="box variants per training object (1 = exact only)")
+    p.add_argument("--jitter", type=float, default=0.05, help="box jitter sigma, a fraction of the box size")
+    p.add_argument("--dim", type=int, default=64, help="width of the learned projection")
+    p.add_argument("--hidden", type=int, default=32, help="width of the change attention's hidden layer")
+    p.add_argument("--no-pixels", action="store_true", help="do not embed the objects' pixels")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--margin", type=float, default=1.0, help="contrastive margin on d in [0, 4] (the paper's 0.1 "
+                                                             "is inactive at this scale)")
+    p.add_argument("--eval-every", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train_change)
 
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
@@ -81,7 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 #: model settings export-model --set may change: inference decisions only, never the architecture
 EXPORT_SETTINGS = ("score_threshold", "class_agnostic_nms", "detections_per_image", "gamma", "change_threshold",
-                   "mask_threshold", "sinkhorn_threshold")
+                   "mask_threshold", "sinkhorn_threshold", "training_data")
 
 
 def _key_values(items: List[str], flag: str) -> Dict[str, Any]:
@@ -118,6 +146,20 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_change(args: argparse.Namespace) -> int:
+    from .change_head import ChangeHeadConfig, run_change_training
+
+    cfg = ChangeHeadConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, margin=args.margin,
+                           eval_every=args.eval_every, seed=args.seed, threads=args.threads)
+    s = run_change_training(Path(args.weights), Path(args.data), Path(args.val), Path(args.out), cfg,
+                            dim=args.dim, hidden=args.hidden, pixels=not args.no_pixels, variants=args.variants,
+                            jitter=args.jitter, limit=args.limit, progress=not args.no_progress)
+    print(f"change head: best validation AUC {s['best']['auc']:.3f} at step {s['best']['step']} "
+          f"({s['wall_s']:.0f} s); calibrated w_d {s['calibration']['w_d']:.3f}, b_d {s['calibration']['b_d']:.3f}; "
+          f"wrote {s['model']}")
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     import torch
 
@@ -142,7 +184,9 @@ def _eval(args: argparse.Namespace) -> int:
     for r in rows:
         if r["set"] == "all":
             print(f"{r['method']}: acc gt {r['acc_gt']:.3f}, acc det {r['acc_det']:.3f}, AP50 {r['ap50']:.3f}, "
-                  f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}")
+                  f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}; change net on correct gt "
+                  f"pairs: AUC {r['cn_auc']:.3f} (same category {r['cn_auc_same']:.3f}), P {r['cn_p']:.3f} "
+                  f"R {r['cn_r']:.3f}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
     return 0
 

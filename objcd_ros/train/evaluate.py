@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..data.metrics import matching_counts
-from .metrics import APMeter, ChangeMeter, MaskIoUMeter, assign_detections
+from .metrics import APMeter, ChangeMeter, MaskIoUMeter, assign_detections, recall_at_precision, roc_auc
 
 AP_SCORE_THRESHOLD = 0.01
 LATENCY_PAIRS = 8  # per set: the first pairs are timed (a third pass costs CPU)
@@ -148,6 +148,36 @@ def detected_matching_counts(pred: np.ndarray, a0: np.ndarray, a1: np.ndarray, g
     return correct, len(pairs) + missed
 
 
+def matched_change_scores(r, s, threshold: float) -> List[tuple]:
+    """(change score, changed, same category, reported CHANGED) of every CORRECTLY matched pair of an
+    ``infer`` result on ground-truth boxes: the change network's own task, apart from the matching."""
+    gt = {(int(i), int(j)) for i, j in np.asarray(s.matches).reshape(-1, 2)}
+    score = r.distances if r.change_scores is None else r.change_scores
+    out = []
+    for k, (i, j) in enumerate(np.asarray(r.matches).reshape(-1, 2)):
+        if (int(i), int(j)) in gt:
+            out.append((float(score[k]), bool(s.changed0[i] or s.changed1[j]), bool(s.labels0[i] == s.labels1[j]),
+                        bool(score[k] > threshold)))
+    return out
+
+
+def change_net_figures(rows: Sequence[tuple]) -> Dict[str, float]:
+    """ROC AUC (changed vs unchanged, all and same-category replacements), CHANGED precision / recall
+    at the model's threshold and the best recall at precision >= 0.8, on correctly matched gt pairs."""
+    nan = float("nan")
+    if not rows:
+        return {"cn_pairs": 0, "cn_changed": 0, "cn_auc": nan, "cn_auc_same": nan, "cn_p": nan, "cn_r": nan,
+                "cn_r_at_p80": nan, "cn_r_same": nan}
+    a = np.asarray(rows, np.float64)
+    score, y, same, flag = a[:, 0], a[:, 1] > 0.5, a[:, 2] > 0.5, a[:, 3] > 0.5
+    tp = int((flag & y).sum())
+    return {"cn_pairs": int(len(a)), "cn_changed": int(y.sum()), "cn_auc": roc_auc(score, y),
+            "cn_auc_same": roc_auc(score[same], y[same]),
+            "cn_p": tp / flag.sum() if flag.any() else nan, "cn_r": tp / y.sum() if y.any() else nan,
+            "cn_r_at_p80": recall_at_precision(score, y, 0.8)[0],
+            "cn_r_same": (flag & y & same).sum() / (y & same).sum() if (y & same).any() else nan}
+
+
 def _masks_update(meter: MaskIoUMeter, r, s) -> None:
     if s.change_mask0 is not None:
         meter.update(r.keyframe_mask, s.change_mask0)
@@ -156,7 +186,7 @@ def _masks_update(meter: MaskIoUMeter, r, s) -> None:
 
 
 def _filtered_view(model, image, ev, threshold: float):
-    keep = (ev.scores >= threshold).cpu().numpy()
+    keep = (ev.scores >= threshold).cpu().numpy()  # (encode runs the backbone again for the kept boxes)
     return model.encode(image, boxes=ev.boxes[keep].cpu().numpy(), labels=ev.labels[keep].cpu().numpy(),
                         scores=ev.scores[keep].cpu().numpy())
 
@@ -170,7 +200,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
     cfg = model.cfg
     per: Dict[Any, Dict[str, Any]] = defaultdict(lambda: {
         "acc_gt": [0, 0], "acc_det": [0, 0], "ap": APMeter(cfg.classes), "miou_gt": MaskIoUMeter(),
-        "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": []})
+        "miou_det": MaskIoUMeter(), "change": ChangeMeter(), "lat": [], "pairs": 0, "gate_pos": [], "gate_neg": [], "pair_change": []})
     for idx in tqdm(indices, desc=label or cfg.method, unit="pair", disable=not progress, file=sys.stderr):
         s = ds[idx]
         rec = ds.records[idx]
@@ -191,6 +221,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             per[key]["acc_gt"][0] += c
             per[key]["acc_gt"][1] += t
             _masks_update(per[key]["miou_gt"], r, s)
+            per[key]["pair_change"].extend(matched_change_scores(r, s, cfg.change_threshold))
             if P is not None and P.size:
                 per[key]["gate_pos"].extend(P[gt_mask].tolist())
                 per[key]["gate_neg"].extend(P[~gt_mask].tolist())
@@ -237,6 +268,7 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
             "gate_p_true": float(np.mean(d["gate_pos"])) if d["gate_pos"] else float("nan"),
             "gate_p_wrong": float(np.mean(d["gate_neg"])) if d["gate_neg"] else float("nan"),
             "latency_ms": float(np.median(d["lat"])) if d["lat"] else float("nan"),
+            **change_net_figures(d["pair_change"]),
         })
     return rows
 

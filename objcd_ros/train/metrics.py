@@ -167,3 +167,33 @@ class ChangeMeter:
         r = self.tp / (self.tp + self.fn) if self.tp + self.fn else float("nan")
         f = 2 * p * r / (p + r) if (p + r) > 0 else (0.0 if self.tp + self.fp + self.fn else float("nan"))
         return p, r, f
+
+
+def roc_auc(scores: Sequence[float], positive: Sequence[bool]) -> float:
+    """Area under the ROC curve (ties count half); NaN without both classes."""
+    from scipy.stats import rankdata
+
+    s = np.asarray(scores, np.float64).reshape(-1)
+    y = np.asarray(positive, bool).reshape(-1)
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(s)
+    return float((r[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def recall_at_precision(scores: Sequence[float], positive: Sequence[bool], precision: float) -> Tuple[float, float]:
+    """(best recall with precision >= ``precision``, the score threshold giving it; NaN, NaN when none)."""
+    s = np.asarray(scores, np.float64).reshape(-1)
+    y = np.asarray(positive, bool).reshape(-1)
+    if not y.any():
+        return float("nan"), float("nan")
+    order = np.argsort(-s, kind="stable")
+    tp = np.cumsum(y[order])
+    k = np.arange(1, len(s) + 1)
+    last = np.r_[s[order][1:] != s[order][:-1], True]  # only cut between distinct scores
+    ok = (tp / k >= precision) & last
+    if not ok.any():
+        return 0.0, float("nan")
+    best = int(np.argmax(np.where(ok, tp, -1)))
+    return float(tp[best] / y.sum()), float(s[order][best])

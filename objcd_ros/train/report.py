@@ -15,7 +15,8 @@ PAPER_ACC = {"nn": [0.770, 0.645, 0.644, 0.581], "gmn": [0.756, 0.665, 0.666, 0.
 PAPER_MIOU = {"nn": [0.552, 0.539, 0.539, 0.535], "enn": [0.534, 0.518, 0.520, 0.518],
               "gmn": [0.566, 0.546, 0.554, 0.542], "egmnet_dt": [0.577, 0.531, 0.584, 0.533]}
 CSV_FIELDS = ["method", "set", "pairs", "acc_gt", "acc_det", "ap50", "map50", "miou_det", "miou_gt", "change_p",
-              "change_r", "change_f1", "oov_flagged", "oov_seen", "gate_p_true", "gate_p_wrong", "latency_ms"]
+              "change_r", "change_f1", "oov_flagged", "oov_seen", "gate_p_true", "gate_p_wrong", "latency_ms",
+              "cn_pairs", "cn_changed", "cn_auc", "cn_auc_same", "cn_p", "cn_r", "cn_r_at_p80", "cn_r_same"]
 
 
 def _f(v: Any, nd: int = 3) -> str:
@@ -59,6 +60,15 @@ def markdown(rows: Sequence[Dict[str, Any]], title: str = "objcd eval") -> str:
             _paper(PAPER_MIOU, r["method"], r["set"]), _f(r["miou_gt"]), _f(r["change_p"]), _f(r["change_r"]),
             _f(r["change_f1"]), f"{r['oov_flagged']}/{r['oov_seen']}",
             f"{_f(r['gate_p_true'])} / {_f(r['gate_p_wrong'])}", _f(r["latency_ms"], 0)]) + " |")
+    out += ["", "Change network on the correctly matched pairs of ground-truth boxes (its own task): ROC AUC of "
+            "its score, changed vs unchanged (all; same-category replacements), CHANGED precision / recall at "
+            "the model's threshold, the best recall at precision >= 0.8.", "",
+            "| method | set | pairs | changed | AUC | AUC same cat. | P | R | R same cat. | R at P >= 0.8 |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append("| " + " | ".join([r["method"], str(r["set"]), str(r["cn_pairs"]), str(r["cn_changed"])]
+                                     + [_f(r[k]) for k in ("cn_auc", "cn_auc_same", "cn_p", "cn_r", "cn_r_same",
+                                                            "cn_r_at_p80")]) + " |")
     classes = sorted({c for r in rows for c in r.get("ap50_per_class", {})})
     alls = [r for r in rows if r["set"] == "all"]
     if classes and alls:

@@ -33,6 +33,7 @@ import torch
 
 from .evaluate import (AP_SCORE_THRESHOLD, _F, _H, detection_assignment, detection_score_threshold,
                        gt_change_kinds, load_for_method, score_changes, select_pairs)
+from ..model.objcdnet import image_to_tensor
 from .metrics import ChangeMeter
 
 #: the grid axes (model config keys; the match threshold is ``gamma`` or ``sinkhorn_threshold``)
@@ -43,6 +44,8 @@ DEFAULT_GRID: Dict[str, Tuple[float, ...]] = {
     "gamma": (0.5, 0.7, 0.9),
     "change_threshold": (0.05, 0.2, 0.5),
 }
+#: change thresholds when the model's change score is its calibrated probability (change_score: probability)
+PROBABILITY_CHANGE_GRID = (0.3, 0.5, 0.7, 0.9)
 #: (lowest, highest) allowed value per axis; the change distance of unit-length features is in [0, 4]
 BOUNDS = {"score_threshold": (0.0, 1.0), "class_agnostic_nms": (0.0, 1.0), "gamma": (0.0, 1.0),
           "change_threshold": (0.0, 4.0)}
@@ -129,8 +132,9 @@ def _with_change_threshold(model, rd, threshold: float):
     ``distance > threshold`` on the same float32 distances, statuses by the model's ``_changes``;
     the masks are left as inferred, they are not scored here)."""
     d = torch.as_tensor(rd.distances)
+    score = d if rd.change_scores is None else torch.as_tensor(rd.change_scores)
     changes = model._changes(rd.keyframe, rd.live, torch.as_tensor(rd.matches),
-                             torch.as_tensor(rd.match_confidence), d, d > threshold)
+                             torch.as_tensor(rd.match_confidence), d, score > threshold, score)
     return dataclasses.replace(rd, changes=changes)
 
 
@@ -141,6 +145,7 @@ def pair_meters(model, s, rec, settings: Sequence[Setting], match_key: str,
     F, H = _F(s), _H(s, model.cfg)
     kinds = gt_change_kinds(s, rec)
     raw = [_detect(model, img, det_threshold) for img in (s.image0, s.image1)]
+    images = [image_to_tensor(img) for img in (s.image0, s.image1)] if model.cfg.change_pixels else [None, None]
     encoded: Dict[Tuple[int, tuple], Any] = {}
     inferred: Dict[tuple, Any] = {}
     out: Dict[Setting, ChangeMeter] = {}
@@ -151,7 +156,7 @@ def pair_meters(model, s, rec, settings: Sequence[Setting], match_key: str,
             d = _kept(det, score, nms)
             key = (v, tuple(d["index"].tolist()))
             if key not in encoded:
-                encoded[key] = model._encode(dpass, 0, d["boxes"], d["labels"], d["scores"])
+                encoded[key] = model._encode(dpass, 0, d["boxes"], d["labels"], d["scores"], image=images[v])
             keys.append(key)
         ikey = (keys[0], keys[1], gamma)
         if ikey not in inferred:
@@ -207,8 +212,10 @@ def tune(data: Path, weights: Path, grid: Optional[Dict[str, Sequence[float]]] =
         raise ValueError(f"--folds must be at least 2, got {folds}")
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be at least 1, got {limit}")
-    grid = {a: tuple(grid[a]) if grid and a in grid else DEFAULT_GRID[a] for a in AXES}
     cfg = ModelConfig.from_file(config_path_for(weights))
+    defaults = dict(DEFAULT_GRID, change_threshold=PROBABILITY_CHANGE_GRID) if cfg.change_score == "probability" \
+        else DEFAULT_GRID
+    grid = {a: tuple(grid[a]) if grid and a in grid else defaults[a] for a in AXES}
     match_key = "sinkhorn_threshold" if cfg.normalization == "sinkhorn_dustbin" else "gamma"
     current: Setting = (float(cfg.score_threshold), float(cfg.class_agnostic_nms), float(getattr(cfg, match_key)),
                         float(cfg.change_threshold))

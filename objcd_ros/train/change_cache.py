@@ -1,0 +1,171 @@
+"""RoI features of ground-truth matched pairs from a frozen detector, cached for the change head.
+
+With ``train_detector: false`` every training step of ``objcd train`` runs the whole
+backbone again for a head that only reads 7x7 RoI features of the matched objects.
+Here each image goes through the backbone once: per ground-truth object its RoI
+features O (C, 7, 7) and its pixels (3, P, P) are pooled for the exact box and for
+``jitter_variants`` jittered copies (the ``train_box_jitter`` noise of training),
+and stored in float16 safetensors chunks, with a table of the matched pairs
+(rows of both views, changed, same category, viewpoint set). ``change_head.py``
+trains the change network on it with a balanced sampler.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from collections import OrderedDict
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Tuple
+
+import numpy as np
+import torch
+
+PIXELS = 16  # side of the cached pixel RoI
+PAIR_COLUMNS = ("row0", "row1", "changed", "same_category", "set", "label0", "label1", "pair")
+
+
+@torch.no_grad()
+def image_objects(model, image: np.ndarray, boxes: np.ndarray, variants: int, sigma: float,
+                  rng: np.random.Generator) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(O, pixels) of every box, variant-major: rows ``v * N + k`` for variant v (0 = exact box)."""
+    from ..model.change_net import roi_pixels
+    from ..model.objcdnet import image_to_tensor, jitter_boxes
+
+    x = image_to_tensor(image)
+    dpass = model.detector([x], detect=False)
+    b0 = torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4)
+    Os, Ps = [], []
+    for v in range(variants):
+        b = b0 if v == 0 else jitter_boxes(b0.float(), tuple(x.shape[-2:]), sigma, rng)
+        Os.append(model.detector.roi_features(dpass, 0, b))
+        Ps.append(roi_pixels(x, b, PIXELS))
+    return torch.cat(Os), torch.cat(Ps)
+
+
+def _pairs_of(ds, limit: Optional[int]) -> List[int]:
+    n = len(ds) if limit is None else min(limit, len(ds))
+    return list(range(n))
+
+
+def build_cache(weights: Path, data: Path, out: Path, variants: int = 1, sigma: float = 0.05,
+                limit: Optional[int] = None, chunk_pairs: int = 100, seed: int = 0,
+                progress: bool = True) -> Path:
+    """Write ``out/chunk-NNNN.safetensors`` (O, pixels, pairs) for the pairs of ``data``;
+    chunks already written are kept (an interrupted build continues where it stopped)."""
+    from safetensors.torch import save_file
+    from tqdm import tqdm
+
+    from ..data.dataset import load_dataset
+    from ..model.weights import load
+
+    model = load(weights).eval()
+    ds = load_dataset(data, load_depth=False)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cache.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "variants": variants,
+                                                 "sigma": sigma, "seed": seed}, indent=1) + "\n")
+    idx = _pairs_of(ds, limit)
+    for c0 in tqdm(range(0, len(idx), chunk_pairs), desc="cache", unit="chunk", disable=not progress,
+                   file=sys.stderr):
+        path = out / f"chunk-{c0 // chunk_pairs:04d}.safetensors"
+        if path.is_file():
+            continue
+        rng = np.random.default_rng([seed, c0])
+        tensors = _chunk(model, ds, idx[c0:c0 + chunk_pairs], variants, sigma, rng)
+        tmp = path.with_suffix(".tmp")
+        save_file(tensors, str(tmp), metadata={"variants": str(variants)})
+        tmp.replace(path)
+    return out
+
+
+def _chunk(model, ds, pairs: List[int], variants: int, sigma: float, rng) -> Dict[str, torch.Tensor]:
+    """One chunk: the objects of every image the pairs use (each image once) and the pair table."""
+    images: "OrderedDict[str, Tuple[int, int]]" = OrderedDict()  # image path -> (first row, objects)
+    Os, Ps, table = [], [], []
+    rows = 0
+    for i in pairs:
+        s, rec = ds[i], ds.records[i]
+        base = []
+        for v, (img, boxes) in enumerate(((s.image0, s.boxes0), (s.image1, s.boxes1))):
+            key = rec["views"][v]["image"]
+            if key not in images:
+                O, P = image_objects(model, img, boxes, variants, sigma, rng)
+                Os.append(O.half())
+                Ps.append(P.half())
+                images[key] = (rows, len(boxes))
+                rows += O.shape[0]
+            base.append(images[key])
+        if not len(s.matches):
+            continue
+        a, b = s.matches[:, 0], s.matches[:, 1]
+        changed = np.asarray(s.changed0, bool)[a] | np.asarray(s.changed1, bool)[b]
+        for k in range(len(a)):
+            table.append((base[0][0] + a[k], base[1][0] + b[k], changed[k], s.labels0[a[k]] == s.labels1[b[k]],
+                          s.set_id or 0, s.labels0[a[k]], s.labels1[b[k]], i))
+    t = torch.as_tensor(np.asarray(table, np.int64).reshape(-1, len(PAIR_COLUMNS)))
+    # variant v of the object at row r lies at r + v * (objects of its image): store that stride
+    strides = torch.zeros(rows, dtype=torch.int64)
+    for first, n in images.values():
+        strides[first:first + n * variants] = n
+    return {"O": torch.cat(Os), "pixels": torch.cat(Ps), "pairs": t, "stride": strides}
+
+
+class ChangeCache:
+    """All chunks of a cache folder in memory: ``O`` (R, C, 7, 7), ``pixels``, and the pair table."""
+
+    def __init__(self, root: Path) -> None:
+        from safetensors.torch import load_file
+
+        files = sorted(Path(root).glob("chunk-*.safetensors"))
+        if not files:
+            raise FileNotFoundError(f"{root}: no cached chunks (run build_cache first)")
+        meta = json.loads((Path(root) / "cache.json").read_text())
+        self.variants = int(meta["variants"])
+        Os, Ps, Ts, Ss = [], [], [], []
+        off = 0
+        for f in files:
+            d = load_file(str(f))
+            t = d["pairs"].clone()
+            t[:, :2] += off
+            Os.append(d["O"])
+            Ps.append(d["pixels"])
+            Ts.append(t)
+            Ss.append(d["stride"])
+            off += d["O"].shape[0]
+        self.O, self.pixels, self.stride = torch.cat(Os), torch.cat(Ps), torch.cat(Ss)
+        self.pairs = torch.cat(Ts)
+        col = {c: k for k, c in enumerate(PAIR_COLUMNS)}
+        self.changed = self.pairs[:, col["changed"]].bool()
+        self.same_category = self.pairs[:, col["same_category"]].bool()
+        self.set_id = self.pairs[:, col["set"]]
+
+    def __len__(self) -> int:
+        return int(self.pairs.shape[0])
+
+    def batch(self, idx: torch.Tensor, variant0: Optional[torch.Tensor] = None,
+              variant1: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, ...]:
+        """(O1, O2, pixels1, pixels2, changed) of pairs ``idx`` (float32), at the given box variants."""
+        r0, r1 = self.pairs[idx, 0], self.pairs[idx, 1]
+        if variant0 is not None:
+            r0 = r0 + variant0 * self.stride[r0]
+        if variant1 is not None:
+            r1 = r1 + variant1 * self.stride[r1]
+        return (self.O[r0].float(), self.O[r1].float(), self.pixels[r0].float(), self.pixels[r1].float(),
+                self.changed[idx])
+
+
+def iterate_balanced(cache: ChangeCache, batch: int, seed: int) -> Iterator[torch.Tensor]:
+    """Endless batches of pair indices, half changed and half unchanged (drawn with replacement)."""
+    g = torch.Generator().manual_seed(seed)
+    pos = self_nonzero(cache.changed)
+    neg = self_nonzero(~cache.changed)
+    if not len(pos) or not len(neg):
+        raise ValueError("the cache needs both changed and unchanged matched pairs")
+    h = batch // 2
+    while True:
+        yield torch.cat([pos[torch.randint(len(pos), (h,), generator=g)],
+                         neg[torch.randint(len(neg), (batch - h,), generator=g)]])
+
+
+def self_nonzero(mask: torch.Tensor) -> torch.Tensor:
+    return mask.nonzero().flatten()

@@ -1,0 +1,167 @@
+"""Issue 16: the projection change head, its cached-feature training (`objcd train-change`),
+its calibrated probability, and the change-network figures of `objcd eval`."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_roc_auc_and_recall_at_precision_on_known_cases():
+    from objcd_ros.train.metrics import recall_at_precision, roc_auc
+
+    assert roc_auc([0.1, 0.2, 0.8, 0.9], [0, 0, 1, 1]) == 1.0
+    assert roc_auc([0.9, 0.8, 0.2, 0.1], [0, 0, 1, 1]) == 0.0
+    assert roc_auc([0.5, 0.5], [0, 1]) == 0.5  # ties count half
+    assert np.isnan(roc_auc([0.1, 0.2], [1, 1]))
+    # ranked: 1 1 0 1 0 -> precision 1 at recall 2/3, 0.75 at recall 1
+    r, t = recall_at_precision([0.9, 0.8, 0.7, 0.6, 0.5], [1, 1, 0, 1, 0], 0.8)
+    assert r == pytest.approx(2 / 3) and t == pytest.approx(0.8)
+    assert recall_at_precision([0.9, 0.8, 0.7, 0.6, 0.5], [1, 1, 0, 1, 0], 0.7)[0] == 1.0
+    # a threshold never splits tied scores: 0.5 is shared by a changed and an unchanged pair
+    assert recall_at_precision([0.9, 0.5, 0.5], [1, 1, 0], 0.9) == (0.5, 0.9)
+
+
+def test_projection_head_outputs_and_config_rules():
+    from objcd_ros.model import ModelConfig
+    from objcd_ros.model.change_net import ProjectionChangeNet, roi_pixels
+
+    torch.manual_seed(0)
+    head = ProjectionChangeNet(8, hidden=4, dim=16, pixels=True)
+    O1, O2 = torch.randn(5, 8, 7, 7), torch.randn(5, 8, 7, 7)
+    img = torch.rand(3, 40, 60)
+    P = roi_pixels(img, torch.tensor([[0, 0, 10, 10], [5, 5, 30, 20], [0, 0, 60, 40], [1, 2, 3, 4], [10, 10, 50, 30.]]))
+    out = head(O1, O2, P, P)
+    assert out.distance.shape == (5,) and ((out.distance >= 0) & (out.distance <= 4 + 1e-5)).all()
+    assert torch.allclose(out.probability, torch.sigmoid(head.w_d * out.distance + head.b_d))
+    assert torch.allclose(out.beta1.sum((1, 2)), torch.ones(5))
+    same = head(O1, O1, P, P)  # identical inputs: distance 0, the lowest probability the head gives
+    assert same.distance.abs().max() < 1e-5 and (same.probability <= out.probability + 1e-6).all()
+    with pytest.raises(ValueError, match="pixels"):
+        head(O1, O2)
+    assert head(O1[:0], O2[:0], P[:0], P[:0]).probability.shape == (0,)
+    with pytest.raises(ValueError, match="change_head: projection"):
+        ModelConfig(change_score="probability")
+    with pytest.raises(ValueError, match="probability"):
+        ModelConfig(change_head="projection", change_score="probability", change_threshold=1.5)
+    with pytest.raises(ValueError, match="change_head"):
+        ModelConfig(change_head="mlp")
+
+
+def test_change_loss_weighs_the_rare_changed_pairs_like_the_common_ones():
+    """With 1 changed pair among 9, the paper's L_cd (margin 0.1, mean over pairs) hardly sees it;
+    the projection head's loss averages each class apart and adds a balanced BCE."""
+    from objcd_ros.model.change_net import ProjectionChangeNet
+    from objcd_ros.model.losses import change_loss, contrastive_loss
+
+    head = ProjectionChangeNet(4, 4, 8)
+    d = torch.tensor([0.3] * 8 + [0.3], requires_grad=True)  # the changed pair as close as the others
+    unchanged = torch.tensor([1.0] * 8 + [0.0])
+    out = type("O", (), {"distance": d})()
+    assert float(contrastive_loss(d.detach(), unchanged, 0.1)) == pytest.approx(0.3 * 8 / 9)  # hinge of the changed: 0
+    loss = change_loss(head, out, unchanged, 1.0)
+    loss.backward()
+    assert d.grad[8] < 0 and d.grad[0] > 0  # pushes the changed pair out and the unchanged in
+    assert abs(float(d.grad[8])) > 4 * abs(float(d.grad[0]))
+
+
+@pytest.fixture(scope="module")
+def tiny_setup(tmp_path_factory):
+    """A small tiny-backbone model file and 8 + 4 synthetic pairs (town 1 / town 2)."""
+    from objcd_ros.data import CATEGORIES
+    from objcd_ros.model import ModelConfig, OBJCDNet
+    from objcd_ros.model.weights import save
+    from objcd_ros.train.data import prepare_dataset
+
+    root = tmp_path_factory.mktemp("change_head")
+    train = prepare_dataset({"pairs": 8, "seed": 5, "size": "256x128", "town": 1}, root / "train")
+    val = prepare_dataset({"pairs": 8, "seed": 6, "size": "256x128", "town": 2, "start": 1000}, root / "val")
+    torch.manual_seed(0)
+    cfg = ModelConfig(classes=list(CATEGORIES), min_size=128, max_size=256, tiny_channels=[8, 16, 24, 32, 48],
+                      tiny_fpn_channels=32, change_hidden=16, score_threshold=0.05)
+    w = save(OBJCDNet(cfg, load_pretrained=False).eval(), root / "base" / "default.safetensors")
+    return root, w, train, val
+
+
+def test_cache_rows_are_the_model_own_roi_features(tiny_setup):
+    from objcd_ros.data.dataset import load_dataset
+    from objcd_ros.model.weights import load
+    from objcd_ros.train.change_cache import ChangeCache, build_cache, iterate_balanced
+
+    root, w, train, _ = tiny_setup
+    out = build_cache(w, train, root / "cache", variants=2, limit=4, chunk_pairs=2, progress=False)
+    c = ChangeCache(out)
+    ds = load_dataset(train, load_depth=False)
+    m = load(w)
+    expect = sum(len(ds[i].matches) for i in range(4))
+    assert len(c) == expect and c.variants == 2
+    s = ds[3]
+    kv = m.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
+    lv = m.encode(s.image1, boxes=s.boxes1, labels=s.labels1)
+    rows = (c.pairs[:, -1] == 3).nonzero().flatten()
+    O1, O2, P1, P2, changed = c.batch(rows)
+    assert torch.allclose(O1, kv.O[s.matches[:, 0]], atol=2e-2) and torch.allclose(O2, lv.O[s.matches[:, 1]], atol=2e-2)
+    assert changed.tolist() == (s.changed0[s.matches[:, 0]] | s.changed1[s.matches[:, 1]]).tolist()
+    J1 = c.batch(rows, torch.ones(len(rows), dtype=torch.long), torch.ones(len(rows), dtype=torch.long))
+    assert not torch.allclose(J1[0], O1)  # variant 1: the jittered box of the same object
+    assert P1.shape[1:] == (3, 16, 16)
+    if c.changed.any() and (~c.changed).any():
+        b = next(iterate_balanced(c, 10, 0))
+        assert int(c.changed[b].sum()) == 5
+    # an interrupted build continues: chunks present are kept as they are
+    first = (out / "chunk-0000.safetensors").stat().st_mtime_ns
+    build_cache(w, train, out, variants=2, limit=4, chunk_pairs=2, progress=False)
+    assert (out / "chunk-0000.safetensors").stat().st_mtime_ns == first
+
+
+def test_train_change_command_writes_a_model_with_a_calibrated_change_probability(tiny_setup):
+    from objcd_ros.data.dataset import load_dataset
+    from objcd_ros.model.weights import load
+
+    root, w, train, val = tiny_setup
+    run = root / "run"
+    env = {"PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    p = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "train-change", "--weights", str(w), "--data",
+                        str(train), "--val", str(val), "--out", str(run), "--steps", "6", "--eval-every", "3",
+                        "--batch-size", "8", "--variants", "2", "--no-progress"],
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "best validation AUC" in p.stdout
+    m = load(run / "model" / "default.safetensors")
+    assert m.cfg.change_head == "projection" and m.cfg.change_score == "probability" and m.cfg.change_pixels
+    base = load(w)
+    sd, sb = m.state_dict(), base.state_dict()
+    assert all(torch.equal(sd[k], sb[k]) for k in sb if not k.startswith("change_net."))  # only the head is new
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["best"]["step"] in (3, 6) and summary["train_pairs"] > 0
+    s = load_dataset(val, load_depth=False)[0]
+    r = m.infer(m.encode(s.image1, boxes=s.boxes1), m.encode(s.image0, boxes=s.boxes0), s.F)
+    assert r.change_scores is not None and len(r.change_scores) == len(r.matches)
+    assert ((r.change_scores >= 0) & (r.change_scores <= 1)).all()
+    for c in r.changes:
+        if c.keyframe_index >= 0 and c.live_index >= 0:
+            assert (c.status.name == "CHANGED") == (c.change_score > m.cfg.change_threshold)
+
+
+def test_eval_reports_the_change_network_on_correctly_matched_gt_pairs(tiny_setup):
+    from objcd_ros.data.dataset import load_dataset
+    from objcd_ros.model.weights import load
+    from objcd_ros.train.evaluate import evaluate_method
+
+    root, w, _, val = tiny_setup
+    m = load(w)
+    m.cfg.gamma = 0.0
+    ds = load_dataset(val, load_depth=False)
+    rows = evaluate_method(m, ds, list(range(4)), progress=False, gt_only=True)
+    a = rows[-1]
+    assert a["set"] == "all" and a["cn_pairs"] > 0
+    assert a["cn_pairs"] <= sum(len(ds[i].matches) for i in range(4))
+    assert 0.0 <= a["cn_auc"] <= 1.0 or np.isnan(a["cn_auc"])
