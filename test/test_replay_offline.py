@@ -15,10 +15,9 @@ from objcd_ros.data.bag import BagConfig, write_demo_bags
 from objcd_ros.replay.offline import OUTPUT_TOPICS, ReplayOptions, replay
 
 CFG = dict(width=192, height=96, live_frames=8, keyframe_spacing=3.0, seed=4, detections=True, bad_frames=True)
-# change_threshold pinned: the floors below were measured at 0.05; the shipped model's own threshold
-# (0.5, chosen by objcd tune for its own detections) flags fewer matched pairs on ground-truth boxes
-EXTERNAL = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "gamma": 0.0,
-            "change_threshold": 0.05}
+# the model's own change threshold (since issue 16 a calibrated change probability, 0.5); the
+# distance threshold 0.05 pinned before would now flag every matched pair (p >= 0.11 at d = 0)
+EXTERNAL = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "gamma": 0.0}
 
 
 @pytest.fixture(scope="module")

@@ -130,10 +130,7 @@ def test_shipped_model_is_package_data():
 
     p = default_weights_path()
     assert p.parent == ROOT / "objcd_ros" / "models" or p.parent.name == "models"
-    if p.is_file():  # once the trained model is committed, it must load
-        from objcd_ros.model import load_default
-
-        assert p.stat().st_size <= 20e6 and load_default().cfg.method == "egmnet_dt"
+    # what the shipped model must reach (and its size) is checked in test/test_model_card.py
 
 
 def test_eval_overrides_and_bad_input(run, tmp_path, capsys):

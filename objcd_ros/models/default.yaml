@@ -31,7 +31,7 @@ feature_norm: l2
 edge_balance: true
 power_iterations: 50
 tau: 50.0
-gamma: 0.9
+gamma: 0.5
 confidence: gate
 gate_negatives: 3
 position_prior: homography
@@ -42,7 +42,13 @@ sinkhorn_iterations: 20
 sinkhorn_threshold: 0.5
 train_box_jitter: 0.05
 train_false_positives: 1.0
-change_hidden: 64
+change_hidden: 32
+change_head: projection
+change_dim: 64
+change_pixels: true
+change_score: probability
 change_threshold: 0.5
 margin: 0.1
 mask_threshold: 0.5
+training_data: synthetic street scenes (objcd synth benchmark v2, town 1, 2000 pairs,
+  seed 1)
