@@ -165,3 +165,30 @@ def test_eval_reports_the_change_network_on_correctly_matched_gt_pairs(tiny_setu
     assert a["set"] == "all" and a["cn_pairs"] > 0
     assert a["cn_pairs"] <= sum(len(ds[i].matches) for i in range(4))
     assert 0.0 <= a["cn_auc"] <= 1.0 or np.isnan(a["cn_auc"])
+
+
+def test_detect_changes_says_the_model_is_trained_on_synthetic_streets(tmp_path, capsys):
+    """Domain honesty (issue 16): a model whose training_data starts with "synthetic" says so on
+    stderr and in the JSON; one without it says nothing."""
+    import cv2
+
+    from objcd_ros.cli import main
+    from objcd_ros.data.generator import SynthConfig, generate_pair
+    from objcd_ros.model import ModelConfig, OBJCDNet, domain_note
+    from objcd_ros.model.weights import save
+
+    assert domain_note(ModelConfig()) == ""
+    assert "synthetic street scenes only" in domain_note(ModelConfig(training_data="synthetic streets"))
+    s = generate_pair(3, 7, 2, SynthConfig(width=128, height=64))
+    a, b = tmp_path / "live.png", tmp_path / "key.png"
+    cv2.imwrite(str(a), s.image1)
+    cv2.imwrite(str(b), s.image0)
+    torch.manual_seed(0)
+    for data, said in (("synthetic street scenes (test)", True), ("", False)):
+        cfg = ModelConfig(min_size=64, max_size=128, tiny_channels=[8, 16, 24, 32, 48], tiny_fpn_channels=16,
+                          change_hidden=8, training_data=data)
+        w = save(OBJCDNet(cfg, load_pretrained=False).eval(), tmp_path / f"m{int(said)}" / "m.safetensors")
+        assert main(["detect-changes", str(a), str(b), "--weights", str(w)]) == 0
+        out, err = capsys.readouterr()
+        assert ("synthetic street scenes only" in err and "objcd train" in err) == said, err
+        assert json.loads(out)["model_trained_on"] == (data or None)
