@@ -28,6 +28,10 @@ sinkhorn_threshold: 0.5      # replaces gamma with sinkhorn_dustbin
 train_box_jitter: 0.0        # training graphs: gt boxes jittered by N(0, this * box size) (ours)
 train_false_positives: 0.0   # training graphs: mean number of injected random boxes per view (ours)
 change_hidden: 64
-change_threshold: 0.05       # changed when d > 0.05
+change_head: paper           # paper (attention + distance on the RoI features) | projection (ours, issue 16: learned projection, pixels, calibrated probability)
+change_dim: 128              # projection head only: width of the learned projection
+change_pixels: false         # projection head only: also embed the objects' RoIAligned pixels
+change_score: distance       # what change_threshold compares with: distance d in [0, 4] | probability (projection head)
+change_threshold: 0.05       # changed when the change score > 0.05
 margin: 0.1                  # contrastive margin tau_m
 mask_threshold: 0.5          # of each object's max-normalised mask

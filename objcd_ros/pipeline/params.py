@@ -55,7 +55,8 @@ PARAMS: Dict[str, Param] = {
                           "empty = the model's own", choices=("",) + METHODS),
     "gamma": _p(float, MODEL_OWN, "matching confidence threshold (matched when confidence > gamma); "
                                   "-1 = the model's own", (0.0, 1.0), runtime=True, model_own=True),
-    "change_threshold": _p(float, MODEL_OWN, "change distance above which a matched pair is CHANGED; "
+    "change_threshold": _p(float, MODEL_OWN, "change score above which a matched pair is CHANGED (the "
+                                             "model's change_score: the shipped model's is a probability); "
                                              "-1 = the model's own", (0.0, 100.0), runtime=True, model_own=True),
     "epipolar_mu": _p(float, 2.0, "epipolar weight spread mu_D in box sizes; 0 = the std of D", (0.0, 1000.0),
                       runtime=True),
