@@ -67,14 +67,19 @@ def embeddings(view: Any) -> np.ndarray:
 
 
 def change_distances(model: Any, kv: Any, ki: List[int], lv: Any, li: List[int]) -> np.ndarray:
-    """The change net's distance d for keyframe objects ki[k] vs live objects li[k] (one batch)."""
+    """The change net's score for keyframe objects ki[k] vs live objects li[k] (one batch): what the
+    model's ``change_threshold`` is compared with (``cfg.change_score``: a distance, or a calibrated
+    probability for the shipped model)."""
     import torch
+
+    from ..model.objcdnet import _paired
 
     if not ki:
         return np.zeros(0)
+    pairs = torch.stack([torch.as_tensor(ki), torch.as_tensor(li)], 1)
     with torch.no_grad():
-        out = model.change_net(kv.O[torch.as_tensor(ki)], lv.O[torch.as_tensor(li)])
-    return out.distance.detach().cpu().numpy().astype(np.float64)
+        out = model.change_net(*_paired(kv, lv, pairs))
+    return out.score(model.cfg.change_score).detach().cpu().numpy().astype(np.float64)
 
 
 def keyframe_frames(path: str, values: Dict[str, Any], external: bool

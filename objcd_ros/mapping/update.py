@@ -68,6 +68,12 @@ class DriveSummary:
         return "\n".join(lines + [f"  problem: {p}" for p in self.problems])
 
 
+def _scores(ch: Any) -> Any:
+    """The pipeline's change score per matched pair (what change_threshold is compared with)."""
+    scores = getattr(ch, "change_scores", None)
+    return ch.distances if scores is None else scores
+
+
 def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
     """The map's view of one pipeline result."""
     ch = res.change
@@ -87,7 +93,7 @@ def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
                      [ch.live.name(i) for i in range(m)], ch.live.scores, seams.embeddings(live_view),
                      res.keyframe.stamp_ns, ch.keyframe.boxes, np.asarray(P, np.float64),
                      dist if kf is not None else None, float(pipe.settings.change_threshold),
-                     {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, ch.distances)})
+                     {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, _scores(ch))})
 
 
 class LandmarkCache:

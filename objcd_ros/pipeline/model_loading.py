@@ -27,11 +27,13 @@ def default_config_path() -> Path:
 
 
 def load_model(path: str = "", config: str = "", device: str = "cpu",
-               warn: Callable[[str], None] = print) -> LoadedModel:
-    """``path`` empty: ``objcd_ros.model.load_default()`` when the package ships one, else
+               warn: Callable[[str], None] = print, models_dir: Optional[str] = None) -> LoadedModel:
+    """``path`` empty: ``objcd_ros.model.load_default(models_dir)`` when the package ships one
+    (``models_dir``: another folder than the package's, e.g. an empty one in tests), else
     a model built from the default config with ``torch.manual_seed(SEED)`` (``warn`` says
     so loudly). The model is returned as its file says (a matching method or thresholds
-    of a run go to ``ChangePipeline.set_thresholds``, never into the model)."""
+    of a run go to ``ChangePipeline.set_thresholds``, never into the model). A model trained
+    on synthetic data is loaded with its domain note said through ``warn``."""
     import torch
 
     from .. import model as M
@@ -44,7 +46,7 @@ def load_model(path: str = "", config: str = "", device: str = "cpu",
         model = None
         if load_default is not None:
             try:
-                model = load_default()
+                model = load_default(models_dir)
             except FileNotFoundError:
                 model = None
         if model is not None:
@@ -56,5 +58,9 @@ def load_model(path: str = "", config: str = "", device: str = "cpu",
             loaded = LoadedModel(model, f"UNTRAINED model from {cfg_path} (seed {SEED})", False)
             warn(f"no shipped model exists yet: running an UNTRAINED model built from {cfg_path} with seed "
                  f"{SEED}; its detections and changes are meaningless (wiring only). Set model_path.")
+    note = M.domain_note(loaded.model.cfg)
+    if note:
+        loaded.source += f" (trained on {loaded.model.cfg.training_data})"
+        warn(f"model: {note}")
     loaded.model.to(device).eval()
     return loaded

@@ -64,11 +64,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nms", help="class-agnostic NMS IoUs, 0 = off (default 0,0.3,0.5)")
     p.add_argument("--gamma", help="match thresholds: gamma, or sinkhorn_threshold for dustbin models "
                                    "(default 0.5,0.7,0.9)")
-    p.add_argument("--change-threshold", help="change distance thresholds (default 0.05,0.2,0.5)")
+    p.add_argument("--change-threshold", help="change score thresholds (default 0.05,0.2,0.5 for a distance, "
+                                              "0.3,0.5,0.7,0.9 for a model whose change score is a probability)")
     p.add_argument("-o", "--out", default="tune", help="report folder (default ./tune)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_tune)
+
+    p = sub.add_parser("train-change", help="train the change head alone on a frozen model's cached RoI features",
+                       description="Pool every ground-truth object of the training and validation pairs once with "
+                                   "the frozen detector of WEIGHTS (the exact box and jittered copies), train the "
+                                   "projection change head on balanced batches of changed / unchanged matched "
+                                   "pairs, keep the step of the best validation ROC AUC, calibrate its "
+                                   "probability on validation, and write the model with the new head.")
+    p.add_argument("--weights", required=True, help="model .safetensors whose detector, attention and matcher are kept")
+    p.add_argument("--data", required=True, help="training dataset folder")
+    p.add_argument("--val", required=True, help="validation dataset folder (best step and calibration)")
+    p.add_argument("--out", required=True, help="run folder: cache/, log.jsonl, model/default.safetensors")
+    p.add_argument("--limit", type=int, help="use the first N training pairs")
+    p.add_argument("--variants", type=int, default=3, help="box variants per training object (1 = exact only)")
+    p.add_argument("--jitter", type=float, default=0.05, help="box jitter sigma, a fraction of the box size")
+    p.add_argument("--dim", type=int, default=64, help="width of the learned projection")
+    p.add_argument("--hidden", type=int, default=32, help="width of the change attention's hidden layer")
+    p.add_argument("--no-pixels", action="store_true", help="do not embed the objects' pixels")
+    p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000)")
+    p.add_argument("--batch-size", type=int, default=128, help="pairs per batch, half changed (default 128)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--margin", type=float, default=1.0, help="contrastive margin on d in [0, 4] (the paper's 0.1 "
+                                                             "is inactive at this scale)")
+    p.add_argument("--eval-every", type=int, default=250, help="validation every N steps (default 250)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+    p.set_defaults(func=_train_change)
 
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
@@ -86,7 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 #: model settings export-model --set may change: inference decisions only, never the architecture
 EXPORT_SETTINGS = ("score_threshold", "class_agnostic_nms", "detections_per_image", "gamma", "change_threshold",
-                   "mask_threshold", "sinkhorn_threshold")
+                   "mask_threshold", "sinkhorn_threshold", "training_data")
 
 
 def _key_values(items: List[str], flag: str) -> Dict[str, Any]:
@@ -129,6 +157,20 @@ def _shipped() -> Path:
     return default_weights_path()
 
 
+def _train_change(args: argparse.Namespace) -> int:
+    from .change_head import ChangeHeadConfig, run_change_training
+
+    cfg = ChangeHeadConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, margin=args.margin,
+                           eval_every=args.eval_every, seed=args.seed, threads=args.threads)
+    s = run_change_training(Path(args.weights), Path(args.data), Path(args.val), Path(args.out), cfg,
+                            dim=args.dim, hidden=args.hidden, pixels=not args.no_pixels, variants=args.variants,
+                            jitter=args.jitter, limit=args.limit, progress=not args.no_progress)
+    print(f"change head: best validation AUC {s['best']['auc']:.3f} at step {s['best']['step']} "
+          f"({s['wall_s']:.0f} s); calibrated w_d {s['calibration']['w_d']:.3f}, b_d {s['calibration']['b_d']:.3f}; "
+          f"wrote {s['model']}")
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     import torch
 
@@ -159,7 +201,9 @@ def _eval(args: argparse.Namespace) -> int:
         if r["set"] == "all":
             print(f"{r['method']}: acc gt {r['acc_gt']:.3f}, acc det {r['acc_det']:.3f}, AP50 {r['ap50']:.3f}, "
                   f"mIoU det {r['miou_det']:.3f}, change F1 {r['change_f1']:.3f}, "
-                  f"COCO-style change P/R/F1@0.5 {r['coco_p50']:.3f}/{r['coco_r50']:.3f}/{r['coco_f1_50']:.3f}")
+                  f"COCO-style change P/R/F1@0.5 {r['coco_p50']:.3f}/{r['coco_r50']:.3f}/{r['coco_f1_50']:.3f}; "
+                  f"change net on correct gt pairs: AUC {r['cn_auc']:.3f} (same category {r['cn_auc_same']:.3f}), "
+                  f"P {r['cn_p']:.3f} R {r['cn_r']:.3f}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
     return 0
 
