@@ -101,7 +101,8 @@ def test_map_bag_without_poses_is_exit_2(street, tmp_path):
     _copy_bag(street / "map", bag, {"/map/camera/image_raw", "/map/camera/camera_info", "/map/camera/detections"})
     r = _cli("build", str(bag), "-o", str(tmp_path / "x.db"), *EXT_MAP)
     assert r.returncode == 2 and "landmarks need both" in r.stderr and "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    # one error line (the model's start-up domain note, a "model:" line, may come before it)
+    assert len([ln for ln in r.stderr.strip().splitlines() if not ln.startswith("model:")]) == 1
     assert not (tmp_path / "x.db").exists()
 
 

@@ -188,7 +188,7 @@ class OBJCDNet(nn.Module):
                 t = targets[2 * k + s]
                 b, lab = self._graph_boxes(t["boxes"], t["labels"], dpass.original_sizes[2 * k + s], rng)
                 views.append(self._encode(dpass, 2 * k + s, b, lab, torch.ones(len(lab)), backbone_grad,
-                                          images[2 * k + s]))
+                                          image=images[2 * k + s]))
             F = p.get("F")
             H = p.get("H") if float(p.get("baseline", float("inf"))) <= self.cfg.homography_max_baseline else None
             out = self.matcher(views[0].graph, views[1].graph, None if F is None else torch.as_tensor(F),
