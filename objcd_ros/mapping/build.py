@@ -21,7 +21,7 @@ import numpy as np
 from . import seams
 from .config import MapConfig
 from .evidence import Landmark, Observation
-from .store import MapStore
+from .store import open_store, store_exists
 from .tracks import Detection, Track, Tracker, View
 
 
@@ -111,7 +111,7 @@ def write_survey(db: str, bag: str, fingerprint: str, views: List[Tuple[View, st
                  stats: Dict[str, Any], skipped: int = 0) -> None:
     """A new store at ``db`` with the survey (drive row, keyframes, landmarks, observations, creation
     events) in one transaction; on any error the half-made file is removed."""
-    store = MapStore(db, create=True)
+    store = open_store(db, create=True)
     ok = False
     try:
         with store.transaction() as con:
@@ -126,10 +126,10 @@ def write_survey(db: str, bag: str, fingerprint: str, views: List[Tuple[View, st
                 store.add_event(con, lid, did, None, lm.status, 0.0, (min(s), max(s)))
         ok = True
     finally:
-        store.close()
-        if not ok:  # a half-made store is no store: remove it
-            for suffix in ("", "-wal", "-shm"):
-                Path(db + suffix).unlink(missing_ok=True)
+        if ok:
+            store.close()
+        else:  # a half-made store is no store: remove it
+            store.discard()
 
 
 def check_support(lms: List[Landmark], views: List[View], cfg: MapConfig) -> int:
@@ -161,7 +161,7 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
     t0 = time.perf_counter()
     if not Path(bag).exists():
         raise FileNotFoundError(f"map bag {bag} does not exist")
-    if Path(db).exists():
+    if store_exists(db):
         raise ValueError(f"{db} exists already; give a new map store path")
     summ = BuildSummary()
     pipe = seams.open_pipeline(values, model, log)

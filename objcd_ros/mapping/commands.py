@@ -163,20 +163,20 @@ def _update(args: argparse.Namespace) -> int:
 def _survey_topic(db: str) -> str:
     import json
 
-    from .store import MapStore
+    from .store import open_store
 
-    with MapStore(db) as st:
+    with open_store(db) as st:
         r = st.con.execute("SELECT stats FROM drives WHERE kind = 'survey' LIMIT 1").fetchone()
     return json.loads(r[0]).get("map_detections_topic", "") if r else ""
 
 
 @_guard
 def _show(args: argparse.Namespace) -> int:
-    from .store import MapStore
+    from .store import open_store
 
-    with MapStore(args.db) as st:
+    with open_store(args.db) as st:
         con = st.con
-        drives = con.execute("SELECT kind, COUNT(*) FROM drives GROUP BY kind").fetchall()
+        drives = con.execute("SELECT kind, COUNT(*) FROM drives GROUP BY kind ORDER BY kind").fetchall()
         per = con.execute("SELECT status, COUNT(*), SUM(tentative) FROM landmarks GROUP BY status "
                           "ORDER BY status").fetchall()
         changes = con.execute(
@@ -195,13 +195,13 @@ def _show(args: argparse.Namespace) -> int:
 
 @_guard
 def _history(args: argparse.Namespace) -> int:
-    from .store import MapStore
+    from .store import open_store
 
     try:
         lid = int(str(args.id))
     except ValueError:
         raise ValueError(f"landmark id must be an integer, got {args.id!r}") from None
-    with MapStore(args.db) as st:
+    with open_store(args.db) as st:
         lms = st.landmarks([lid])
         if not lms:
             raise ValueError(f"{args.db}: no landmark {args.id}")

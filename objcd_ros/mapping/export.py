@@ -15,7 +15,7 @@ import csv
 import json
 from typing import IO, Any, Dict, Iterator
 
-from .store import MapStore
+from .store import open_store
 
 CSV_COLUMNS = ("id", "category", "status", "confidence", "x", "y", "z", "sigma_m", "width_m", "height_m", "origin",
                "tentative", "views", "survey_views", "same", "changed", "missed", "appeared", "observations", "drives")
@@ -23,7 +23,7 @@ CSV_COLUMNS = ("id", "category", "status", "confidence", "x", "y", "z", "sigma_m
 
 def iter_records(db_path: str) -> Iterator[Dict[str, Any]]:
     """The jsonl export records of a map store, one per landmark, by id."""
-    store = MapStore(db_path)
+    store = open_store(db_path)
     try:
         con = store.con
         obs: Dict[int, list] = {}

@@ -6,6 +6,12 @@ per bag (``transaction()``): the survey at build, each drive at update. A busy s
 is waited for (``busy_timeout``), so two updates of one store both land, one after
 the other; any error inside (a full disk included) rolls the whole bag back and the
 store is as it was. Every problem opening the file is a ``ValueError`` with one line.
+
+``open_store(spec)`` is the one way in: a path opens this SQLite store (the default, one
+file), a ``postgresql://`` URL the PostgreSQL backend (``pg_store.PgMapStore``, same
+schema and semantics; psycopg is imported only then). All SQL here is written once, in
+``?``-placeholder form that both backends run; ids of drives and landmarks are assigned
+as MAX(id) + 1 inside the (serialised) write transaction, so both backends number alike.
 """
 from __future__ import annotations
 
@@ -24,12 +30,39 @@ from .schema import TABLES, migrate
 BUSY_TIMEOUT_MS = 120_000
 
 
+def is_url(spec: str) -> bool:
+    """A PostgreSQL URL (``postgresql://...`` / ``postgres://...``) rather than a SQLite path."""
+    return str(spec).startswith(("postgresql://", "postgres://"))
+
+
+def open_store(spec: str, create: bool = False) -> "MapStore":
+    """The map store at ``spec``: a SQLite path (default) or a PostgreSQL URL."""
+    if is_url(spec):
+        from .pg_store import PgMapStore
+
+        return PgMapStore(str(spec), create=create)
+    return MapStore(str(spec), create=create)
+
+
+def store_exists(spec: str) -> bool:
+    """Whether ``spec`` already holds something (a file; a database with an objcd map)."""
+    if is_url(spec):
+        from .pg_store import map_exists
+
+        return map_exists(str(spec))
+    return Path(spec).exists()
+
+
 def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 class MapStore:
-    """One connection to a map store (not shared between threads)."""
+    """One connection to a map store (not shared between threads): SQLite here; the PostgreSQL
+    backend subclasses it and keeps every method's SQL."""
+
+    #: the errors of this backend's driver (the CLI prints them as one line)
+    errors: Tuple[type, ...] = (sqlite3.Error,)
 
     def __init__(self, path: str, create: bool = False, busy_timeout_ms: int = BUSY_TIMEOUT_MS) -> None:
         self.path = str(path)
@@ -59,6 +92,17 @@ class MapStore:
 
     def close(self) -> None:
         self.con.close()
+
+    def discard(self) -> None:
+        """Remove a store that was just created and could not be filled (``create=True`` only)."""
+        self.close()
+        for suffix in ("", "-wal", "-shm"):
+            Path(self.path + suffix).unlink(missing_ok=True)
+
+    @staticmethod
+    def next_id(con: sqlite3.Connection, table: str) -> int:
+        """The id a new row of ``table`` gets (inside the write transaction, which is serialised)."""
+        return int(con.execute(f"SELECT COALESCE(MAX(id), 0) + 1 FROM {table}").fetchone()[0])
 
     def __enter__(self) -> "MapStore":
         return self
@@ -92,12 +136,13 @@ class MapStore:
 
     def add_drive(self, con: sqlite3.Connection, kind: str, bag: str, fingerprint: str, stamps: Sequence[int],
                   frames: int, used: int, stats: dict) -> int:
-        cur = con.execute(
-            "INSERT INTO drives(kind, bag, fingerprint, first_stamp_ns, last_stamp_ns, frames, used_frames, stats,"
-            " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (kind, bag, fingerprint, min(stamps) if stamps else None, max(stamps) if stamps else None, frames, used,
+        did = self.next_id(con, "drives")
+        con.execute(
+            "INSERT INTO drives(id, kind, bag, fingerprint, first_stamp_ns, last_stamp_ns, frames, used_frames, stats,"
+            " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (did, kind, bag, fingerprint, min(stamps) if stamps else None, max(stamps) if stamps else None, frames, used,
              json.dumps(stats, sort_keys=True), utc_now()))
-        return int(cur.lastrowid)
+        return did
 
     def survey(self) -> Optional[Tuple[int, str]]:
         """(drive id, bag path) of the survey."""
@@ -122,13 +167,13 @@ class MapStore:
         X = lm.X
         emb = None if lm.emb is None else np.asarray(lm.emb, np.float32).tobytes()
         sig = None if not np.isfinite(lm.sigma_m) else float(lm.sigma_m)
-        cur = con.execute(
-            "INSERT INTO landmarks(origin, drive_id, category, x, y, z, sigma_m, width_m, height_m, tentative, views,"
+        lm.id = self.next_id(con, "landmarks")
+        con.execute(
+            "INSERT INTO landmarks(id, origin, drive_id, category, x, y, z, sigma_m, width_m, height_m, tentative, views,"
             " survey_views, embedding, status, confidence, updated_drive_id)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (lm.origin, drive_id, lm.category, *((None,) * 3 if X is None else (float(v) for v in X)), sig, float(lm.size_m[0]), float(lm.size_m[1]), int(X is None), int(lm.views), int(lm.survey_views),
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (lm.id, lm.origin, drive_id, lm.category, *((None,) * 3 if X is None else (float(v) for v in X)), sig, float(lm.size_m[0]), float(lm.size_m[1]), int(X is None), int(lm.views), int(lm.survey_views),
              emb, lm.status, float(lm.confidence), drive_id))
-        lm.id = int(cur.lastrowid)
         self.index(con, lm)
         return lm.id
 
@@ -156,20 +201,24 @@ class MapStore:
                     " last_stamp_ns, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     (landmark_id, drive_id, old, new, float(confidence), stamps[0], stamps[1], utc_now()))
 
+    def box_where(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[str, tuple]:
+        """(SQL condition on ``landmark_rtree r``, parameters): its box meets [lo, hi] (the R*Tree here)."""
+        return ("r.max_x >= ? AND r.min_x <= ? AND r.max_y >= ? AND r.min_y <= ? AND r.max_z >= ? AND r.min_z <= ?",
+                (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2])))
+
     def ids_in_box(self, lo: np.ndarray, hi: np.ndarray) -> List[int]:
-        """Ids of the positioned landmarks whose R*Tree box meets [lo, hi]."""
-        return [int(r[0]) for r in self.con.execute(
-            "SELECT id FROM landmark_rtree WHERE max_x >= ? AND min_x <= ? AND max_y >= ? AND min_y <= ?"
-            " AND max_z >= ? AND min_z <= ?", (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]),
-                                               float(lo[2]), float(hi[2])))]
+        """Ids of the positioned landmarks whose R*Tree box meets [lo, hi], by id."""
+        where, args = self.box_where(lo, hi)
+        return [int(r[0]) for r in self.con.execute(f"SELECT r.id FROM landmark_rtree r WHERE {where} ORDER BY r.id",
+                                                    args)]
 
     def positions_in_box(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ids (N,), positions (N, 3), sizes (N, 2)) of the landmarks whose R*Tree box meets [lo, hi]:
         one join, no embeddings or observations (the visible-landmark query)."""
+        where, args = self.box_where(lo, hi)
         rows = self.con.execute(
             "SELECT l.id, l.x, l.y, l.z, l.width_m, l.height_m FROM landmark_rtree r JOIN landmarks l ON l.id = r.id"
-            " WHERE r.max_x >= ? AND r.min_x <= ? AND r.max_y >= ? AND r.min_y <= ? AND r.max_z >= ? AND r.min_z <= ?",
-            (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))).fetchall()
+            f" WHERE {where} ORDER BY l.id", args).fetchall()
         a = np.array(rows, np.float64).reshape(-1, 6)
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 
@@ -202,7 +251,7 @@ class MapStore:
                 part = [lm.id for lm in out[k:k + 500]]
                 for lid, s, x1, y1, x2, y2, cat, sc in self.con.execute(
                         "SELECT landmark_id, stamp_ns, x1, y1, x2, y2, category, score FROM observations "
-                        f"WHERE source = 'map' AND landmark_id IN ({','.join('?' * len(part))})", part):
+                        f"WHERE source = 'map' AND landmark_id IN ({','.join('?' * len(part))}) ORDER BY id", part):
                     by_id[lid].observations.append(Observation("map", int(s), (x1, y1, x2, y2), cat, float(sc)))
         return out
 

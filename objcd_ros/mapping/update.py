@@ -26,7 +26,7 @@ from . import seams
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
-from .store import MapStore
+from .store import MapStore, open_store
 from .tracks import Track, View
 from .geometry import box_size, centre
 from .visibility import VISIBLE, visibility
@@ -292,7 +292,7 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
     """Fold drives into the store at ``db`` (each its own transaction)."""
     from .build import load_survey_keyframes
 
-    store = MapStore(db)
+    store = open_store(db)
     try:
         survey = store.survey()
         if survey is None:
