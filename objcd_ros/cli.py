@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "objcd_ros.replay.commands",
     "objcd_ros.train.commands",
     "objcd_ros.mapping.commands",
+    "objcd_ros.fleet.commands",
 ]
 
 

@@ -204,11 +204,12 @@ def test_error_inside_a_drive_rolls_it_back(spec):
 
 def test_same_writes_same_content_and_export_on_both_backends(tmp_path, pg_server):
     specs = [str(tmp_path / "MAP.db"), pg_server.fresh_db()]
-    new = Landmark("bench", np.array([31.0, 5.0, 0.5]), np.array([1.5, 0.5]), 0.2, np.ones(4) / 2, origin="drive",
-                   views=3, survey_views=2)
-    new.observations = [Observation("drive", 150 + j, (10.0, 20, 30, 40), "bench", 0.9, "appeared") for j in range(3)]
-    new.counts = Counts(appeared=3)
     for s in specs:
+        new = Landmark("bench", np.array([31.0, 5.0, 0.5]), np.array([1.5, 0.5]), 0.2, np.ones(4) / 2,
+                       origin="drive", views=3, survey_views=2)
+        new.observations = [Observation("drive", 150 + j, (10.0, 20, 30, 40), "bench", 0.9, "appeared")
+                            for j in range(3)]
+        new.counts = Counts(appeared=3)
         _survey(s, 20)
         for d, ids in (("drive-1", [1, 3, 5, 7]), ("drive-2", [2, 3, 5, 11])):
             store = open_store(s)
@@ -255,3 +256,33 @@ def test_postgres_foreign_newer_missing_and_unreachable_are_one_line_errors(pg_s
     with psycopg.connect(empty) as con:  # a refused open created nothing
         assert con.execute("SELECT COUNT(*) FROM information_schema.tables WHERE table_schema = 'public'"
                            ).fetchone()[0] == 0
+
+
+def test_objcd_map_build_and_update_give_the_same_export_on_both_backends(tmp_path, pg_server):
+    """The real commands (the shipped model, external ground-truth boxes) on a small street: a SQLite
+    file and a PostgreSQL URL end with the same export; the same drive again changes neither."""
+    from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+
+    street = tmp_path / "street"
+    write_demo_bags(street, BagConfig(width=384, height=192, live_frames=8, seed=5, detections=True))
+    ext_map = ["--set", "detection_source=external", "--detections-topic", "/map/camera/detections"]
+    ext_drive = ["--set", "detection_source=external", "--detections-topic", "/camera/detections"]
+    exports = []
+    for spec in (str(tmp_path / "MAP.db"), pg_server.fresh_db()):
+        r = _cli("map", "build", str(street / "map"), "-o", spec, *ext_map, "--no-progress")
+        assert r.returncode == 0, r.stderr
+        r = _cli("map", "build", str(street / "map"), "-o", spec, *ext_map, "--no-progress")
+        assert r.returncode == 1 and "exists already" in r.stderr  # a built map is never overwritten
+        r = _cli("map", "update", spec, str(street / "drive"), *ext_drive, "--no-progress")
+        assert r.returncode == 0 and "written" in r.stdout, r.stderr
+        before = _content(spec, rtree=False)
+        r = _cli("map", "update", spec, str(street / "drive"), *ext_drive, "--no-progress")
+        assert r.returncode == 0 and "already in the map" in r.stdout, r.stderr
+        assert _content(spec, rtree=False) == before
+        r = _cli("map", "export", spec, "--format", "jsonl")
+        assert r.returncode == 0, r.stderr
+        exports.append([json.loads(x) for x in r.stdout.splitlines()])
+        r = _cli("map", "show", spec)
+        assert r.returncode == 0 and "landmarks" in r.stdout, r.stderr
+    assert exports[0] == exports[1] and len(exports[0]) > 0
+    assert any(o["source"] == "drive" for rec in exports[0] for o in rec["observations"])

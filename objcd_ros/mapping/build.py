@@ -21,7 +21,7 @@ import numpy as np
 from . import seams
 from .config import MapConfig
 from .evidence import Landmark, Observation
-from .store import open_store, store_exists
+from .store import display, open_store, store_exists
 from .tracks import Detection, Track, Tracker, View
 
 
@@ -162,7 +162,7 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
     if not Path(bag).exists():
         raise FileNotFoundError(f"map bag {bag} does not exist")
     if store_exists(db):
-        raise ValueError(f"{db} exists already; give a new map store path")
+        raise ValueError(f"{display(db)} exists already; give a new map store path or database")
     summ = BuildSummary()
     pipe = seams.open_pipeline(values, model, log)
     try:

@@ -24,7 +24,8 @@ def _register_build(sub: argparse._SubParsersAction) -> None:
                        description="Detect every map keyframe, associate the detections across keyframes into "
                                    "physical landmarks by multi-view triangulation and write a new map store.")
     p.add_argument("map_bag", metavar="MAP_BAG")
-    p.add_argument("-o", "--out", required=True, metavar="MAP.db", help="the new map store (must not exist)")
+    p.add_argument("-o", "--out", required=True, metavar="MAP.db",
+                   help="the new map store (must not exist): a SQLite file, or a postgresql:// URL (docs/map.md)")
     _common(p)
     p.add_argument("--detections-topic", default="",
                    help="the map bag's Detection2DArray topic (detection_source external; or map_detections_topic)")

@@ -70,12 +70,18 @@ def embeddings(view: Any) -> np.ndarray:
 
 def change_distances(model: Any, kv: Any, ki: List[int], lv: Any, li: List[int]) -> np.ndarray:
     """The change net's distance d for keyframe objects ki[k] vs live objects li[k] (one batch)."""
+    return pair_distances(model.change_net, kv.O, ki, lv.O, li)
+
+
+def pair_distances(change_net: Any, O_kf: Any, ki: List[int], O_live: Any, li: List[int]) -> np.ndarray:
+    """``change_distances`` on RoI feature tensors (or arrays) themselves (``objcd fleet``'s writer
+    gets them from its workers): the one batch call both paths make."""
     import torch
 
     if not ki:
         return np.zeros(0)
     with torch.no_grad():
-        out = model.change_net(kv.O[torch.as_tensor(ki)], lv.O[torch.as_tensor(li)])
+        out = change_net(torch.as_tensor(O_kf)[torch.as_tensor(ki)], torch.as_tensor(O_live)[torch.as_tensor(li)])
     return out.distance.detach().cpu().numpy().astype(np.float64)
 
 

@@ -44,6 +44,15 @@ def open_store(spec: str, create: bool = False) -> "MapStore":
     return MapStore(str(spec), create=create)
 
 
+def display(spec: str) -> str:
+    """``spec`` for messages (a URL without its password)."""
+    if is_url(spec):
+        from .pg_store import redact
+
+        return redact(str(spec))
+    return str(spec)
+
+
 def store_exists(spec: str) -> bool:
     """Whether ``spec`` already holds something (a file; a database with an objcd map)."""
     if is_url(spec):

@@ -18,7 +18,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 
@@ -234,6 +234,63 @@ def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[L
         summ.outcome = "written"
 
 
+def read_drive(pipe: Any, drive: str, values: Dict[str, Any], detections_topic: str, summ: DriveSummary,
+               progress: bool = False) -> Iterator[Tuple[int, Any, Any, Any]]:
+    """(stamp_ns, frame, pipeline result, live EncodedView) of every processed frame of a drive, in bag
+    order; frames read, processed and skipped (by reason) are counted in ``summ``. Only the model: the
+    store is not read (``objcd fleet`` runs this on its workers)."""
+    count, frames = seams.drive_frames(drive, values, detections_topic, summ.problems)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(0, count), unit="frame", file=sys.stderr, desc="map update", leave=False)
+    try:
+        for ns, fr in frames:
+            summ.frames_read += 1
+            if bar is not None:
+                bar.update(1)
+            if isinstance(fr, tuple):
+                summ.skipped[fr[0].value] += 1
+                continue
+            if fr.pose is None or fr.K is None:
+                summ.skipped["no pose or camera_info"] += 1
+                continue
+            res, lv = pipe.process_live(fr)
+            if not res.ok:
+                summ.skipped[res.reason.value] += 1
+                continue
+            summ.processed += 1
+            yield ns, fr, res, lv
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def observe_frame(obs: Observer, live: LiveFrame, summ: DriveSummary) -> None:
+    """One processed frame into the drive's evidence (and its counts into ``summ``)."""
+    st = obs.step(live)
+    summ.far_frames += int(st.far)
+    summ.visible += st.visible
+    summ.associated += st.associated
+    summ.missed += st.missed
+    summ.unassociated += st.unassociated
+    summ.map_ms.append(st.ms)
+
+
+def finish_drive(store: MapStore, drive: str, fp: str, obs: Observer, cfg: MapConfig, summ: DriveSummary,
+                 stamps: List[int]) -> DriveSummary:
+    """Candidates triangulated, then the drive written in one transaction (or the store left unchanged
+    when the drive observed nothing)."""
+    new = _candidates(obs, store, cfg, summ)
+    if not obs.evidence and not new:
+        summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
+                        else "no frame could be used: the store is unchanged")
+        return summ
+    write_drive(store, drive, fp, obs, new, cfg, summ, stamps)
+    return summ
+
+
 def update_drive(store: MapStore, pipe: Any, drive: str, values: Dict[str, Any], cfg: MapConfig,
                  detections_topic: str, progress: bool = False) -> DriveSummary:
     """Read one drive through the pipeline and the observer, then write it (one transaction)."""
@@ -245,45 +302,11 @@ def update_drive(store: MapStore, pipe: Any, drive: str, values: Dict[str, Any],
         summ.outcome = "already in the map (same fingerprint): nothing changed"
         return summ
     obs = Observer(cfg, LandmarkCache(store), cfg.live_max_gap)
-    count, frames = seams.drive_frames(drive, values, detections_topic, summ.problems)
     stamps: List[int] = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max(0, count), unit="frame", file=sys.stderr, desc="map update", leave=False)
-    for ns, fr in frames:
-        summ.frames_read += 1
-        if bar is not None:
-            bar.update(1)
-        if isinstance(fr, tuple):
-            summ.skipped[fr[0].value] += 1
-            continue
-        if fr.pose is None or fr.K is None:
-            summ.skipped["no pose or camera_info"] += 1
-            continue
-        res, lv = pipe.process_live(fr)
-        if not res.ok:
-            summ.skipped[res.reason.value] += 1
-            continue
-        summ.processed += 1
+    for ns, fr, res, lv in read_drive(pipe, drive, values, detections_topic, summ, progress):
         stamps.append(ns)
-        st = obs.step(live_frame(fr, res, lv, pipe))
-        summ.far_frames += int(st.far)
-        summ.visible += st.visible
-        summ.associated += st.associated
-        summ.missed += st.missed
-        summ.unassociated += st.unassociated
-        summ.map_ms.append(st.ms)
-    if bar is not None:
-        bar.close()
-    new = _candidates(obs, store, cfg, summ)
-    if not obs.evidence and not new:
-        summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
-                        else "no frame could be used: the store is unchanged")
-        return summ
-    write_drive(store, drive, fp, obs, new, cfg, summ, stamps)
-    return summ
+        observe_frame(obs, live_frame(fr, res, lv, pipe), summ)
+    return finish_drive(store, drive, fp, obs, cfg, summ, stamps)
 
 
 def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfig, detections_topic: str = "",
