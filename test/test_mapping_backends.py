@@ -10,7 +10,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -28,6 +27,7 @@ from objcd_ros.mapping.tracks import View
 from objcd_ros.mapping.visibility import frustum_aabb
 
 from pg_server import pg_server  # noqa: F401  (the session's PostgreSQL server)
+from test_mapping_store import WRITER
 
 K = intrinsics(640, 360, 90.0)
 SIZE = (360, 640)
@@ -76,35 +76,8 @@ def _content(spec: str, rtree: bool = True) -> dict:
     return out
 
 
-# A drive written by the real update code path (update.write_drive) in a child process
-WRITER = textwrap.dedent("""
-    import sys, time
-    from objcd_ros.mapping import update as U
-    from objcd_ros.mapping.config import MapConfig
-    from objcd_ros.mapping.evidence import Counts, Observation
-    from objcd_ros.mapping.observe import Observer
-    from objcd_ros.mapping.store import open_store
-    db, fp, hold = sys.argv[1], sys.argv[2], float(sys.argv[3])
-    store = open_store(db)
-    obs = Observer(MapConfig(), lambda lo, hi: [])
-    for lid in range(1, 6):
-        obs.evidence[lid] = Counts(same=1, missed=4)
-        obs.stamps[lid] = (5, 9)
-        obs.observations[lid] = [Observation("drive", 5, (1.0, 2.0, 30.0, 40.0), "traffic_sign", 1.0, "same")]
-    if hold:
-        real = store.add_observations
-        def slow(*a, **k):
-            real(*a, **k)
-            print("in-transaction", flush=True)
-            time.sleep(hold)
-        store.add_observations = slow
-    summ = U.DriveSummary(bag=fp)
-    U.write_drive(store, "/nonexistent/" + fp, fp, obs, [], MapConfig(), summ, [5, 9])
-    print(summ.outcome, flush=True)
-""")
-
-
 def _writer(spec: str, fp: str, hold: float = 0.0) -> subprocess.Popen:
+    """A drive written by the real update code path in a child process (test_mapping_store's script)."""
     return subprocess.Popen([sys.executable, "-c", WRITER, spec, fp, str(hold)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 

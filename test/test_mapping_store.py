@@ -62,9 +62,9 @@ WRITER = textwrap.dedent("""
     from objcd_ros.mapping.config import MapConfig
     from objcd_ros.mapping.evidence import Counts, Observation
     from objcd_ros.mapping.observe import Observer
-    from objcd_ros.mapping.store import MapStore
+    from objcd_ros.mapping.store import open_store
     db, fp, hold = sys.argv[1], sys.argv[2], float(sys.argv[3])
-    store = MapStore(db)
+    store = open_store(db)
     obs = Observer(MapConfig(), lambda lo, hi: [])
     for lid in range(1, 6):
         obs.evidence[lid] = Counts(same=1, missed=4)

@@ -143,10 +143,14 @@ def run_fleet(db: str, bags: List[str], values: Dict[str, Any], cfg: Any, topic:
         if not Path(survey[1]).exists():
             raise FileNotFoundError(f"{db}: its survey bag {survey[1]} is gone")
         todo, decided = plan(store, bags)
+        for o in decided.values():
+            log(o.line())
         box: Dict[str, Any] = {}
         out: Dict[int, Outcome] = {}
         if todo:
-            parallel = workers > 1 and (ray_runner.available() or address)
+            if address and not ray_runner.available():
+                raise ValueError(f"--address {address}: Ray is not installed (pip install ray)")
+            parallel = workers > 1 and ray_runner.available()
             if workers > 1 and not parallel:
                 log("objcd fleet: Ray is not installed; reading the drives serially in-process")
             it = (_ray_readings(workers, address, values, survey[1], topic, todo, box, log) if parallel
@@ -207,16 +211,11 @@ def table(outcomes: List[Outcome]) -> str:
 
 
 def _fleet(args: argparse.Namespace) -> int:
-    from ..mapping.commands import _settings, _survey_topic, _threads
+    from ..mapping.commands import drive_settings
 
     if args.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {args.workers}")
-    values, cfg = _settings(args)
-    if values["detection_source"] == "external" and not args.detections_topic:
-        raise ValueError("detection_source is external: give the drives' detections topic (--detections-topic)")
-    if not values["map_detections_topic"] and values["detection_source"] == "external":
-        values["map_detections_topic"] = _survey_topic(args.map)
-    _threads()
+    values, cfg = drive_settings(args, args.map)
     t0 = time.perf_counter()
     out = run_fleet(args.map, expand(args.drives), values, cfg, args.detections_topic, args.workers, args.address,
                     progress=not args.no_progress)

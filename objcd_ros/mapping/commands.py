@@ -144,12 +144,7 @@ def _build(args: argparse.Namespace) -> int:
 def _update(args: argparse.Namespace) -> int:
     from .update import update_map
 
-    values, cfg = _settings(args)
-    if values["detection_source"] == "external" and not args.detections_topic:
-        raise ValueError("detection_source is external: give the drive's detections topic (--detections-topic)")
-    if not values["map_detections_topic"] and values["detection_source"] == "external":
-        values["map_detections_topic"] = _survey_topic(args.db)
-    _threads()
+    values, cfg = drive_settings(args, args.db)
     out = update_map(args.db, args.drives, values, cfg, args.detections_topic, args.map, progress=not args.no_progress)
     for s in out:
         print(s.format())
@@ -159,6 +154,18 @@ def _update(args: argparse.Namespace) -> int:
               f"({far[0].bag}: {far[0].outcome})", file=sys.stderr)
         return 1
     return 0
+
+
+def drive_settings(args: argparse.Namespace, db: str) -> Tuple[Dict[str, Any], Any]:
+    """(parameter values, MapConfig) for reading drives into the store at ``db`` (update, fleet): external
+    detections need the drive's topic; the survey's topic comes from the store; torch threads set."""
+    values, cfg = _settings(args)
+    if values["detection_source"] == "external" and not args.detections_topic:
+        raise ValueError("detection_source is external: give the drive's detections topic (--detections-topic)")
+    if not values["map_detections_topic"] and values["detection_source"] == "external":
+        values["map_detections_topic"] = _survey_topic(db)
+    _threads()
+    return values, cfg
 
 
 def _survey_topic(db: str) -> str:
