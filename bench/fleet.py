@@ -74,6 +74,14 @@ def main() -> None:
         print(f"speed-up {a.workers} workers vs serial: {t1 / tn:.2f}x (goal >= 1.6x with 2 workers); "
               f"stores equal: {same}")
         outs = [o for o in res[a.workers][1] if o.summary]
+        busy: dict = {}
+        for o in outs:
+            busy.setdefault(o.worker, []).append(o.ms_per_frame * o.summary.processed / 1000.0)
+        print("reading time per worker (drives: s): " + "; ".join(f"{w}: {len(v)} drives, {sum(v):.1f} s"
+                                                                  for w, v in sorted(busy.items())))
+        print(f"so of the {tn:.1f} s wall, {tn - max(sum(v) for v in busy.values()):.1f} s were Ray start, actor "
+              f"start (model + survey keyframes per actor), waiting and the writer; the load average was "
+              f"{__import__('os').getloadavg()[0]:.1f} on {__import__('os').cpu_count()} cores")
         rss = sorted({(o.worker, round(o.rss_mb)) for o in outs})
         print("peak memory per worker (RSS, MiB): " + ", ".join(f"{w} {m}" for w, m in rss))
         apply_s = sum(o.apply_s for o in outs) / max(1, len(outs))

@@ -80,8 +80,12 @@ def pair_distances(change_net: Any, O_kf: Any, ki: List[int], O_live: Any, li: L
 
     if not ki:
         return np.zeros(0)
+
+    def t(x: Any) -> Any:  # arrays from Ray's object store are read-only: a writable copy (same values)
+        return x if torch.is_tensor(x) else torch.from_numpy(np.require(x, requirements=["W"]))
+
     with torch.no_grad():
-        out = change_net(torch.as_tensor(O_kf)[torch.as_tensor(ki)], torch.as_tensor(O_live)[torch.as_tensor(li)])
+        out = change_net(t(O_kf)[torch.as_tensor(ki)], t(O_live)[torch.as_tensor(li)])
     return out.distance.detach().cpu().numpy().astype(np.float64)
 
 
