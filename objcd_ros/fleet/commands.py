@@ -142,6 +142,9 @@ def run_fleet(db: str, bags: List[str], values: Dict[str, Any], cfg: Any, topic:
             raise ValueError(f"{db}: the map store has no survey (build it with objcd map build)")
         if not Path(survey[1]).exists():
             raise FileNotFoundError(f"{db}: its survey bag {survey[1]} is gone")
+        from ..mapping.update import survey_values
+
+        values = survey_values(values, store)  # as objcd map update: every survey keyframe held
         todo, decided = plan(store, bags)
         for o in decided.values():
             log(o.line())

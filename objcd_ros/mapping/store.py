@@ -89,6 +89,7 @@ class MapStore:
                 raise ValueError(f"{path}: cannot switch the map store to WAL (journal mode {mode})")
             migrate(self.con, self.path)
             self.con.execute("PRAGMA synchronous = NORMAL")
+            self.con.execute("PRAGMA cache_size = -65536")  # 64 MiB of pages: R*Tree nodes stay in memory
             self._check()
         except sqlite3.DatabaseError as exc:
             raise ValueError(f"{path}: not a usable map store ({exc})") from None
@@ -193,8 +194,9 @@ class MapStore:
             return
         r = max(0.1, 0.5 * float(np.max(lm.size_m)))
         x, y, z = (float(v) for v in lm.X)
-        con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r))
+        con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r, x, y, z, float(lm.size_m[0]),
+                     float(lm.size_m[1])))
 
     def add_observations(self, con: sqlite3.Connection, landmark_id: int, drive_id: int,
                          obs: Sequence[Observation]) -> None:
@@ -226,8 +228,8 @@ class MapStore:
         one join, no embeddings or observations (the visible-landmark query)."""
         where, args = self.box_where(lo, hi)
         rows = self.con.execute(
-            "SELECT l.id, l.x, l.y, l.z, l.width_m, l.height_m FROM landmark_rtree r JOIN landmarks l ON l.id = r.id"
-            f" WHERE {where} ORDER BY l.id", args).fetchall()
+            f"SELECT r.id, r.x, r.y, r.z, r.width_m, r.height_m FROM landmark_rtree r WHERE {where} ORDER BY r.id",
+            args).fetchall()
         a = np.array(rows, np.float64).reshape(-1, 6)
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 

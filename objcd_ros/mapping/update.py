@@ -309,6 +309,11 @@ def update_drive(store: MapStore, pipe: Any, drive: str, values: Dict[str, Any],
     return finish_drive(store, drive, fp, obs, cfg, summ, stamps)
 
 
+def survey_values(values: Dict[str, Any], store: MapStore) -> Dict[str, Any]:
+    """The parameters with a keyframe capacity that holds every survey keyframe of the store."""
+    return {**values, "keyframe_capacity": max(int(values["keyframe_capacity"]), len(store.keyframes()))}
+
+
 def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfig, detections_topic: str = "",
                map_bag: Optional[str] = None, model: Any = None, progress: bool = False,
                log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> List[DriveSummary]:
@@ -332,7 +337,8 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
         if len(known) == len(drives):
             return [known[d] for d in drives]
         t0 = time.perf_counter()
-        pipe = seams.open_pipeline(values, model, log)
+        values = survey_values(values, store)
+        pipe = seams.open_pipeline(values, model, log)  # every survey keyframe held (EGMNet's nearest one)
         try:
             n = load_survey_keyframes(pipe, bag, values)
             log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
