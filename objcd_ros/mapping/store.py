@@ -225,7 +225,7 @@ class MapStore:
 
     def positions_in_box(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ids (N,), positions (N, 3), sizes (N, 2)) of the landmarks whose R*Tree box meets [lo, hi]:
-        one join, no embeddings or observations (the visible-landmark query)."""
+        the index alone (position and size are its auxiliary columns; the visible-landmark query)."""
         where, args = self.box_where(lo, hi)
         rows = self.con.execute(
             f"SELECT r.id, r.x, r.y, r.z, r.width_m, r.height_m FROM landmark_rtree r WHERE {where} ORDER BY r.id",
