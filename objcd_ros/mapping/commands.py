@@ -24,7 +24,8 @@ def _register_build(sub: argparse._SubParsersAction) -> None:
                        description="Detect every map keyframe, associate the detections across keyframes into "
                                    "physical landmarks by multi-view triangulation and write a new map store.")
     p.add_argument("map_bag", metavar="MAP_BAG", help="the survey bag: posed keyframes (image, camera_info, pose)")
-    p.add_argument("-o", "--out", required=True, metavar="MAP.db", help="the new map store (must not exist)")
+    p.add_argument("-o", "--out", required=True, metavar="MAP.db",
+                   help="the new map store (must not exist): a SQLite file, or a postgresql:// URL (docs/map.md)")
     _common(p)
     p.add_argument("--detections-topic", default="",
                    help="the map bag's Detection2DArray topic (detection_source external; or map_detections_topic)")
@@ -149,12 +150,7 @@ def _build(args: argparse.Namespace) -> int:
 def _update(args: argparse.Namespace) -> int:
     from .update import update_map
 
-    values, cfg = _settings(args)
-    if values["detection_source"] == "external" and not args.detections_topic:
-        raise ValueError("detection_source is external: give the drive's detections topic (--detections-topic)")
-    if not values["map_detections_topic"] and values["detection_source"] == "external":
-        values["map_detections_topic"] = _survey_topic(args.db)
-    _threads()
+    values, cfg = drive_settings(args, args.db)
     out = update_map(args.db, args.drives, values, cfg, args.detections_topic, args.map, progress=not args.no_progress)
     for s in out:
         print(s.format())
@@ -166,23 +162,35 @@ def _update(args: argparse.Namespace) -> int:
     return 0
 
 
+def drive_settings(args: argparse.Namespace, db: str) -> Tuple[Dict[str, Any], Any]:
+    """(parameter values, MapConfig) for reading drives into the store at ``db`` (update, fleet): external
+    detections need the drive's topic; the survey's topic comes from the store; torch threads set."""
+    values, cfg = _settings(args)
+    if values["detection_source"] == "external" and not args.detections_topic:
+        raise ValueError("detection_source is external: give the drive's detections topic (--detections-topic)")
+    if not values["map_detections_topic"] and values["detection_source"] == "external":
+        values["map_detections_topic"] = _survey_topic(db)
+    _threads()
+    return values, cfg
+
+
 def _survey_topic(db: str) -> str:
     import json
 
-    from .store import MapStore
+    from .store import open_store
 
-    with MapStore(db) as st:
+    with open_store(db) as st:
         r = st.con.execute("SELECT stats FROM drives WHERE kind = 'survey' LIMIT 1").fetchone()
     return json.loads(r[0]).get("map_detections_topic", "") if r else ""
 
 
 @_guard
 def _show(args: argparse.Namespace) -> int:
-    from .store import MapStore
+    from .store import open_store
 
-    with MapStore(args.db) as st:
+    with open_store(args.db) as st:
         con = st.con
-        drives = con.execute("SELECT kind, COUNT(*) FROM drives GROUP BY kind").fetchall()
+        drives = con.execute("SELECT kind, COUNT(*) FROM drives GROUP BY kind ORDER BY kind").fetchall()
         per = con.execute("SELECT status, COUNT(*), SUM(tentative) FROM landmarks GROUP BY status "
                           "ORDER BY status").fetchall()
         changes = con.execute(
@@ -201,13 +209,13 @@ def _show(args: argparse.Namespace) -> int:
 
 @_guard
 def _history(args: argparse.Namespace) -> int:
-    from .store import MapStore
+    from .store import open_store
 
     try:
         lid = int(str(args.id))
     except ValueError:
         raise ValueError(f"landmark id must be an integer, got {args.id!r}") from None
-    with MapStore(args.db) as st:
+    with open_store(args.db) as st:
         lms = st.landmarks([lid])
         if not lms:
             raise ValueError(f"{args.db}: no landmark {args.id}")

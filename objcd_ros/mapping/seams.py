@@ -9,6 +9,7 @@ change net on given pairs. No rclpy.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
@@ -70,16 +71,44 @@ def change_distances(model: Any, kv: Any, ki: List[int], lv: Any, li: List[int])
     """The change net's score for keyframe objects ki[k] vs live objects li[k] (one batch): what the
     model's ``change_threshold`` is compared with (``cfg.change_score``: a distance, or a calibrated
     probability for the shipped model)."""
-    import torch
+    return change_scorer(model)(view_features(kv), ki, view_features(lv), li)
 
-    from ..model.objcdnet import _paired
 
-    if not ki:
-        return np.zeros(0)
-    pairs = torch.stack([torch.as_tensor(ki), torch.as_tensor(li)], 1)
-    with torch.no_grad():
-        out = model.change_net(*_paired(kv, lv, pairs))
-    return out.score(model.cfg.change_score).detach().cpu().numpy().astype(np.float64)
+def view_features(view: Any) -> Tuple[Any, Any]:
+    """What the change head compares of an EncodedView's objects: (RoI features, pixel patches or None)."""
+    return view.O, getattr(view, "pixels", None)
+
+
+@dataclass
+class ChangeScorer:
+    """The model's change net and the score its threshold is compared with (``cfg.change_score``);
+    picklable, so ``objcd fleet``'s writer scores pairs from its workers' features the same way."""
+
+    net: Any
+    kind: str
+
+    def __call__(self, kf: Tuple[Any, Any], ki: List[int], live: Tuple[Any, Any], li: List[int]) -> np.ndarray:
+        import torch
+
+        if not ki:
+            return np.zeros(0)
+
+        def t(x: Any) -> Any:  # arrays from Ray's object store are read-only: a writable copy (same values)
+            if x is None or torch.is_tensor(x):
+                return x
+            return torch.from_numpy(np.require(x, requirements=["W"]))
+
+        i, j = torch.as_tensor(ki), torch.as_tensor(li)
+        p1, p2 = t(kf[1]), t(live[1])
+        pix = (p1[i], p2[j]) if p1 is not None and p2 is not None else (None, None)
+        with torch.no_grad():
+            out = self.net(t(kf[0])[i], t(live[0])[j], *pix)
+        return out.score(self.kind).detach().cpu().numpy().astype(np.float64)
+
+
+def change_scorer(model: Any) -> ChangeScorer:
+    """The ``ChangeScorer`` of a model."""
+    return ChangeScorer(model.change_net, str(model.cfg.change_score))
 
 
 def keyframe_frames(path: str, values: Dict[str, Any], external: bool
