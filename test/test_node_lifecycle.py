@@ -11,6 +11,7 @@ process (exit 0). Then 20 SIGTERMs (exit 0 each) and ``--help``.
 """
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import threading
@@ -342,14 +343,19 @@ def test_9_a_keyframe_flood_shares_the_worker_with_live_frames_and_its_queue_is_
 
 def test_10_every_skip_is_in_a_per_reason_summary(node_l):
     peer, proc, tmp = node_l
+    start = len(_log(tmp))
     for k in range(3):
         ns = 14_000 * 10**9 + k
         m = image_msg(ns, _live.img)
         m.step = 100  # bad_image
         peer.send(ns, m, info_msg(ns), pose_msg(ns, T_KF1), dets_msg(ns, BOXES, NAMES))
         time.sleep(0.2)
-    peer.wait(lambda: "frames skipped in the last" in _log(tmp) and "bad_image 3" in _log(tmp), 40,
-              lambda: "the skip summary: " + _log(tmp)[-2000:])
+    def summarised() -> int:  # bad_image skips in the summaries since the frames were sent (they may
+        # straddle two summary periods)
+        return sum(int(n) for n in re.findall(r"frames skipped in the last \d+ s: [^\n]*?bad_image (\d+)",
+                                              _log(tmp)[start:]))
+
+    peer.wait(lambda: summarised() >= 3, 40, lambda: "the skip summary: " + _log(tmp)[-2000:])
 
 
 def test_11_cleanup_then_configure_again_with_new_configure_time_parameters(node_l):

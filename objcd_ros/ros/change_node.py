@@ -219,7 +219,7 @@ class ChangeNode(LifecycleNode):
             warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None
             if warn:
                 log.warn(warn)
-            log.info(f"model: {self.loaded.source}; effective {self.pipeline.settings}")
+            log.info(f"model: {self.loaded.source}, method {self.pipeline.settings.method}; effective {self.pipeline.settings}")
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
         except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
