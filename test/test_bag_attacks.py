@@ -173,22 +173,23 @@ def test_rosbag2_test_bags_read_every_message_as_a_folder_and_as_a_file(name, co
 # ---------------------------------------------------------------- item 10: the node's map-bag loader
 def test_the_map_bag_loader_reads_a_truncated_bag_as_far_as_it_can(tmp_path):
     from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
+    from objcd_ros.pipeline.frame import Frame
     from objcd_ros.pipeline.map_bag import read_keyframes
 
     info = write_demo_bags(tmp_path / "demo", BagConfig(width=96, height=64, live_frames=12, seed=1,
                                                                   keyframe_spacing=1.0))
     (f,) = Path(info["map"]).glob("*.mcap")
     full = list(read_keyframes(info["map"], "/map/camera/image_raw", "/map/camera/camera_info", "/map/camera/pose"))
-    assert len(full) == info["keyframes"] >= 3 and all(e is None for _f, e in full)
+    assert len(full) == info["keyframes"] >= 3 and all(isinstance(k, Frame) for k in full)  # a Frame or a Skip each
     data = f.read_bytes()
     f.write_bytes(data[: len(data) // 2])
     problems: list = []
     half = list(read_keyframes(info["map"], "/map/camera/image_raw", "/map/camera/camera_info", "/map/camera/pose",
                                problems=problems))
-    frames = [fr for fr, e in half if fr is not None]
+    frames = [k for k in half if isinstance(k, Frame)]
     assert 0 < len(frames) < len(full) and problems and str(f) in problems[-1]
     for fr in frames:  # what was read is what was written
-        (same,) = [g for g, _ in full if g.stamp_ns == fr.stamp_ns]
+        (same,) = [g for g in full if g.stamp_ns == fr.stamp_ns]
         assert np.array_equal(same.image, fr.image) and np.allclose(same.K, fr.K)
 
 
