@@ -80,7 +80,7 @@ def test_detect_changes_debug_writes_the_node_picture(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "key.png"), render(scene, K, np.eye(4), (W, H)))
     cv2.imwrite(str(tmp_path / "live.png"), render(scene, K, pose(yaw_deg=3.0, t=(0.4, 0.0, 0.2)), (W, H)))
     w = ROOT / "objcd_ros" / "models" / "default.safetensors"
-    args = ["detect-changes", str(tmp_path / "live.png"), str(tmp_path / "key.png"), "--weights", str(w)]
+    args = ["detect-changes", str(tmp_path / "key.png"), str(tmp_path / "live.png"), "--weights", str(w)]  # KEYFRAME LIVE
     assert main(args + ["--debug", str(tmp_path / "nope" / "d.png")]) == 1
     assert "--debug" in capsys.readouterr().err
     assert main(args + ["--debug", str(tmp_path / "debug.png")]) == 0

@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="parameters, as objcd map update")
     p.add_argument("--detections-topic", default="", help="the drives' external detections (as objcd replay)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_fleet)
 
 
