@@ -32,7 +32,7 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
                        env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
-    assert "change_node (the shipped default model, detections: model)" in out, out[-3000:]
+    assert re.search(r"change_node \(the shipped default model[^\n]*, detections: model\)", out), out[-3000:]
     m = re.search(r"against the ground truth: precision (\d+) %, recall (\d+) % \((\d+) confirmed changes, "
                   r"(\d+) truly changed", out)
     assert m, out[-3000:]
