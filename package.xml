@@ -29,7 +29,8 @@
   <exec_depend>launch_ros</exec_depend>  <!-- launch/change_node.launch.py only -->
 
   <!-- Python packages with rosdep keys. The others (torch, torchvision, poselib,
-       safetensors, rosbags, lz4 and zstandard for MCAP chunks; for tests mcap, mcap-ros2-support, pygmtools) have no
+       safetensors, rosbags, lz4 and zstandard for MCAP chunks, ray for `objcd fleet`,
+       psycopg for a postgresql:// map store; for tests mcap, mcap-ros2-support, pygmtools) have no
        rosdep key and come from requirements.txt / requirements-test.txt with pip,
        see docs/setup.md "Inside a ROS 2 Jazzy colcon workspace". -->
   <exec_depend>python3-numpy</exec_depend>
