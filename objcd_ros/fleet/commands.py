@@ -98,12 +98,14 @@ def plan(store: Any, bags: List[str]) -> Tuple[List[Tuple[str, str]], Dict[str, 
     return todo, decided
 
 
-def _serial_readings(values: Dict[str, Any], survey: str, topic: str, todo: List[Tuple[str, str]],
-                     box: Dict[str, Any]) -> Iterator[Tuple[int, Any]]:
+def _serial_readings(db: str, values: Dict[str, Any], survey: str, topic: str, todo: List[Tuple[str, str]],
+                     box: Dict[str, Any], log) -> Iterator[Tuple[int, Any]]:
     from .work import DriveWorker
 
-    w = DriveWorker(values, survey, topic, threads=0)
+    w = DriveWorker(values, survey, topic, threads=0, store=db)
     box["change_net"] = w.change_net()
+    if w.survey_note():
+        log(f"objcd fleet: {w.survey_note()}")
     try:
         for i, (bag, fp) in enumerate(todo):
             try:
@@ -114,14 +116,17 @@ def _serial_readings(values: Dict[str, Any], survey: str, topic: str, todo: List
         w.close()
 
 
-def _ray_readings(workers: int, address: Optional[str], values: Dict[str, Any], survey: str, topic: str,
+def _ray_readings(db: str, workers: int, address: Optional[str], values: Dict[str, Any], survey: str, topic: str,
                   todo: List[Tuple[str, str]], box: Dict[str, Any], log) -> Iterator[Tuple[int, Any]]:
     from . import ray_runner as R
 
     log(f"objcd fleet: {R.start(workers, address)}; {workers} workers")
     try:
-        pool = R.actors(workers, values, survey, topic)
+        pool = R.actors(workers, values, survey, topic, db)
         box["change_net"] = R.change_net(pool[0])
+        note = R.survey_note(pool[0])
+        if note:
+            log(f"objcd fleet: workers: {note}")
         yield from R.readings(pool, todo)
     finally:
         R.stop()
@@ -156,8 +161,8 @@ def run_fleet(db: str, bags: List[str], values: Dict[str, Any], cfg: Any, topic:
             parallel = workers > 1 and ray_runner.available()
             if workers > 1 and not parallel:
                 log("objcd fleet: Ray is not installed; reading the drives serially in-process")
-            it = (_ray_readings(workers, address, values, survey[1], topic, todo, box, log) if parallel
-                  else _serial_readings(values, survey[1], topic, todo, box))
+            it = (_ray_readings(db, workers, address, values, survey[1], topic, todo, box, log) if parallel
+                  else _serial_readings(db, values, survey[1], topic, todo, box, log))
             out = _apply_all(store, it, todo, cfg, box, progress, apply_reading, describe_error, log)
         todo_at = {bag: i for i, (bag, _) in enumerate(todo)}
         result = []

@@ -42,14 +42,20 @@ def stop() -> None:
         ray.shutdown()
 
 
-def actors(workers: int, values: Dict[str, Any], survey_bag: str, detections_topic: str) -> List[Any]:
-    """N actors, one CPU each; restarted (and their task retried) when their process dies."""
+def actors(workers: int, values: Dict[str, Any], survey_bag: str, detections_topic: str, store: str = ""
+           ) -> List[Any]:
+    """N actors, one CPU each; restarted (and their task retried) when their process dies. Each reads
+    the survey keyframes' encodings from the map store ``store`` (a path or URL) at start-up."""
     Remote = ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)(DriveWorker)
-    return [Remote.remote(values, survey_bag, detections_topic, 1) for _ in range(workers)]
+    return [Remote.remote(values, survey_bag, detections_topic, 1, store=store) for _ in range(workers)]
 
 
 def change_net(actor: Any) -> Any:
     return ray.get(actor.change_net.remote())
+
+
+def survey_note(actor: Any) -> str:
+    return ray.get(actor.survey_note.remote())
 
 
 def readings(pool: List[Any], todo: List[Tuple[str, str]]) -> Iterator[Tuple[int, Any]]:

@@ -81,16 +81,24 @@ class DriveWorker:
     """The model and the survey keyframes, loaded once; ``observe`` turns drives into readings."""
 
     def __init__(self, values: Dict[str, Any], survey_bag: str, detections_topic: str = "",
-                 threads: int = 1, model: Any = None, log: Callable[[str], None] = lambda s: None) -> None:
+                 threads: int = 1, model: Any = None, log: Callable[[str], None] = lambda s: None,
+                 store: str = "") -> None:
         import torch
 
         from ..mapping.build import load_survey_keyframes
+        from ..mapping.encodings import SurveyEncodings, from_spec
 
         if threads > 0:
             torch.set_num_threads(threads)
         self.values, self.detections_topic = values, detections_topic
         self.pipe = seams.open_pipeline(values, model, log)
-        self.keyframes = load_survey_keyframes(self.pipe, survey_bag, values)
+        # the survey keyframes' encodings made at build, read from the store (else the model runs on them)
+        self.encodings = from_spec(store, self.pipe, log) if store else SurveyEncodings("")
+        self.keyframes = load_survey_keyframes(self.pipe, survey_bag, values, self.encodings)
+
+    def survey_note(self) -> str:
+        """Why this worker detected the survey keyframes again ("" when it read their encodings)."""
+        return self.encodings.said
 
     def change_net(self) -> Any:
         """The change scorer (the writer computes the change scores the map asks for with it)."""

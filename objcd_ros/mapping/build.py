@@ -20,6 +20,7 @@ import numpy as np
 
 from . import seams
 from .config import MapConfig
+from .encodings import SurveyEncodings, made_at_build
 from .evidence import Landmark, Observation
 from .store import display, open_store, store_exists
 from .tracks import Detection, Track, Tracker, View
@@ -59,9 +60,10 @@ def _detections(kf: Any, model: Any) -> List[Detection]:
     return [Detection(boxes[i], names[i], float(scores[i]), emb[i], i) for i in range(len(boxes))]
 
 
-def read_survey(pipe: Any, bag: str, values: Dict[str, Any], summ: Optional[BuildSummary] = None
-                ) -> List[Tuple[View, str, List[Detection]]]:
-    """(view, frame_id, detections) per usable keyframe, each added to the pipeline's keyframe store."""
+def read_survey(pipe: Any, bag: str, values: Dict[str, Any], summ: Optional[BuildSummary] = None,
+                encodings: Optional[SurveyEncodings] = None) -> List[Tuple[View, str, List[Detection]]]:
+    """(view, frame_id, detections) per usable keyframe, each added to the pipeline's keyframe store
+    (from its stored encoding where ``encodings`` has one, else by the model)."""
     summ = summ or BuildSummary()
     external = values["detection_source"] == "external"
     if external and not values["map_detections_topic"]:
@@ -75,7 +77,7 @@ def read_survey(pipe: Any, bag: str, values: Dict[str, Any], summ: Optional[Buil
         if fr.pose is None or fr.K is None:
             summ.keyframes_skipped["no pose" if fr.pose is None else "no camera_info"] += 1
             continue
-        kf = pipe.add_keyframe(fr)
+        kf = pipe.add_keyframe(fr) if encodings is None else encodings.add_keyframe(pipe, fr)
         if not kf.ok:
             summ.keyframes_skipped[kf.reason.value] += 1
             continue
@@ -89,9 +91,11 @@ def read_survey(pipe: Any, bag: str, values: Dict[str, Any], summ: Optional[Buil
     return out
 
 
-def load_survey_keyframes(pipe: Any, bag: str, values: Dict[str, Any]) -> int:
-    """Keyframes of the survey bag into the pipeline (for EGMNet at update)."""
-    return len(read_survey(pipe, bag, values))
+def load_survey_keyframes(pipe: Any, bag: str, values: Dict[str, Any],
+                          encodings: Optional[SurveyEncodings] = None) -> int:
+    """Keyframes of the survey bag into the pipeline (for EGMNet at update), from their stored
+    encodings where ``encodings`` has them."""
+    return len(read_survey(pipe, bag, values, encodings=encodings))
 
 
 def landmarks_from_tracks(tracks: List[Track]) -> List[Landmark]:
@@ -108,9 +112,10 @@ def landmarks_from_tracks(tracks: List[Track]) -> List[Landmark]:
 
 
 def write_survey(db: str, bag: str, fingerprint: str, views: List[Tuple[View, str]], lms: List[Landmark],
-                 stats: Dict[str, Any], skipped: int = 0) -> None:
+                 stats: Dict[str, Any], skipped: int = 0, encodings: Optional[SurveyEncodings] = None) -> None:
     """A new store at ``db`` with the survey (drive row, keyframes, landmarks, observations, creation
-    events) in one transaction; on any error the half-made file is removed."""
+    events, the keyframes' encodings made by ``encodings``) in one transaction; on any error the
+    half-made file is removed."""
     store = open_store(db, create=True)
     ok = False
     try:
@@ -119,6 +124,8 @@ def write_survey(db: str, bag: str, fingerprint: str, views: List[Tuple[View, st
                                   len(views) + skipped, len(views), stats)
             for view, fid in views:
                 store.add_keyframe(con, did, view.stamp_ns, fid, view.size, view.K, view.T)
+            if encodings is not None:
+                store.add_survey_encodings(con, did, encodings.key, encodings.made)
             for lm in lms:
                 lid = store.insert_landmark(con, lm, did)
                 store.add_observations(con, lid, did, lm.observations)
@@ -166,7 +173,8 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
     summ = BuildSummary()
     pipe = seams.open_pipeline(values, model, log)
     try:
-        survey = read_survey(pipe, bag, values, summ)
+        made = made_at_build(pipe)
+        survey = read_survey(pipe, bag, values, summ, made)
     finally:
         pipe.close()
     tracker = Tracker(cfg)
@@ -178,7 +186,7 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
     write_survey(db, bag, seams.bag_fingerprint(bag), [(v, f) for v, f, _ in survey], lms,
                  {"detection_source": values["detection_source"],
                   "map_detections_topic": values["map_detections_topic"],
-                  "keyframes_skipped": dict(summ.keyframes_skipped)}, sum(summ.keyframes_skipped.values()))
+                  "keyframes_skipped": dict(summ.keyframes_skipped)}, sum(summ.keyframes_skipped.values()), made)
     summ.landmarks = len(lms)
     summ.tentative = sum(lm.tentative for lm in lms)
     summ.tentative_views.update(lm.views for lm in lms if lm.tentative)

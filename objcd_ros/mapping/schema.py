@@ -11,7 +11,7 @@ import sqlite3
 from typing import Dict, List
 
 APPLICATION_ID = 0x6F626A6D  # "objm"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 MIGRATIONS: Dict[int, List[str]] = {
     1: [
@@ -61,8 +61,16 @@ MIGRATIONS: Dict[int, List[str]] = {
             confidence REAL NOT NULL, first_stamp_ns INTEGER, last_stamp_ns INTEGER, created_utc TEXT NOT NULL)""",
         """CREATE INDEX events_landmark ON events(landmark_id)""",
     ],
+    2: [
+        # the model's encoding of each survey keyframe, made at build (``encodings``): update and fleet
+        # read it instead of detecting again; one set per model and detection settings (model_key)
+        """CREATE TABLE survey_encodings(
+            drive_id INTEGER NOT NULL REFERENCES drives(id), model_key TEXT NOT NULL, stamp_ns INTEGER NOT NULL,
+            digest TEXT NOT NULL, meta TEXT NOT NULL, data BLOB NOT NULL, PRIMARY KEY (model_key, stamp_ns))""",
+    ],
 }
-TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events")
+TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events",
+          "survey_encodings")
 
 
 def migrate(con: sqlite3.Connection, path: str) -> None:

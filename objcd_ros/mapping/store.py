@@ -20,7 +20,7 @@ import datetime as _dt
 import json
 import sqlite3
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -171,6 +171,37 @@ class MapStore:
         return [(int(s), f, (int(h), int(w)), np.array(json.loads(k)), np.array(json.loads(t)))
                 for s, f, w, h, k, t in self.con.execute(
                     "SELECT stamp_ns, frame_id, width, height, K, T_map_cam FROM keyframes ORDER BY stamp_ns")]
+
+    def add_survey_encodings(self, con: sqlite3.Connection, drive_id: int, model_key: str, rows: Sequence[Any]
+                             ) -> None:
+        """Survey keyframe encodings (``encodings.EncodingRow``) made with ``model_key``; a keyframe
+        already stored for that key is kept."""
+        con.executemany("INSERT INTO survey_encodings(drive_id, model_key, stamp_ns, digest, meta, data) "
+                        "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (model_key, stamp_ns) DO NOTHING",
+                        [(drive_id, model_key, int(r.stamp_ns), r.digest, r.meta, bytes(r.data)) for r in rows])
+
+    def survey_encodings(self, model_key: str, max_bytes: int, max_meta: int) -> Tuple[Dict[int, Any], int]:
+        """({stamp_ns: EncodingRow} of the survey encodings made with ``model_key``, how many were
+        left unread for being longer than ``max_bytes`` / ``max_meta``): sizes are asked first, so a
+        hostile store cannot make this read more."""
+        from .encodings import EncodingRow
+
+        sizes = self.con.execute("SELECT stamp_ns, length(data), length(meta) FROM survey_encodings "
+                                 "WHERE model_key = ? ORDER BY stamp_ns", (model_key,)).fetchall()
+        out, big = {}, 0
+        for stamp, n, m in sizes:
+            if int(n or 0) > max_bytes or int(m or 0) > max_meta:
+                big += 1
+                continue
+            r = self.con.execute("SELECT digest, meta, data FROM survey_encodings WHERE model_key = ? AND "
+                                 "stamp_ns = ?", (model_key, int(stamp))).fetchone()
+            if r is not None and isinstance(r[1], str) and isinstance(r[2], (bytes, memoryview)):
+                out[int(stamp)] = EncodingRow(int(stamp), str(r[0]), r[1], bytes(r[2]))
+        return out, big
+
+    def survey_encoding_keys(self) -> int:
+        """How many models / settings the store holds survey encodings for."""
+        return int(self.con.execute("SELECT COUNT(DISTINCT model_key) FROM survey_encodings").fetchone()[0])
 
     # ------------------------------------------------------------------ landmarks
     def insert_landmark(self, con: sqlite3.Connection, lm: Landmark, drive_id: int) -> int:

@@ -24,6 +24,7 @@ import numpy as np
 
 from . import seams
 from .config import MapConfig
+from .encodings import from_store
 from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
 from .store import MapStore, open_store
@@ -346,8 +347,10 @@ def update_map(db: str, drives: List[str], values: Dict[str, Any], cfg: MapConfi
         values = survey_values(values, store)
         pipe = seams.open_pipeline(values, model, log)  # every survey keyframe held (EGMNet's nearest one)
         try:
-            n = load_survey_keyframes(pipe, bag, values)
-            log(f"{n} survey keyframes from {bag} in {time.perf_counter() - t0:.1f} s")
+            enc = from_store(store, pipe, log)
+            n = load_survey_keyframes(pipe, bag, values, enc)
+            log(f"{n} survey keyframes from {bag} ({enc.hits} from their stored encodings) in "
+                f"{time.perf_counter() - t0:.1f} s")
             return [known.get(d) or update_drive(store, pipe, d, values, cfg, detections_topic, progress)
                     for d in drives]
         finally:

@@ -29,6 +29,9 @@ from .skip import Skip, SkipReason
 from .visibility import rays_visible
 
 DETECTION_SOURCES = ("model", "external")
+#: the settings a keyframe's encoding depends on (besides the model and the frame): changing one
+#: re-encodes the keyframes; ``ChangePipeline.encoding_settings`` gives them with the detection source
+ENCODING_SETTINGS = ("score_threshold", "max_objects", "method")
 
 
 @dataclass
@@ -155,8 +158,7 @@ class ChangePipeline:
             raise ValueError(f"visibility limits need 0 < near < far, got {near}, {far}")
         with self._lock:
             settings = dataclasses.replace(self.settings, **new)  # validated
-            detection = ("score_threshold", "max_objects", "method")
-            if any(getattr(settings, k) != getattr(self.settings, k) for k in detection):
+            if any(getattr(settings, k) != getattr(self.settings, k) for k in ENCODING_SETTINGS):
                 self._version += 1
             self.settings = settings
             if assoc_max_distance_m is not None:
@@ -216,6 +218,32 @@ class ChangePipeline:
             skip = self._ensure_encoded(kf)
             if skip is not None:
                 return skip
+            self.store.add(kf)
+            return kf
+
+    def encoding_settings(self) -> Dict[str, Any]:
+        """What a keyframe's encoding depends on besides the model and the frame: the detection source,
+        the class map of external detections and the detection settings (``ENCODING_SETTINGS``)."""
+        cm = self.config.class_map
+        with self._lock:
+            own = {k: getattr(self.settings, k) for k in ENCODING_SETTINGS}
+        return {"detection_source": self.config.detection_source, **own,
+                "class_map": None if cm is None else [sorted(cm.mapping.items()), cm.unmapped]}
+
+    def add_encoded_keyframe(self, frame: Frame, encoded: Any, class_names: Optional[List[str]] = None,
+                             keyframe_id: Optional[str] = None, digest: Optional[str] = None
+                             ) -> Union[Keyframe, Skip]:
+        """Store a map keyframe with an encoding made earlier by this model with the same
+        ``encoding_settings`` (the caller's guarantee: e.g. read back from a map store) instead of
+        running the model; as ``add_keyframe`` otherwise (a later change of the detection settings
+        re-encodes it)."""
+        with self._lock:
+            big = self._too_large(frame)
+            if big is not None:
+                return big
+            kf = Keyframe(keyframe_id or keyframe_id_for(frame), frame, digest=digest or content_digest(frame))
+            kf.encoded, kf.class_names, kf.encoded_version = encoded, class_names, self._version
+            kf.object_ids = [f"{kf.keyframe_id}/{i}" for i in range(int(encoded.boxes.shape[0]))]
             self.store.add(kf)
             return kf
 
@@ -389,5 +417,5 @@ def _remove_from_mask(result: Any, kf: Keyframe, indices: List[int], thr: float)
     result.keyframe_mask[gone] = 0
 
 
-__all__ = ["ChangePipeline", "DETECTION_SOURCES", "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
+__all__ = ["ChangePipeline", "DETECTION_SOURCES", "ENCODING_SETTINGS", "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
            "PipelineConfig", "PipelineOutput", "PipelineResult"]
