@@ -38,6 +38,7 @@ TABLE_COLS = {  # content compared within and across backends (created_utc is wa
     "observations": "*",
     "evidence": "*",
     "events": "id, landmark_id, drive_id, old_status, new_status, confidence, first_stamp_ns, last_stamp_ns",
+    "survey_encodings": "drive_id, model_key, stamp_ns, digest, meta, data",
 }
 
 
