@@ -48,7 +48,7 @@ class LiveFrame:
     P: Optional[np.ndarray] = None  # (n_kf, m) EGMNet match probability
     change_distance: Optional[Callable[[List[int], List[int]], np.ndarray]] = None
     change_threshold: float = 0.05
-    known_distances: Dict[Tuple[int, int], float] = field(default_factory=dict)  # (kf i, live j): the pipeline's
+    known_scores: Dict[Tuple[int, int], float] = field(default_factory=dict)  # (kf i, live j): the pipeline's score
 
 
 @dataclass
@@ -195,7 +195,7 @@ class Observer:
             for k, (_, c) in enumerate(pairs):
                 if ki[k] < 0:
                     continue
-                known = live.known_distances.get((int(ki[k]), c))
+                known = live.known_scores.get((int(ki[k]), c))
                 if known is None:
                     todo.append((k, int(ki[k]), c))
                 else:

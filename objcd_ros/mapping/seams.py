@@ -1,7 +1,8 @@
 """The one place where the map imports the rest of objcd_ros (pipeline, bag readers, replay).
 
 Everything the map needs from the detector / matcher / bag side goes through here:
-parameter loading (as ``objcd replay``), the model and ``ChangePipeline``, map
+parameter loading (as ``objcd replay``), the model and ``ChangePipeline`` (its results carry
+the live frame's encoding, ``PipelineResult.live_view``), map
 keyframes (``map_bag.read_keyframes``), drive frames paired by stamp (``map_bag.BagFrames``
 over the damage-tolerant ``BagReader``, as replay and the node), RoI embeddings and the
 change net on given pairs. No rclpy.
@@ -22,7 +23,7 @@ from ..pipeline.skip import SkipReason
 from ..pipeline.map_bag import BagFrames, read_keyframes
 from ..replay.offline import LIVE_DEFAULTS, ReplayOptions, load_values
 
-__all__ = ["LIVE_DEFAULTS", "MapPipeline", "SkipReason", "bag_fingerprint", "drive_frames", "embeddings",
+__all__ = ["LIVE_DEFAULTS", "SkipReason", "bag_fingerprint", "drive_frames", "embeddings",
            "keyframe_frames", "load_params", "open_pipeline"]
 
 
@@ -31,31 +32,12 @@ def load_params(params: Optional[str], overrides: Dict[str, Any]) -> Dict[str, A
     return load_values(ReplayOptions(drive="", out="", params=params, overrides=overrides))
 
 
-class MapPipeline(ChangePipeline):
-    """``ChangePipeline`` that also keeps the live frame's ``EncodedView`` of the last ``process``
-    (``last_live_view``): the map needs its RoI features and embeddings."""
-
-    last_live_view: Any = None
-
-    def _encode(self, frame: Frame, count_unknown: bool = True):  # type: ignore[override]
-        view, names = super()._encode(frame, count_unknown)
-        self.last_live_view = view
-        return view, names
-
-    def process_live(self, frame: Frame) -> Tuple[Any, Any]:
-        """(PipelineResult or Skip, the live EncodedView or None)."""
-        with self._lock:
-            self.last_live_view = None
-            big = self._too_large(frame)
-            res = big if big is not None else self._process(frame)
-            return res, (self.last_live_view if res.ok else None)
-
-
-def open_pipeline(values: Dict[str, Any], model: Any = None, log: Callable[[str], None] = print) -> MapPipeline:
-    """The model (the node's loading rules, or a given one) in a MapPipeline with the parameters."""
+def open_pipeline(values: Dict[str, Any], model: Any = None, log: Callable[[str], None] = print) -> ChangePipeline:
+    """The model (the node's loading rules, or a given one) in a ChangePipeline with the parameters (its
+    results carry the live view, ``PipelineResult.live_view``: the map needs its RoI features)."""
     if model is None:
         model = load_model(values["model_path"], values["model_config"], values["device"], warn=log).model
-    pipe = MapPipeline(model, P.pipeline_config(values))
+    pipe = ChangePipeline(model, P.pipeline_config(values))
     pipe.set_thresholds(**P.threshold_kwargs(values))
     return pipe
 
@@ -90,6 +72,8 @@ class ChangeScorer:
     def __call__(self, kf: Tuple[Any, Any], ki: List[int], live: Tuple[Any, Any], li: List[int]) -> np.ndarray:
         import torch
 
+        from ..model.change_net import score_pairs
+
         if not ki:
             return np.zeros(0)
 
@@ -98,12 +82,8 @@ class ChangeScorer:
                 return x
             return torch.from_numpy(np.require(x, requirements=["W"]))
 
-        i, j = torch.as_tensor(ki), torch.as_tensor(li)
-        p1, p2 = t(kf[1]), t(live[1])
-        pix = (p1[i], p2[j]) if p1 is not None and p2 is not None else (None, None)
-        with torch.no_grad():
-            out = self.net(t(kf[0])[i], t(live[0])[j], *pix)
-        return out.score(self.kind).detach().cpu().numpy().astype(np.float64)
+        out = score_pairs(self.net, self.kind, (t(kf[0]), t(kf[1])), ki, (t(live[0]), t(live[1])), li)
+        return out.detach().cpu().numpy().astype(np.float64)
 
 
 def change_scorer(model: Any) -> ChangeScorer:

@@ -263,12 +263,12 @@ def read_drive(pipe: Any, drive: str, values: Dict[str, Any], detections_topic: 
             if fr.pose is None or fr.K is None:
                 summ.skipped["no pose or camera_info"] += 1
                 continue
-            res, lv = pipe.process_live(fr)
+            res = pipe.process(fr)
             if not res.ok:
                 summ.skipped[res.reason.value] += 1
                 continue
             summ.processed += 1
-            yield ns, fr, res, lv
+            yield ns, fr, res, res.live_view
     finally:
         if bar is not None:
             bar.close()

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -138,3 +138,24 @@ def roi_pixels(image: Tensor, boxes: Tensor, size: int = 16) -> Tensor:
         return image.new_zeros((0, 3, size, size))
     return roi_align(image[None], [boxes.float()], output_size=size, spatial_scale=1.0, sampling_ratio=2,
                      aligned=True)
+
+
+def pair_inputs(first: Tuple[Tensor, Optional[Tensor]], i: Tensor, second: Tuple[Tensor, Optional[Tensor]],
+                j: Tensor) -> tuple:
+    """The change head's inputs for object pairs (object ``i[k]`` of the first view, ``j[k]`` of the
+    second): (O1, O2, pixels1, pixels2); each view is (RoI features (N, C, h, w), pixel patches or None),
+    and the pixels are None unless both views have them."""
+    (O1, P1), (O2, P2) = first, second
+    if P1 is None or P2 is None:
+        return O1[i], O2[j], None, None
+    return O1[i], O2[j], P1[i], P2[j]
+
+
+def score_pairs(net: ChangeNet, kind: str, first: Tuple[Tensor, Optional[Tensor]], i: Sequence[int],
+                second: Tuple[Tensor, Optional[Tensor]], j: Sequence[int]) -> Tensor:
+    """The change head's score (``kind``: a model's ``cfg.change_score``, what its change threshold is
+    compared with) for the pairs (``i[k]`` of the keyframe view ``first``, ``j[k]`` of the live view
+    ``second``): one batch, no gradient; views as in ``pair_inputs``."""
+    ii, jj = torch.as_tensor(list(i), dtype=torch.long), torch.as_tensor(list(j), dtype=torch.long)
+    with torch.no_grad():
+        return net(*pair_inputs(first, ii, second, jj)).score(kind)

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from .attention import ObjectAttention
-from .change_net import build_change_net, roi_pixels
+from .change_net import build_change_net, pair_inputs, roi_pixels
 from .config import ModelConfig
 from .detector import DetectorPass, ObjectDetector
 from .graphs import build_graph
@@ -361,10 +361,7 @@ def jitter_boxes(boxes: Tensor, size: Tuple[int, int], sigma: float, rng: np.ran
 
 def _paired(kv: EncodedView, lv: EncodedView, pairs: Tensor) -> tuple:
     """The change head's inputs for (keyframe, live) index pairs: (O1, O2, pixels1, pixels2)."""
-    i, j = pairs[:, 0], pairs[:, 1]
-    if kv.pixels is None or lv.pixels is None:
-        return kv.O[i], lv.O[j], None, None
-    return kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j]
+    return pair_inputs((kv.O, kv.pixels), pairs[:, 0], (lv.O, lv.pixels), pairs[:, 1])
 
 
 def _scale_grad(x: Tensor, scale: float) -> Tensor:

@@ -70,7 +70,9 @@ class KeyframeInfo:
 class PipelineResult:
     """One compared pair. ``change`` is the model's ``ChangeResult`` with statuses
     final (OUT_OF_VIEW applied) and class names of the external detector when
-    used; ``map_object_ids[i]`` is the id of keyframe detection i. F is None for NONE."""
+    used; ``map_object_ids[i]`` is the id of keyframe detection i. F is None for NONE.
+    ``live_view`` is the live frame's ``EncodedView`` (detections, RoI features, object graph):
+    what the object map compares beyond the change result."""
 
     stamp_ns: int
     frame_id: str
@@ -85,6 +87,7 @@ class PipelineResult:
     association: str
     timings_ms: Dict[str, float]
     ok: bool = True
+    live_view: Any = field(default=None, repr=False, compare=False)
 
 
 PipelineOutput = Union[PipelineResult, Skip]
@@ -338,7 +341,7 @@ class ChangePipeline:
             stamp_ns=frame.stamp_ns, frame_id=frame.frame_id, image_size=frame.size,
             keyframe=KeyframeInfo(kf.keyframe_id, kfr.stamp_ns, kfr.frame_id, kfr.size), change=result,
             map_object_ids=list(kf.object_ids), F=fchoice.F, f_source=fchoice.source, inliers=fchoice.inliers,
-            f_reason=fchoice.reason, association=how, timings_ms=timings)
+            f_reason=fchoice.reason, association=how, timings_ms=timings, live_view=live_view)
 
     def _apply_visibility(self, result: Any, kf: Keyframe, frame: Frame) -> None:
         """DISAPPEARED keyframe objects the live camera could not see become OUT_OF_VIEW
