@@ -48,6 +48,9 @@ def test_every_subcommand_and_every_option_has_help():
     (["replay", "d", "-o", "o"], "set"),
     (["export-model", "ck", "-o", "o"], "set"),
     (["eval", "--data", "d"], "override"),
+    (["map", "build", "b", "-o", "o"], "set"),
+    (["map", "update", "m", "d"], "set"),
+    (["fleet", "d", "--map", "m"], "set"),
 ])
 def test_set_takes_several_values_and_repeats(argv, dest):
     p = build_parser()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
+from ..cli_options import add_run_options
 from ..mapping.update import DriveSummary
 
 BAG_SUFFIXES = (".mcap", ".db3")
@@ -31,10 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--map", required=True, metavar="MAP", help="the map store: a SQLite file or a postgresql:// URL")
     p.add_argument("--workers", type=int, default=2, help="parallel workers (1: serial, in-process; default 2)")
     p.add_argument("--address", default=None, help="a Ray cluster (default: RAY_ADDRESS, else a local Ray)")
-    p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
-    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="parameters, as objcd map update")
+    add_run_options(p, "parameters, as objcd map update")
     p.add_argument("--detections-topic", default="", help="the drives' external detections (as objcd replay)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_fleet)
 
 

@@ -10,13 +10,12 @@ import sqlite3
 import sys
 from typing import Any, Callable, Dict, List, Tuple
 
+from ..cli_options import add_run_options
+
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
-    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="change_node parameters (e.g. detection_source=external) and map thresholds "
-                        "(e.g. track_gate=0.5, see docs/map.md)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_run_options(p, "change_node parameters (e.g. detection_source=external) and map thresholds "
+                       "(e.g. track_gate=0.5, see docs/map.md)")
 
 
 def _register_build(sub: argparse._SubParsersAction) -> None:

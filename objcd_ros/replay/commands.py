@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..cli_options import add_run_options
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the replay subcommands."""
@@ -53,9 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("drive", metavar="DRIVE_BAG", help="drive bag folder, .mcap or .db3")
     p.add_argument("--map", default=None, metavar="MAP_BAG", help="map bag (default: keyframes from DRIVE_BAG)")
     p.add_argument("-o", "--out", required=True, metavar="OUT_BAG", help="output bag folder (must not exist)")
-    p.add_argument("--params", default=None, help="change_node parameter file, e.g. config/change_node.yaml")
-    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
-                   help="parameter overrides, e.g. --set detection_source=external gamma=0.3 (or --set repeated)")
+    add_run_options(p, "parameter overrides, e.g. --set detection_source=external gamma=0.3 (or --set repeated)",
+                    metavar="NAME=VALUE", progress_help="no progress line")
     p.add_argument("--topics", action="extend", nargs="+", default=None, metavar="TOPIC",
                    help="live topics: IMAGE [CAMERA_INFO [POSE]] ('' or none to go without one; "
                         "default /camera/image_raw /camera/camera_info /camera/pose)")
@@ -69,7 +70,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="MCAP chunks / messages larger than N bytes are skipped as bad_chunk, never decompressed "
                         "(default: the max_chunk_bytes parameter, 64 MiB; docs/robustness.md)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
-    p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_replay)
 
 
