@@ -180,8 +180,8 @@ def test_rows_round_trip_and_size_cap_on_both_backends(spec, street):  # noqa: F
     from test_mapping_backends import _survey
 
     _survey(spec)
-    rows = [E.EncodingRow(10**9 * k, f"d{k}", '{"image_size": [2, 3]}', bytes((np.arange(k * 100) % 251).astype(np.uint8)))
-            for k in (1, 2, 3)]
+    rows = [E.EncodingRow(10**9 * k, f"d{k}", '{"image_size": [2, 3]}',
+                          bytes((np.arange(k * 100) % 251).astype(np.uint8))) for k in (1, 2, 3)]
     with open_store(spec) as st:
         with st.transaction() as con:
             st.add_survey_encodings(con, 1, "key", rows)

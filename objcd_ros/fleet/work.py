@@ -1,9 +1,10 @@
 """A fleet worker's job and the writer's: drives read by the model in parallel, applied in order.
 
-A worker (``DriveWorker``) loads the model and the survey keyframes once, then turns each
-drive into a ``DriveReading``: per processed frame a ``FrameRecord`` (what the map needs of
-the pipeline's result, plus the live RoI features the change net compares) and the RoI
-features of the keyframes it used. It never touches the store: what the map does with a
+A worker (``DriveWorker``) loads the model and the survey keyframes once (their encodings
+read from the store, made there by ``objcd map build``), then turns each drive into a
+``DriveReading``: per processed frame a ``FrameRecord`` (what the map needs of the pipeline's
+result, plus the live RoI features the change net compares) and the RoI features of the
+keyframes it used. It never writes to the store: what the map does with a
 frame depends on the store as left by the drives before it, so that part runs in the
 writer, in list order (``apply_reading``), with the same functions ``objcd map update``
 runs (``update.observe_frame`` / ``finish_drive``, ``seams.ChangeScorer``). That is why

@@ -102,20 +102,13 @@ def read_jsonl(path: str | Path) -> Iterator[dict[str, Any]]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such landmark file")
-    with p.open("rb") as fh:
-        for i, raw in enumerate(iter(lambda: fh.readline(MAX_LINE_BYTES + 1), b""), 1):
-            if len(raw) > MAX_LINE_BYTES:
-                raise ValueError(f"{p}:{i}: line longer than {MAX_LINE_BYTES >> 20} MB")
-            if not raw.strip():
-                continue
-            try:
-                r = json.loads(raw)
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise ValueError(f"{p}:{i}: not JSON ({getattr(exc, 'msg', exc)})") from None
-            problem = landmark_problem(r)
-            if problem:
-                raise ValueError(f"{p}:{i}: {problem}")
-            yield r
+    from ..report.jsonl import json_lines
+
+    for i, r in json_lines(p, MAX_LINE_BYTES):
+        problem = landmark_problem(r)
+        if problem:
+            raise ValueError(f"{p}:{i}: {problem}")
+        yield r
 
 
 def load_landmarks(path: str | Path) -> list[dict[str, Any]]:

@@ -172,8 +172,8 @@ class MapStore:
                 for s, f, w, h, k, t in self.con.execute(
                     "SELECT stamp_ns, frame_id, width, height, K, T_map_cam FROM keyframes ORDER BY stamp_ns")]
 
-    def add_survey_encodings(self, con: sqlite3.Connection, drive_id: int, model_key: str, rows: Sequence[Any]
-                             ) -> None:
+    def add_survey_encodings(self, con: sqlite3.Connection, drive_id: int, model_key: str,
+                             rows: Sequence[Any]) -> None:
         """Survey keyframe encodings (``encodings.EncodingRow``) made with ``model_key``; a keyframe
         already stored for that key is kept."""
         con.executemany("INSERT INTO survey_encodings(drive_id, model_key, stamp_ns, digest, meta, data) "

@@ -420,5 +420,6 @@ def _remove_from_mask(result: Any, kf: Keyframe, indices: List[int], thr: float)
     result.keyframe_mask[gone] = 0
 
 
-__all__ = ["ChangePipeline", "DETECTION_SOURCES", "ENCODING_SETTINGS", "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
+__all__ = ["ChangePipeline", "DETECTION_SOURCES", "ENCODING_SETTINGS",
+           "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
            "PipelineConfig", "PipelineOutput", "PipelineResult"]

@@ -22,6 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
+from .jsonl import json_lines
+
+MAX_RECORD_BYTES = 1 << 20  # one report line (a record is ~0.5 kB; the header holds the run's parameters)
 NON_VOTING = ("OUT_OF_VIEW", "UNKNOWN")
 CHANGE_STATUSES = ("CHANGED", "DISAPPEARED", "APPEARED")
 STATUS_NAMES = ("UNKNOWN", "UNCHANGED", "CHANGED", "APPEARED", "DISAPPEARED", "OUT_OF_VIEW")
@@ -226,19 +229,14 @@ def write_report(path: str | Path, records: list[dict[str, Any]], header: dict[s
 
 
 def read_report(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """(header, object records) of a report file (ValueError with the line number when malformed)."""
+    """(header, object records) of a report file (ValueError with the line number when malformed, a
+    line longer than ``MAX_RECORD_BYTES`` or a file larger than ``jsonl.MAX_FILE_BYTES`` included)."""
     header: dict[str, Any] = {}
     records = []
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such report")
-    for i, line in enumerate(p.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}:{i}: not JSON ({exc.msg})") from None
+    for i, r in json_lines(p, MAX_RECORD_BYTES):  # bounded: a line, the file (docs/robustness.md)
         if not isinstance(r, dict) or "record" not in r:
             raise ValueError(f"{p}:{i}: not a report record (no 'record' field)")
         if r["record"] == "header":
