@@ -1,9 +1,10 @@
 """A fleet worker's job and the writer's: drives read by the model in parallel, applied in order.
 
-A worker (``DriveWorker``) loads the model and the survey keyframes once, then turns each
-drive into a ``DriveReading``: per processed frame a ``FrameRecord`` (what the map needs of
-the pipeline's result, plus the live RoI features the change net compares) and the RoI
-features of the keyframes it used. It never touches the store: what the map does with a
+A worker (``DriveWorker``) loads the model and the survey keyframes once (their encodings
+read from the store, made there by ``objcd map build``), then turns each drive into a
+``DriveReading``: per processed frame a ``FrameRecord`` (what the map needs of the pipeline's
+result, plus the live RoI features the change net compares) and the RoI features of the
+keyframes it used. It never writes to the store: what the map does with a
 frame depends on the store as left by the drives before it, so that part runs in the
 writer, in list order (``apply_reading``), with the same functions ``objcd map update``
 runs (``update.observe_frame`` / ``finish_drive``, ``seams.ChangeScorer``). That is why
@@ -81,16 +82,24 @@ class DriveWorker:
     """The model and the survey keyframes, loaded once; ``observe`` turns drives into readings."""
 
     def __init__(self, values: Dict[str, Any], survey_bag: str, detections_topic: str = "",
-                 threads: int = 1, model: Any = None, log: Callable[[str], None] = lambda s: None) -> None:
+                 threads: int = 1, model: Any = None, log: Callable[[str], None] = lambda s: None,
+                 store: str = "") -> None:
         import torch
 
         from ..mapping.build import load_survey_keyframes
+        from ..mapping.encodings import SurveyEncodings, from_spec
 
         if threads > 0:
             torch.set_num_threads(threads)
         self.values, self.detections_topic = values, detections_topic
         self.pipe = seams.open_pipeline(values, model, log)
-        self.keyframes = load_survey_keyframes(self.pipe, survey_bag, values)
+        # the survey keyframes' encodings made at build, read from the store (else the model runs on them)
+        self.encodings = from_spec(store, self.pipe, log) if store else SurveyEncodings("")
+        self.keyframes = load_survey_keyframes(self.pipe, survey_bag, values, self.encodings)
+
+    def survey_note(self) -> str:
+        """Why this worker detected the survey keyframes again ("" when it read their encodings)."""
+        return self.encodings.said
 
     def change_net(self) -> Any:
         """The change scorer (the writer computes the change scores the map asks for with it)."""
