@@ -45,3 +45,10 @@ float32 match_confidence
 # NO_DISTANCE (-1) when the object is unmatched (APPEARED, DISAPPEARED, OUT_OF_VIEW).
 float32 NO_DISTANCE=-1.0
 float32 change_distance
+
+# The change head's probability that the pair changed, unitless in [0, 1]: the score the
+# node's change threshold is compared with for a model with a calibrated change head
+# (change_score: probability, the shipped model). NO_PROBABILITY (-1) when the object is
+# unmatched, or when the model compares the change distance instead (change_score: distance).
+float32 NO_PROBABILITY=-1.0
+float32 change_probability
