@@ -21,6 +21,12 @@ change_node:
     map_camera_info_topic: /map/camera/camera_info
     map_pose_topic: /map/camera/pose
     map_detections_topic: ""
+    map_db: ""                 # object map store (MAP.db or postgresql:// URL); empty = off
+    map_db_write: false        # append this node's evidence to map_db
+    map_db_batch_frames: 10
+    map_db_queue_batches: 4
+    map_max_landmarks: 200000
+    map_frame: ""              # empty = the live pose's frame_id
     keyframe_capacity: 200
     keyframe_memory_mb: 2048     # about 1 MiB per 640x360 keyframe + 20 kB per object
     keyframe_max_distance_m: 10.0

@@ -200,44 +200,69 @@ def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[L
             return
         did = store.add_drive(con, "drive", str(Path(drive).resolve()), fp, stamps, summ.frames_read,
                               summ.processed, stats)
-        for lm in new:  # the same new object twice (this drive, or a concurrent one meanwhile): one landmark
-            if lm.id:  # evidence for an existing landmark (a replaced object)
-                obs.evidence[lm.id] = obs.evidence.get(lm.id, Counts()).add(lm.counts)
-                obs.observations.setdefault(lm.id, []).extend(lm.observations)
-                s = [o.stamp_ns for o in lm.observations] + list(obs.stamps.get(lm.id, ()))
-                obs.stamps[lm.id] = (min(s), max(s))
-                continue
-            rad = explain_radius(lm.size_m, cfg)
-            r = np.full(3, rad)
-            twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
-                    if o.X is not None and np.linalg.norm(o.X - lm.X) <= rad]
-            if twin:
-                lid = twin[0].id
-            else:
-                lid = store.insert_landmark(con, lm, did)
-                store.add_event(con, lid, did, None, lm.status, lm.confidence, (None, None))
-            c = obs.evidence.setdefault(lid, Counts())
-            obs.evidence[lid] = c.add(lm.counts)
-            obs.observations.setdefault(lid, []).extend(lm.observations)
-            s = [o.stamp_ns for o in lm.observations]
-            obs.stamps[lid] = (min(s), max(s))
-        for lid, c in obs.evidence.items():
-            a, b = obs.stamps.get(lid, (None, None))
+        fold_new_landmarks(store, con, did, obs, new, cfg)
+        apply_evidence(store, con, did, obs, cfg, summ)
+        summ.outcome = "written"
+
+
+def fold_new_landmarks(store: MapStore, con: Any, did: int, obs: Any, new: List[Landmark], cfg: MapConfig) -> None:
+    """Inside drive ``did``'s transaction: candidate new objects into ``obs``' evidence (``evidence``,
+    ``observations``, ``stamps`` dicts by landmark id; an ``Observer`` or a live batch), inserting the
+    drive-born landmarks (the same new object twice, this drive or a concurrent one meanwhile: one)."""
+    for lm in new:
+        if lm.id:  # evidence for an existing landmark (a replaced object)
+            obs.evidence[lm.id] = obs.evidence.get(lm.id, Counts()).add(lm.counts)
+            obs.observations.setdefault(lm.id, []).extend(lm.observations)
+            s = [o.stamp_ns for o in lm.observations] + list(obs.stamps.get(lm.id, ()))
+            obs.stamps[lm.id] = (min(s), max(s))
+            continue
+        rad = explain_radius(lm.size_m, cfg)
+        r = np.full(3, rad)
+        twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
+                if o.X is not None and np.linalg.norm(o.X - lm.X) <= rad]
+        if twin:
+            lid = twin[0].id
+        else:
+            lid = store.insert_landmark(con, lm, did)
+            store.add_event(con, lid, did, None, lm.status, lm.confidence, (None, None))
+        c = obs.evidence.setdefault(lid, Counts())
+        obs.evidence[lid] = c.add(lm.counts)
+        obs.observations.setdefault(lid, []).extend(lm.observations)
+        s = [o.stamp_ns for o in lm.observations]
+        obs.stamps[lid] = (min(s), max(s))
+
+
+def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig, summ: DriveSummary) -> None:
+    """Inside drive ``did``'s transaction: ``obs``' evidence and observations per landmark added to the
+    drive's evidence rows (a row the drive already has, e.g. an earlier batch of a live drive, is summed
+    with), each touched landmark re-decided from its evidence summed over all drives, an event per
+    status change."""
+    for lid, c in obs.evidence.items():
+        a, b = obs.stamps.get(lid, (None, None))
+        old = con.execute("SELECT same, changed, missed, appeared, first_stamp_ns, last_stamp_ns FROM evidence"
+                          " WHERE landmark_id = ? AND drive_id = ?", (lid, did)).fetchone()
+        if old is None:
             con.execute("INSERT INTO evidence VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                         (lid, did, c.same, c.changed, c.missed, c.appeared, a, b))
-            store.add_observations(con, lid, did, obs.observations.get(lid, []))
-            lm = store.landmarks([lid])[0]
-            total = store.evidence_totals(con, lid)
-            status, conf = decide(lm, total, cfg)
-            con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
-                        " confidence = ?, updated_drive_id = ? WHERE id = ?",
-                        (total.same, total.changed, total.missed, total.appeared, status, conf, did, lid))
-            if status != lm.status:
-                store.add_event(con, lid, did, lm.status, status, conf, (a, b))
-                summ.events[f"{lm.status} -> {status}"] += 1
-            summ.evidence = summ.evidence.add(c)
-        summ.landmarks_touched = len(obs.evidence)
-        summ.outcome = "written"
+        else:
+            s = Counts(*(int(v) for v in old[:4])).add(c)
+            a = min((x for x in (a, old[4]) if x is not None), default=None)
+            b = max((x for x in (b, old[5]) if x is not None), default=None)
+            con.execute("UPDATE evidence SET same = ?, changed = ?, missed = ?, appeared = ?, first_stamp_ns = ?,"
+                        " last_stamp_ns = ? WHERE landmark_id = ? AND drive_id = ?",
+                        (s.same, s.changed, s.missed, s.appeared, a, b, lid, did))
+        store.add_observations(con, lid, did, obs.observations.get(lid, []))
+        lm = store.landmarks([lid])[0]
+        total = store.evidence_totals(con, lid)
+        status, conf = decide(lm, total, cfg)
+        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
+                    " confidence = ?, updated_drive_id = ? WHERE id = ?",
+                    (total.same, total.changed, total.missed, total.appeared, status, conf, did, lid))
+        if status != lm.status:
+            store.add_event(con, lid, did, lm.status, status, conf, (a, b))
+            summ.events[f"{lm.status} -> {status}"] += 1
+        summ.evidence = summ.evidence.add(c)
+    summ.landmarks_touched = len(obs.evidence)
 
 
 def read_drive(pipe: Any, drive: str, values: Dict[str, Any], detections_topic: str, summ: DriveSummary,

@@ -74,6 +74,19 @@ PARAMS: Dict[str, Param] = {
     "map_camera_info_topic": _p(str, "/map/camera/camera_info", "map bag: keyframe CameraInfo topic"),
     "map_pose_topic": _p(str, "/map/camera/pose", "map bag: keyframe PoseStamped topic (T_map_cam)"),
     "map_detections_topic": _p(str, "", "map bag: keyframe Detection2DArray topic (external detections)"),
+    # the object map (docs/node.md "The node on the map")
+    "map_db": _p(str, "", "object map store (MAP.db path or postgresql:// URL) read at configure: landmarks near the "
+                          "held keyframes, map_changes / map_markers per frame; empty = off"),
+    "map_db_write": _p(bool, False, "append this node's map evidence to map_db (one live drive per activation, "
+                                    "a writer thread, one transaction per map_db_batch_frames frames)"),
+    "map_db_batch_frames": _p(int, 10, "map_db_write: frames per store transaction (a killed node loses at most "
+                                       "the batch not yet committed)", (1, 100000)),
+    "map_db_queue_batches": _p(int, 4, "map_db_write: batches waiting for the writer; when full the evidence stays "
+                                       "in the next batch (counted in map_db_batches_deferred)", (1, 1000)),
+    "map_max_landmarks": _p(int, 200000, "map_db: landmarks loaded at configure at most (counted before they are "
+                                         "read; more is a configure error)", (1, 10_000_000)),
+    "map_frame": _p(str, "", "frame id of map_markers and map_changes positions; empty = the live pose's "
+                             "frame_id (\"map\" without one)"),
     "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first; also bounded by keyframe_memory_mb)",
                             (1, 20000)),
     "keyframe_memory_mb": _p(int, 2048, "memory the held keyframes may use, MiB (image + encoding + F features: "

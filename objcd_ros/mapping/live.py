@@ -1,0 +1,301 @@
+"""The object map in a live node: one map session per activation (no rclpy).
+
+``objcd map update`` reads a whole drive and then writes it; a live node has no end of
+the drive to wait for. ``LiveSession`` runs the same per-frame pieces as the update
+(``update.live_frame`` gives the map's view of a pipeline result, ``Observer.step``
+the visibility, association and evidence) over landmarks loaded once, near the
+keyframes the node holds (``load_near``), and after every frame says, per landmark
+with evidence from that frame, its status decided (``evidence.decide``) from the
+store's totals plus this session's evidence.
+
+The drive of a live node is one activation: ``LiveSession.drive_id``
+("live:<node>:<start UTC>:<random>") is its fingerprint in the store. With writing on,
+``take_batch`` hands the evidence of the last frames to a ``MapWriter`` (its own thread
+and store connection), which appends it in one transaction per batch to that drive
+(``update.apply_evidence``: the evidence rows of the drive are summed into, statuses
+re-decided from the sums over all drives, an event per status change). The drive row's
+``stats`` holds the last batch written (``batches``), so a batch is never applied twice.
+The final batch (``final=True``, at deactivate / shutdown) also carries the candidate
+new objects (``update._candidates``, as at the end of an updated drive). A killed node
+loses the batches not yet committed; a committed batch is whole (one transaction).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import queue
+import threading
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .config import MapConfig
+from .evidence import Counts, Landmark, Observation, decide
+from .observe import FrameStats, LiveFrame, Observer
+
+LIVE_BAG_PREFIX = "live:"
+
+
+# ------------------------------------------------------------------ landmarks held in memory
+def near_boxes(views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_m: float) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """Per keyframe pose (K unused here, T_map_cam), the cube of half side ``reach_m`` around its camera:
+    every live frame the pipeline compares with that keyframe (within keyframe_max_distance_m of it)
+    sees at most far_m, so reach_m = far_m + keyframe_max_distance_m holds every landmark it could see."""
+    return [(T[:3, 3] - reach_m, T[:3, 3] + reach_m) for _K, T in views]
+
+
+def load_near(store: Any, views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_m: float, max_landmarks: int
+              ) -> List[Landmark]:
+    """The positioned landmarks of ``store`` near the keyframe poses (``near_boxes``), with their survey
+    observations, by id; ValueError when more than ``max_landmarks`` (counted before they are read)."""
+    ids = set()
+    for lo, hi in near_boxes(views, reach_m):
+        ids.update(store.ids_in_box(lo, hi))
+    if len(ids) > max_landmarks:
+        raise ValueError(f"{len(ids)} landmarks near the keyframes, more than map_max_landmarks {max_landmarks}")
+    return store.landmarks(sorted(ids), with_survey_obs=True)
+
+
+class HeldLandmarks:
+    """The query ``Observer`` needs (landmarks whose index box meets [lo, hi], by id) over landmarks in
+    memory: the same boxes as the store's R*Tree (position +- half the larger side, at least 0.1 m)."""
+
+    def __init__(self, landmarks: Sequence[Landmark]) -> None:
+        self.landmarks = sorted((lm for lm in landmarks if lm.X is not None), key=lambda lm: lm.id)
+        X = np.array([lm.X for lm in self.landmarks], np.float64).reshape(-1, 3)
+        r = np.array([max(0.1, 0.5 * float(np.max(lm.size_m))) for lm in self.landmarks]).reshape(-1, 1)
+        self.lo, self.hi = X - r, X + r
+
+    def __len__(self) -> int:
+        return len(self.landmarks)
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray) -> List[Landmark]:
+        hit = np.all((self.hi >= lo) & (self.lo <= hi), axis=1)
+        return [self.landmarks[i] for i in np.flatnonzero(hit)]
+
+
+# ------------------------------------------------------------------ one frame's answer
+FRAME_KINDS = ("same", "changed", "missed")
+
+
+@dataclass
+class LandmarkState:
+    """One landmark after a frame that gave it evidence."""
+
+    landmark: Landmark
+    status: str
+    confidence: float
+    totals: Counts  # the store's totals at load + this session's
+    frame_kind: str  # same | changed | missed
+    live_index: int = -1  # the associated live detection (-1 for missed)
+    change_score: Optional[float] = None  # the associated pair's change score, when computed
+
+
+@dataclass
+class FrameMap:
+    """What the map session says after one live frame."""
+
+    stamp_ns: int
+    stats: FrameStats
+    held: int
+    landmarks: List[LandmarkState] = field(default_factory=list)
+
+
+@dataclass
+class Batch:
+    """Evidence of consecutive frames of a live drive (the dicts ``update.apply_evidence`` reads)."""
+
+    seq: int
+    frame_stamps: List[int]
+    evidence: Dict[int, Counts] = field(default_factory=dict)
+    observations: Dict[int, List[Observation]] = field(default_factory=dict)
+    stamps: Dict[int, Tuple[int, int]] = field(default_factory=dict)  # per landmark: first, last stamp
+    observer: Optional[Observer] = None  # the final batch: its tracker gives the candidate new objects
+    final: bool = False
+
+    @property
+    def frames(self) -> int:
+        return len(self.frame_stamps)
+
+
+def _delta(after: Counts, before: Optional[Counts]) -> Counts:
+    b = before or Counts()
+    return Counts(after.same - b.same, after.changed - b.changed, after.missed - b.missed,
+                  after.appeared - b.appeared)
+
+
+def _live_index(live: LiveFrame, box: Tuple[float, ...]) -> int:
+    hit = np.flatnonzero(np.all(np.asarray(live.boxes, np.float64) == np.asarray(box, np.float64), axis=1))
+    return int(hit[0]) if len(hit) else -1
+
+
+def new_drive_id(node: str) -> str:
+    """The fingerprint of one activation of a live node in the store."""
+    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return f"{LIVE_BAG_PREFIX}{node}:{now}:{uuid.uuid4().hex[:12]}"
+
+
+class LiveSession:
+    """The map session of one activation (one live drive). Not thread-safe: one caller at a time."""
+
+    def __init__(self, landmarks: Sequence[Landmark], cfg: MapConfig, drive_id: str) -> None:
+        self.cfg = cfg
+        self.drive_id = drive_id
+        self.held = HeldLandmarks(landmarks)
+        self.by_id = {lm.id: lm for lm in self.held.landmarks}
+        self.base = {lm.id: Counts(lm.counts.same, lm.counts.changed, lm.counts.missed, lm.counts.appeared)
+                     for lm in self.held.landmarks}
+        self.session: Dict[int, Counts] = {}  # this activation's evidence, all frames
+        self.observer = Observer(cfg, self.held, cfg.live_max_gap)
+        self.pending: List[int] = []  # stamps of the frames since the last batch
+        self.seq = 0
+        self.frames = 0
+
+    def status(self, lid: int) -> Tuple[str, float, Counts]:
+        """(status, confidence, totals) of a held landmark now."""
+        total = self.base.get(lid, Counts()).add(self.session.get(lid, Counts()))
+        status, conf = decide(self.by_id[lid], total, self.cfg)
+        return status, conf, total
+
+    def step(self, live: LiveFrame) -> FrameMap:
+        """One processed live frame (with pose and K) into the session; the landmarks it gave evidence for."""
+        obs = self.observer
+        before = {lid: Counts(c.same, c.changed, c.missed, c.appeared) for lid, c in obs.evidence.items()}
+        n_obs = {lid: len(v) for lid, v in obs.observations.items()}
+        st = obs.step(live)
+        self.frames += 1
+        self.pending.append(int(live.view.stamp_ns))
+        out = FrameMap(int(live.view.stamp_ns), st, len(self.held))
+        for lid in sorted(obs.evidence):
+            d = _delta(obs.evidence[lid], before.get(lid))
+            if not d:
+                continue
+            self.session[lid] = self.session.get(lid, Counts()).add(d)
+            kind = next(k for k in FRAME_KINDS if getattr(d, k))
+            new = obs.observations.get(lid, [])[n_obs.get(lid, 0):]
+            j, score = (-1, None) if not new else (_live_index(live, new[-1].box), new[-1].change_distance)
+            status, conf, total = self.status(lid)
+            out.landmarks.append(LandmarkState(self.by_id[lid], status, conf, total, kind, j, score))
+        return out
+
+    def take_batch(self, final: bool = False) -> Batch:
+        """The evidence since the last batch (the observer starts a new one); ``final`` ends the drive."""
+        obs = self.observer
+        self.seq += 1
+        b = Batch(self.seq, self.pending, obs.evidence, obs.observations, obs.stamps,
+                  observer=obs if final else None, final=final)
+        obs.evidence, obs.observations, obs.stamps = {}, {}, {}
+        self.pending = []
+        return b
+
+
+# ------------------------------------------------------------------ the writer
+def write_batch(store: Any, drive_id: str, batch: Batch, cfg: MapConfig, stats: Dict[str, Any]) -> str:
+    """One batch of a live drive in one transaction (the drive row made by the first); what happened.
+    A batch whose number the drive row already holds is not applied again."""
+    from .update import DriveSummary, _candidates, apply_evidence, fold_new_landmarks
+
+    summ = DriveSummary(bag=drive_id)
+    new = _candidates(batch.observer, store, cfg, summ) if batch.final and batch.observer is not None else []
+    with store.transaction() as con:
+        row = con.execute("SELECT id, stats, first_stamp_ns, last_stamp_ns, frames FROM drives"
+                          " WHERE fingerprint = ?", (drive_id,)).fetchone()
+        if row is not None and int(json.loads(row[1]).get("batches", 0)) >= batch.seq:
+            return f"batch {batch.seq} already in the store"
+        if not batch.evidence and not new and row is None:
+            return f"batch {batch.seq}: nothing observed"  # no drive row until the drive observed something
+        st = {**stats, "live": True, "batches": batch.seq, "final": batch.final,
+              "candidates": dict(summ.candidates)}
+        stamps = list(batch.frame_stamps)
+        if row is None:
+            did = store.add_drive(con, "drive", drive_id, drive_id, stamps, batch.frames, batch.frames, st)
+        else:
+            did = int(row[0])
+            lo = min([s for s in [row[2], *stamps] if s is not None], default=None)
+            hi = max([s for s in [row[3], *stamps] if s is not None], default=None)
+            frames = int(row[4]) + batch.frames
+            con.execute("UPDATE drives SET first_stamp_ns = ?, last_stamp_ns = ?, frames = ?, used_frames = ?,"
+                        " stats = ? WHERE id = ?", (lo, hi, frames, frames, json.dumps(st, sort_keys=True), did))
+        fold_new_landmarks(store, con, did, batch, new, cfg)
+        apply_evidence(store, con, did, batch, cfg, summ)
+    return (f"batch {batch.seq}: {batch.frames} frames, {summ.landmarks_touched} landmarks, "
+            f"{len([n for n in new if not n.id])} new objects, status changes {dict(summ.events) or 'none'}")
+
+
+class MapWriter:
+    """Appends batches of a live drive to a store from its own thread (its own connection). ``put`` never
+    blocks: the queue is bounded (``room()`` says whether a batch fits); ``flush`` waits for it to drain."""
+
+    def __init__(self, spec: str, drive_id: str, cfg: MapConfig, max_batches: int = 4,
+                 log: Callable[[str, str], None] = lambda level, text: None,
+                 opener: Optional[Callable[[str], Any]] = None) -> None:
+        from .store import open_store
+
+        self.spec, self.drive_id, self.cfg, self.log = spec, drive_id, cfg, log
+        self.q: "queue.Queue[Optional[Batch]]" = queue.Queue(maxsize=max(1, int(max_batches)))
+        self.written = self.failed = 0
+        self.frames_written = 0
+        self.last_error = ""
+        self._opener = opener or open_store
+        self._thread = threading.Thread(target=self._run, name="objcd-map-writer", daemon=True)
+        self._thread.start()
+
+    def room(self) -> bool:
+        return not self.q.full()
+
+    def put(self, batch: Batch) -> bool:
+        """Queue a batch; False (nothing queued) when the queue is full."""
+        try:
+            self.q.put_nowait(batch)
+            return True
+        except queue.Full:
+            return False
+
+    def _run(self) -> None:
+        store = None
+        try:
+            store = self._opener(self.spec)
+        except Exception as exc:  # the store went away since configure: every batch is counted as failed
+            self.last_error = f"cannot open the map store: {exc}"
+            self.log("error", self.last_error)
+        while True:
+            b = self.q.get()
+            try:
+                if b is None:
+                    return
+                if store is None:
+                    self.failed += 1
+                    continue
+                text = write_batch(store, self.drive_id, b, self.cfg, {"node": self.drive_id})
+                self.written += 1
+                self.frames_written += b.frames
+                self.log("info" if b.final else "debug", f"map store: {text}")
+            except Exception as exc:  # one failed batch (rolled back) does not stop the writer
+                self.failed += 1
+                self.last_error = f"batch {b.seq if b else '-'} not written: {exc}"
+                self.log("error", f"map store: {self.last_error}")
+            finally:
+                self.q.task_done()
+                if b is None and store is not None:
+                    store.close()
+
+    def flush(self, timeout_s: float = 60.0) -> bool:
+        """Wait until every queued batch is written (or failed); False on timeout."""
+        import time
+
+        end = time.monotonic() + timeout_s
+        while self.q.unfinished_tasks and time.monotonic() < end:
+            time.sleep(0.02)
+        return not self.q.unfinished_tasks
+
+    def close(self, timeout_s: float = 60.0) -> bool:
+        """Flush, then end the thread (closing its connection); False when it did not end in time."""
+        self.flush(timeout_s)
+        try:
+            self.q.put(None, timeout=timeout_s)
+        except queue.Full:
+            return False
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()

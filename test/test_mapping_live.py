@@ -1,0 +1,205 @@
+"""The live node's map session (objcd_ros.mapping.live, no rclpy) on a small synthetic street.
+
+The survey map is built by the real ``objcd map build`` code path (``build_map``) from
+``test_mapping_cli``'s street bags (external ground-truth boxes, the shipped model). The
+same drive frames then go through ``objcd map update`` (``update_map``) on one copy of the
+store and through a ``LiveSession`` (the node's per-frame session) on another: the
+evidence per landmark, the statuses, and the store written in batches by ``write_batch``
+(and by a ``MapWriter`` thread) must be those of the update.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from objcd_ros.mapping import live as L
+from objcd_ros.mapping import seams
+from objcd_ros.mapping.build import build_map, load_survey_keyframes
+from objcd_ros.mapping.config import MapConfig
+from objcd_ros.mapping.store import open_store
+from objcd_ros.mapping.update import DriveSummary, live_frame, read_drive, survey_values, update_map
+from test_mapping_cli import street  # noqa: F401 - the module's synthetic street bags (fixture)
+
+VALUES = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "threads": 1}
+DRIVE_TOPIC = "/camera/detections"
+
+
+def _values() -> dict:
+    return seams.load_params(None, dict(VALUES))
+
+
+@pytest.fixture(scope="module")
+def survey(street):  # noqa: F811
+    """(street folder, the survey store built by build_map, the update's store, parameter values)."""
+    values = _values()
+    db = street.parent / "live_survey.db"
+    build_map(str(street / "map"), str(db), values, MapConfig(), log=lambda s: None)
+    updated = street.parent / "live_updated.db"
+    shutil.copy(db, updated)
+    (summ,) = update_map(str(updated), [str(street / "drive")], values, MapConfig(), DRIVE_TOPIC, log=lambda s: None)
+    assert summ.outcome == "written", summ.format()
+    return street, db, updated, values
+
+
+@pytest.fixture(scope="module")
+def live_frames(survey):
+    """The map's LiveFrame of every processed drive frame, computed once with a pipeline like the node's."""
+    street, db, _updated, values = survey
+    store = open_store(str(db))
+    values = survey_values(values, store)
+    store.close()
+    pipe = seams.open_pipeline(values, None, lambda s: None)
+    load_survey_keyframes(pipe, str(street / "map"), values)
+    out = [live_frame(fr, res, lv, pipe)
+           for _ns, fr, res, lv in read_drive(pipe, str(street / "drive"), values, DRIVE_TOPIC, DriveSummary("d"))]
+    views = [(kf.frame.K, kf.frame.pose) for kf in pipe.store.keyframes()]
+    reach = MapConfig().far_m + float(values["keyframe_max_distance_m"])
+    yield out, views, reach
+    pipe.close()
+
+
+def _session(db: Path, views, reach) -> L.LiveSession:
+    store = open_store(str(db))
+    try:
+        lms = L.load_near(store, views, reach, 100_000)
+    finally:
+        store.close()
+    return L.LiveSession(lms, MapConfig(), L.new_drive_id("/test/change_node"))
+
+
+def _drive_rows(db: Path, kind_bag: str = "") -> dict:
+    """landmark id -> (same, changed, missed, appeared) of the one non-survey drive of the store."""
+    con = sqlite3.connect(db)
+    rows = con.execute("SELECT e.landmark_id, e.same, e.changed, e.missed, e.appeared FROM evidence e JOIN drives d"
+                       " ON d.id = e.drive_id WHERE d.kind = 'drive'").fetchall()
+    con.close()
+    return {r[0]: tuple(r[1:]) for r in rows}
+
+
+def _statuses(db: Path) -> dict:
+    con = sqlite3.connect(db)
+    out = {r[0]: (r[1], round(r[2], 4), r[3], r[4], r[5], r[6]) for r in con.execute(
+        "SELECT id, status, confidence, n_same, n_changed, n_missed, n_appeared FROM landmarks")}
+    con.close()
+    return out
+
+
+def test_session_evidence_and_statuses_are_the_updates(survey, live_frames):
+    street, db, updated, _values_ = survey
+    frames, views, reach = live_frames
+    assert len(frames) >= 5
+    sess = _session(db, views, reach)
+    assert len(sess.held) > 0
+    seen = {}
+    visible = associated = 0
+    for lf in frames:
+        fm = sess.step(lf)
+        visible += fm.stats.visible
+        associated += fm.stats.associated
+        assert fm.held == len(sess.held)
+        for st in fm.landmarks:
+            assert st.frame_kind in L.FRAME_KINDS
+            assert (st.live_index >= 0) == (st.frame_kind != "missed")
+            assert -1 <= st.live_index < len(lf.boxes)
+            seen[st.landmark.id] = st
+    assert associated > 0 and visible >= associated
+    # the update's evidence rows of the drive, less what its end-of-drive candidates added (changed
+    # evidence for survey landmarks where another category was found), are the session's
+    rows = _drive_rows(updated)
+    cand = json.loads(sqlite3.connect(updated).execute(
+        "SELECT stats FROM drives WHERE kind = 'drive'").fetchone()[0])["candidates"]
+    replaced = cand.get("another category at a survey landmark: changed evidence", 0)
+    session = {lid: (c.same, c.changed, c.missed, c.appeared) for lid, c in sess.session.items()}
+    for lid, (s, c, m, a) in rows.items():
+        if lid not in sess.by_id:  # a drive-born landmark (candidates)
+            continue
+        got = session.get(lid, (0, 0, 0, 0))
+        assert (got[0], got[2]) == (s, m), lid
+        assert got[1] <= c
+    assert sum(1 for lid in rows if lid in sess.by_id) == len(session)
+    assert sum(rows[lid][1] != session[lid][1] for lid in session) <= replaced
+    # statuses: the last state the session published per landmark is the update's decision
+    st = _statuses(updated)
+    same = [lid for lid in seen if rows[lid][1] == session[lid][1]]
+    assert same
+    for lid in same:
+        assert (seen[lid].status, round(seen[lid].confidence, 4)) == st[lid][:2], lid
+        assert (seen[lid].totals.same, seen[lid].totals.missed) == (st[lid][2], st[lid][4])
+
+
+def test_batches_written_by_the_writer_thread_equal_the_update(survey, live_frames, tmp_path):
+    street, db, updated, _v = survey
+    frames, views, reach = live_frames
+    live_db = tmp_path / "live.db"
+    shutil.copy(db, live_db)
+    sess = _session(live_db, views, reach)
+    logs = []
+    w = L.MapWriter(str(live_db), sess.drive_id, MapConfig(), max_batches=2, log=lambda lv, t: logs.append((lv, t)))
+    for k, lf in enumerate(frames):
+        sess.step(lf)
+        if (k + 1) % 3 == 0:
+            assert w.put(sess.take_batch())
+            w.flush()
+    assert w.put(sess.take_batch(final=True))
+    assert w.close(), logs
+    assert w.failed == 0 and w.written >= 2, logs
+    # the same evidence per landmark, statuses and landmarks (new objects included) as the update
+    assert _drive_rows(live_db) == _drive_rows(updated)
+    assert _statuses(live_db) == _statuses(updated)
+    con = sqlite3.connect(live_db)
+    (fp, frames_n, stats) = con.execute("SELECT fingerprint, frames, stats FROM drives WHERE kind = 'drive'").fetchone()
+    assert fp == sess.drive_id and frames_n == len(frames) and json.loads(stats)["final"] is True
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    n_obs = con.execute("SELECT COUNT(*) FROM observations WHERE source = 'drive'").fetchone()[0]
+    con.close()
+    con = sqlite3.connect(updated)
+    assert n_obs == con.execute("SELECT COUNT(*) FROM observations WHERE source = 'drive'").fetchone()[0]
+    con.close()
+    # a batch already written (same number) is not applied twice
+    store = open_store(str(live_db))
+    again = L.Batch(1, [1], {next(iter(_drive_rows(live_db))): L.Counts(same=5)})
+    assert "already in the store" in L.write_batch(store, sess.drive_id, again, MapConfig(), {})
+    store.close()
+    assert _drive_rows(live_db) == _drive_rows(updated)
+
+
+def test_a_full_writer_queue_refuses_and_a_cap_on_landmarks_is_one_error(survey, live_frames, tmp_path):
+    street, db, _u, _v = survey
+    frames, views, reach = live_frames
+    store = open_store(str(db))
+    with pytest.raises(ValueError, match="more than map_max_landmarks 1"):
+        L.load_near(store, views, reach, 1)
+    store.close()
+    gate = __import__("threading").Event()
+
+    def slow_open(spec):  # the writer's store opens only when the test says so: its queue fills meanwhile
+        gate.wait(30)
+        return open_store(spec)
+
+    live_db = tmp_path / "q.db"
+    shutil.copy(db, live_db)
+    w = L.MapWriter(str(live_db), "live:q", MapConfig(), max_batches=1, opener=slow_open)
+    assert w.put(L.Batch(1, [1])) and not w.room() and not w.put(L.Batch(2, [2]))
+    gate.set()
+    assert w.close()
+    assert w.written == 1 and w.failed == 0
+
+
+def test_held_landmarks_query_is_the_rtree_query(survey, live_frames):
+    _street, db, _u, _v = survey
+    frames, views, reach = live_frames
+    store = open_store(str(db))
+    try:
+        held = L.HeldLandmarks(L.load_near(store, views, reach, 100_000))
+        from objcd_ros.mapping.visibility import frustum_aabb
+
+        for lf in frames:
+            lo, hi = frustum_aabb(lf.view.K, lf.view.T, lf.view.size, MapConfig().far_m)
+            assert [lm.id for lm in held(lo, hi)] == store.ids_in_box(lo, hi)
+    finally:
+        store.close()
