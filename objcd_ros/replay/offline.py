@@ -315,7 +315,8 @@ def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
     if not res.ok:
         return res.reason.value, res.detail
     kf = pipe.store.get(res.keyframe.keyframe_id)
-    return res, result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug, types=types)
+    return res, result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug, types=types,
+                            change_probability=str(pipe.model.cfg.change_score) == "probability")
 
 
 def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, progress: bool) -> None:

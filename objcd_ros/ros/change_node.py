@@ -35,12 +35,14 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from vision_msgs.msg import Detection2DArray, LabelInfo
 
-from objcd_msgs.msg import ObjectChangeArray
+from objcd_msgs.msg import MapLandmarkArray, ObjectChangeArray
+from visualization_msgs.msg import MarkerArray
 
 from ..pipeline import messages
 from ..pipeline import params as P
 from ..pipeline.skip import InputError, SkipReason
 from . import convert
+from .map_node import NodeMap
 from .stats import NodeStats
 from .sync import Emission, LatestQueue, StampSynchronizer, Stream
 from .topics import COMPRESSED_SUFFIX, KEYFRAME_TOPICS, LIVE_TOPICS, usage_text, wants_help
@@ -51,6 +53,7 @@ NODE_NAME = "change_node"
 OUTPUT_TYPES = {"detections": Detection2DArray, "keyframe_detections": Detection2DArray,
                 "changes": ObjectChangeArray, "change_mask": Image, "keyframe_change_mask": Image,
                 "debug_image": Image, "debug_image/compressed": CompressedImage}
+MAP_OUTPUT_TYPES = {"map_changes": MapLandmarkArray, "map_markers": MarkerArray}  # with map_db only
 KEYFRAME_WAIT_NS = 2_000_000_000  # keyframe companions (latched) are waited for this long at least
 COMPANION_GRACE_NS = 5_000_000_000  # the first live frames wait this long for a first camera_info / pose
 SKIP_SUMMARY_S = 10.0  # every skip is in a per-reason log summary at most this often (the warnings are throttled)
@@ -93,6 +96,7 @@ class ChangeNode(LifecycleNode):
         self.finalized = threading.Event()  # set by the shutdown transition: main() then ends the process
         self.loaded = None
         self.pipeline = None
+        self.map: Optional[NodeMap] = None  # the object map (parameter map_db)
         self.keyframes_rejected = 0
         self.keyframe_counts: Counter = Counter()  # without_camera_info, without_pose, reused, queue_dropped
         self._last_info = None  # latest live camera_info, used when the stamp-matched one is lost
@@ -213,7 +217,10 @@ class ChangeNode(LifecycleNode):
             if v["threads"] > 0:
                 torch.set_num_threads(v["threads"])
             self.loaded = load_model(v["model_path"], v["model_config"], v["device"], warn=lambda m: log.warn(m))
-            self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
+            pipeline_class = ChangePipeline
+            if v["map_db"]:  # the map also needs the live frame's encoding (the same results otherwise)
+                from ..mapping.seams import MapPipeline as pipeline_class
+            self.pipeline = pipeline_class(self.loaded.model, P.pipeline_config(v))
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
             cmap = self.pipeline.config.class_map
             warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None
@@ -222,12 +229,16 @@ class ChangeNode(LifecycleNode):
             log.info(f"model: {self.loaded.source}, method {self.pipeline.settings.method}; effective {self.pipeline.settings}")
             if v["map_bag"]:
                 self._load_map_bag(v["map_bag"])
-        except Exception as exc:  # a missing/corrupt model or bag: stay unconfigured, say why
+            if v["map_db"]:
+                self.map = NodeMap(v, self.pipeline, self.get_fully_qualified_name(), self._map_log)
+                log.info(self.map.describe())
+        except Exception as exc:  # a missing/corrupt model, bag or map store: stay unconfigured, say why
             log.error(f"configure failed: {exc}")
             self._free()
             return TransitionCallbackReturn.FAILURE
         out_qos = _qos(v["output_reliability"], v["output_depth"])
-        self._pubs = {name: self.create_lifecycle_publisher(t, name, out_qos) for name, t in OUTPUT_TYPES.items()}
+        outputs = {**OUTPUT_TYPES, **(MAP_OUTPUT_TYPES if self.map is not None else {})}
+        self._pubs = {name: self.create_lifecycle_publisher(t, name, out_qos) for name, t in outputs.items()}
         self._label_pub = self.create_lifecycle_publisher(LabelInfo, "label_info", _qos("reliable", 1, True))
         self.queue = LatestQueue(v["queue_size"], v["keyframe_capacity"])
         self._stop.clear()
@@ -299,6 +310,10 @@ class ChangeNode(LifecycleNode):
                 self._subs.append(sub(typ, KEYFRAME_TOPICS[name], self._companion(self._kf_sync, name), kf_qos))
         self._last_image_mono, self._silence_warned = time.monotonic(), False
         self._sync_timer = self.create_timer(0.05, self._poll_sync)
+        if self.map is not None:
+            self.map.start()
+            self.get_logger().info(f"map: live drive {self.map.drive_id}"
+                                   + (" (written to the store)" if v["map_db_write"] else ""))
         ret = super().on_activate(state)
         self.state_name = "active"
         self._publish_label_info()
@@ -343,9 +358,19 @@ class ChangeNode(LifecycleNode):
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_subscriptions()
+        self._end_map_drive()
         with self._pub_lock:  # no frame is between "publisher active?" and publish() while they deactivate
             self.state_name = "inactive"
             return super().on_deactivate(state)
+
+    def _map_log(self, level: str, text: str) -> None:
+        log = self.get_logger()
+        {"error": log.error, "warn": log.warn, "info": log.info}.get(level, log.debug)(text)
+
+    def _end_map_drive(self) -> None:
+        """The activation's live drive ends: its last evidence (and candidate new objects) written."""
+        if self.map is not None:
+            self.map.stop()
 
     def _free(self) -> None:
         self._stop.set()
@@ -353,6 +378,9 @@ class ChangeNode(LifecycleNode):
         if self._worker is not None:
             self._worker.join(timeout=10)
             self._worker = None
+        if self.map is not None:
+            self.map.stop()
+            self.map = None
         self.queue = LatestQueue(self.values["queue_size"])
         for pub in list(self._pubs.values()) + ([self._label_pub] if self._label_pub else []):
             self.destroy_lifecycle_publisher(pub)
@@ -368,14 +396,16 @@ class ChangeNode(LifecycleNode):
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_subscriptions()
+        self._end_map_drive()
         self._free()
         self.state_name = "finalized"
         self.get_logger().info("shutdown: the process ends")
         return super().on_shutdown(state)
 
     def close(self) -> None:
-        """Before the process ends: stop the inputs and the worker, log the skip totals."""
+        """Before the process ends: stop the inputs and the worker, flush the map, log the skip totals."""
         self._drop_subscriptions()
+        self._end_map_drive()
         self._free()
         self._log_skip_summary(final=True)
 
@@ -521,14 +551,20 @@ class ChangeNode(LifecycleNode):
         except InputError as exc:
             self._skip(exc.reason, str(exc), em.stamp_ns)
             return
-        out = pipe.process(frame)
+        out, view = pipe.process_live(frame) if self.map is not None else (pipe.process(frame), None)
         if not out.ok:
             self._skip(out.reason, out.detail, em.stamp_ns)
             return
         kf = pipe.store.get(out.keyframe.keyframe_id)
         raw, jpeg = self._debug_wanted() if kf is not None else (False, False)
         msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=raw or jpeg,
-                                   debug_raw=raw, debug_jpeg_quality=self.values["debug_jpeg_quality"] if jpeg else 0)
+                                   debug_raw=raw, debug_jpeg_quality=self.values["debug_jpeg_quality"] if jpeg else 0,
+                                   change_probability=str(self.loaded.model.cfg.change_score) == "probability")
+        if self.map is not None:
+            pose = em.companions.get("pose")
+            msgs.update(self.map.frame_msgs(frame, out, view, msgs["changes"].header,
+                                            pose.header.frame_id if pose is not None else "",
+                                            self._pubs["map_markers"].get_subscription_count() > 0))
         if not self._publish(msgs):
             self._skip(SkipReason.INACTIVE, "deactivated while it was processed", em.stamp_ns, log=False)
             return
@@ -631,6 +667,8 @@ class ChangeNode(LifecycleNode):
                   "clipped_detections": str(pipe.clipped_detections if pipe else 0),
                   "f_source": s.last_f_source, "f_inliers": str(s.last_inliers),
                   "skipped_total": str(sum(skipped.values())), "last_skip": s.last_skip}
+        if self.map is not None:
+            kv.update(self.map.diagnostics())
         for r in SkipReason:
             kv[f"skipped_{r.value}"] = str(skipped.get(r.value, 0))
         for name, n in missing.items():

@@ -127,7 +127,16 @@ def _finite(x: Optional[float], default: float) -> float:
     return default if x is None or not math.isfinite(float(x)) else float(x)
 
 
-def _change(c: Any, result: Any, header: Any, key_header: Any, no_distance: float, types: Any) -> Any:
+def _probability(c: Any, matched: bool, probability: bool, none: float) -> float:
+    """The change head's probability of a matched pair (what the threshold is compared with), else ``none``."""
+    p = getattr(c, "change_score", float("nan"))
+    if not (matched and probability) or p is None or not math.isfinite(float(p)):
+        return none
+    return min(1.0, max(0.0, float(p)))
+
+
+def _change(c: Any, result: Any, header: Any, key_header: Any, no_distance: float, types: Any,
+            probability: bool = False, no_probability: float = -1.0) -> Any:
     oid = result.map_object_ids[c.keyframe_index] if c.keyframe_index >= 0 else ""
     matched = c.live_index >= 0 and c.keyframe_index >= 0
     return types("objcd_msgs/msg/ObjectChange", status=int(c.status),
@@ -135,20 +144,25 @@ def _change(c: Any, result: Any, header: Any, key_header: Any, no_distance: floa
                  keyframe=_detection(key_header, c.keyframe_box, c.keyframe_class, c.keyframe_score, oid, types),
                  live_index=int(c.live_index), keyframe_index=int(c.keyframe_index), map_object_id=oid,
                  match_confidence=_finite(c.confidence, 0.0),
-                 change_distance=_finite(c.distance, no_distance) if matched else no_distance)
+                 change_distance=_finite(c.distance, no_distance) if matched else no_distance,
+                 change_probability=_probability(c, matched, probability, no_probability))
 
 
-def changes_msg(result: Any, header: Any, types: Any = RCLPY) -> Any:
-    """``PipelineResult`` -> objcd_msgs/ObjectChangeArray (no NaN: NO_DISTANCE for unmatched)."""
+def changes_msg(result: Any, header: Any, types: Any = RCLPY, change_probability: bool = False) -> Any:
+    """``PipelineResult`` -> objcd_msgs/ObjectChangeArray (no NaN: NO_DISTANCE for unmatched).
+    ``change_probability``: the model compares the change head's probability with its threshold
+    (``cfg.change_score == "probability"``): it goes into each matched pair's change_probability
+    (NO_PROBABILITY otherwise)."""
     kf = result.keyframe
     key_header = header_msg(kf.stamp_ns, kf.frame_id, types)
     F = np.zeros(9) if result.F is None else np.asarray(result.F, np.float64).reshape(9)
     no_distance = float(types.const("objcd_msgs/msg/ObjectChange", "NO_DISTANCE"))
+    no_p = float(types.const("objcd_msgs/msg/ObjectChange", "NO_PROBABILITY"))
     return types("objcd_msgs/msg/ObjectChangeArray", header=header, keyframe_header=key_header,
                  map_keyframe_id=kf.keyframe_id, fundamental_source=int(result.f_source),
                  fundamental_matrix=types.f64([v if math.isfinite(v) else 0.0 for v in F]),
                  inlier_count=int(max(0, result.inliers)) if int(result.f_source) == 2 else 0,
-                 changes=[_change(c, result, header, key_header, no_distance, types)
+                 changes=[_change(c, result, header, key_header, no_distance, types, change_probability, no_p)
                           for c in result.change.changes])
 
 
@@ -213,17 +227,18 @@ def skip_diagnostics_msg(stamp: int, frame_id: str, reason: str, detail: str, ty
 
 def result_msgs(result: Any, live_bgr: Optional[np.ndarray] = None, keyframe_bgr: Optional[np.ndarray] = None,
                 debug: bool = True, debug_raw: bool = True, debug_jpeg_quality: int = 0,
-                types: Any = RCLPY) -> Dict[str, Any]:
+                types: Any = RCLPY, change_probability: bool = False) -> Dict[str, Any]:
     """Every per-frame output of a ``PipelineResult``, keyed by the node's topic names
     (``detections``, ``keyframe_detections``, ``changes``, ``change_mask``,
     ``keyframe_change_mask``, and with ``debug`` and both images ``debug_image`` (``debug_raw``)
-    and ``debug_image/compressed`` (``debug_jpeg_quality`` > 0)), all with the live image's header."""
+    and ``debug_image/compressed`` (``debug_jpeg_quality`` > 0)), all with the live image's header;
+    ``change_probability`` as in ``changes_msg``."""
     header = header_msg(result.stamp_ns, result.frame_id, types)
     ch = result.change
     key_header = header_msg(result.keyframe.stamp_ns, result.keyframe.frame_id, types)
     out = {"detections": detections_msg(ch.live, header, types=types),
            "keyframe_detections": detections_msg(ch.keyframe, header, result.map_object_ids, key_header, types),
-           "changes": changes_msg(result, header, types),
+           "changes": changes_msg(result, header, types, change_probability),
            "change_mask": mask_msg(ch.live_mask, header, types),
            "keyframe_change_mask": mask_msg(ch.keyframe_mask, header, types)}
     if debug and live_bgr is not None and keyframe_bgr is not None:

@@ -39,6 +39,10 @@ TOPIC_TABLE: List[Tuple[str, str, str]] = [
     ("debug_image", "sensor_msgs/Image", "out: rgb8, keyframe | live (publish_debug_image)"),
     ("debug_image/compressed", "sensor_msgs/CompressedImage", "out: the same view as JPEG (debug_jpeg_quality); lighter over default DDS"),
     ("label_info", "vision_msgs/LabelInfo", "out: class ids and names (latched)"),
+    ("map_changes", "objcd_msgs/MapLandmarkArray", "out: the object map's landmarks this frame gave evidence for "
+                                                    "(map_db)"),
+    ("map_markers", "visualization_msgs/MarkerArray", "out: every held landmark in the map frame, coloured by "
+                                                       "status, with a label (map_db)"),
     ("/diagnostics", "diagnostic_msgs/DiagnosticArray", "out: rates, latency, every counted skip"),
 ]
 

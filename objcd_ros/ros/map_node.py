@@ -1,0 +1,165 @@
+"""The change node's object map (parameter ``map_db``): store, session, writer, outputs, counts.
+
+``NodeMap(values, pipeline, node_name, log)`` at configure opens the store (a path or a
+``postgresql://`` URL, ``mapping.store.open_store``), reads the landmarks near the keyframes
+the pipeline holds (``mapping.live.load_near``) and closes it again (a missing, corrupt or
+foreign store is a ValueError with one line: the configure fails). ``start()`` at activate
+begins a live drive (``mapping.live.LiveSession``; with ``map_db_write`` a ``MapWriter``
+thread with its own connection); ``frame_msgs`` runs one processed frame through the session
+on the node's worker thread and gives ``map_changes`` and ``map_markers``; every
+``map_db_batch_frames`` frames a batch goes to the writer, never waiting for it (a full queue
+keeps the evidence for the next batch, counted; beyond ten batches' worth it is dropped,
+counted and logged). ``stop()`` at deactivate / shutdown ends the drive: the last batch with
+the candidate new objects, written before it returns (up to ``FLUSH_TIMEOUT_S``).
+"""
+from __future__ import annotations
+
+import threading
+from collections import Counter
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+from ..mapping.config import MapConfig
+from ..mapping.live import LiveSession, MapWriter, load_near, new_drive_id
+from . import map_msgs
+
+FLUSH_TIMEOUT_S = 60.0
+DROP_AFTER_BATCHES = 10  # a writer this far behind: the pending evidence is dropped (counted, logged)
+
+
+class NodeMap:
+    """The object map of one configured change node."""
+
+    def __init__(self, values: Dict[str, Any], pipeline: Any, node_name: str,
+                 log: Callable[[str, str], None]) -> None:
+        self.values, self.pipeline, self.node_name, self.log = values, pipeline, node_name, log
+        self.cfg = MapConfig()
+        self.spec = str(values["map_db"])
+        self.lock = threading.Lock()  # the session: worker thread (frames) vs lifecycle (start / stop)
+        self.session: Optional[LiveSession] = None
+        self.writer: Optional[MapWriter] = None
+        self.drive_id = ""
+        self.counts: Counter = Counter()
+        self.last: Tuple[int, int, int] = (0, 0, 0)  # held, visible, associated of the last frame
+        self.wrote = False
+        self.landmarks = self._load()
+
+    def _views(self) -> List[Tuple[Any, Any]]:
+        return [(kf.frame.K, kf.frame.pose) for kf in self.pipeline.store.keyframes()
+                if kf.frame.K is not None and kf.frame.pose is not None]
+
+    def _load(self) -> List[Any]:
+        from ..mapping.store import display, open_store
+
+        views = self._views()
+        try:
+            store = open_store(self.spec)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"map_db: {exc}") from None
+        try:
+            reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
+            lms = load_near(store, views, reach, int(self.values["map_max_landmarks"]))
+        except store.errors + (ValueError,) as exc:
+            raise ValueError(f"map_db {display(self.spec)}: {exc}") from None
+        finally:
+            store.close()
+        self.where = (f"map_db {display(self.spec)}: {len(lms)} landmarks near the {len(views)} held keyframes "
+                      f"with a pose")
+        if not views:
+            self.log("warn", f"map_db {display(self.spec)}: no held keyframe has a pose and camera_info: no landmark "
+                             f"is loaded (map_changes stay empty)")
+        return lms
+
+    def describe(self) -> str:
+        return self.where + (", evidence written to the store" if self.values["map_db_write"] else "")
+
+    def start(self) -> None:
+        """A new live drive (an activation): landmarks re-read when the last drive was written."""
+        with self.lock:
+            if self.wrote:
+                self.landmarks, self.wrote = self._load(), False
+            self.drive_id = new_drive_id(self.node_name)
+            self.session = LiveSession(self.landmarks, self.cfg, self.drive_id)
+            if self.values["map_db_write"]:
+                self.writer = MapWriter(self.spec, self.drive_id, self.cfg, int(self.values["map_db_queue_batches"]),
+                                        self.log)
+
+    def stop(self) -> None:
+        """End the live drive: the last batch (with the candidate new objects) written, the writer closed."""
+        with self.lock:
+            sess, writer, self.session, self.writer = self.session, self.writer, None, None
+        if writer is None:
+            return
+        if sess is not None:
+            try:
+                writer.q.put(sess.take_batch(final=True), timeout=FLUSH_TIMEOUT_S)
+            except Exception:  # queue.Full: the writer is stuck
+                self.counts["batches_dropped"] += 1
+                self.log("error", f"map_db: the last batch of {self.drive_id} was not written (writer stuck)")
+        if not writer.close(FLUSH_TIMEOUT_S):
+            self.log("error", f"map_db: the writer did not finish within {FLUSH_TIMEOUT_S:.0f} s")
+        self._count_writer(writer)
+        self.wrote = True
+
+    def _count_writer(self, w: MapWriter) -> None:
+        self.counts["batches_written"] += w.written
+        self.counts["batches_failed"] += w.failed
+        self.counts["frames_written"] += w.frames_written
+
+    def frame_msgs(self, frame: Any, result: Any, view: Any, header: Any, pose_frame: str, markers: bool
+                   ) -> Dict[str, Any]:
+        """``map_changes`` (and ``map_markers`` when ``markers``) of one processed frame; {} when the frame
+        has no pose or camera_info (counted) or no drive is active."""
+        from ..mapping.update import live_frame
+
+        if frame.pose is None or frame.K is None or view is None:
+            self.counts["frames_without_pose"] += 1
+            return {}
+        with self.lock:
+            sess = self.session
+            if sess is None:
+                return {}
+            fm = sess.step(live_frame(frame, result, view, self.pipeline))
+            self.counts["frames"] += 1
+            self.last = (fm.held, fm.stats.visible, fm.stats.associated)
+            self._maybe_batch(sess)
+            mframe = self.values["map_frame"] or pose_frame or "map"
+            out = {"map_changes": map_msgs.map_changes_msg(fm, header, mframe, self.drive_id)}
+            if markers:
+                mh = map_msgs.RCLPY("std_msgs/msg/Header", stamp=header.stamp, frame_id=mframe)
+                out["map_markers"] = map_msgs.markers_msg(
+                    ((lm, *sess.status(lm.id)[:2]) for lm in sess.held.landmarks), mh)
+        return out
+
+    def _maybe_batch(self, sess: LiveSession) -> None:
+        w, n = self.writer, int(self.values["map_db_batch_frames"])
+        if w is None or len(sess.pending) < n:
+            return
+        if w.room() and w.put(sess.take_batch()):
+            return
+        self.counts["batches_deferred"] += 1
+        if len(sess.pending) >= DROP_AFTER_BATCHES * n:
+            b = sess.take_batch()
+            self.counts["batches_dropped"] += 1
+            self.counts["frames_dropped"] += b.frames
+            self.log("error", f"map_db: the writer is {DROP_AFTER_BATCHES} batches behind; the evidence of "
+                              f"{b.frames} frames ({b.frame_stamps[0]}..{b.frame_stamps[-1]}) is dropped")
+        elif self.counts["batches_deferred"] % 10 == 1:  # throttled: counted every time
+            self.log("warn", f"map_db: the writer's queue is full; {len(sess.pending)} frames wait for the next batch "
+                             f"(deferred {self.counts['batches_deferred']} times)")
+
+    def diagnostics(self) -> Dict[str, str]:
+        w = self.writer
+        c = Counter(self.counts)
+        if w is not None:
+            c.update({"batches_written": w.written, "batches_failed": w.failed, "frames_written": w.frames_written})
+        held, vis, assoc = self.last
+        kv = {"map_landmarks_held": str(held or len(self.landmarks)), "map_landmarks_visible": str(vis),
+              "map_landmarks_associated": str(assoc), "map_frames": str(c["frames"]),
+              "map_frames_without_pose": str(c["frames_without_pose"]), "map_drive_id": self.drive_id}
+        if self.values["map_db_write"]:
+            for k in ("batches_written", "batches_failed", "batches_deferred", "batches_dropped", "frames_written",
+                      "frames_dropped"):
+                kv[f"map_db_{k}"] = str(c[k])
+            if w is not None and w.last_error:
+                kv["map_db_last_error"] = w.last_error
+        return kv
