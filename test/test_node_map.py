@@ -184,8 +184,10 @@ def test_map_changes_and_markers_are_what_map_update_decides(nodes):
         (cube,) = [m for m in cubes if m.id == lid]
         (label,) = [m for m in labels if m.id == lid]
         assert STATUS[lm.status] in label.text and abs(cube.pose.position.x - lm.position.x) < 1e-9
-    diag = peer.diagnostics("/m")
-    assert int(diag["map_landmarks_held"]) > 0 and int(diag["map_frames"]) == len(frames)
+    diag = peer.wait(lambda: (d := peer.diagnostics("/m")).get("map_frames") == str(len(frames)) and d, 10,
+                     "diagnostics after the last frame")
+    assert int(diag["map_landmarks_held"]) == got[frames[-1][0]]["map_changes"].landmarks_held > 0
+    assert int(diag["map_landmarks_visible"]) == got[frames[-1][0]]["map_changes"].landmarks_visible
     assert "map_db_batches_written" not in diag
     assert _content(nodes["dbs"]["m"]) == before  # read-only: the store is untouched
 
