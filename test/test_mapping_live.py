@@ -24,6 +24,7 @@ from objcd_ros.mapping.config import MapConfig
 from objcd_ros.mapping.store import open_store
 from objcd_ros.mapping.update import DriveSummary, live_frame, read_drive, survey_values, update_map
 from test_mapping_cli import street  # noqa: F401 - the module's synthetic street bags (fixture)
+from pg_server import pg_server  # noqa: F401,E402 - the session's PostgreSQL server (fixture)
 
 VALUES = {"detection_source": "external", "map_detections_topic": "/map/camera/detections", "threads": 1}
 DRIVE_TOPIC = "/camera/detections"
@@ -203,3 +204,39 @@ def test_held_landmarks_query_is_the_rtree_query(survey, live_frames):
             assert [lm.id for lm in held(lo, hi)] == store.ids_in_box(lo, hi)
     finally:
         store.close()
+
+
+def _rows_of(spec: str) -> tuple:
+    """(evidence per landmark of the non-survey drive, status / totals per landmark) through the store API."""
+    store = open_store(spec)
+    try:
+        ev = {r[0]: tuple(r[1:]) for r in store.con.execute(
+            "SELECT e.landmark_id, e.same, e.changed, e.missed, e.appeared FROM evidence e JOIN drives d"
+            " ON d.id = e.drive_id WHERE d.kind = 'drive'").fetchall()}
+        st = {r[0]: (r[1], round(float(r[2]), 4), *r[3:]) for r in store.con.execute(
+            "SELECT id, status, confidence, n_same, n_changed, n_missed, n_appeared FROM landmarks").fetchall()}
+    finally:
+        store.close()
+    return ev, st
+
+
+def test_the_writer_on_postgresql_gives_the_same_store(survey, live_frames, request):
+    """map_db may be a postgresql:// URL: the survey built there by build_map, the live batches written
+    there by the writer thread: the same evidence and statuses as objcd map update on SQLite."""
+    from pg_server import server_bindir
+
+    if server_bindir() is None:
+        pytest.skip("no PostgreSQL server binary (Debian's postgresql package) on this machine")
+    street, _db, updated, values = survey
+    frames, views, reach = live_frames
+    url = request.getfixturevalue("pg_server").fresh_db()
+    build_map(str(street / "map"), url, values, MapConfig(), log=lambda s: None)
+    sess = _session(url, views, reach)
+    w = L.MapWriter(url, sess.drive_id, MapConfig(), max_batches=4)
+    for k, lf in enumerate(frames):
+        sess.step(lf)
+        if (k + 1) % 4 == 0:
+            assert w.put(sess.take_batch())
+    assert w.put(sess.take_batch(final=True)) and w.close()
+    assert w.failed == 0, w.last_error
+    assert _rows_of(url) == _rows_of(str(updated))
