@@ -250,3 +250,41 @@ def test_a_foreign_map_db_fails_configure_cleanly_and_empty_is_todays_node(nodes
     assert not peer.node.get_publishers_info_by_topic("/e/map_changes")
     assert not peer.node.get_publishers_info_by_topic("/e/map_markers")
     assert "map_landmarks_held" not in peer.wait(lambda: peer.diagnostics("/e"), 10, "diagnostics")
+
+
+def test_map_messages_are_in_the_rosbags_typestore_with_the_same_bytes():
+    """record / replay carry map_changes and map_markers: the rosbags typestore knows the new objcd_msgs
+    types (registered from the .msg files) and serializes what rclpy does (compared after reading both
+    back: CDR padding bytes are unspecified)."""
+    import numpy as np
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    from objcd_msgs.msg import MapLandmarkArray
+
+    from objcd_ros.bags.typestore import typestore
+    from objcd_ros.mapping.evidence import Counts, Landmark
+    from objcd_ros.mapping.live import FrameMap, LandmarkState
+    from objcd_ros.mapping.observe import FrameStats
+    from objcd_ros.ros import convert, map_msgs
+
+    lm = Landmark("traffic_sign", np.array([12.5, -3.0, 1.25]), np.array([0.6, 0.8]), 0.2, id=7)
+    tent = Landmark("trash_bin", None, np.array([0.5, 1.0]), id=9)
+    fm = FrameMap(5, FrameStats(visible=2, associated=1, missed=1), 2, [
+        LandmarkState(lm, "CHANGED", 0.75, Counts(2, 5, 1, 0), "changed", 3, 0.9),
+        LandmarkState(tent, "UNOBSERVED", 0.0, Counts(), "missed")])
+    rb = convert.RosbagsTypes(typestore())
+    for types in (convert.RCLPY, rb):
+        assert types.const("objcd_msgs/msg/MapLandmark", "NO_SCORE") == -1.0
+    header = (convert.header_msg(5, "cam"), convert.header_msg(5, "cam", rb))
+    a = map_msgs.map_changes_msg(fm, header[0], "map", "live:x")
+    b = map_msgs.map_changes_msg(fm, header[1], "map", "live:x", rb)
+    assert deserialize_message(serialize_message(a), MapLandmarkArray) == deserialize_message(rb.serialize(b),
+                                                                                              MapLandmarkArray)
+    assert a.landmarks[1].sigma_m == -1.0 and a.landmarks[1].change_score == -1.0 and a.landmarks[1].tentative
+    mk = [(lm, "CHANGED", 0.75), (tent, "UNOBSERVED", 0.0)]
+    m1 = map_msgs.markers_msg(mk, convert.header_msg(5, "map"))
+    m2 = map_msgs.markers_msg(mk, convert.header_msg(5, "map", rb), rb)
+    assert deserialize_message(serialize_message(m1), MarkerArray) == deserialize_message(rb.serialize(m2),
+                                                                                          MarkerArray)
+    assert [m.id for m in m1.markers] == [0, 7, 7] and m1.markers[1].color.r == 1.0  # tentative: no marker

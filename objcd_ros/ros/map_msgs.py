@@ -59,29 +59,38 @@ def map_changes_msg(fm: Any, header: Any, map_frame: str, drive_id: str, types: 
                  landmarks=[landmark_msg(st, types) for st in fm.landmarks])
 
 
-def _marker(header: Any, ns: str, mid: int, mtype: int, X: Any, scale: Tuple[float, float, float],
+def _marker(header: Any, ns: str, mid: int, mtype: int, action: int, X: Any, scale: Tuple[float, float, float],
             colour: Tuple[float, float, float, float], text: str = "", types: Any = RCLPY) -> Any:
+    """A visualization_msgs/Marker with every field given (rclpy and rosbags serialize the same)."""
     pose = types("geometry_msgs/msg/Pose", position=_point(X, types),
                  orientation=types("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0))
-    return types("visualization_msgs/msg/Marker", header=header, ns=ns, id=int(mid), type=int(mtype), action=0,
-                 pose=pose, scale=types("geometry_msgs/msg/Vector3", x=scale[0], y=scale[1], z=scale[2]),
+    return types("visualization_msgs/msg/Marker", header=header, ns=ns, id=int(mid), type=int(mtype),
+                 action=int(action), pose=pose,
+                 scale=types("geometry_msgs/msg/Vector3", x=scale[0], y=scale[1], z=scale[2]),
                  color=types("std_msgs/msg/ColorRGBA", r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
-                 text=text)
+                 lifetime=types("builtin_interfaces/msg/Duration", sec=0, nanosec=0), frame_locked=False,
+                 points=[], colors=[], texture_resource="",
+                 texture=types("sensor_msgs/msg/CompressedImage", header=header, format="", data=types.u8([])),
+                 uv_coordinates=[], text=text, mesh_resource="",
+                 mesh_file=types("visualization_msgs/msg/MeshFile", filename="", data=types.u8([])),
+                 mesh_use_embedded_materials=False)
 
 
 def markers_msg(landmarks: Iterable[Tuple[Any, str, float]], header: Any, types: Any = RCLPY) -> Any:
     """visualization_msgs/MarkerArray of (landmark, status, confidence) in the map frame (``header``):
     DELETEALL first, then per positioned landmark a CUBE (id = landmark id) and a TEXT_VIEW_FACING label."""
     M = "visualization_msgs/msg/Marker"
-    out = [types(M, header=header, ns="", id=0, action=int(types.const(M, "DELETEALL")))]
     cube, text = int(types.const(M, "CUBE")), int(types.const(M, "TEXT_VIEW_FACING"))
+    add = int(types.const(M, "ADD"))
+    out = [_marker(header, "", 0, cube, int(types.const(M, "DELETEALL")), None, (0.0, 0.0, 0.0),
+                   (0.0, 0.0, 0.0, 0.0), types=types)]
     for lm, status, conf in landmarks:
         if lm.X is None:
             continue
         w, h = (max(0.05, _f(v, 0.5)) for v in lm.size_m)
         colour = COLOURS.get(status, COLOURS["UNOBSERVED"])
-        out.append(_marker(header, NS, lm.id, cube, lm.X, (w, w, h), colour, types=types))
+        out.append(_marker(header, NS, lm.id, cube, add, lm.X, (w, w, h), colour, types=types))
         top = [float(lm.X[0]), float(lm.X[1]), float(lm.X[2]) + h / 2 + LABEL_HEIGHT_M]
-        out.append(_marker(header, LABEL_NS, lm.id, text, top, (0.0, 0.0, LABEL_HEIGHT_M), (1.0, 1.0, 1.0, 0.9),
+        out.append(_marker(header, LABEL_NS, lm.id, text, add, top, (0.0, 0.0, LABEL_HEIGHT_M), (1.0, 1.0, 1.0, 0.9),
                            f"{lm.id} {lm.category} {status} {conf:.2f}", types))
     return types("visualization_msgs/msg/MarkerArray", markers=out)
