@@ -202,7 +202,8 @@ def test_map_db_write_killed_with_sigkill_keeps_a_consistent_store(nodes):
     proc.wait(timeout=20)
     con = sqlite3.connect(db)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    row = con.execute("SELECT id, fingerprint, frames, last_stamp_ns, stats FROM drives WHERE kind = 'drive'").fetchone()
+    row = con.execute("SELECT id, fingerprint, frames, last_stamp_ns, stats FROM drives WHERE kind = 'drive'"
+                      ).fetchone()
     assert row is not None, "no batch was committed"
     did, fp, n, last_ns, stats = row
     assert fp == got[frames[0][0]]["map_changes"].drive_id
