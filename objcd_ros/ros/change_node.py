@@ -42,7 +42,7 @@ from ..pipeline import messages
 from ..pipeline import params as P
 from ..pipeline.skip import InputError, SkipReason
 from . import convert
-from .map_node import NodeMap
+from .map_node import NodeMap, map_pipeline_class, process_with_view
 from .stats import NodeStats
 from .sync import Emission, LatestQueue, StampSynchronizer, Stream
 from .topics import COMPRESSED_SUFFIX, KEYFRAME_TOPICS, LIVE_TOPICS, usage_text, wants_help
@@ -217,10 +217,8 @@ class ChangeNode(LifecycleNode):
             if v["threads"] > 0:
                 torch.set_num_threads(v["threads"])
             self.loaded = load_model(v["model_path"], v["model_config"], v["device"], warn=lambda m: log.warn(m))
-            pipeline_class = ChangePipeline
-            if v["map_db"]:  # the map also needs the live frame's encoding (the same results otherwise)
-                from ..mapping.seams import MapPipeline as pipeline_class
-            self.pipeline = pipeline_class(self.loaded.model, P.pipeline_config(v))
+            cls = map_pipeline_class(ChangePipeline) if v["map_db"] else ChangePipeline
+            self.pipeline = cls(self.loaded.model, P.pipeline_config(v))
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
             cmap = self.pipeline.config.class_map
             warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None
@@ -551,7 +549,7 @@ class ChangeNode(LifecycleNode):
         except InputError as exc:
             self._skip(exc.reason, str(exc), em.stamp_ns)
             return
-        out, view = pipe.process_live(frame) if self.map is not None else (pipe.process(frame), None)
+        out, view = process_with_view(pipe, frame) if self.map is not None else (pipe.process(frame), None)
         if not out.ok:
             self._skip(out.reason, out.detail, em.stamp_ns)
             return
