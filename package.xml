@@ -25,6 +25,7 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>vision_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>  <!-- map_markers (parameter map_db) -->
   <exec_depend>objcd_msgs</exec_depend>
   <exec_depend>launch_ros</exec_depend>  <!-- launch/change_node.launch.py only -->
 

@@ -62,7 +62,8 @@ def _expected(drive: Path, mapb: Path):
                             "/camera/detections", tol):
         res = pipe.process(f)
         assert res.ok
-        out[f.stamp_ns] = cv.result_msgs(res, f.image, pipe.store.get(res.keyframe.keyframe_id).frame.image)
+        out[f.stamp_ns] = cv.result_msgs(res, f.image, pipe.store.get(res.keyframe.keyframe_id).frame.image,
+                                         change_probability=cv.scores_are_probabilities(pipe.model))
     return out, pipe.settings
 
 

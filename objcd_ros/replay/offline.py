@@ -307,7 +307,7 @@ def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[st
 
 def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
     """(result, the node's output messages) of one frame, or the (reason, detail) of its skip."""
-    from ..ros.convert import result_msgs
+    from ..ros.convert import result_msgs, scores_are_probabilities
 
     if isinstance(fr, tuple):
         return fr[0].value, fr[1]
@@ -316,7 +316,7 @@ def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
         return res.reason.value, res.detail
     kf = pipe.store.get(res.keyframe.keyframe_id)
     return res, result_msgs(res, fr.image, kf.frame.image if kf is not None else None, debug=debug, types=types,
-                            change_probability=str(pipe.model.cfg.change_score) == "probability")
+                            change_probability=scores_are_probabilities(pipe.model))
 
 
 def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, progress: bool) -> None:

@@ -557,7 +557,7 @@ class ChangeNode(LifecycleNode):
         raw, jpeg = self._debug_wanted() if kf is not None else (False, False)
         msgs = convert.result_msgs(out, frame.image, kf.frame.image if kf else None, debug=raw or jpeg,
                                    debug_raw=raw, debug_jpeg_quality=self.values["debug_jpeg_quality"] if jpeg else 0,
-                                   change_probability=str(self.loaded.model.cfg.change_score) == "probability")
+                                   change_probability=convert.scores_are_probabilities(self.loaded.model))
         if self.map is not None:
             pose = em.companions.get("pose")
             msgs.update(self.map.frame_msgs(frame, out, view, msgs["changes"].header,

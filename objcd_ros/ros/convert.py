@@ -127,6 +127,12 @@ def _finite(x: Optional[float], default: float) -> float:
     return default if x is None or not math.isfinite(float(x)) else float(x)
 
 
+def scores_are_probabilities(model: Any) -> bool:
+    """Whether ``model`` compares the change head's calibrated probability with its change threshold
+    (``change_score: probability``): the ``change_probability`` flag of ``changes_msg`` / ``result_msgs``."""
+    return str(getattr(getattr(model, "cfg", None), "change_score", "distance")) == "probability"
+
+
 def _probability(c: Any, matched: bool, probability: bool, none: float) -> float:
     """The change head's probability of a matched pair (what the threshold is compared with), else ``none``."""
     p = getattr(c, "change_score", float("nan"))
@@ -248,4 +254,5 @@ def result_msgs(result: Any, live_bgr: Optional[np.ndarray] = None, keyframe_bgr
 
 __all__: List[str] = [
     "RCLPY", "RclpyTypes", "RosbagsTypes", "changes_msg", "debug_image_msg", "debug_msgs", "detections_msg",
-    "header_msg", "label_info_msg", "mask_msg", "result_msgs", "rgb_image_msg", "skip_diagnostics_msg"]
+    "header_msg", "label_info_msg", "mask_msg", "result_msgs", "rgb_image_msg", "scores_are_probabilities",
+    "skip_diagnostics_msg"]
