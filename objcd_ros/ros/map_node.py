@@ -125,7 +125,17 @@ class NodeMap:
     def frame_msgs(self, frame: Any, result: Any, view: Any, header: Any, pose_frame: str, markers: bool
                    ) -> Dict[str, Any]:
         """``map_changes`` (and ``map_markers`` when ``markers``) of one processed frame; {} when the frame
-        has no pose or camera_info (counted) or no drive is active."""
+        has no pose or camera_info (counted), no drive is active, or the map step failed (counted, logged:
+        the frame's other outputs are published all the same)."""
+        try:
+            return self._frame_msgs(frame, result, view, header, pose_frame, markers)
+        except Exception as exc:
+            self.counts["errors"] += 1
+            self.log("error", f"map step of frame {frame.stamp_ns} failed: {type(exc).__name__}: {exc}")
+            return {}
+
+    def _frame_msgs(self, frame: Any, result: Any, view: Any, header: Any, pose_frame: str, markers: bool
+                    ) -> Dict[str, Any]:
         from ..mapping.update import live_frame
 
         if frame.pose is None or frame.K is None or view is None:
@@ -172,7 +182,8 @@ class NodeMap:
         held, vis, assoc = self.last
         kv = {"map_landmarks_held": str(held or len(self.landmarks)), "map_landmarks_visible": str(vis),
               "map_landmarks_associated": str(assoc), "map_frames": str(c["frames"]),
-              "map_frames_without_pose": str(c["frames_without_pose"]), "map_drive_id": self.drive_id}
+              "map_frames_without_pose": str(c["frames_without_pose"]), "map_errors": str(c["errors"]),
+              "map_drive_id": self.drive_id}
         if self.values["map_db_write"]:
             for k in ("batches_written", "batches_failed", "batches_deferred", "batches_dropped", "frames_written",
                       "frames_dropped"):
