@@ -289,3 +289,46 @@ def test_map_messages_are_in_the_rosbags_typestore_with_the_same_bytes():
     assert deserialize_message(serialize_message(m1), MarkerArray) == deserialize_message(rb.serialize(m2),
                                                                                           MarkerArray)
     assert [m.id for m in m1.markers] == [0, 7, 7] and m1.markers[1].color.r == 1.0  # tentative: no marker
+
+
+def test_map_db_write_then_sigint_flushes_the_last_batch_as_the_end_of_the_drive(nodes):
+    """/m reconfigured with map_db_write (batches of 10 frames): 3 frames, then SIGINT: the node writes
+    the partial batch as the drive's last one before it exits (exit code 0)."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    peer, frames, proc, db = nodes["peers"]["m"], nodes["frames"], nodes["procs"]["m"], nodes["dbs"]["m"]
+    _wait_active(peer, "/m")
+
+    def change(tid):
+        assert peer.call(ChangeState, "/m/change_node/change_state",
+                         ChangeState.Request(transition=Transition(id=tid)), timeout=180).success
+
+    change(Transition.TRANSITION_DEACTIVATE)
+    change(Transition.TRANSITION_CLEANUP)
+    req = SetParameters.Request(parameters=[Parameter(name="map_db_write", value=ParameterValue(
+        type=ParameterType.PARAMETER_BOOL, bool_value=True))])
+    assert peer.call(SetParameters, "/m/change_node/set_parameters", req).results[0].successful
+    change(Transition.TRANSITION_CONFIGURE)
+    change(Transition.TRANSITION_ACTIVATE)
+    with peer.lock:
+        peer.got.clear()
+    got = _send_all(peer, frames, 3)
+    drive = got[frames[0][0]]["map_changes"].drive_id
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 0
+    con = sqlite3.connect(db)
+    row = con.execute("SELECT frames, stats FROM drives WHERE fingerprint = ?", (drive,)).fetchone()
+    stored = {r[0]: list(r[1:]) for r in con.execute(
+        "SELECT e.landmark_id, e.same, e.changed, e.missed FROM evidence e JOIN drives d ON d.id = e.drive_id"
+        " WHERE d.fingerprint = ?", (drive,))}
+    con.close()
+    assert row is not None and row[0] == 3 and json.loads(row[1])["final"] is True
+    published: dict = {}
+    for out in got.values():
+        for lm in out["map_changes"].landmarks:
+            published.setdefault(int(lm.id), [0, 0, 0])[lm.frame_evidence - 1] += 1
+    for lid, counts in published.items():  # end-of-drive candidates may add changed evidence, nothing else
+        assert stored[lid][0] == counts[0] and stored[lid][2] == counts[2] and stored[lid][1] >= counts[1]
