@@ -234,6 +234,68 @@ def test_frozen_detector_trains_only_the_heads(run, tmp_path):
     assert float(row["loss"]) == pytest.approx(total, rel=1e-4)
 
 
+def test_detector_heads_fine_tune_multi_scale_on_two_datasets(run, tmp_path):
+    """trainable prefixes + train_min_sizes + a list of training datasets (stage4_det.yaml):
+    only the RPN / box head move (the backbone, FPN, attention, matcher and change head stay
+    exactly as initialised), both datasets are read, the images are seen at several sizes,
+    and the exported config keeps the model's own min_size."""
+    import yaml
+
+    from objcd_ros.model import load_default
+    from objcd_ros.train import loop
+    from objcd_ros.train.config import TrainConfig
+
+    models = tmp_path / "models"
+    assert main(["export-model", str(run), "--out", str(models)]) == 0
+    data = yaml.safe_load(CI.read_text())
+    data.update(steps=6, warmup_steps=0, checkpoint_every=6, val_data=None, calibrate_gate=False,
+                model=str(run / "model.yaml"), model_overrides={},
+                train_data=[str(run / "data" / "train"), str(run / "data" / "val")],
+                train_min_sizes=[96, 160], train_max_size=320,
+                trainable=["detector.rcnn.rpn.", "detector.rcnn.roi_heads."])
+    cfg = TrainConfig.from_dict(data)
+    sizes, seen = set(), []
+    real_step = loop._train_step
+
+    def spy(cfg_, s, batch, step, t0):
+        seen.extend(b["live_image"].shape[-2:] for b in batch)
+        t = s.model.detector.rcnn.transform
+        orig = t.resize
+
+        def resize(image, target=None):
+            out = orig(image, target)
+            sizes.add(min(out[0].shape[-2:]))
+            return out
+
+        t.resize = resize
+        try:
+            return real_step(cfg_, s, batch, step, t0)
+        finally:
+            del t.resize
+
+    loop._train_step = spy
+    try:
+        loop.train(cfg, tmp_path / "heads", progress=False, init=str(models / "default.safetensors"))
+    finally:
+        loop._train_step = real_step
+    assert sizes == {96, 160}, sizes  # multi-scale: both short sides drawn (24 images, p(miss) ~ 2^-23)
+    src = load_default(models).state_dict()
+    from safetensors.torch import load_file
+
+    ckpt = sorted((tmp_path / "heads").glob("checkpoint-*.safetensors"))[-1]
+    got = {k[len("model."):]: v for k, v in load_file(str(ckpt)).items() if k.startswith("model.")}
+    moving = [k for k in src if k.startswith(("detector.rcnn.rpn.", "detector.rcnn.roi_heads."))]
+    fixed = [k for k in src if k not in moving and src[k].is_floating_point()]
+    assert moving and any(not torch.equal(got[k], src[k]) for k in moving)
+    assert fixed and all(torch.equal(got[k], src[k]) for k in fixed)
+    assert yaml.safe_load((tmp_path / "heads" / "model.yaml").read_text())["min_size"] == 128
+    bad = dict(data, trainable=["detector.nothing."])
+    with pytest.raises(ValueError, match="no parameter name starts with"):
+        loop.train(TrainConfig.from_dict(bad), tmp_path / "bad", progress=False)
+    with pytest.raises(ValueError, match="train_min_sizes"):
+        TrainConfig.from_dict(dict(data, train_min_sizes=[8]))
+
+
 def test_export_sets_inference_settings_only(run, tmp_path, capsys):
     import yaml
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 from .._config import read_yaml_mapping, strict_from_dict
 
@@ -20,12 +20,19 @@ class TrainConfig:
     applied on top. ``classes`` always come from the training dataset.
     ``train_data`` / ``val_data``: a dataset folder in our format, or a mapping of
     ``objcd synth`` settings (pairs, seed, sets, size, town, start, density) that is
-    rendered once into ``RUN_DIR/data/{train,val}`` and read from disk after that.
+    rendered once into ``RUN_DIR/data/{train,val}`` and read from disk after that;
+    ``train_data`` may also be a list of them (concatenated, e.g. two image sizes).
+    ``train_min_sizes`` / ``train_max_size``: multi-scale training, each training image
+    resized to a random short side of the list (torchvision's transform); the model's own
+    ``min_size`` / ``max_size`` still decide inference and the exported config.
+    ``trainable``: parameter-name prefixes (e.g. ``detector.rcnn.rpn``); when given, only
+    those parameters learn (e.g. the detector's heads on frozen features, so the matching
+    and change features for given boxes stay exactly those of the starting weights).
     """
 
     model: DataSpec = "../model_default.yaml"
     model_overrides: Dict[str, Any] = field(default_factory=dict)
-    train_data: DataSpec = field(default_factory=lambda: {"pairs": 64, "seed": 1, "town": 1})
+    train_data: Union[DataSpec, List[DataSpec]] = field(default_factory=lambda: {"pairs": 64, "seed": 1, "town": 1})
     val_data: Optional[DataSpec] = None
     steps: int = 1000
     batch_size: int = 2
@@ -51,6 +58,9 @@ class TrainConfig:
     train_detector: bool = True  # False: the detector is frozen and its losses are off; only object
     # attention, matching and change heads learn (per-method heads on a shared detector)
     calibrate_gate: bool = True  # refit the gate's three scalars on the validation split at the end
+    train_min_sizes: List[int] = field(default_factory=list)  # multi-scale training short sides (empty: off)
+    train_max_size: int = 0  # multi-scale training long-side cap (0: the model's max_size)
+    trainable: List[str] = field(default_factory=list)  # parameter-name prefixes that learn (empty: all)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "threads"):
@@ -65,6 +75,9 @@ class TrainConfig:
             raise ValueError(f"lr_min_factor must be in [0, 1], got {self.lr_min_factor}")
         if self.keep_checkpoints < 1:
             raise ValueError("keep_checkpoints must be >= 1")
+        if any(int(v) < 32 for v in self.train_min_sizes) or int(self.train_max_size) < 0:
+            raise ValueError(f"train_min_sizes must be >= 32 and train_max_size >= 0, got "
+                             f"{self.train_min_sizes} / {self.train_max_size}")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
@@ -79,11 +92,19 @@ class TrainConfig:
             p = Path(cfg.model)
             if not p.is_absolute() and (path.parent / p).is_file():
                 cfg.model = str((path.parent / p).resolve())
-        for key in ("train_data", "val_data"):
-            v = getattr(cfg, key)
+        def resolve(v: Any) -> Any:
             if isinstance(v, str) and not Path(v).is_absolute() and (path.parent / v).is_dir():
-                setattr(cfg, key, str((path.parent / v).resolve()))
+                return str((path.parent / v).resolve())
+            return v
+
+        cfg.train_data = [resolve(v) for v in cfg.train_data] if isinstance(cfg.train_data, list) \
+            else resolve(cfg.train_data)
+        cfg.val_data = resolve(cfg.val_data)
         return cfg
+
+    def train_specs(self) -> List[DataSpec]:
+        """``train_data`` as a list of dataset specs."""
+        return list(self.train_data) if isinstance(self.train_data, list) else [self.train_data]
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)

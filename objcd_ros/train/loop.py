@@ -20,7 +20,8 @@ from .data import EpochSampler, PairDataset, collate, prepare_dataset
 
 #: training-config keys that shape the LR / gradient schedule: a resume with other values is warned about
 SCHEDULE_KEYS = ("steps", "warmup_steps", "lr_schedule", "lr_min_factor", "lr_detector", "lr_matching", "lr_change",
-                 "detector_warmup_steps", "ramp_steps", "batch_size", "train_detector")
+                 "detector_warmup_steps", "ramp_steps", "batch_size", "train_detector", "trainable",
+                 "train_min_sizes", "train_max_size")
 LOSS_KEYS = ("loss", "loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_reg", "loss_mask",
              "loss_gm", "loss_gate", "loss_cd")
 
@@ -46,10 +47,13 @@ def backbone_grad(cfg: TrainConfig, step: int) -> float:
     return min(1.0, (step - cfg.detector_warmup_steps + 1) / cfg.ramp_steps)
 
 
-def _freeze_bn(model: torch.nn.Module) -> None:
+def _freeze_bn(model: torch.nn.Module, frozen_only: bool = False) -> None:
+    """BatchNorm layers to eval mode (their statistics stop moving); ``frozen_only``: only
+    those whose own parameters do not learn."""
     for m in model.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.eval()
+            if not frozen_only or not any(p.requires_grad for p in m.parameters()):
+                m.eval()
 
 
 @torch.no_grad()
@@ -156,9 +160,14 @@ def _setup(cfg: TrainConfig, run_dir: Path, resume: bool, init: Optional[str]) -
     existing = latest_checkpoint(run_dir)
     if existing is not None and not resume:
         raise ValueError(f"{run_dir} already has checkpoints ({existing.name}); pass --resume or another --out")
-    train_root = prepare_dataset(cfg.train_data, run_dir / "data" / "train")
+    specs = cfg.train_specs()
+    train_roots = [prepare_dataset(spec, run_dir / "data" / ("train" if k == 0 else f"train{k}"))
+                   for k, spec in enumerate(specs)]
     val_root = None if cfg.val_data is None else prepare_dataset(cfg.val_data, run_dir / "data" / "val")
-    mcfg = cfg.model_config(read_meta(train_root).get("categories"))
+    categories = [read_meta(r).get("categories") for r in train_roots]
+    if any(c != categories[0] for c in categories[1:]):
+        raise ValueError(f"training datasets have different categories: {', '.join(map(str, train_roots))}")
+    mcfg = cfg.model_config(categories[0])
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = OBJCDNet(mcfg).train()
@@ -175,11 +184,34 @@ def _setup(cfg: TrainConfig, run_dir: Path, resume: bool, init: Optional[str]) -
                              "mask branch) too; train it with the detector")
         for p in model.detector.parameters():
             p.requires_grad_(False)
+    _restrict_trainable(model, cfg.trainable)
+    _multi_scale(model, cfg.train_min_sizes or [mcfg.min_size], cfg.train_max_size or mcfg.max_size)
     (run_dir / "train_config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     (run_dir / "model.yaml").write_text(yaml.safe_dump(mcfg.to_dict(), sort_keys=False))
-    ds = PairDataset(train_root, masks=mcfg.segnet)
+    parts = [PairDataset(r, masks=mcfg.segnet) for r in train_roots]
+    ds = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
     val_ds = None if val_root is None else PairDataset(val_root, masks=mcfg.segnet)
     return _Setup(model, mcfg, opt, base_lrs, step, existing, ds, val_ds)
+
+
+def _restrict_trainable(model, prefixes: List[str]) -> None:
+    """Only parameters whose name starts with one of ``prefixes`` learn (no prefixes: unchanged)."""
+    if not prefixes:
+        return
+    names = [n for n, _ in model.named_parameters()]
+    unused = [x for x in prefixes if not any(n.startswith(x) for n in names)]
+    if unused:
+        raise ValueError(f"trainable: no parameter name starts with {unused}")
+    for n, p in model.named_parameters():
+        if not any(n.startswith(x) for x in prefixes):
+            p.requires_grad_(False)
+
+
+def _multi_scale(model, min_sizes: List[int], max_size: int) -> None:
+    """Resize each training image to a random short side of ``min_sizes`` (torchvision's
+    GeneralizedRCNNTransform draws one per image in train mode, from the global torch RNG)."""
+    t = model.detector.rcnn.transform
+    t.min_size, t.max_size = tuple(int(v) for v in min_sizes), int(max_size)
 
 
 def _train_step(cfg: TrainConfig, s: _Setup, batch: Any, step: int, t0: float) -> Dict[str, Any]:
@@ -191,6 +223,8 @@ def _train_step(cfg: TrainConfig, s: _Setup, batch: Any, step: int, t0: float) -
     bg = backbone_grad(cfg, step)
     if not cfg.train_detector:
         _freeze_bn(model.detector)  # frozen means its BatchNorm statistics too
+    if cfg.trainable:
+        _freeze_bn(model, frozen_only=True)
     opt.zero_grad(set_to_none=True)
     losses = model(batch, backbone_grad=bg, seed=cfg.seed * 1_000_003 + step)
     if not cfg.train_detector:  # a frozen detector: only the heads' losses count
@@ -208,6 +242,7 @@ def _finish(cfg: TrainConfig, s: _Setup, run_dir: Path, summary: Dict[str, Any],
     """At the end of the schedule: validation losses and (configured) the gate calibration."""
     if step < cfg.steps or s.val_ds is None:
         return
+    _multi_scale(s.model, [s.mcfg.min_size], s.mcfg.max_size)  # the gate calibrates at the model's own size
     summary["val"] = validation_losses(s.model, s.val_ds, cfg.val_pairs, cfg.batch_size, cfg.seed,
                                        not cfg.train_detector)
     if cfg.calibrate_gate and s.mcfg.normalization == "none" and s.mcfg.confidence == "gate":
