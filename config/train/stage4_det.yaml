@@ -20,8 +20,8 @@ train_max_size: 640
 trainable:
 - detector.rcnn.rpn.
 - detector.rcnn.roi_heads.
-steps: 3000
-max_minutes: 85           # the session's budget; --resume continues
+steps: 650
+max_minutes: 55           # the session's budget; --resume continues
 lr_detector: 0.0003
 batch_size: 2
 warmup_steps: 50

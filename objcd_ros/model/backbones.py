@@ -50,6 +50,57 @@ class TinyBackbone(nn.Module):
         return self.fpn(feats)
 
 
+class FusedFrozenBN(nn.Sequential):
+    """A Sequential whose Conv2d -> FrozenBatchNorm2d pairs run as one convolution.
+
+    The frozen BatchNorm is an affine map per channel, so it folds into the convolution's
+    weights and bias (recomputed each call from the same parameters, so gradients still reach
+    a trainable convolution). It saves the two full-resolution elementwise passes per layer,
+    which on a CPU cost about as much as MobileNetV2's convolutions themselves. The module
+    tree and the state-dict keys stay torchvision's (only the class changes; ``fuse_frozen_bn``).
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        from torch.nn import functional as F
+        from torchvision.ops.misc import FrozenBatchNorm2d
+
+        mods = list(self)
+        i = 0
+        while i < len(mods):
+            m = mods[i]
+            if (isinstance(m, nn.Conv2d) and i + 1 < len(mods) and isinstance(mods[i + 1], FrozenBatchNorm2d)
+                    and m.padding_mode == "zeros"):
+                bn = mods[i + 1]
+                scale = bn.weight * (bn.running_var + bn.eps).rsqrt()
+                bias = bn.bias - bn.running_mean * scale
+                if m.bias is not None:
+                    bias = bias + m.bias * scale
+                x = F.conv2d(x, m.weight * scale.reshape(-1, 1, 1, 1), bias, m.stride, m.padding, m.dilation,
+                             m.groups)
+                i += 2
+            else:
+                x = m(x)
+                i += 1
+        return x
+
+
+def fuse_frozen_bn(module: nn.Module) -> int:
+    """Make every plain Sequential (torchvision's Conv2dNormActivation included) holding a
+    Conv2d -> FrozenBatchNorm2d pair a ``FusedFrozenBN``; the number converted."""
+    from torchvision.ops.misc import FrozenBatchNorm2d
+
+    n = 0
+    for m in module.modules():
+        if type(m).forward is not nn.Sequential.forward or isinstance(m, FusedFrozenBN):
+            continue
+        kids = list(m)
+        if any(isinstance(a, nn.Conv2d) and isinstance(b, FrozenBatchNorm2d) for a, b in zip(kids, kids[1:])):
+            m.__class__ = type(m.__class__.__name__ + "Fused", (FusedFrozenBN, m.__class__), {}) \
+                if type(m) is not nn.Sequential else FusedFrozenBN
+            n += 1
+    return n
+
+
 class MobileNetV2FPN(nn.Module):
     """ImageNet MobileNetV2 features at strides 8, 16, 32 (32, 96, 320 channels) into a
     small FPN (+ max-pool level 64), frozen BatchNorm, the first ``frozen_blocks``
@@ -62,6 +113,7 @@ class MobileNetV2FPN(nn.Module):
     def __init__(self, features: nn.Sequential, out_channels: int = 96, frozen_blocks: int = 4) -> None:
         super().__init__()
         self.body = nn.Sequential(*list(features.children())[: self.TAPS[-1] + 1])
+        fuse_frozen_bn(self.body)
         for k, block in enumerate(self.body):
             if k < frozen_blocks:
                 for p in block.parameters():
