@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-PAIRS = 24  # 6 per viewpoint set: about 3 minutes on the loaded machine, less on an idle core
+PAIRS = 24  # 6 per viewpoint set: 21 s of set-up in the full suite at load 8-9 (2026-12-18 15:00); 3 min at load 12-20
 #: the held-out town of docs/results.md: objcd synth --pairs 400 --town 2 --seed 2 --start 100000 (first pairs)
 HELDOUT = {"pairs": PAIRS, "seed": 2, "town": 2, "start": 100000}
 
