@@ -42,7 +42,7 @@ from ..pipeline import messages
 from ..pipeline import params as P
 from ..pipeline.skip import InputError, SkipReason
 from . import convert
-from .map_node import NodeMap, map_pipeline_class, process_with_view
+from .map_node import NodeMap, process_with_view
 from .stats import NodeStats
 from .sync import Emission, LatestQueue, StampSynchronizer, Stream
 from .topics import COMPRESSED_SUFFIX, KEYFRAME_TOPICS, LIVE_TOPICS, usage_text, wants_help
@@ -217,8 +217,7 @@ class ChangeNode(LifecycleNode):
             if v["threads"] > 0:
                 torch.set_num_threads(v["threads"])
             self.loaded = load_model(v["model_path"], v["model_config"], v["device"], warn=lambda m: log.warn(m))
-            cls = map_pipeline_class(ChangePipeline) if v["map_db"] else ChangePipeline
-            self.pipeline = cls(self.loaded.model, P.pipeline_config(v))
+            self.pipeline = ChangePipeline(self.loaded.model, P.pipeline_config(v))
             self.pipeline.set_thresholds(**P.threshold_kwargs(v))
             cmap = self.pipeline.config.class_map
             warn = cmap.check_targets(self.loaded.model.cfg.classes) if cmap is not None else None

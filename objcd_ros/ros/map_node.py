@@ -26,21 +26,10 @@ FLUSH_TIMEOUT_S = 60.0
 DROP_AFTER_BATCHES = 10  # a writer this far behind: the pending evidence is dropped (counted, logged)
 
 
-def map_pipeline_class(default: type) -> type:
-    """The pipeline class the map needs: ``seams.MapPipeline`` (it keeps the live frame's encoding) where
-    the pipeline's results do not carry it themselves (``PipelineResult.live_view``), else ``default``."""
-    from ..mapping import seams
-
-    return getattr(seams, "MapPipeline", None) or default
-
-
 def process_with_view(pipe: Any, frame: Any) -> Tuple[Any, Any]:
     """(PipelineResult or Skip, the live frame's EncodedView or None): what the map session needs."""
-    live = getattr(pipe, "process_live", None)
-    if live is not None:
-        return live(frame)
     out = pipe.process(frame)
-    return out, (getattr(out, "live_view", None) if out.ok else None)
+    return out, (out.live_view if out.ok else None)
 
 
 class NodeMap:
