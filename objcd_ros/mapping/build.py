@@ -155,6 +155,20 @@ def check_support(lms: List[Landmark], views: List[View], cfg: MapConfig) -> int
     return demoted
 
 
+def survey_landmarks(survey: List[Tuple[View, str, List[Detection]]], cfg: MapConfig,
+                     summ: Optional[BuildSummary] = None) -> List[Landmark]:
+    """The survey's landmarks (tentative ones included) from its keyframes' detections: tracked,
+    triangulated and checked against the survey itself (``check_support``)."""
+    summ = summ if summ is not None else BuildSummary()
+    tracker = Tracker(cfg)
+    for k, (view, _fid, dets) in enumerate(survey):
+        summ.detections += len(dets)
+        tracker.add(view, dets, [(v, d) for v, _f, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
+    lms = landmarks_from_tracks(tracker.finish())
+    summ.demoted = check_support(lms, [v for v, _, _ in survey], cfg)
+    return lms
+
+
 def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: Any = None,
               log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> BuildSummary:
     """Build a new store at ``db`` from the survey bag."""
@@ -169,12 +183,7 @@ def build_map(bag: str, db: str, values: Dict[str, Any], cfg: MapConfig, model: 
         survey = read_survey(pipe, bag, values, summ)
     finally:
         pipe.close()
-    tracker = Tracker(cfg)
-    for k, (view, _fid, dets) in enumerate(survey):
-        summ.detections += len(dets)
-        tracker.add(view, dets, [(v, d) for v, _f, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
-    lms = landmarks_from_tracks(tracker.finish())
-    summ.demoted = check_support(lms, [v for v, _, _ in survey], cfg)
+    lms = survey_landmarks(survey, cfg, summ)
     write_survey(db, bag, seams.bag_fingerprint(bag), [(v, f) for v, f, _ in survey], lms,
                  {"detection_source": values["detection_source"],
                   "map_detections_topic": values["map_detections_topic"],
