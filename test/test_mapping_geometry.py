@@ -132,7 +132,9 @@ def test_decision_rules():
     status, conf = decide(lm, Counts(same=1, missed=19), cfg)
     assert status == "DISAPPEARED" and 0.9 < conf <= 1.0
     tentative = Landmark("car", None, np.zeros(2))
-    assert decide(tentative, Counts(same=10), cfg)[0] == "UNOBSERVED"
+    assert decide(tentative, Counts(same=2), cfg)[0] == "UNOBSERVED"  # too few views along its survey ray
+    assert decide(tentative, Counts(same=10), cfg)[0] == "UNCHANGED"  # seen on its ray (rays.py)
+    assert decide(tentative, Counts(same=1, missed=9), cfg)[0] == "DISAPPEARED"
     new = Landmark("bench", np.zeros(3), np.ones(2), origin="drive", survey_views=4)
     assert decide(new, Counts(appeared=3), cfg)[0] == "APPEARED"
     unseen = Landmark("bench", np.zeros(3), np.ones(2), origin="drive", survey_views=0)

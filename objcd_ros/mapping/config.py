@@ -16,6 +16,7 @@ class MapConfig:
     size_ratio_gate: float = 2.2  # metric sizes of two views of one object agree within this factor
     appearance_weight: float = 0.5  # cost of (1 - cosine similarity) of the RoI embeddings
     category_mismatch_cost: float = 1.0  # live association only (a replaced object changes category)
+    mismatch_aspect_gate: float = 4.0  # ... and then its box's height / width within this factor of the landmark's
     max_gap_views: int = 4  # a track takes a new view at most this many views after its last one
     min_views: int = 2  # views for a triangulated landmark
     min_parallax_deg: float = 1.5  # largest angle between the rays of a landmark's views
@@ -31,6 +32,8 @@ class MapConfig:
     assoc_gate: float = 1.0  # reprojection gate, box sizes
     egmnet_weight: float = 0.5  # cost of (1 - EGMNet match probability) against the nearest keyframe
     use_change_net: int = 1  # 1: the change net's distance can make an associated landmark "changed"
+    change_score_min: float = 0.7  # and only above this score too (the shipped model's score is a probability;
+    # its per-pair threshold 0.5 calls many views of unchanged objects changed); 0: the model's threshold alone
     live_max_gap: int = 10  # live frames a candidate new object may go unseen
     # ---- decision (counts over all drives)
     min_visible: int = 3  # expected observations (seen + missed) before any decision

@@ -8,10 +8,12 @@ could not see get no evidence. A new object found by a drive (``origin`` 'drive'
 carries *appeared*: the live views that triangulated it.
 
 Decision over the sums of all drives (n = same + changed + missed, the expected views):
-- tentative (no position), or n < ``min_visible``: UNOBSERVED (not enough visible evidence);
+- n < ``min_visible``: UNOBSERVED (not enough visible evidence);
 - missed >= ``min_missed`` and missed / n >= ``disappeared_share``: DISAPPEARED (a drive-born
   object that is then mostly missed was transient: UNCHANGED against the survey);
 - changed >= ``min_changed`` and changed / (same + changed) >= ``changed_share``: CHANGED;
+- a tentative landmark (no position: its evidence comes from its survey ray, rays.py) otherwise
+  UNCHANGED;
 - else UNCHANGED. A drive-born object whose place the survey should have seen
   (``survey_views >= appeared_survey_views``) is APPEARED, otherwise UNOBSERVED.
 Confidence: the share of the expected views that support the status, times
@@ -90,10 +92,12 @@ def decide(lm: Landmark, total: Counts, cfg: MapConfig) -> Tuple[str, float]:
     n = total.same + total.changed + total.missed
     sat = min(1.0, n / max(1, cfg.full_confidence_views))
     drive_born = lm.origin == "drive"
-    if lm.tentative or (n < cfg.min_visible and not drive_born):
+    if n < cfg.min_visible and (lm.tentative or not drive_born):
         return "UNOBSERVED", 0.0
     if n >= cfg.min_visible and total.missed >= cfg.min_missed and total.missed / n >= cfg.disappeared_share:
         return ("UNCHANGED" if drive_born else "DISAPPEARED"), round(total.missed / n * sat, 4)
+    if lm.tentative:  # a survey ray (rays.py) seen often enough: it is there
+        return "UNCHANGED", round(total.same / n * sat, 4)
     if drive_born:
         if lm.survey_views < cfg.appeared_survey_views:
             return "UNOBSERVED", 0.0

@@ -27,8 +27,9 @@ import numpy as np
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation
 from .geometry import box_size, centre, iou
+from .rays import RayLandmark, ray_landmark
 from .tracks import Detection, Tracker, View
-from .visibility import Visibility, frustum_aabb, visibility
+from .visibility import Visibility, covered_by, frustum_aabb, visibility
 
 _INF = 1e9
 _MAX_LOG_SIZE = math.log(3.0)
@@ -84,6 +85,12 @@ def visible_ids(store: Any, view: View, cfg: MapConfig) -> Tuple[np.ndarray, Opt
     return ids[vis.visible], vis
 
 
+def _aspect(boxes: np.ndarray) -> np.ndarray:
+    """(N,) height / width of xyxy boxes."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return np.maximum(b[:, 3] - b[:, 1], 1.0) / np.maximum(b[:, 2] - b[:, 0], 1.0)
+
+
 class Observer:
     """Evidence of one drive, kept in memory until the drive is written (one transaction)."""
 
@@ -97,6 +104,18 @@ class Observer:
         self.landmarks: Dict[int, Landmark] = {}
         self.tracker = Tracker(cfg, max_gap=live_max_gap)
         self.frames = 0
+        self.rays: Optional[List[RayLandmark]] = None  # tentative survey landmarks, read at the first frame
+
+    def _ray_landmarks(self) -> List[RayLandmark]:
+        """The tentative survey landmarks as rays (``query.tentative()``: (landmarks with their survey
+        observations, {stamp: (size, K, T)} of the keyframes, size prior); none without it)."""
+        if self.rays is None:
+            self.rays = []
+            get = getattr(self.query, "tentative", None)
+            if get is not None:
+                lms, keyframes, prior = get()
+                self.rays = [r for r in (ray_landmark(lm, keyframes, prior, self.cfg) for lm in lms) if r is not None]
+        return self.rays
 
     def _count(self, lid: int, kind: str, stamp: int, obs: Optional[Observation] = None) -> None:
         c = self.evidence.setdefault(lid, Counts())
@@ -134,7 +153,12 @@ class Observer:
         if len(vis_idx):  # a landmark placed less well than a box size here cannot be "missed"
             sig = np.array([lms[i].sigma_m for i in vis_idx]) * v.K[0, 0] / np.maximum(vis.depth[vis_idx], 1e-3)
             self._certain = sig <= cfg.assoc_gate * box_size(vis.boxes[vis_idx])
+            self._certain &= ~covered_by(vis.boxes[vis_idx], live.boxes, cfg)  # hidden by a detected object
         self._evidence([lms[i] for i in vis_idx], pairs, live, st)
+        owners: List[Optional[np.ndarray]] = [None] * m
+        for r, c in pairs:
+            owners[c] = lms[vis_idx[r]].X
+        used |= self._ray_evidence(lms, live, owners)
         left = [j for j in range(m) if j not in used]
         st.unassociated = len(left)
         if left:
@@ -144,6 +168,26 @@ class Observer:
         self.frames += 1
         st.ms = (time.perf_counter() - t0) * 1000
         return st
+
+    def _ray_evidence(self, lms: List[Landmark], live: LiveFrame, owners: List[Optional[np.ndarray]]) -> set:
+        """Evidence for the tentative survey landmarks (rays.RayLandmark); the detections they explain.
+        ``owners``: per detection the position of the landmark it was associated with, or None."""
+        rays = self._ray_landmarks()
+        if not rays:
+            return set()
+        v, stamp = live.view, live.view.stamp_ns
+        occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
+        explained = set()
+        for ray in rays:
+            kind, j = ray.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
+            if kind == "same":
+                explained.add(j)
+                self._count(ray.lm.id, "same", stamp, Observation(
+                    "drive", stamp, tuple(float(x) for x in live.boxes[j]), live.categories[j],
+                    float(live.scores[j]), "same"))
+            elif kind == "missed":
+                self._count(ray.lm.id, "missed", stamp)
+        return explained
 
     def _kf_index(self, lms: List[Landmark], live: LiveFrame) -> np.ndarray:
         """Per landmark, the index of its own box among the nearest keyframe's detections (-1: none)."""
@@ -182,6 +226,9 @@ class Observer:
         # may be up to three gates off (a landmark placed less well)
         gate = np.where(p > 0.5, 3 * cfg.assoc_gate, cfg.assoc_gate)
         C[(e > gate) | (logs > _MAX_LOG_SIZE)] = _INF
+        # another category must at least have the landmark's shape (a street light's tall box is no car)
+        aspect = np.abs(np.log(_aspect(live.boxes)[None] / _aspect(proj)[:, None]))
+        C[(cats > 0) & (aspect > math.log(cfg.mismatch_aspect_gate))] = _INF
         self._p = p
         return C
 
@@ -208,11 +255,12 @@ class Observer:
                 st.change_net_ms = (time.perf_counter() - t0) * 1000
                 dist.update({t[0]: float(x) for t, x in zip(todo, d)})
         seen = set()
+        threshold = max(live.change_threshold, self.cfg.change_score_min)
         for k, (r, c) in enumerate(pairs):
             lm = vis_lms[r]
             seen.add(r)
             d = dist.get(k)
-            changed = live.categories[c] != lm.category or (d is not None and d > live.change_threshold)
+            changed = live.categories[c] != lm.category or (d is not None and d > threshold)
             kind = "changed" if changed else "same"
             self._count(lm.id, kind, stamp, Observation(
                 "drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c], float(live.scores[c]),

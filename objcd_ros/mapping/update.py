@@ -111,6 +111,19 @@ class LandmarkCache:
                 self.by_id[lm.id] = lm
         return [self.by_id[i] for i in ids if i in self.by_id]
 
+    def tentative(self) -> Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]:
+        """The tentative survey landmarks (with survey observations), the keyframes by stamp ((h, w), K,
+        T) and the category size prior: what the observer's rays need (rays.py)."""
+        from .rays import size_prior
+
+        ids = [int(r[0]) for r in self.store.con.execute(
+            "SELECT id FROM landmarks WHERE origin = 'map' AND x IS NULL ORDER BY id")]
+        rows = self.store.con.execute("SELECT category, width_m, height_m FROM landmarks WHERE origin = 'map' AND"
+                                      " x IS NOT NULL").fetchall()
+        prior = size_prior([Landmark(c, np.zeros(3), np.array([w, h], np.float64)) for c, w, h in rows])
+        keyframes = {s: (size, K, T) for s, _f, size, K, T in self.store.keyframes()}
+        return self.store.landmarks(ids, with_survey_obs=True) if ids else [], keyframes, prior
+
 
 def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occluders: List[Landmark],
                  cfg: MapConfig) -> int:
@@ -144,25 +157,45 @@ def explain_radius(size_m: np.ndarray, cfg: MapConfig) -> float:
     return max(cfg.explain_radius_m, 0.75 * float(np.max(size_m)))
 
 
-def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary
-                  ) -> Optional[Landmark]:
+def replace_radius(a: np.ndarray, b: np.ndarray, cfg: MapConfig) -> float:
+    """How near an object of another category must be to a survey landmark to have replaced it: the
+    explain radius of the smaller of the two (a pedestrian beside a street light did not replace it)."""
+    return min(explain_radius(a, cfg), explain_radius(b, cfg))
+
+
+def co_seen(stamps: set, seen: Dict[int, set], share: float = 0.5) -> Callable[[int], bool]:
+    """Landmark id -> True when that landmark had a detection of its own in at least ``share`` of the
+    frames ``stamps`` of a candidate: two objects seen side by side, not one object twice."""
+    return lambda lid: len(stamps & seen.get(lid, set())) >= share * max(1, len(stamps))
+
+
+def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary,
+                  seen: Optional[Dict[int, set]] = None) -> Optional[Landmark]:
     """A triangulated candidate: None when a survey landmark or survey detection explains it, else a
-    drive-born landmark."""
+    drive-born landmark. ``seen``: per landmark the stamps of this drive where it was associated; a
+    landmark seen beside the candidate in its frames is another object and explains nothing."""
+    distinct = co_seen({v.stamp_ns for v in t.views}, seen or {})
     rad = explain_radius(t.size_m, cfg)
     r = np.full(3, rad)
-    near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5)) if lm.X is not None]
+    near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5))
+            if lm.X is not None and not distinct(lm.id)]
+    # a drive-born landmark of the category (an earlier drive's new object) explains it within twice the
+    # radius: a big object's split tracks triangulate metres apart (merge_split)
     close = sorted((float(np.linalg.norm(lm.X - t.X)), k) for k, lm in enumerate(near)
-                   if np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg)))
-    if close:
-        lm = near[close[0][1]]
-        if lm.category != t.category and lm.origin == "map":  # another object where the survey had one
+                   if np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg))
+                   * (2 if lm.origin == "drive" and lm.category == t.category else 1))
+    for dist, k in close:  # nearest first: the same object again, or one that replaced a survey landmark
+        lm = near[k]
+        if lm.category == t.category:
+            summ.candidates["explained by a survey landmark"] += 1
+            return None
+        if lm.origin == "map" and dist <= replace_radius(t.size_m, lm.size_m, cfg):
+            # another object where the survey had one (and that one not seen beside it)
             summ.candidates["another category at a survey landmark: changed evidence"] += 1
             obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "changed")
                    for v, d in zip(t.views, t.dets)]
             return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
                             observations=obs)
-        summ.candidates["explained by a survey landmark"] += 1
-        return None
     if survey_detection_near(t.X, t.size_m, t.category, store, keyframes, cfg):
         summ.candidates["explained by a survey detection"] += 1
         return None
@@ -179,15 +212,41 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
 
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
+    seen = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
     out = []
     for t in obs.tracker.finish():
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
             continue
-        lm = _new_landmark(t, store, keyframes, cfg, summ)
+        lm = _new_landmark(t, store, keyframes, cfg, summ, seen)
         if lm is not None:
             out.append(lm)
-    return out
+    born, merged = merge_split([lm for lm in out if not lm.id], cfg)
+    summ.candidates["new, merged into another track of the same object"] += merged
+    return [lm for lm in out if lm.id] + born
+
+
+def merge_split(new: List[Landmark], cfg: MapConfig) -> Tuple[List[Landmark], int]:
+    """New objects of one drive that are one object seen in turns: the same category, never in the same
+    frame, and within twice the explain radius of each other (a big object whose visible part, and so
+    its box centre, shifts as the camera passes splits into tracks that triangulate metres apart).
+    Returns the merged list (the one with more views keeps its position) and how many were merged."""
+    out: List[Landmark] = []
+    merged = 0
+    for lm in sorted(new, key=lambda x: -len(x.observations)):
+        stamps = {o.stamp_ns for o in lm.observations}
+        for big in out:
+            rad = 2 * max(explain_radius(big.size_m, cfg), explain_radius(lm.size_m, cfg))
+            if (big.category == lm.category and float(np.linalg.norm(big.X - lm.X)) <= rad
+                    and not stamps & {o.stamp_ns for o in big.observations}):
+                big.observations += lm.observations
+                big.counts = big.counts.add(lm.counts)
+                big.views += lm.views
+                merged += 1
+                break
+        else:
+            out.append(lm)
+    return out, merged
 
 
 def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[Landmark], cfg: MapConfig,
@@ -209,8 +268,9 @@ def write_drive(store: MapStore, drive: str, fp: str, obs: Observer, new: List[L
                 continue
             rad = explain_radius(lm.size_m, cfg)
             r = np.full(3, rad)
-            twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))
-                    if o.X is not None and np.linalg.norm(o.X - lm.X) <= rad]
+            twin = [o for o in store.landmarks(store.ids_in_box(lm.X - r, lm.X + r))  # survey ones: _new_landmark
+                    if o.X is not None and o.origin == "drive" and o.category == lm.category
+                    and np.linalg.norm(o.X - lm.X) <= rad]
             if twin:
                 lid = twin[0].id
             else:

@@ -1,0 +1,222 @@
+"""The map's accuracy rules with exact geometry (known camera poses, known 3D points, no model):
+tentative survey landmarks decided along their keyframe ray, detected objects in front that hide a
+landmark, two objects seen side by side, replacement only where the old object was, and the map's
+own floor on the change score."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from objcd_ros.data.camera import camera_pose, intrinsics
+from objcd_ros.mapping import update as U
+from objcd_ros.mapping.build import write_survey
+from objcd_ros.mapping.config import MapConfig
+from objcd_ros.mapping.evidence import Landmark, Observation
+from objcd_ros.mapping.geometry import project
+from objcd_ros.mapping.observe import LiveFrame, Observer
+from objcd_ros.mapping.store import MapStore
+from objcd_ros.mapping.tracks import View
+from objcd_ros.mapping.visibility import VISIBLE, visibility
+
+K = intrinsics(640, 360, 90.0)
+SIZE = (360, 640)
+KEYS = [View(10**9 * k, K, camera_pose(3.0 * k, -1.0, 1.5, yaw=math.radians(math.sin(k))), SIZE, k) for k in range(8)]
+
+
+def _box(X, wh, T):
+    p, z = project(np.asarray(X, float)[None], K, T)
+    hw, hh = 0.5 * wh[0] * K[0, 0] / z[0], 0.5 * wh[1] * K[1, 1] / z[0]
+    return np.array([p[0, 0] - hw, p[0, 1] - hh, p[0, 0] + hw, p[0, 1] + hh])
+
+
+def _inside(b):
+    return b is not None and b[0] >= 1 and b[1] >= 1 and b[2] <= 639 and b[3] <= 359
+
+
+def _survey(db, objects, tentative=()):
+    """objects: name -> (X, (w, h), category) positioned; tentative: names seen in keyframe 0 only."""
+    lms = []
+    for name, (X, wh, cat) in objects.items():
+        if name in tentative:
+            lm = Landmark(cat, None, np.zeros(2), views=1)
+            lm.observations = [Observation("map", KEYS[0].stamp_ns, tuple(_box(X, wh, KEYS[0].T)), cat)]
+        else:
+            lm = Landmark(cat, np.asarray(X, float), np.array(wh), 0.05, None, views=3)
+            lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in KEYS[:3]]
+        lms.append(lm)
+    write_survey(db, "/survey", "fp", [(v, "cam") for v in KEYS], lms, {})
+    with MapStore(db) as st:
+        return {name: lm.id for lm, name in zip(st.landmarks(), objects)}
+
+
+def _drive(objects, frames=25, extra=()):
+    """Live frames along the street seeing ``objects`` (name -> (X, wh, category)) and ``extra`` boxes
+    (callables T -> (box, category) or None)."""
+    out = []
+    for i in range(frames):
+        T = camera_pose(8.0 + 0.6 * i, -1.3 + 0.3 * math.sin(i / 3), 1.45, yaw=math.radians(6 * math.sin(i / 4)))
+        boxes, cats = [], []
+        for X, wh, cat in objects.values():
+            b = _box(X, wh, T)
+            if _inside(b) and project(np.asarray(X, float)[None], K, T)[1][0] > 1:
+                boxes.append(b)
+                cats.append(cat)
+        for f in extra:
+            r = f(T)
+            if r is not None:
+                boxes.append(r[0])
+                cats.append(r[1])
+        out.append(LiveFrame(View(5 * 10**9 + i * 10**8, K, T, SIZE, i), np.array(boxes).reshape(-1, 4), cats,
+                             np.ones(len(boxes)), None))
+    return out
+
+
+def _run(db, frames, cfg=None):
+    cfg = cfg or MapConfig()
+    store = MapStore(db)
+    obs = Observer(cfg, U.LandmarkCache(store), cfg.live_max_gap)
+    for lf in frames:
+        obs.step(lf)
+    summ = U.DriveSummary(bag="d")
+    new = U._candidates(obs, store, cfg, summ)
+    U.write_drive(store, "/d", "drive-fp", obs, new, cfg, summ, [1])
+    status = {lm.id: lm.status for lm in store.landmarks()}
+    born = [lm for lm in store.landmarks() if lm.origin == "drive"]
+    store.close()
+    return obs, status, born
+
+
+BINS = {"bin_a": ((25.0, 4.0, 1.0), (0.8, 1.0), "trash_bin"), "bin_b": ((35.0, 4.5, 1.0), (0.8, 1.0), "trash_bin")}
+LONE = ((22.0, -3.5, 1.0), (0.8, 1.0), "trash_bin")  # seen by keyframe 0 only: a tentative landmark
+
+
+def test_tentative_landmark_disappears_along_its_ray(tmp_path):
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "lone": LONE}, tentative=("lone",))
+    obs, status, born = _run(db, _drive(BINS))
+    assert obs.evidence[ids["lone"]].missed >= 3 and obs.evidence[ids["lone"]].same == 0
+    assert status[ids["lone"]] == "DISAPPEARED"
+    assert status[ids["bin_a"]] == "UNCHANGED" and not born
+
+
+def test_tentative_landmark_seen_on_its_ray_is_unchanged_and_explains_its_detections(tmp_path):
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "lone": LONE}, tentative=("lone",))
+    obs, status, born = _run(db, _drive({**BINS, "lone": LONE}))
+    assert obs.evidence[ids["lone"]].same >= 3 and obs.evidence[ids["lone"]].missed == 0
+    assert status[ids["lone"]] == "UNCHANGED"
+    assert not born  # its detections are the tentative landmark's, not a new object
+
+
+def test_detected_object_in_front_hides_a_landmark(tmp_path):
+    """A parked van (not in the map) in front of a sign: the sign is not missed behind it."""
+    sign = ((30.0, -4.5, 1.2), (0.6, 0.6), "traffic_sign")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "sign": sign})
+
+    def van(T):
+        b = _box((26.0, -4.0, 1.2), (3.0, 2.4), T)
+        return (b, "car") if _inside(b) else None
+
+    hidden = [lf for lf in _drive(BINS, extra=[van])]
+    obs, status, _ = _run(db, hidden)
+    assert obs.evidence.get(ids["sign"]) is None or obs.evidence[ids["sign"]].missed <= 2
+    assert status[ids["sign"]] != "DISAPPEARED"
+
+
+def test_occluders_argument_keeps_alternatives_from_hiding_each_other():
+    """Depths along one viewing ray (sizes growing with depth: the same image box) are alternatives for
+    one object: they must not occlude each other, only the given occluders do."""
+    cfg = MapConfig()
+    T = KEYS[0].T
+    d = np.linalg.solve(K, np.array([400.0, 200.0, 1.0]))
+    z = np.array([10.0, 20.0, 30.0])
+    ray = (d[None] * z[:, None]) @ T[:3, :3].T + T[:3, 3]
+    sizes = np.stack([0.05 * z, 0.05 * z], 1)
+    together = visibility(ray, sizes, K, T, SIZE, cfg)
+    assert together.reason[0] == VISIBLE and not together.visible[1:].any()  # as objects: the nearest hides
+    apart = visibility(ray, sizes, K, T, SIZE, cfg, occluders=(np.zeros((0, 3)), np.zeros((0, 2))))
+    assert apart.visible.all()
+    wall = visibility(ray, sizes, K, T, SIZE, cfg, occluders=((d * 5.0) @ T[:3, :3].T + T[:3, 3], [[3.0, 3.0]]))
+    assert not wall.visible.any()
+
+
+def test_two_bollards_side_by_side_are_two_objects(tmp_path):
+    """A bollard appears 1.2 m from a mapped one: both are seen in the same frames, so the mapped one
+    does not explain it (a duplicate would be seen alone)."""
+    old = ((30.0, 3.0, 0.6), (0.4, 1.2), "bollard")
+    new = ((30.0, 4.2, 0.6), (0.4, 1.2), "bollard")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "old": old})
+    obs, status, born = _run(db, _drive({**BINS, "old": old, "new": new}))
+    assert status[ids["old"]] == "UNCHANGED"
+    assert [lm.category for lm in born] == ["bollard"] and born[0].status == "APPEARED"
+    assert float(np.linalg.norm(born[0].X - np.array(new[0]))) < 0.3
+
+
+def test_a_pedestrian_beside_a_removed_street_light_did_not_replace_it(tmp_path):
+    light = ((30.0, -4.0, 3.5), (0.5, 7.0), "street_light")
+    ped = ((30.0, -1.2, 0.9), (0.5, 1.8), "pedestrian")  # 3.9 m away: within the light's radius, not the pedestrian's
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "light": light})
+    obs, status, born = _run(db, _drive({**BINS, "ped": ped}))
+    assert status[ids["light"]] == "DISAPPEARED"
+    assert [lm.category for lm in born] == ["pedestrian"]
+
+
+def _scored(db, ids, score, cfg):
+    """One landmark seen in every frame; the change net gives ``score`` against its own keyframe box."""
+    X, wh, cat = BINS["bin_a"]
+    frames = _drive(BINS)
+    kb = np.array([_box(X, wh, KEYS[0].T)])
+    for lf in frames:
+        lf.kf_stamp_ns, lf.kf_boxes, lf.P = KEYS[0].stamp_ns, kb, np.zeros((1, len(lf.boxes)))
+        lf.change_distance = lambda ki, li: np.full(len(ki), score)
+        lf.change_threshold = 0.5
+    return _run(db, frames, cfg)
+
+
+def test_change_score_floor(tmp_path):
+    cfg = MapConfig()
+    db = str(tmp_path / "a.db")
+    ids = _survey(db, BINS)
+    obs, status, _ = _scored(db, ids, 0.6, cfg)  # above the model's 0.5, below the map's floor 0.7
+    assert obs.evidence[ids["bin_a"]].changed == 0 and status[ids["bin_a"]] == "UNCHANGED"
+    db = str(tmp_path / "b.db")
+    ids = _survey(db, BINS)
+    obs, status, _ = _scored(db, ids, 0.9, cfg)
+    assert obs.evidence[ids["bin_a"]].changed >= 3 and status[ids["bin_a"]] == "CHANGED"
+
+
+def test_another_category_needs_the_landmarks_shape():
+    """A car's wide box where a street light (a tall box) projects is not the street light replaced:
+    no association; a box of the light's shape of another category is (a replacement candidate)."""
+    cfg = MapConfig()
+    light = Landmark("street_light", np.array([30.0, -4.0, 3.5]), np.array([0.5, 7.0]), 0.05, id=1)
+    obs = Observer(cfg, lambda lo, hi: [light])
+    proj = np.array([[300.0, 60.0, 310.0, 200.0]])  # tall: 10 x 140
+    wide = np.array([[235.0, 110.0, 375.0, 150.0]])  # same centre, 140 x 40
+    tall = np.array([[298.0, 62.0, 312.0, 198.0]])
+    v = KEYS[0]
+    for boxes, cat, finite in ((wide, "car", False), (tall, "traffic_sign", True), (wide, "street_light", True)):
+        lf = LiveFrame(v, boxes, [cat], np.ones(1), None)
+        C = obs._costs([light], proj, lf)
+        assert (C[0, 0] < 1e8) == finite, (cat, C)
+
+
+def test_split_tracks_of_one_big_object_merge():
+    cfg = MapConfig()
+
+    def born(x, stamps):
+        lm = Landmark("street_light", np.array([x, -4.0, 3.5]), np.array([0.5, 7.0]), 0.5, origin="drive",
+                      views=len(stamps))
+        lm.observations = [Observation("drive", s, (0, 0, 1, 1), "street_light", kind="appeared") for s in stamps]
+        return lm
+
+    out, merged = U.merge_split([born(30.0, range(0, 10)), born(36.0, range(10, 16))], cfg)
+    assert merged == 1 and len(out) == 1 and len(out[0].observations) == 16 and out[0].X[0] == 30.0
+    out, merged = U.merge_split([born(30.0, range(0, 10)), born(36.0, range(5, 16))], cfg)  # seen together: two
+    assert merged == 0 and len(out) == 2
+    out, merged = U.merge_split([born(30.0, range(0, 10)), born(60.0, range(10, 16))], cfg)  # far apart: two
+    assert merged == 0 and len(out) == 2
