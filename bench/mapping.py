@@ -10,6 +10,7 @@
    visibility test). Target: <= 5 ms.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/mapping.py [--landmarks 300] [--big 100000] [--frames 60]
+        [--tentative 0.4]
 """
 from __future__ import annotations
 
@@ -38,8 +39,9 @@ CATS = ("traffic_sign", "trash_bin", "bollard", "car", "street_light", "bench")
 EMB = 128
 
 
-def street(n: int, rng: np.random.Generator, spacing: float = 0.5):
-    """n landmarks along a street (x), both sides, and survey keyframes every 3 m."""
+def street(n: int, rng: np.random.Generator, spacing: float = 0.5, tentative: float = 0.0):
+    """n landmarks along a street (x), both sides, and survey keyframes every 3 m; a share ``tentative``
+    of them seen by one keyframe only (no position: the observer checks them along their ray)."""
     length = n * spacing
     keys = [View(10**9 * k, K, camera_pose(3.0 * k, -1.5, 1.5), (H, W), k) for k in range(int(length / 3) + 2)]
     lms = []
@@ -53,12 +55,14 @@ def street(n: int, rng: np.random.Generator, spacing: float = 0.5):
         hw = 0.5 * lm.size_m[0] * K[0, 0] / max(z[0], 1)
         lm.observations = [Observation("map", keys[k].stamp_ns, (p[0, 0] - hw, p[0, 1] - hw, p[0, 0] + hw,
                                                                   p[0, 1] + hw), lm.category)]
+        if rng.random() < tentative:
+            lm.X, lm.sigma_m, lm.views = None, float("inf"), 1
         lms.append(lm)
     return keys, lms, length
 
 
-def make_store(path: Path, n: int, seed: int = 0):
-    keys, lms, length = street(n, np.random.default_rng(seed))
+def make_store(path: Path, n: int, seed: int = 0, tentative: float = 0.0):
+    keys, lms, length = street(n, np.random.default_rng(seed), tentative=tentative)
     write_survey(str(path), "bench", f"bench-{n}", [(v, "cam") for v in keys], lms, {})
     return keys, length
 
@@ -124,11 +128,11 @@ def pipeline_baseline(model, repeat: int) -> float:
     return float(np.median(ms[1:]))
 
 
-def step_bench(n: int, frames: int, model) -> None:
+def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
     C = model.detector.out_channels
     with tempfile.TemporaryDirectory() as d:
         db = Path(d) / "MAP.db"
-        keys, length = make_store(db, n)
+        keys, length = make_store(db, n, tentative=tentative)
         store = MapStore(str(db))
         lives = live_frames(store, keys, length, frames, model.change_net, C)
         obs = Observer(MapConfig(), LandmarkCache(store))
@@ -142,7 +146,7 @@ def step_bench(n: int, frames: int, model) -> None:
         store.close()
     base = pipeline_baseline(model, 5)
     med = float(np.median(ms))
-    print(f"mapping step, {n} landmarks, {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
+    print(f"mapping step, {n} landmarks ({tentative:.0%} tentative), {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
           f"{np.mean([len(f.boxes) for f in lives]):.0f} detections per frame): median {med:.2f} ms, "
           f"p90 {np.percentile(ms, 90):.2f} ms; of which the change net on every associated pair "
           f"(none matched by the pipeline here: the worst case) {np.median(cn):.2f} ms")
@@ -192,6 +196,8 @@ def main() -> None:
     ap.add_argument("--big", type=int, default=100_000)
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--poses", type=int, default=30)
+    ap.add_argument("--tentative", type=float, default=0.4,
+                    help="share of the step bench's landmarks left tentative (the streets of issue 15: 55 of 124)")
     args = ap.parse_args()
     import torch
 
@@ -199,7 +205,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     model = load_model(warn=lambda s: None).model
-    step_bench(args.landmarks, args.frames, model)
+    step_bench(args.landmarks, args.frames, model, args.tentative)
     query_bench(args.big, args.poses)
 
 

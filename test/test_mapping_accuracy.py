@@ -17,7 +17,7 @@ from objcd_ros.mapping.geometry import project
 from objcd_ros.mapping.observe import LiveFrame, Observer
 from objcd_ros.mapping.store import MapStore
 from objcd_ros.mapping.tracks import View
-from objcd_ros.mapping.visibility import VISIBLE, visibility
+from objcd_ros.mapping.visibility import VISIBLE, covered_by, visibility
 
 K = intrinsics(640, 360, 90.0)
 SIZE = (360, 640)
@@ -34,13 +34,15 @@ def _inside(b):
     return b is not None and b[0] >= 1 and b[1] >= 1 and b[2] <= 639 and b[3] <= 359
 
 
-def _survey(db, objects, tentative=()):
-    """objects: name -> (X, (w, h), category) positioned; tentative: names seen in keyframe 0 only."""
+def _survey(db, objects, tentative=(), once=()):
+    """objects: name -> (X, (w, h), category) positioned; tentative: names seen in keyframes 0 and 1 only
+    (too little parallax for a position); once: names seen in keyframe 0 only."""
     lms = []
     for name, (X, wh, cat) in objects.items():
-        if name in tentative:
-            lm = Landmark(cat, None, np.zeros(2), views=1)
-            lm.observations = [Observation("map", KEYS[0].stamp_ns, tuple(_box(X, wh, KEYS[0].T)), cat)]
+        if name in tentative or name in once:
+            keys = KEYS[:1] if name in once else KEYS[:2]
+            lm = Landmark(cat, None, np.zeros(2), views=len(keys))
+            lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in keys]
         else:
             lm = Landmark(cat, np.asarray(X, float), np.array(wh), 0.05, None, views=3)
             lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in KEYS[:3]]
@@ -98,6 +100,16 @@ def test_tentative_landmark_disappears_along_its_ray(tmp_path):
     assert obs.evidence[ids["lone"]].missed >= 3 and obs.evidence[ids["lone"]].same == 0
     assert status[ids["lone"]] == "DISAPPEARED"
     assert status[ids["bin_a"]] == "UNCHANGED" and not born
+
+
+def test_a_single_survey_detection_is_not_missed(tmp_path):
+    """Seen by one keyframe only, it may be a detector's phantom: its absence proves nothing."""
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "lone": LONE}, once=("lone",))
+    obs, status, born = _run(db, _drive(BINS))
+    assert ids["lone"] not in obs.evidence and status[ids["lone"]] == "UNOBSERVED"
+    obs, status, born = _run(str(tmp_path / "m.db"), _drive({**BINS, "lone": LONE}))
+    assert obs.evidence[ids["lone"]].same >= 3  # seen on its ray it still is
 
 
 def test_tentative_landmark_seen_on_its_ray_is_unchanged_and_explains_its_detections(tmp_path):
@@ -220,3 +232,15 @@ def test_split_tracks_of_one_big_object_merge():
     assert merged == 0 and len(out) == 2
     out, merged = U.merge_split([born(30.0, range(0, 10)), born(60.0, range(10, 16))], cfg)  # far apart: two
     assert merged == 0 and len(out) == 2
+
+
+def test_only_a_box_reaching_lower_hides():
+    """Of two standing objects the nearer reaches lower in the image: a billboard behind a bollard (its
+    bottom higher) does not hide it, a car in front (its bottom lower) does."""
+    cfg = MapConfig()
+    bollard = np.array([[300.0, 180.0, 310.0, 220.0]])
+    behind = np.array([[260.0, 120.0, 360.0, 215.0]])
+    front = np.array([[260.0, 150.0, 360.0, 240.0]])
+    assert not covered_by(bollard, behind, cfg)[0]
+    assert covered_by(bollard, front, cfg)[0]
+    assert not covered_by(bollard, np.array([[301.0, 181.0, 309.0, 230.0]]), cfg)[0]  # not bigger: not a hider

@@ -24,6 +24,7 @@ class MapConfig:
     far_m: float = 120.0
     max_sigma_m: float = 2.0  # a triangulated point less certain than this (1 sigma, m) stays tentative
     min_survey_support: float = 0.4  # survey keyframes with the landmark / keyframes that should see it
+    ray_min_views_missed: int = 2  # a tentative landmark (rays.py) can be missed once the survey saw it this often
     # ---- visibility
     min_box_px: float = 10.0  # projected sqrt(w h) below this: too small to be detected
     min_inside: float = 0.6  # share of the projected box inside the image
@@ -39,9 +40,9 @@ class MapConfig:
     min_visible: int = 3  # expected observations (seen + missed) before any decision
     disappeared_share: float = 0.8  # missed / expected at least this (and >= min_missed): DISAPPEARED
     min_missed: int = 3
-    changed_share: float = 0.6  # changed / seen at least this (and >= min_changed): CHANGED
+    changed_share: float = 0.7  # changed / seen at least this (and >= min_changed): CHANGED
     min_changed: int = 3
-    appeared_min_views: int = 3  # live views of a new object, triangulated consistently (the issue: >= 2)
+    appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
     explain_radius_m: float = 1.5  # a survey landmark this close explains a new object (not APPEARED)
     full_confidence_views: int = 10  # confidence saturates at this many expected observations

@@ -153,7 +153,9 @@ class Observer:
         if len(vis_idx):  # a landmark placed less well than a box size here cannot be "missed"
             sig = np.array([lms[i].sigma_m for i in vis_idx]) * v.K[0, 0] / np.maximum(vis.depth[vis_idx], 1e-3)
             self._certain = sig <= cfg.assoc_gate * box_size(vis.boxes[vis_idx])
-            self._certain &= ~covered_by(vis.boxes[vis_idx], live.boxes, cfg)  # hidden by a detected object
+            # hidden by a detected object in front (a landmark's box in ``visibility`` may be too small: a
+            # car is a front-facing box there)
+            self._certain &= ~covered_by(vis.boxes[vis_idx], live.boxes, cfg)
         self._evidence([lms[i] for i in vis_idx], pairs, live, st)
         owners: List[Optional[np.ndarray]] = [None] * m
         for r, c in pairs:
@@ -178,7 +180,10 @@ class Observer:
         v, stamp = live.view, live.view.stamp_ns
         occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
         explained = set()
+        lo, hi = frustum_aabb(v.K, v.T, v.size, self.cfg.far_m)
         for ray in rays:
+            if not ray.meets(lo, hi):
+                continue
             kind, j = ray.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
             if kind == "same":
                 explained.add(j)

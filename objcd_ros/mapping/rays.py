@@ -7,7 +7,8 @@ Per live frame (``RayLandmark.evidence``):
 - *seen*: a live detection of its category lies within ``assoc_gate`` box sizes of the
   ray's image between ``near_m`` and ``far_m`` with a size that agrees (within
   ``size_ratio_gate``) with the keyframe box's metric size at that depth;
-- *missed*: no such detection, and the object would be visible (``visibility``, the
+- *missed*: no such detection, the survey detected it in at least ``ray_min_views_missed``
+  keyframes (a single survey detection may be a detector's phantom), and the object would be visible (``visibility``, the
   positioned landmarks as occluders) at every depth of its size interval: wherever
   along the ray it is, the camera should see it;
 - otherwise nothing.
@@ -43,6 +44,12 @@ class RayLandmark:
     sizes: np.ndarray
     prior: np.ndarray
 
+    def meets(self, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Some sample of the ray inside the box [lo, hi] (a view's frustum box: a cheap cull)."""
+        if not hasattr(self, "_lo"):
+            self._lo, self._hi = self.points.min(0), self.points.max(0)
+        return bool(np.all(self._hi >= lo) and np.all(self._lo <= hi))
+
     def on_ray(self, X: np.ndarray, radius: float) -> bool:
         """X (a positioned landmark) within ``radius`` of the sampled ray segment: the same object twice."""
         return bool(np.min(np.linalg.norm(self.points - np.asarray(X, np.float64)[None], axis=1)) <= radius)
@@ -70,6 +77,8 @@ class RayLandmark:
             if ok.any():
                 e = np.where(ok, e, np.inf)
                 return "same", int(js[int(np.argmin(e.min(0)))])
+        if len([o for o in self.lm.observations if o.source == "map"]) < cfg.ray_min_views_missed:
+            return "", -1  # one survey detection may be a phantom: its absence proves nothing
         P = self.points[self.prior]
         vis = visibility(P, self.sizes[self.prior], K, T, image_size, cfg, occluders=occluders)
         hidden = covered_by(vis.boxes, boxes, cfg).any()  # a detected object in front at some depth

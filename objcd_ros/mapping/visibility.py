@@ -105,8 +105,10 @@ def frustum_aabb(K: np.ndarray, T_map_cam: np.ndarray, image_size: Tuple[int, in
 
 def covered_by(boxes: np.ndarray, by: np.ndarray, cfg: MapConfig, larger: float = 1.5) -> np.ndarray:
     """(N,) bool: each projected box is covered (at least ``occlusion_cover``, the sum of the overlaps) by
-    detected boxes ``by`` (M, 4) at least ``larger`` times its area: something nearer and detected, not
-    a landmark (a parked car in front of a cone), hides it; a missing detection there says nothing."""
+    detected boxes ``by`` (M, 4) at least ``larger`` times its area whose bottom edge is not above its
+    own (on a flat street the nearer of two standing objects reaches lower in the image): something
+    nearer and detected, not a landmark (a parked car in front of a cone), hides it; a missing
+    detection there says nothing. A bigger box behind it (a billboard behind a bollard) does not."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     o = np.asarray(by, np.float64).reshape(-1, 4)
     if not len(b) or not len(o):
@@ -115,5 +117,5 @@ def covered_by(boxes: np.ndarray, by: np.ndarray, cfg: MapConfig, larger: float 
     ab, ao = area(b), area(o)
     ox = np.clip(np.minimum(b[:, None, 2], o[None, :, 2]) - np.maximum(b[:, None, 0], o[None, :, 0]), 0, None)
     oy = np.clip(np.minimum(b[:, None, 3], o[None, :, 3]) - np.maximum(b[:, None, 1], o[None, :, 1]), 0, None)
-    big = ao[None, :] >= larger * ab[:, None]
+    big = (ao[None, :] >= larger * ab[:, None]) & (o[None, :, 3] >= b[:, None, 3] - 0.1 * (b[:, 3] - b[:, 1])[:, None])
     return np.minimum((ox * oy * big).sum(1) / ab, 1.0) >= cfg.occlusion_cover
