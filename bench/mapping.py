@@ -98,10 +98,14 @@ def live_frames(store: MapStore, keys, length: float, frames: int, change_net, C
         kf_boxes = np.array([o.box for lm in lms for o in lm.observations if o.stamp_ns == keys[k].stamp_ns]
                             ).reshape(-1, 4)
         O_kf, O_live = torch.randn(max(1, len(kf_boxes)), C, 7, 7), torch.randn(max(1, m), C, 7, 7)
+        # the shipped change head also compares the objects' pixels (roi_pixels: N x 3 x 16 x 16)
+        P_kf, P_live = torch.rand(max(1, len(kf_boxes)), 3, 16, 16), torch.rand(max(1, m), 3, 16, 16)
+        pix = getattr(change_net, "pixel_net", None) is not None
 
-        def dist(ki, li, O_kf=O_kf, O_live=O_live):
+        def dist(ki, li, O_kf=O_kf, O_live=O_live, P_kf=P_kf, P_live=P_live):
+            i, j = torch.as_tensor(ki), torch.as_tensor(li)
             with torch.no_grad():
-                return change_net(O_kf[torch.as_tensor(ki)], O_live[torch.as_tensor(li)]).distance.numpy()
+                return change_net(O_kf[i], O_live[j], *((P_kf[i], P_live[j]) if pix else ())).distance.numpy()
 
         out.append(LiveFrame(v, np.array(boxes).reshape(-1, 4), cats, np.ones(m), np.array(embs).reshape(m, EMB),
                              keys[k].stamp_ns, kf_boxes, rng.uniform(0, 1, (len(kf_boxes), m)), dist, 0.05))

@@ -51,8 +51,13 @@ class RayLandmark:
         return bool(np.all(self._hi >= lo) and np.all(self._lo <= hi))
 
     def on_ray(self, X: np.ndarray, radius: float) -> bool:
-        """X (a positioned landmark) within ``radius`` of the sampled ray segment: the same object twice."""
-        return bool(np.min(np.linalg.norm(self.points - np.asarray(X, np.float64)[None], axis=1)) <= radius)
+        """X (a positioned landmark) within ``radius`` of the sampled ray segment: the same object twice
+        (cached per position: landmarks do not move during a drive)."""
+        cache = self.__dict__.setdefault("_on", {})
+        key = (float(X[0]), float(X[1]), float(X[2]), radius)
+        if key not in cache:
+            cache[key] = bool(np.min(np.linalg.norm(self.points - np.asarray(X, np.float64)[None], axis=1)) <= radius)
+        return cache[key]
 
     def evidence(self, boxes: np.ndarray, categories: Sequence[str], K: np.ndarray, T: np.ndarray,
                  image_size: Tuple[int, int], occluders: Tuple[np.ndarray, np.ndarray], cfg: MapConfig,
@@ -62,8 +67,10 @@ class RayLandmark:
         a landmark off this ray is that other object (a row of look-alikes along the street) and says
         nothing about this one."""
         uv, z = project(self.points, K, T)
-        front = z > cfg.near_m
-        if not front.any():
+        h, w = image_size
+        front = (z > cfg.near_m) & (uv[:, 0] > -0.5 * w) & (uv[:, 0] < 1.5 * w) & (uv[:, 1] > -0.5 * h) & \
+            (uv[:, 1] < 1.5 * h)
+        if not front.any():  # the ray is nowhere near this view
             return "", -1
         px = np.sqrt(self.sizes.prod(1)) * K[0, 0] / np.maximum(z, 1e-3)  # projected sqrt(w h) per depth
         radius = max(cfg.explain_radius_m, float(np.max(self.sizes[self.prior], initial=0.0)))
