@@ -100,6 +100,14 @@ def test_tentative_landmark_disappears_along_its_ray(tmp_path):
     assert obs.evidence[ids["lone"]].missed >= 3 and obs.evidence[ids["lone"]].same == 0
     assert status[ids["lone"]] == "DISAPPEARED"
     assert status[ids["bin_a"]] == "UNCHANGED" and not born
+    import os
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "map", "show", db], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr  # a confirmed change without a position is shown, not a traceback
+    assert "DISAPPEARED" in r.stdout and "tentative" in r.stdout
 
 
 def test_a_single_survey_detection_is_not_missed(tmp_path):

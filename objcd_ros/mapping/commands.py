@@ -202,7 +202,8 @@ def _show(args: argparse.Namespace) -> int:
         print(f"  {status:<12} {n}" + (f" ({tent} tentative)" if tent else ""))
     print(f"confirmed changes: {len(changes)}")
     for i, status, cat, x, y, z, conf, s, c, m, a in changes:
-        print(f"  {i:>6} {status:<12} {cat:<14} at ({x:.1f}, {y:.1f}, {z:.1f}) confidence {conf:.2f} "
+        where = "tentative (on its survey ray)" if x is None else f"at ({x:.1f}, {y:.1f}, {z:.1f})"
+        print(f"  {i:>6} {status:<12} {cat:<14} {where} confidence {conf:.2f} "
               f"(same {s}, changed {c}, missed {m}, appeared {a})")
     return 0
 
