@@ -26,7 +26,7 @@ import numpy as np
 
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation
-from .geometry import box_size, centre, iou
+from .geometry import box_size, centre, iou, project
 from .rays import RayLandmark, ray_landmark
 from .tracks import Detection, Tracker, View
 from .visibility import Visibility, covered_by, frustum_aabb, visibility
@@ -180,10 +180,14 @@ class Observer:
         v, stamp = live.view, live.view.stamp_ns
         occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
         explained = set()
-        lo, hi = frustum_aabb(v.K, v.T, v.size, self.cfg.far_m)
-        for ray in rays:
-            if not ray.meets(lo, hi):
-                continue
+        if not hasattr(self, "_ray_pts"):  # every ray's samples in one array: one projection per frame
+            self._ray_pts = np.concatenate([r.points for r in rays])
+            self._ray_of = np.concatenate([np.full(len(r.points), k) for k, r in enumerate(rays)])
+        uv, z = project(self._ray_pts, v.K, v.T)
+        h, w = v.size
+        near = (z > self.cfg.near_m) & (np.abs(uv[:, 0] - 0.5 * w) < w) & (np.abs(uv[:, 1] - 0.5 * h) < h)
+        for k in np.unique(self._ray_of[near]):  # rays with a sample in (or near) this view
+            ray = rays[int(k)]
             kind, j = ray.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
             if kind == "same":
                 explained.add(j)

@@ -44,12 +44,6 @@ class RayLandmark:
     sizes: np.ndarray
     prior: np.ndarray
 
-    def meets(self, lo: np.ndarray, hi: np.ndarray) -> bool:
-        """Some sample of the ray inside the box [lo, hi] (a view's frustum box: a cheap cull)."""
-        if not hasattr(self, "_lo"):
-            self._lo, self._hi = self.points.min(0), self.points.max(0)
-        return bool(np.all(self._hi >= lo) and np.all(self._lo <= hi))
-
     def on_ray(self, X: np.ndarray, radius: float) -> bool:
         """X (a positioned landmark) within ``radius`` of the sampled ray segment: the same object twice
         (cached per position: landmarks do not move during a drive)."""
