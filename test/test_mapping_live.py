@@ -68,9 +68,10 @@ def _session(db: Path, views, reach) -> L.LiveSession:
     store = open_store(str(db))
     try:
         lms = L.load_near(store, views, reach, 100_000)
+        tentative = L.load_tentative(store, 100_000)
     finally:
         store.close()
-    return L.LiveSession(lms, MapConfig(), L.new_drive_id("/test/change_node"))
+    return L.LiveSession(lms, MapConfig(), L.new_drive_id("/test/change_node"), tentative)
 
 
 def _drive_rows(db: Path, kind_bag: str = "") -> dict:
@@ -123,6 +124,8 @@ def test_session_evidence_and_statuses_are_the_updates(survey, live_frames):
         assert (got[0], got[2]) == (s, m), lid
         assert got[1] <= c
     assert sum(1 for lid in rows if lid in sess.by_id) == len(session)
+    # tentative survey landmarks get their ray evidence in the session as in the update
+    assert {lm.id for lm in sess.held.tentative()[0]} & set(session)
     assert sum(rows[lid][1] != session[lid][1] for lid in session) <= replaced
     # statuses: the last state the session published per landmark is the update's decision
     st = _statuses(updated)

@@ -16,6 +16,7 @@ class MapConfig:
     size_ratio_gate: float = 2.2  # metric sizes of two views of one object agree within this factor
     appearance_weight: float = 0.5  # cost of (1 - cosine similarity) of the RoI embeddings
     category_mismatch_cost: float = 1.0  # live association only (a replaced object changes category)
+    mismatch_aspect_gate: float = 4.0  # ... and then its box's height / width within this factor of the landmark's
     max_gap_views: int = 4  # a track takes a new view at most this many views after its last one
     min_views: int = 2  # views for a triangulated landmark
     min_parallax_deg: float = 1.5  # largest angle between the rays of a landmark's views
@@ -23,6 +24,7 @@ class MapConfig:
     far_m: float = 120.0
     max_sigma_m: float = 2.0  # a triangulated point less certain than this (1 sigma, m) stays tentative
     min_survey_support: float = 0.4  # survey keyframes with the landmark / keyframes that should see it
+    ray_min_views_missed: int = 2  # a tentative landmark (rays.py) can be missed once the survey saw it this often
     # ---- visibility
     min_box_px: float = 10.0  # projected sqrt(w h) below this: too small to be detected
     min_inside: float = 0.6  # share of the projected box inside the image
@@ -31,14 +33,16 @@ class MapConfig:
     assoc_gate: float = 1.0  # reprojection gate, box sizes
     egmnet_weight: float = 0.5  # cost of (1 - EGMNet match probability) against the nearest keyframe
     use_change_net: int = 1  # 1: the change net's distance can make an associated landmark "changed"
+    change_score_min: float = 0.7  # and only above this score too (the shipped model's score is a probability;
+    # its per-pair threshold 0.5 calls many views of unchanged objects changed); 0: the model's threshold alone
     live_max_gap: int = 10  # live frames a candidate new object may go unseen
     # ---- decision (counts over all drives)
     min_visible: int = 3  # expected observations (seen + missed) before any decision
     disappeared_share: float = 0.8  # missed / expected at least this (and >= min_missed): DISAPPEARED
     min_missed: int = 3
-    changed_share: float = 0.6  # changed / seen at least this (and >= min_changed): CHANGED
+    changed_share: float = 0.7  # changed / seen at least this (and >= min_changed): CHANGED
     min_changed: int = 3
-    appeared_min_views: int = 3  # live views of a new object, triangulated consistently (the issue: >= 2)
+    appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
     explain_radius_m: float = 1.5  # a survey landmark this close explains a new object (not APPEARED)
     full_confidence_views: int = 10  # confidence saturates at this many expected observations

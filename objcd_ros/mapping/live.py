@@ -34,6 +34,7 @@ import numpy as np
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation, decide
 from .observe import FrameStats, LiveFrame, Observer
+from .update import tentative_ids, tentative_survey
 
 LIVE_BAG_PREFIX = "live:"
 
@@ -58,12 +59,26 @@ def load_near(store: Any, views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_
     return store.landmarks(sorted(ids), with_survey_obs=True)
 
 
+Tentative = Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]
+
+
+def load_tentative(store: Any, max_landmarks: int) -> Tentative:
+    """The store's tentative survey landmarks with what their rays need (``update.tentative_survey``):
+    they have no position, so no R*Tree box, and are all held; ValueError when more than
+    ``max_landmarks`` (counted before they are read)."""
+    ids = tentative_ids(store)
+    if len(ids) > max_landmarks:
+        raise ValueError(f"{len(ids)} tentative landmarks, more than map_max_landmarks {max_landmarks}")
+    return tentative_survey(store, ids)
+
+
 class HeldLandmarks:
     """The query ``Observer`` needs (landmarks whose index box meets [lo, hi], by id) over landmarks in
     memory: the same boxes as the store's R*Tree (position +- half the larger side, at least 0.1 m)."""
 
-    def __init__(self, landmarks: Sequence[Landmark]) -> None:
+    def __init__(self, landmarks: Sequence[Landmark], tentative: Optional[Tentative] = None) -> None:
         self.landmarks = sorted((lm for lm in landmarks if lm.X is not None), key=lambda lm: lm.id)
+        self._tentative: Tentative = tentative if tentative is not None else ([], {}, {})
         X = np.array([lm.X for lm in self.landmarks], np.float64).reshape(-1, 3)
         r = np.array([max(0.1, 0.5 * float(np.max(lm.size_m))) for lm in self.landmarks]).reshape(-1, 1)
         self.lo, self.hi = X - r, X + r
@@ -74,6 +89,10 @@ class HeldLandmarks:
     def __call__(self, lo: np.ndarray, hi: np.ndarray) -> List[Landmark]:
         hit = np.all((self.hi >= lo) & (self.lo <= hi), axis=1)
         return [self.landmarks[i] for i in np.flatnonzero(hit)]
+
+    def tentative(self) -> Tentative:
+        """The tentative survey landmarks, keyframes and size prior the observer's rays need."""
+        return self._tentative
 
 
 # ------------------------------------------------------------------ one frame's answer
@@ -140,13 +159,15 @@ def new_drive_id(node: str) -> str:
 class LiveSession:
     """The map session of one activation (one live drive). Not thread-safe: one caller at a time."""
 
-    def __init__(self, landmarks: Sequence[Landmark], cfg: MapConfig, drive_id: str) -> None:
+    def __init__(self, landmarks: Sequence[Landmark], cfg: MapConfig, drive_id: str,
+                 tentative: Optional[Tentative] = None) -> None:
         self.cfg = cfg
         self.drive_id = drive_id
-        self.held = HeldLandmarks(landmarks)
-        self.by_id = {lm.id: lm for lm in self.held.landmarks}
+        self.held = HeldLandmarks(landmarks, tentative)
+        every = list(self.held.landmarks) + list(self.held.tentative()[0])
+        self.by_id = {lm.id: lm for lm in every}
         self.base = {lm.id: Counts(lm.counts.same, lm.counts.changed, lm.counts.missed, lm.counts.appeared)
-                     for lm in self.held.landmarks}
+                     for lm in every}
         self.session: Dict[int, Counts] = {}  # this activation's evidence, all frames
         self.observer = Observer(cfg, self.held, cfg.live_max_gap)
         self.pending: List[int] = []  # stamps of the frames since the last batch
@@ -195,7 +216,7 @@ class LiveSession:
 def write_batch(store: Any, drive_id: str, batch: Batch, cfg: MapConfig, stats: Dict[str, Any]) -> str:
     """One batch of a live drive in one transaction (the drive row made by the first); what happened.
     A batch whose number the drive row already holds is not applied again."""
-    from .update import DriveSummary, _candidates, apply_evidence, fold_new_landmarks
+    from .update import DriveSummary, _candidates, apply_evidence, fold_new_landmarks  # noqa: F811
 
     summ = DriveSummary(bag=drive_id)
     new = _candidates(batch.observer, store, cfg, summ) if batch.final and batch.observer is not None else []

@@ -19,7 +19,7 @@ from collections import Counter
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..mapping.config import MapConfig
-from ..mapping.live import LiveSession, MapWriter, load_near, new_drive_id
+from ..mapping.live import LiveSession, MapWriter, Tentative, load_near, load_tentative, new_drive_id
 from . import map_msgs
 
 FLUSH_TIMEOUT_S = 60.0
@@ -47,6 +47,7 @@ class NodeMap:
         self.counts: Counter = Counter()
         self.last: Tuple[int, int, int] = (0, 0, 0)  # held, visible, associated of the last frame
         self.wrote = False
+        self.tentative: Tentative = ([], {}, {})  # set by _load
         self.landmarks = self._load()
 
     def _views(self) -> List[Tuple[Any, Any]]:
@@ -64,12 +65,13 @@ class NodeMap:
         try:
             reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
             lms = load_near(store, views, reach, int(self.values["map_max_landmarks"]))
+            self.tentative = load_tentative(store, int(self.values["map_max_landmarks"]))
         except store.errors + (ValueError,) as exc:
             raise ValueError(f"map_db {display(self.spec)}: {exc}") from None
         finally:
             store.close()
         self.where = (f"map_db {display(self.spec)}: {len(lms)} landmarks near the {len(views)} held keyframes "
-                      f"with a pose")
+                      f"with a pose, {len(self.tentative[0])} tentative ones (decided along their keyframe rays)")
         if not views:
             self.log("warn", f"map_db {display(self.spec)}: no held keyframe has a pose and camera_info: no landmark "
                              f"is loaded (map_changes stay empty)")
@@ -84,7 +86,7 @@ class NodeMap:
             if self.wrote:
                 self.landmarks, self.wrote = self._load(), False
             self.drive_id = new_drive_id(self.node_name)
-            self.session = LiveSession(self.landmarks, self.cfg, self.drive_id)
+            self.session = LiveSession(self.landmarks, self.cfg, self.drive_id, self.tentative)
             if self.values["map_db_write"]:
                 self.writer = MapWriter(self.spec, self.drive_id, self.cfg, int(self.values["map_db_queue_batches"]),
                                         self.log)
