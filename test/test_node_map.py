@@ -146,12 +146,13 @@ def test_map_changes_and_markers_are_what_map_update_decides(nodes):
         assert [int(lm.id) for lm in mc.landmarks] == sorted(int(lm.id) for lm in mc.landmarks)
         for lm in mc.landmarks:
             assert 0.0 <= lm.confidence <= 1.0 and (lm.live_index >= 0) == (lm.frame_evidence != 3)
-            assert not lm.tentative and lm.sigma_m >= 0
+            assert (lm.sigma_m == -1.0) if lm.tentative else lm.sigma_m >= 0
             last[int(lm.id)] = lm
         for c in ch.changes:  # the change head's probability (the shipped model compares it), -1 unmatched
             matched = c.live_index >= 0 and c.keyframe_index >= 0
             assert (0.0 <= c.change_probability <= 1.0) if matched else c.change_probability == -1.0
     assert sum(m["map_changes"].landmarks_associated for m in got.values()) > 0
+    assert any(lm.tentative for lm in last.values())  # tentative survey landmarks: evidence on their rays
     # the statuses it published last are the update's, for every landmark the update's end-of-drive
     # candidates left alone (those add evidence only the end of a drive can give)
     con = sqlite3.connect(updated)
