@@ -26,7 +26,7 @@ import numpy as np
 
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation
-from .geometry import box_size, centre, iou, project
+from .geometry import box_size, centre, iou, parallax_deg, project, projection_matrix, triangulate
 from .rays import RayLandmark, ray_landmark
 from .tracks import Detection, Tracker, View
 from .visibility import Visibility, covered_by, frustum_aabb, visibility
@@ -105,6 +105,8 @@ class Observer:
         self.tracker = Tracker(cfg, max_gap=live_max_gap)
         self.frames = 0
         self.rays: Optional[List[RayLandmark]] = None  # tentative survey landmarks, read at the first frame
+        # per positioned landmark its "changed" observations of this drive with the frame's projection matrix
+        self.changed_views: Dict[int, List[Tuple[Observation, np.ndarray]]] = {}
 
     def _ray_landmarks(self) -> List[RayLandmark]:
         """The tentative survey landmarks as rays (``query.tentative()``: (landmarks with their survey
@@ -170,6 +172,35 @@ class Observer:
         self.frames += 1
         st.ms = (time.perf_counter() - t0) * 1000
         return st
+
+    def misplaced_changes(self) -> int:
+        """"Changed" evidence that another object gave: a landmark's changed detections of the drive that
+        triangulate (at least ``min_parallax_deg``) farther from it than the explain radius (``explain_radius_m``
+        or 0.75 of its larger size) are a neighbour seen where the landmark was expected and is not: they
+        become *missed* views and leave its observations. (A removed sign's place, next to a billboard,
+        collected the billboard as "another category", so the sign was CHANGED, and each further drive
+        added more of the billboard's boxes to it.) Returns the views moved."""
+        moved = 0
+        for lid, rows in self.changed_views.items():
+            lm = self.landmarks.get(lid)
+            if lm is None or lm.X is None or len(rows) < 2:
+                continue
+            Ps = [P for _, P in rows]
+            X = triangulate(np.array([centre(np.array(o.box)) for o, _ in rows]), Ps)
+            if X is None:
+                continue
+            cams = np.array([-np.linalg.solve(P[:, :3], P[:, 3]) for P in Ps])
+            radius = max(self.cfg.explain_radius_m, 0.75 * float(np.max(lm.size_m)))
+            if parallax_deg(X, cams) < self.cfg.min_parallax_deg or np.linalg.norm(X - lm.X) <= radius:
+                continue
+            gone = {id(o) for o, _ in rows}
+            self.observations[lid] = [o for o in self.observations.get(lid, []) if id(o) not in gone]
+            c = self.evidence[lid]
+            c.changed -= len(rows)
+            c.missed += len(rows)
+            moved += len(rows)
+        self.changed_views = {}
+        return moved
 
     def _ray_evidence(self, lms: List[Landmark], live: LiveFrame, owners: List[Optional[np.ndarray]]) -> set:
         """Evidence for the tentative survey landmarks (rays.RayLandmark); the detections they explain.
@@ -271,9 +302,11 @@ class Observer:
             d = dist.get(k)
             changed = live.categories[c] != lm.category or (d is not None and d > threshold)
             kind = "changed" if changed else "same"
-            self._count(lm.id, kind, stamp, Observation(
-                "drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c], float(live.scores[c]),
-                kind, float(self._p[r, c]), d))
+            o = Observation("drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c],
+                            float(live.scores[c]), kind, float(self._p[r, c]), d)
+            self._count(lm.id, kind, stamp, o)
+            if changed and lm.X is not None:
+                self.changed_views.setdefault(lm.id, []).append((o, projection_matrix(live.view.K, live.view.T)))
         st.associated = len(pairs)
         for r, lm in enumerate(vis_lms):
             if r not in seen and self._certain[r]:

@@ -386,6 +386,9 @@ def finish_drive(store: MapStore, drive: str, fp: str, obs: Observer, cfg: MapCo
     """Candidates triangulated, then the drive written in one transaction (or the store left unchanged
     when the drive observed nothing)."""
     new = _candidates(obs, store, cfg, summ)
+    moved = obs.misplaced_changes()
+    if moved:
+        summ.candidates["changed views of another object: missed"] += moved
     if not obs.evidence and not new:
         summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
                         else "no frame could be used: the store is unchanged")
