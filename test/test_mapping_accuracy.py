@@ -252,3 +252,27 @@ def test_only_a_box_reaching_lower_hides():
     assert not covered_by(bollard, behind, cfg)[0]
     assert covered_by(bollard, front, cfg)[0]
     assert not covered_by(bollard, np.array([[301.0, 181.0, 309.0, 230.0]]), cfg)[0]  # not bigger: not a hider
+
+
+def test_another_object_behind_a_removed_sign_is_no_change_of_the_sign(tmp_path):
+    """A sign was removed; a car parked 6 m behind it (not in the map) projects next to the sign's place in
+    every frame, so it is associated as "another category". Its views triangulate at the car, not at the
+    sign: they are missed views of the sign (DISAPPEARED), not a change, and not the sign's observations."""
+    sign = ((30.0, -4.5, 1.2), (0.6, 0.6), "traffic_sign")
+    car = ((36.0, -5.4, 0.9), (3.0, 1.5), "car")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "sign": sign})
+    cfg = MapConfig()
+    store = MapStore(db)
+    obs = Observer(cfg, U.LandmarkCache(store), cfg.live_max_gap)
+    for lf in _drive({**BINS, "car": car}):
+        obs.step(lf)
+    assert obs.evidence[ids["sign"]].changed >= 3  # the car was taken for the sign, as before the check
+    summ = U.DriveSummary(bag="d")
+    U.finish_drive(store, "/d", "drive-fp", obs, cfg, summ, [1])
+    lms = {lm.id: lm for lm in store.landmarks()}
+    store.close()
+    assert lms[ids["sign"]].status == "DISAPPEARED", (lms[ids["sign"]].status, obs.evidence[ids["sign"]])
+    assert obs.evidence[ids["sign"]].changed == 0 and summ.candidates["changed views of another object: missed"] >= 3
+    assert not [o for o in obs.observations.get(ids["sign"], []) if o.category == "car"]
+    assert lms[ids["bin_a"]].status == "UNCHANGED" and lms[ids["bin_b"]].status == "UNCHANGED"
