@@ -267,12 +267,13 @@ def test_another_object_behind_a_removed_sign_is_no_change_of_the_sign(tmp_path)
     obs = Observer(cfg, U.LandmarkCache(store), cfg.live_max_gap)
     for lf in _drive({**BINS, "car": car}):
         obs.step(lf)
-    assert obs.evidence[ids["sign"]].changed >= 3  # the car was taken for the sign, as before the check
+    assert obs.changed_views[ids["sign"]]  # the car was taken for the sign ("another category") ...
     summ = U.DriveSummary(bag="d")
     U.finish_drive(store, "/d", "drive-fp", obs, cfg, summ, [1])
     lms = {lm.id: lm for lm in store.landmarks()}
     store.close()
     assert lms[ids["sign"]].status == "DISAPPEARED", (lms[ids["sign"]].status, obs.evidence[ids["sign"]])
+    # ... and its views were moved to missed once they triangulated away from the sign
     assert obs.evidence[ids["sign"]].changed == 0 and summ.candidates["changed views of another object: missed"] >= 3
     assert not [o for o in obs.observations.get(ids["sign"], []) if o.category == "car"]
     assert lms[ids["bin_a"]].status == "UNCHANGED" and lms[ids["bin_b"]].status == "UNCHANGED"

@@ -132,6 +132,7 @@ class Batch:
     observations: Dict[int, List[Observation]] = field(default_factory=dict)
     stamps: Dict[int, Tuple[int, int]] = field(default_factory=dict)  # per landmark: first, last stamp
     observer: Optional[Observer] = None  # the final batch: its tracker gives the candidate new objects
+    withdrawn: List[Tuple[int, Observation]] = field(default_factory=list)  # earlier batches' observations to drop
     final: bool = False
 
     @property
@@ -194,7 +195,7 @@ class LiveSession:
             if not d:
                 continue
             self.session[lid] = self.session.get(lid, Counts()).add(d)
-            kind = next(k for k in FRAME_KINDS if getattr(d, k))
+            kind = next(k for k in FRAME_KINDS if getattr(d, k) > 0)  # > 0: views moved to missed (Observer._check_place)
             new = obs.observations.get(lid, [])[n_obs.get(lid, 0):]
             j, score = (-1, None) if not new else (_live_index(live, new[-1].box), new[-1].change_distance)
             status, conf, total = self.status(lid)
@@ -206,8 +207,8 @@ class LiveSession:
         obs = self.observer
         self.seq += 1
         b = Batch(self.seq, self.pending, obs.evidence, obs.observations, obs.stamps,
-                  observer=obs if final else None, final=final)
-        obs.evidence, obs.observations, obs.stamps = {}, {}, {}
+                  observer=obs if final else None, final=final, withdrawn=obs.withdrawn)
+        obs.evidence, obs.observations, obs.stamps, obs.withdrawn = {}, {}, {}, []
         self.pending = []
         return b
 

@@ -105,8 +105,12 @@ class Observer:
         self.tracker = Tracker(cfg, max_gap=live_max_gap)
         self.frames = 0
         self.rays: Optional[List[RayLandmark]] = None  # tentative survey landmarks, read at the first frame
-        # per positioned landmark its "changed" observations of this drive with the frame's projection matrix
-        self.changed_views: Dict[int, List[Tuple[Observation, np.ndarray]]] = {}
+        # per positioned landmark its "changed" observations of this drive: [observation, the frame's
+        # projection matrix, moved to missed]
+        self.changed_views: Dict[int, List[list]] = {}
+        self.moved_views = 0
+        self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
+        self.withdrawn: List[Tuple[int, Observation]] = []  # moved views a live session already handed on
 
     def _ray_landmarks(self) -> List[RayLandmark]:
         """The tentative survey landmarks as rays (``query.tentative()``: (landmarks with their survey
@@ -173,34 +177,42 @@ class Observer:
         st.ms = (time.perf_counter() - t0) * 1000
         return st
 
-    def misplaced_changes(self) -> int:
-        """"Changed" evidence that another object gave: a landmark's changed detections of the drive that
-        triangulate (at least ``min_parallax_deg``) farther from it than the explain radius (``explain_radius_m``
-        or 0.75 of its larger size) are a neighbour seen where the landmark was expected and is not: they
-        become *missed* views and leave its observations. (A removed sign's place, next to a billboard,
-        collected the billboard as "another category", so the sign was CHANGED, and each further drive
-        added more of the billboard's boxes to it.) Returns the views moved."""
-        moved = 0
-        for lid, rows in self.changed_views.items():
-            lm = self.landmarks.get(lid)
-            if lm is None or lm.X is None or len(rows) < 2:
-                continue
-            Ps = [P for _, P in rows]
-            X = triangulate(np.array([centre(np.array(o.box)) for o, _ in rows]), Ps)
-            if X is None:
-                continue
-            cams = np.array([-np.linalg.solve(P[:, :3], P[:, 3]) for P in Ps])
-            radius = max(self.cfg.explain_radius_m, 0.75 * float(np.max(lm.size_m)))
-            if parallax_deg(X, cams) < self.cfg.min_parallax_deg or np.linalg.norm(X - lm.X) <= radius:
-                continue
-            gone = {id(o) for o, _ in rows}
-            self.observations[lid] = [o for o in self.observations.get(lid, []) if id(o) not in gone]
-            c = self.evidence[lid]
-            c.changed -= len(rows)
-            c.missed += len(rows)
-            moved += len(rows)
-        self.changed_views = {}
-        return moved
+    def _check_place(self, lid: int) -> None:
+        """"Changed" evidence that another object gave: when a landmark's changed views of this drive so far
+        (two or more) triangulate, with at least ``min_parallax_deg``, farther from it than the explain
+        radius (``explain_radius_m`` or 0.75 of its larger size), they were a neighbour seen where the
+        landmark is expected and is not: they become *missed* views and leave its observations (a removed
+        sign next to a billboard collected the billboard as "another category" and was CHANGED, and each
+        further drive added more of the billboard). Checked after every frame that gave the landmark a
+        changed view, so a live session and ``map update`` decide alike; views moved are never moved back."""
+        lm, rows = self.landmarks.get(lid), self.changed_views.get(lid, [])
+        if lm is None or lm.X is None or len(rows) < 2:
+            return
+        Ps = [r[1] for r in rows]
+        X = triangulate(np.array([centre(np.array(r[0].box)) for r in rows]), Ps)
+        if X is None:
+            return
+        cams = np.array([-np.linalg.solve(P[:, :3], P[:, 3]) for P in Ps])
+        radius = max(self.cfg.explain_radius_m, 0.75 * float(np.max(lm.size_m)))
+        if parallax_deg(X, cams) < self.cfg.min_parallax_deg or np.linalg.norm(X - lm.X) <= radius:
+            return
+        boxes = np.array([r[0].box for r in rows])
+        uv = np.array([(P @ np.append(X, 1.0))[:2] / (P @ np.append(X, 1.0))[2] for P in Ps])
+        if np.median(np.linalg.norm(uv - centre(boxes), axis=1) / box_size(boxes)) > self.cfg.track_gate:
+            return  # the views are not one object elsewhere (a mix, or the landmark's own replacement)
+        todo = [r for r in rows if not r[2]]
+        held = {id(o) for o in self.observations.get(lid, [])}
+        self.withdrawn += [(lid, r[0]) for r in todo if id(r[0]) not in held]  # written by an earlier batch
+        gone = {id(r[0]) for r in todo}
+        if lid in self.observations:
+            self.observations[lid] = [o for o in self.observations[lid] if id(o) not in gone]
+        c = self.evidence.setdefault(lid, Counts())
+        c.changed -= len(todo)  # a live session may have written them in an earlier batch: the sum corrects
+        c.missed += len(todo)
+        for r in todo:
+            r[2] = True
+            self.moved_stamps.setdefault(lid, set()).add(r[0].stamp_ns)
+        self.moved_views += len(todo)
 
     def _ray_evidence(self, lms: List[Landmark], live: LiveFrame, owners: List[Optional[np.ndarray]]) -> set:
         """Evidence for the tentative survey landmarks (rays.RayLandmark); the detections they explain.
@@ -306,7 +318,8 @@ class Observer:
                             float(live.scores[c]), kind, float(self._p[r, c]), d)
             self._count(lm.id, kind, stamp, o)
             if changed and lm.X is not None:
-                self.changed_views.setdefault(lm.id, []).append((o, projection_matrix(live.view.K, live.view.T)))
+                self.changed_views.setdefault(lm.id, []).append([o, projection_matrix(live.view.K, live.view.T), False])
+                self._check_place(lm.id)
         st.associated = len(pairs)
         for r, lm in enumerate(vis_lms):
             if r not in seen and self._certain[r]:

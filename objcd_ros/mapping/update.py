@@ -225,6 +225,8 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
     seen = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
+    for lid, stamps in getattr(obs, "moved_stamps", {}).items():  # still a detection beside a candidate
+        seen[lid] = seen.get(lid, set()) | stamps
     out = []
     for t in obs.tracker.finish():
         if not t.ok or len(t.views) < cfg.appeared_min_views:
@@ -308,7 +310,12 @@ def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig
     """Inside drive ``did``'s transaction: ``obs``' evidence and observations per landmark added to the
     drive's evidence rows (a row the drive already has, e.g. an earlier batch of a live drive, is summed
     with), each touched landmark re-decided from its evidence summed over all drives, an event per
-    status change."""
+    status change. ``obs.withdrawn`` (a live drive): observations an earlier batch wrote that are no longer
+    the landmark's (``Observer._check_place``) are deleted."""
+    for lid, o in getattr(obs, "withdrawn", []):
+        con.execute("DELETE FROM observations WHERE id = (SELECT id FROM observations WHERE landmark_id = ? AND"
+                    " drive_id = ? AND source = 'drive' AND stamp_ns = ? AND kind = ? AND x1 = ? AND y1 = ? AND"
+                    " x2 = ? AND y2 = ? LIMIT 1)", (lid, did, int(o.stamp_ns), o.kind, *(float(v) for v in o.box)))
     for lid, c in obs.evidence.items():
         a, b = obs.stamps.get(lid, (None, None))
         old = con.execute("SELECT same, changed, missed, appeared, first_stamp_ns, last_stamp_ns FROM evidence"
@@ -386,9 +393,8 @@ def finish_drive(store: MapStore, drive: str, fp: str, obs: Observer, cfg: MapCo
     """Candidates triangulated, then the drive written in one transaction (or the store left unchanged
     when the drive observed nothing)."""
     new = _candidates(obs, store, cfg, summ)
-    moved = obs.misplaced_changes()
-    if moved:
-        summ.candidates["changed views of another object: missed"] += moved
+    if obs.moved_views:
+        summ.candidates["changed views of another object: missed"] += obs.moved_views
     if not obs.evidence and not new:
         summ.outcome = ("far from every landmark: nothing observed, the store is unchanged" if summ.processed
                         else "no frame could be used: the store is unchanged")
