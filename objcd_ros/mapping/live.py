@@ -195,7 +195,7 @@ class LiveSession:
             if not d:
                 continue
             self.session[lid] = self.session.get(lid, Counts()).add(d)
-            kind = next(k for k in FRAME_KINDS if getattr(d, k) > 0)  # > 0: views moved to missed (Observer._check_place)
+            kind = next(k for k in FRAME_KINDS if getattr(d, k) > 0)  # > 0: moved views (Observer._check_place)
             new = obs.observations.get(lid, [])[n_obs.get(lid, 0):]
             j, score = (-1, None) if not new else (_live_index(live, new[-1].box), new[-1].change_distance)
             status, conf, total = self.status(lid)

@@ -35,6 +35,9 @@ _INF = 1e9
 _MAX_LOG_SIZE = math.log(3.0)
 
 
+_PLACE_VIEWS = 64  # changed views per landmark kept for _check_place
+
+
 @dataclass
 class LiveFrame:
     """What the map needs of one processed live frame."""
@@ -179,7 +182,8 @@ class Observer:
 
     def _check_place(self, lid: int) -> None:
         """"Changed" evidence that another object gave: when a landmark's changed views of this drive so far
-        (two or more) triangulate, with at least ``min_parallax_deg``, farther from it than the explain
+        (two or more; the last ``_PLACE_VIEWS``) triangulate, with at least ``min_parallax_deg`` and a median
+        reprojection error within ``track_gate`` box sizes (one object), farther from it than the explain
         radius (``explain_radius_m`` or 0.75 of its larger size), they were a neighbour seen where the
         landmark is expected and is not: they become *missed* views and leave its observations (a removed
         sign next to a billboard collected the billboard as "another category" and was CHANGED, and each
@@ -318,7 +322,9 @@ class Observer:
                             float(live.scores[c]), kind, float(self._p[r, c]), d)
             self._count(lm.id, kind, stamp, o)
             if changed and lm.X is not None:
-                self.changed_views.setdefault(lm.id, []).append([o, projection_matrix(live.view.K, live.view.T), False])
+                rows = self.changed_views.setdefault(lm.id, [])
+                rows.append([o, projection_matrix(live.view.K, live.view.T), False])
+                del rows[:-_PLACE_VIEWS]  # bounded per landmark on a long live drive
                 self._check_place(lm.id)
         st.associated = len(pairs)
         for r, lm in enumerate(vis_lms):
