@@ -182,6 +182,9 @@ def test_map_changes_and_markers_are_what_map_update_decides(nodes):
     assert len(cubes) == len(labels) == got[frames[-1][0]]["map_changes"].landmarks_held
     assert all(m.header.frame_id == "map" and m.type == 1 for m in cubes) and all(m.type == 9 for m in labels)
     for lid, lm in last.items():
+        if lm.tentative:  # no position: no marker
+            assert not [m for m in cubes if m.id == lid]
+            continue
         (cube,) = [m for m in cubes if m.id == lid]
         (label,) = [m for m in labels if m.id == lid]
         assert STATUS[lm.status] in label.text and abs(cube.pose.position.x - lm.position.x) < 1e-9
