@@ -425,8 +425,8 @@ def test_node_a_bad_inputs_are_skipped_and_counted_and_the_node_keeps_answering(
 
     def counted():
         dg = a.diagnostics("/a")
-        return dg if dg and int(dg["frames_out"]) >= 2 and all(
-            int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None
+        return dg if dg and int(dg["frames_out"]) >= 2 and int(dg["clipped_detections"]) >= 1 and all(
+            int(dg[f"skipped_{k}"]) >= v for k, v in want.items()) else None  # a diagnostics message after the huge box
     dg = a.wait(counted, 15, f"diagnostics counting {want}")
     assert dg["state"] == "active" and int(dg["frames_out"]) >= 2 and float(dg["latency_p95_ms"]) > 0
     assert int(dg["clipped_detections"]) >= 1
