@@ -1,13 +1,17 @@
 """Benchmark of the object map (issue 15 targets; not a timed test).
 
 1. The mapping step per live frame (``Observer.step``: R*Tree query, visibility, association with
-   the EGMNet term, evidence, the change net on associated pairs, the candidate tracker) with
-   ``--landmarks`` (300) in the store, against the baseline measured in the same run: the change
-   pipeline's own step on the same kind of frame (``ChangePipeline.process``, 640x360, external
-   boxes, the shipped model). Target: the mapping step adds <= 10 ms per frame.
-2. The visible-landmark query from a pose with ``--big`` (100,000) landmarks in the store: R*Tree box
-   of the frustum + visibility, against a full scan in the same run (every position read, the same
-   visibility test). Target: <= 5 ms.
+   the EGMNet term, evidence, the change net on associated pairs, the tentative landmarks' ray check,
+   the candidate tracker) with ``--landmarks`` (300) in the store, against the baselines measured in
+   the same run: the change pipeline's own step on the same kind of frame (``ChangePipeline.process``,
+   640x360, external boxes, the shipped model), and the same step with the per-ray check (one
+   ``RayLandmark.evidence`` call per ray in view, as before ``rays.RaySet``) on the same frames, the
+   two observers stepped in turns (wall and CPU time). Target: the mapping step adds <= 10 ms per frame.
+2. The visible-landmark query from a pose with ``--big`` (100,000) landmarks in the store:
+   ``query.visible_ids`` (R*Tree bounds, the bounds-only cull, positions of the rest, visibility),
+   against, in the same run and on the same poses, the R*Tree query reading every position in the
+   frustum's box (``positions_in_box`` + visibility, before the cull) and a full scan (every position
+   read, the same visibility test). Target: <= 5 ms.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/mapping.py [--landmarks 300] [--big 100000] [--frames 60]
         [--tentative 0.4]
@@ -28,10 +32,11 @@ from objcd_ros.mapping.config import MapConfig
 from objcd_ros.mapping.evidence import Landmark, Observation
 from objcd_ros.mapping.geometry import project
 from objcd_ros.mapping.observe import LiveFrame, Observer, visible_ids, visible_landmarks
+from objcd_ros.mapping.evidence import Observation as _Obs
 from objcd_ros.mapping.store import MapStore
 from objcd_ros.mapping.tracks import View
 from objcd_ros.mapping.update import LandmarkCache
-from objcd_ros.mapping.visibility import visibility
+from objcd_ros.mapping.visibility import frustum_aabb, visibility
 
 W, H = 640, 360
 K = intrinsics(W, H, 90.0)
@@ -112,6 +117,35 @@ def live_frames(store: MapStore, keys, length: float, frames: int, change_net, C
     return out
 
 
+class PerRayObserver(Observer):
+    """The observer with the ray check as it was before ``rays.RaySet``: every ray in or near the view
+    checked by its own ``RayLandmark.evidence`` call (the paired baseline of the step bench)."""
+
+    def _ray_evidence(self, lms, live, owners):
+        rays = self._ray_set(live.view).rays
+        if not rays:
+            return set()
+        v, stamp = live.view, live.view.stamp_ns
+        occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
+        if len(getattr(self, "_ray_pts", ())) != sum(len(r.points) for r in rays):
+            self._ray_pts = np.concatenate([r.points for r in rays])
+            self._ray_of = np.concatenate([np.full(len(r.points), k) for k, r in enumerate(rays)])
+        uv, z = project(self._ray_pts, v.K, v.T)
+        h, w = v.size
+        near = (z > self.cfg.near_m) & (np.abs(uv[:, 0] - 0.5 * w) < w) & (np.abs(uv[:, 1] - 0.5 * h) < h)
+        explained = set()
+        for k in np.unique(self._ray_of[near]):
+            ray = rays[int(k)]
+            kind, j = ray.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
+            if kind == "same":
+                explained.add(j)
+                self._count(ray.lm.id, "same", stamp, _Obs("drive", stamp, tuple(float(x) for x in live.boxes[j]),
+                                                            live.categories[j], float(live.scores[j]), "same"))
+            elif kind == "missed":
+                self._count(ray.lm.id, "missed", stamp)
+        return explained
+
+
 def pipeline_baseline(model, repeat: int) -> float:
     """ms of ChangePipeline.process on a 640x360 frame with 20 external boxes (the step the map adds to)."""
     from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, PipelineConfig
@@ -140,20 +174,33 @@ def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
         store = MapStore(str(db))
         lives = live_frames(store, keys, length, frames, model.change_net, C)
         obs = Observer(MapConfig(), LandmarkCache(store))
-        obs.step(lives[0])  # imports, caches
-        ms, vis, cn = [], [], []
-        for lf in lives[1:]:
-            st = obs.step(lf)
-            ms.append(st.ms)
-            vis.append(st.visible)
-            cn.append(st.change_net_ms)
+        ref = PerRayObserver(MapConfig(), LandmarkCache(store))
+        for o in (obs, ref):
+            o.step(lives[0])  # imports, caches
+        ms, cpu, ref_ms, ref_cpu, vis, cn = [], [], [], [], [], []
+        for i, lf in enumerate(lives[1:]):
+            for o, wall, proc in ((obs, ms, cpu), (ref, ref_ms, ref_cpu))[::1 if i % 2 else -1]:
+                c0 = time.process_time()
+                st = o.step(lf)
+                proc.append((time.process_time() - c0) * 1000)
+                wall.append(st.ms)
+                if o is obs:
+                    vis.append(st.visible)
+                    cn.append(st.change_net_ms)
+        assert obs.evidence == ref.evidence, "the vectorised and the per-ray ray check disagree"
+        n_tent = len(store.tentative_ids())
+        n_rays = len(obs.rays or [])
         store.close()
     base = pipeline_baseline(model, 5)
-    med = float(np.median(ms))
-    print(f"mapping step, {n} landmarks ({tentative:.0%} tentative), {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
-          f"{np.mean([len(f.boxes) for f in lives]):.0f} detections per frame): median {med:.2f} ms, "
-          f"p90 {np.percentile(ms, 90):.2f} ms; of which the change net on every associated pair "
-          f"(none matched by the pipeline here: the worst case) {np.median(cn):.2f} ms")
+    med, ref_med = float(np.median(ms)), float(np.median(ref_ms))
+    print(f"mapping step, {n} landmarks ({tentative:.0%} tentative: {n_tent}, of which {n_rays} read as rays along "
+          f"this drive), {frames - 1} frames ({np.mean(vis):.0f} visible landmarks and "
+          f"{np.mean([len(f.boxes) for f in lives]):.0f} detections per frame): median {med:.2f} ms "
+          f"(CPU {np.median(cpu):.2f} ms), p90 {np.percentile(ms, 90):.2f} ms; of which the change net on every "
+          f"associated pair (none matched by the pipeline here: the worst case) {np.median(cn):.2f} ms")
+    print(f"  baseline, same frames in turns, per-ray check: median {ref_med:.2f} ms (CPU {np.median(ref_cpu):.2f} ms);"
+          f" ratio vectorised / per-ray {med / ref_med:.3f} (CPU {np.median(cpu) / np.median(ref_cpu):.3f}); "
+          f"the same evidence")
     print(f"  baseline ChangePipeline.process (640x360, 20 external boxes): {base:.1f} ms/frame")
     print(f"  ratio mapping / pipeline: {med / base:.3f}  (target: <= 10 ms absolute; "
           f"{'met' if med <= 10 else 'NOT met'} on this machine now)")
@@ -170,12 +217,19 @@ def query_bench(n: int, repeat: int) -> None:
         rng = np.random.default_rng(3)
         poses = [camera_pose(rng.uniform(0, length - 100), -1.5, 1.5, yaw=math.radians(rng.uniform(-20, 20)))
                  for _ in range(repeat)]
-        rt, scan, counts = [], [], []
-        for T in poses:
+        rt, old, scan, counts = [], [], [], []
+        for k, T in enumerate(poses):
             v = View(0, K, T, (H, W))
-            t = time.perf_counter()
-            ids, _vis = visible_ids(store, v, cfg)
-            rt.append((time.perf_counter() - t) * 1000)
+            for name in ("new", "old")[::1 if k % 2 else -1]:  # in turns: neither always meets a cold cache
+                t = time.perf_counter()
+                if name == "new":
+                    ids, _vis = visible_ids(store, v, cfg)
+                    rt.append((time.perf_counter() - t) * 1000)
+                else:
+                    lo, hi = frustum_aabb(K, T, (H, W), cfg.far_m)
+                    oid, X, S = store.positions_in_box(lo, hi)
+                    old_ids = oid[visibility(X, S, K, T, (H, W), cfg).visible] if len(oid) else oid
+                    old.append((time.perf_counter() - t) * 1000)
             got = {int(i) for i in ids}
             counts.append(len(ids))
             t = time.perf_counter()  # baseline: every position from the store, the same visibility test
@@ -184,11 +238,13 @@ def query_bench(n: int, repeat: int) -> None:
             full = visibility(rows[:, 1:4], rows[:, 4:6], K, T, (H, W), cfg)
             scan.append((time.perf_counter() - t) * 1000)
             want = {int(i) for i in rows[full.visible, 0]}
-            assert want == got, "the R*Tree query and the full scan disagree"
+            assert want == got == {int(i) for i in old_ids}, "the R*Tree query and the full scan disagree"
         store.close()
-    a, b = float(np.median(rt)), float(np.median(scan))
+    a, o, b = float(np.median(rt)), float(np.median(old)), float(np.median(scan))
     print(f"visible-landmark query, {n} landmarks (store written in {build_s:.1f} s), {repeat} poses, "
           f"{np.mean(counts):.0f} visible on average: R*Tree {a:.2f} ms (p90 {np.percentile(rt, 90):.2f})")
+    print(f"  baseline R*Tree reading every position in the frustum's box (no cull), same poses in turns: "
+          f"{o:.2f} ms (p90 {np.percentile(old, 90):.2f}); ratio {a / o:.3f}")
     print(f"  baseline full scan + the same visibility test: {b:.1f} ms")
     print(f"  ratio R*Tree / scan: {a / b:.4f}  (target: <= 5 ms absolute; {'met' if a <= 5 else 'NOT met'} "
           f"on this machine now)")
@@ -202,15 +258,21 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=30)
     ap.add_argument("--tentative", type=float, default=0.4,
                     help="share of the step bench's landmarks left tentative (the streets of issue 15: 55 of 124)")
+    ap.add_argument("--skip-step", action="store_true", help="only the query bench")
     args = ap.parse_args()
+    import os
+
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     import torch
 
     from objcd_ros.pipeline import load_model
 
     torch.set_num_threads(1)
     model = load_model(warn=lambda s: None).model
-    step_bench(args.landmarks, args.frames, model, args.tentative)
+    if not args.skip_step:
+        step_bench(args.landmarks, args.frames, model, args.tentative)
     query_bench(args.big, args.poses)
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

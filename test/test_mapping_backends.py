@@ -100,6 +100,7 @@ def test_schema_version_survey_and_counts(spec):
     with open_store(spec) as st:
         c = st.counts()
         assert c["landmarks"] == 12 and c["landmark_rtree"] == 11 and c["keyframes"] == 5
+        assert c["tentative_rtree"] == 1 and st.tentative_depth() == 200.0
         assert c["events"] == 12 and c["observations"] == 24 and c["drives"] == 1
         assert st.survey() == (1, "/survey_bag")
         lms = st.landmarks(with_survey_obs=True)
@@ -110,7 +111,8 @@ def test_schema_version_survey_and_counts(spec):
         assert len(kf) == 5 and kf[1][2] == SIZE and np.allclose(kf[1][3], K)
         if spec.startswith("postgresql"):
             meta = dict(st.con.execute("SELECT key, value FROM meta").fetchall())
-            assert meta == {"application": "objcd map", "schema_version": str(SCHEMA_VERSION)}
+            assert meta == {"application": "objcd map", "schema_version": str(SCHEMA_VERSION),
+                            "tentative_ray_depth_m": "200"}
         else:
             assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     with pytest.raises(ValueError, match="exists already|holds a map already"):

@@ -62,11 +62,16 @@ def load_near(store: Any, views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_
 Tentative = Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]
 
 
-def load_tentative(store: Any, max_landmarks: int) -> Tentative:
+def load_tentative(store: Any, max_landmarks: int, views: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None,
+                   reach_m: float = 0.0, far_m: float = float("inf")) -> Tentative:
     """The store's tentative survey landmarks with what their rays need (``update.tentative_survey``):
-    they have no position, so no R*Tree box, and are all held; ValueError when more than
-    ``max_landmarks`` (counted before they are read)."""
-    ids = tentative_ids(store)
+    with ``views``, those whose ray box (``tentative_rtree``) meets a keyframe's cube (``near_boxes``,
+    as ``load_near``), else (or when the store's ray boxes span less than ``far_m``) all of them;
+    ValueError when more than ``max_landmarks`` (counted before they are read)."""
+    if views is not None and store.tentative_depth() >= far_m:
+        ids = sorted({i for lo, hi in near_boxes(views, reach_m) for i in store.tentative_ids_in_box(lo, hi)})
+    else:
+        ids = tentative_ids(store)
     if len(ids) > max_landmarks:
         raise ValueError(f"{len(ids)} tentative landmarks, more than map_max_landmarks {max_landmarks}")
     return tentative_survey(store, ids)

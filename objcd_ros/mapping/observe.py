@@ -27,7 +27,7 @@ import numpy as np
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation
 from .geometry import box_size, centre, iou, parallax_deg, project, projection_matrix, triangulate
-from .rays import RayLandmark, ray_landmark
+from .rays import RayLandmark, RaySet, ray_landmark, search_box
 from .tracks import Detection, Tracker, View
 from .visibility import Visibility, covered_by, frustum_aabb, visibility
 
@@ -79,13 +79,11 @@ def visible_landmarks(query: Callable[[np.ndarray, np.ndarray], List[Landmark]],
 
 
 def visible_ids(store: Any, view: View, cfg: MapConfig) -> Tuple[np.ndarray, Optional[Visibility]]:
-    """Ids of the landmarks a view could see, straight from a ``MapStore`` (R*Tree + visibility)."""
-    lo, hi = frustum_aabb(view.K, view.T, view.size, cfg.far_m)
-    ids, X, S = store.positions_in_box(lo, hi)
-    if not len(ids):
-        return ids, None
-    vis = visibility(X, S, view.K, view.T, view.size, cfg)
-    return ids[vis.visible], vis
+    """Ids of the landmarks a view could see, straight from a ``MapStore`` (R*Tree + visibility:
+    ``query.visible_ids``)."""
+    from .query import visible_ids as query
+
+    return query(store, view, cfg)
 
 
 def _aspect(boxes: np.ndarray) -> np.ndarray:
@@ -115,16 +113,27 @@ class Observer:
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
         self.withdrawn: List[Tuple[int, Observation]] = []  # moved views a live session already handed on
 
-    def _ray_landmarks(self) -> List[RayLandmark]:
-        """The tentative survey landmarks as rays (``query.tentative()``: (landmarks with their survey
-        observations, {stamp: (size, K, T)} of the keyframes, size prior); none without it)."""
-        if self.rays is None:
+    def _ray_set(self, view: View) -> RaySet:
+        """The tentative survey landmarks as rays. ``query.tentative_near(lo, hi)`` gives those whose
+        indexed ray extent meets this frame's search box (``rays.search_box``) and were not given before
+        (each is added once, and then checked in every later frame); without it ``query.tentative()``
+        gives them all at the first frame. Both give (landmarks with their survey observations,
+        {stamp: (size, K, T)} of the keyframes, size prior); none without either."""
+        near = getattr(self.query, "tentative_near", None)
+        if near is not None:
+            lms, keyframes, prior = near(*search_box(view.K, view.T, view.size, self.cfg), self.cfg.far_m)
+            if lms or self.rays is None:
+                self.rays = (self.rays or []) + [r for r in (ray_landmark(lm, keyframes, prior, self.cfg)
+                                                             for lm in lms) if r is not None]
+                self._rays = RaySet(self.rays)
+        elif self.rays is None:
             self.rays = []
             get = getattr(self.query, "tentative", None)
             if get is not None:
                 lms, keyframes, prior = get()
                 self.rays = [r for r in (ray_landmark(lm, keyframes, prior, self.cfg) for lm in lms) if r is not None]
-        return self.rays
+            self._rays = RaySet(self.rays)
+        return self._rays
 
     def _count(self, lid: int, kind: str, stamp: int, obs: Optional[Observation] = None) -> None:
         c = self.evidence.setdefault(lid, Counts())
@@ -219,23 +228,17 @@ class Observer:
         self.moved_views += len(todo)
 
     def _ray_evidence(self, lms: List[Landmark], live: LiveFrame, owners: List[Optional[np.ndarray]]) -> set:
-        """Evidence for the tentative survey landmarks (rays.RayLandmark); the detections they explain.
-        ``owners``: per detection the position of the landmark it was associated with, or None."""
-        rays = self._ray_landmarks()
-        if not rays:
+        """Evidence for the tentative survey landmarks (rays.RaySet: every ray in view at once); the
+        detections they explain. ``owners``: per detection the position of the landmark it was associated
+        with, or None."""
+        rays = self._ray_set(live.view)
+        if not len(rays):
             return set()
         v, stamp = live.view, live.view.stamp_ns
         occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
         explained = set()
-        if not hasattr(self, "_ray_pts"):  # every ray's samples in one array: one projection per frame
-            self._ray_pts = np.concatenate([r.points for r in rays])
-            self._ray_of = np.concatenate([np.full(len(r.points), k) for k, r in enumerate(rays)])
-        uv, z = project(self._ray_pts, v.K, v.T)
-        h, w = v.size
-        near = (z > self.cfg.near_m) & (np.abs(uv[:, 0] - 0.5 * w) < w) & (np.abs(uv[:, 1] - 0.5 * h) < h)
-        for k in np.unique(self._ray_of[near]):  # rays with a sample in (or near) this view
-            ray = rays[int(k)]
-            kind, j = ray.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
+        for k, kind, j in rays.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners):
+            ray = rays.rays[k]
             if kind == "same":
                 explained.add(j)
                 self._count(ray.lm.id, "same", stamp, Observation(

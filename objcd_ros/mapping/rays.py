@@ -86,6 +86,154 @@ class RayLandmark:
         return ("missed", -1) if len(P) and bool(vis.visible.all()) and not hidden else ("", -1)
 
 
+class RaySet:
+    """Every tentative landmark's ray of one drive in flat arrays: one projection and one set of array
+    operations per live frame for all of them (``evidence``), with exactly the answers of calling
+    ``RayLandmark.evidence`` on each ray in view."""
+
+    def __init__(self, rays: Sequence[RayLandmark]) -> None:
+        self.rays = list(rays)
+        n = [len(r.points) for r in self.rays]
+        self.start = np.concatenate([[0], np.cumsum(n)]).astype(int)[:-1]
+        self.points = np.concatenate([r.points for r in self.rays]).reshape(-1, 3) if self.rays else np.zeros((0, 3))
+        self.sizes = np.concatenate([r.sizes for r in self.rays]).reshape(-1, 2) if self.rays else np.zeros((0, 2))
+        self.prior = np.concatenate([r.prior for r in self.rays]).astype(bool) if self.rays else np.zeros(0, bool)
+        self.ray_of = np.repeat(np.arange(len(self.rays)), n)
+        self.count = np.array(n, int)
+        self.category = np.array([r.lm.category for r in self.rays], dtype=object)
+        self.map_views = np.array([sum(1 for o in r.lm.observations if o.source == "map") for r in self.rays], int)
+        self._px_size = np.sqrt(self.sizes.prod(1))  # metric sqrt(w h) per sample
+        self._on: Dict[Tuple[float, float, float, float], np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.rays)
+
+    def _radius(self, cfg: MapConfig) -> np.ndarray:
+        """Per ray the explain radius: ``explain_radius_m`` or its largest prior sample size."""
+        big = np.where(self.prior[:, None], self.sizes, 0.0).max(1) if len(self.sizes) else np.zeros(0)
+        out = np.zeros(len(self.rays))
+        if len(big):
+            np.maximum.at(out, self.ray_of, big)
+        return np.maximum(cfg.explain_radius_m, out)
+
+    def _on_ray(self, X: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """(rays,) X within each ray's radius of its samples (``RayLandmark.on_ray``), cached per position."""
+        key = (float(X[0]), float(X[1]), float(X[2]), 0.0)
+        d = self._on.get(key)
+        if d is None:
+            dist = np.linalg.norm(self.points - np.asarray(X, np.float64)[None], axis=1)
+            d = self._on[key] = np.minimum.reduceat(dist, self.start) if len(dist) else np.zeros(0)
+        return d <= radius
+
+    def evidence(self, boxes: np.ndarray, categories: Sequence[str], K: np.ndarray, T: np.ndarray,
+                 image_size: Tuple[int, int], occluders: Tuple[np.ndarray, np.ndarray], cfg: MapConfig,
+                 owners: Sequence[Optional[np.ndarray]] = ()) -> List[Tuple[int, str, int]]:
+        """(ray index, "same" | "missed", detection index or -1) for the rays with evidence in one live
+        frame, by ray index: the rays with a sample in or near the view (in front, within the image
+        extended by half its size each side) and ``RayLandmark.evidence``'s answer for each."""
+        if not self.rays:
+            return []
+        h, w = image_size
+        uv, z = project(self.points, K, T)
+        near = (z > cfg.near_m) & (np.abs(uv[:, 0] - 0.5 * w) < w) & (np.abs(uv[:, 1] - 0.5 * h) < h)
+        in_view = np.unique(self.ray_of[near])
+        front = (z > cfg.near_m) & (uv[:, 0] > -0.5 * w) & (uv[:, 0] < 1.5 * w) & (uv[:, 1] > -0.5 * h) & \
+            (uv[:, 1] < 1.5 * h)
+        has_front = np.zeros(len(self.rays), bool)
+        has_front[self.ray_of[front]] = True
+        todo = in_view[has_front[in_view]]
+        if not len(todo):
+            return []
+        same = self._same(todo, uv, z, front, boxes, categories, K, cfg, owners)
+        out: Dict[int, Tuple[int, str, int]] = {int(r): (int(r), "same", j) for r, j in same.items()}
+        rest = np.array([r for r in todo if int(r) not in same and self.map_views[r] >= cfg.ray_min_views_missed],
+                        int)
+        for r in self._missed(rest, boxes, K, T, image_size, occluders, cfg):
+            out[int(r)] = (int(r), "missed", -1)
+        return [out[k] for k in sorted(out)]
+
+    def _same(self, todo: np.ndarray, uv: np.ndarray, z: np.ndarray, front: np.ndarray, boxes: np.ndarray,
+              categories: Sequence[str], K: np.ndarray, cfg: MapConfig, owners: Sequence[Optional[np.ndarray]]
+              ) -> Dict[int, int]:
+        """{ray: detection} of the rays in ``todo`` a live detection of their category lies on."""
+        m = len(categories)
+        if not m:
+            return {}
+        radius = self._radius(cfg)
+        elig = self.category[todo][:, None] == np.array(list(categories), dtype=object)[None]
+        for j in range(min(m, len(owners))):
+            if owners[j] is not None and elig[:, j].any():
+                elig[:, j] &= self._on_ray(owners[j], radius)[todo]
+        rows = np.flatnonzero(elig.any(1))
+        if not len(rows):
+            return {}
+        rs = todo[rows]
+        sel, counts = self._samples(rs)
+        seg = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+        b = np.asarray(boxes, np.float64).reshape(-1, 4)
+        bs = box_size(b)  # (m,)
+        px = self._px_size[sel] * K[0, 0] / np.maximum(z[sel], 1e-3)
+        e = np.linalg.norm(uv[sel][:, None] - centre(b)[None], axis=2) / bs[None]
+        ok = front[sel][:, None] & (e <= cfg.assoc_gate) & \
+            (np.abs(np.log(bs[None] / np.maximum(px, 1e-6)[:, None])) <= math.log(cfg.size_ratio_gate))
+        ok &= np.repeat(elig[rows], counts, axis=0)
+        any_ok = np.logical_or.reduceat(ok.any(1), seg)
+        best = np.minimum.reduceat(np.where(ok, e, np.inf), seg, axis=0)  # (rays, m)
+        return {int(r): int(np.argmin(best[k])) for k, r in enumerate(rs) if any_ok[k]}
+
+    def _samples(self, rs: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(indices of the samples of the rays ``rs`` (ascending), by ray; their sample counts)."""
+        mask = np.zeros(len(self.rays), bool)
+        mask[rs] = True
+        return np.flatnonzero(mask[self.ray_of]), self.count[rs]
+
+    def _missed(self, rest: np.ndarray, boxes: np.ndarray, K: np.ndarray, T: np.ndarray,
+                image_size: Tuple[int, int], occluders: Tuple[np.ndarray, np.ndarray], cfg: MapConfig) -> List[int]:
+        """The rays in ``rest`` visible at every depth of their size interval and hidden by no detection."""
+        if not len(rest):
+            return []
+        sel = self._samples(rest)[0]
+        sel = sel[self.prior[sel]]
+        if not len(sel):
+            return []
+        vis = visibility(self.points[sel], self.sizes[sel], K, T, image_size, cfg, occluders=occluders)
+        bad = ~vis.visible | covered_by(vis.boxes, boxes, cfg)
+        n_bad = np.zeros(len(self.rays), int)
+        np.add.at(n_bad, self.ray_of[sel], bad.astype(int))
+        n_prior = np.zeros(len(self.rays), int)
+        np.add.at(n_prior, self.ray_of[sel], 1)
+        return [int(r) for r in rest if n_prior[r] > 0 and n_bad[r] == 0]
+
+
+def search_box(K: np.ndarray, T: np.ndarray, image_size: Tuple[int, int], cfg: MapConfig
+               ) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) map-frame bounds of where a ray sample can give evidence in a view (``RaySet.evidence``:
+    in front, within the image extended by half its size each side) up to depth ``far_m``: the query box
+    of the tentative landmarks' index (as ``visibility.frustum_aabb`` is the positioned landmarks')."""
+    h, w = image_size
+    px = np.array([[-0.5 * w, -0.5 * h], [1.5 * w, -0.5 * h], [-0.5 * w, 1.5 * h], [1.5 * w, 1.5 * h]])
+    rays = np.linalg.solve(K, np.concatenate([px, np.ones((4, 1))], 1).T).T * cfg.far_m
+    pts = np.vstack([np.zeros((1, 3)), rays]) @ T[:3, :3].T + T[:3, 3]
+    return pts.min(0), pts.max(0)
+
+
+def ray_extent(boxes: Sequence[Sequence[float]], keyframes: Sequence[Tuple[np.ndarray, np.ndarray]],
+               depth_m: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """(lo, hi) map-frame bounds of the viewing rays through the centres of a tentative landmark's
+    keyframe boxes (``keyframes[i]`` = (K, T) of ``boxes[i]``'s keyframe) from the camera to ``depth_m``:
+    every sample ``ray_landmark`` can place (its depths lie in ``near_m..far_m`` along one of these rays)
+    is inside when ``far_m <= depth_m``. None without boxes."""
+    pts = []
+    for b, (K, T) in zip(boxes, keyframes):
+        u, v = centre(np.asarray(b, np.float64))
+        d = np.linalg.solve(K, np.array([u, v, 1.0]))
+        pts += [T[:3, 3], (d * depth_m) @ T[:3, :3].T + T[:3, 3]]
+    if not pts:
+        return None
+    a = np.array(pts)
+    return a.min(0), a.max(0)
+
+
 def size_prior(landmarks: Sequence[Landmark]) -> Dict[str, float]:
     """Median metric sqrt(w h) per category of the positioned survey landmarks (two or more of it)."""
     per: Dict[str, List[float]] = {}

@@ -2,18 +2,42 @@
 
 ``PRAGMA application_id`` marks an objcd map; ``PRAGMA user_version`` is the schema
 version. ``MIGRATIONS[v]`` takes a store from version v - 1 to v (``MIGRATIONS[1]``
-creates it); ``migrate`` applies the missing ones in one transaction. A store of a
+creates it); ``migrate`` applies the missing ones in one transaction. A step is an SQL
+statement or a function of the connection (run on both backends with ``?`` placeholders:
+``index_tentative`` fills the tentative landmarks' index of an older store). A store of a
 newer version than this code is refused, not touched.
 """
 from __future__ import annotations
 
 import sqlite3
-from typing import Dict, List
+from typing import Any, Callable, Dict, List, Union
 
 APPLICATION_ID = 0x6F626A6D  # "objm"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+#: depth (m) along a tentative landmark's keyframe rays that its index box spans (``tentative_rtree``;
+#: kept in ``meta`` as ``tentative_ray_depth_m``): a query with ``far_m`` beyond it reads them all
+TENTATIVE_RAY_DEPTH_M = 200.0
+#: survey observations read per landmark at most (``MapStore.landmarks``; the rest are counted, logged)
+MAX_SURVEY_OBS = 4096
 
-MIGRATIONS: Dict[int, List[str]] = {
+
+def index_tentative(con: Any) -> None:
+    """The ``tentative_rtree`` entries of every tentative survey landmark (migration 3: a store built
+    before it); at most ``MAX_SURVEY_OBS`` survey observations read per landmark."""
+    from .store import tentative_extent
+
+    keyframes = {int(s): (k, t) for s, k, t in con.execute("SELECT stamp_ns, K, T_map_cam FROM keyframes")}
+    ids = [int(r[0]) for r in con.execute("SELECT id FROM landmarks WHERE origin = 'map' AND x IS NULL ORDER BY id")]
+    for lid in ids:
+        rows = con.execute("SELECT stamp_ns, x1, y1, x2, y2 FROM observations WHERE landmark_id = ? AND "
+                           "source = 'map' ORDER BY id LIMIT ?", (lid, MAX_SURVEY_OBS)).fetchall()
+        ext = tentative_extent(rows, keyframes, TENTATIVE_RAY_DEPTH_M)
+        if ext is not None:
+            con.execute("INSERT INTO tentative_rtree VALUES (?, ?, ?, ?, ?, ?, ?)", (lid, *ext))
+
+
+Step = Union[str, Callable[[Any], None]]
+MIGRATIONS: Dict[int, List[Step]] = {
     1: [
         """CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
         # one row per bag folded into the map: the survey (kind 'survey') and every drive
@@ -68,9 +92,18 @@ MIGRATIONS: Dict[int, List[str]] = {
             drive_id INTEGER NOT NULL REFERENCES drives(id), model_key TEXT NOT NULL, stamp_ns INTEGER NOT NULL,
             digest TEXT NOT NULL, meta TEXT NOT NULL, data BLOB NOT NULL, PRIMARY KEY (model_key, stamp_ns))""",
     ],
+    3: [
+        # tentative survey landmarks (no position): the box of their keyframe rays from the camera to
+        # tentative_ray_depth_m, so a drive / node reads only those near its path (rays.py)
+        """CREATE VIRTUAL TABLE tentative_rtree USING rtree(id, min_x, max_x, min_y, max_y, min_z, max_z)""",
+        f"""INSERT INTO meta(key, value) VALUES ('tentative_ray_depth_m', '{TENTATIVE_RAY_DEPTH_M:g}')""",
+        # a landmark's survey observations in id order without reading its others (the capped read)
+        """CREATE INDEX observations_landmark_source ON observations(landmark_id, source, id)""",
+        index_tentative,
+    ],
 }
 TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events",
-          "survey_encodings")
+          "survey_encodings", "tentative_rtree")
 
 
 def migrate(con: sqlite3.Connection, path: str) -> None:
@@ -90,8 +123,8 @@ def migrate(con: sqlite3.Connection, path: str) -> None:
     con.execute("BEGIN IMMEDIATE")
     try:
         for v in range(version + 1, SCHEMA_VERSION + 1):
-            for sql in MIGRATIONS[v]:
-                con.execute(sql)
+            for step in MIGRATIONS[v]:
+                step(con) if callable(step) else con.execute(step)
         con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
         con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         con.execute("COMMIT")

@@ -19,15 +19,43 @@ import contextlib
 import datetime as _dt
 import json
 import sqlite3
+import sys
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .evidence import Counts, Landmark, Observation
-from .schema import TABLES, migrate
+from .schema import MAX_SURVEY_OBS, TABLES, TENTATIVE_RAY_DEPTH_M, migrate
 
 BUSY_TIMEOUT_MS = 120_000
+
+
+def tentative_extent(rows: Sequence[Sequence[Any]], keyframes: Dict[int, Tuple[Any, Any]], depth_m: float
+                     ) -> Optional[Tuple[float, float, float, float, float, float]]:
+    """(min_x, max_x, min_y, max_y, min_z, max_z) of a tentative landmark's keyframe rays
+    (``rays.ray_extent``) from its survey observations ``rows`` ((stamp_ns, x1, y1, x2, y2)) and the
+    keyframes {stamp_ns: (K, T_map_cam)} (arrays or their JSON text); None without a posed one."""
+    from .rays import ray_extent
+
+    def arr(a: Any) -> np.ndarray:
+        return np.array(json.loads(a) if isinstance(a, str) else a, np.float64)
+
+    boxes, poses = [], []
+    for stamp, *box in rows:
+        kf = keyframes.get(int(stamp))
+        if kf is None:
+            continue
+        K, T = arr(kf[0]), arr(kf[1])
+        if K.shape != (3, 3) or T.shape != (4, 4) or not (np.all(np.isfinite(K)) and np.all(np.isfinite(T))):
+            continue
+        boxes.append([float(v) for v in box])
+        poses.append((K, T))
+    ext = ray_extent(boxes, poses, depth_m)
+    if ext is None or not (np.all(np.isfinite(ext[0])) and np.all(np.isfinite(ext[1]))):
+        return None
+    lo, hi = ext
+    return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))
 
 
 def is_url(spec: str) -> bool:
@@ -72,6 +100,10 @@ class MapStore:
 
     #: the errors of this backend's driver (the CLI prints them as one line)
     errors: Tuple[type, ...] = (sqlite3.Error,)
+    #: landmarks whose survey observations were cut at ``MAX_SURVEY_OBS`` (``landmarks``), and where
+    #: that is said (one line per read; stderr unless the caller sets it)
+    survey_obs_capped: int = 0
+    warn: Any = staticmethod(lambda text: print(text, file=sys.stderr))
 
     def __init__(self, path: str, create: bool = False, busy_timeout_ms: int = BUSY_TIMEOUT_MS) -> None:
         self.path = str(path)
@@ -219,9 +251,22 @@ class MapStore:
         return lm.id
 
     def index(self, con: sqlite3.Connection, lm: Landmark) -> None:
-        """(Re)place a landmark's R*Tree box: its position +- half its largest side (at least 0.1 m)."""
+        """(Re)place a landmark's R*Tree box: its position +- half its largest side (at least 0.1 m); a
+        tentative survey landmark's box of its keyframe rays in ``tentative_rtree`` (``tentative_extent``)."""
         con.execute("DELETE FROM landmark_rtree WHERE id = ?", (lm.id,))
+        con.execute("DELETE FROM tentative_rtree WHERE id = ?", (lm.id,))
         if lm.X is None:
+            obs = [o for o in lm.observations if o.source == "map"][:MAX_SURVEY_OBS]
+            stamps = sorted({int(o.stamp_ns) for o in obs})
+            kfs: Dict[int, Tuple[Any, Any]] = {}
+            for k in range(0, len(stamps), 500):
+                part = stamps[k:k + 500]
+                kfs.update({int(st): (kk, t) for st, kk, t in con.execute(
+                    f"SELECT stamp_ns, K, T_map_cam FROM keyframes WHERE stamp_ns IN ({','.join('?' * len(part))})",
+                    part)})
+            ext = tentative_extent([(o.stamp_ns, *o.box) for o in obs], kfs, TENTATIVE_RAY_DEPTH_M)
+            if lm.origin == "map" and ext is not None:
+                con.execute("INSERT INTO tentative_rtree VALUES (?, ?, ?, ?, ?, ?, ?)", (lm.id, *ext))
             return
         r = max(0.1, 0.5 * float(np.max(lm.size_m)))
         x, y, z = (float(v) for v in lm.X)
@@ -264,6 +309,45 @@ class MapStore:
         a = np.array(rows, np.float64).reshape(-1, 6)
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 
+    def tentative_depth(self) -> float:
+        """Depth (m) the tentative landmarks' index boxes span along their rays (0: no index)."""
+        r = self.con.execute("SELECT value FROM meta WHERE key = 'tentative_ray_depth_m'").fetchone()
+        try:
+            return float(r[0]) if r is not None else 0.0
+        except (TypeError, ValueError):
+            return 0.0
+
+    def tentative_ids(self) -> List[int]:
+        """Ids of every tentative survey landmark (no position: not in the R*Tree), by id."""
+        return [int(r[0]) for r in self.con.execute(
+            "SELECT id FROM landmarks WHERE origin = 'map' AND x IS NULL ORDER BY id")]
+
+    def tentative_ids_in_box(self, lo: np.ndarray, hi: np.ndarray) -> List[int]:
+        """Ids of the tentative survey landmarks whose ray box (``tentative_rtree``) meets [lo, hi], by id."""
+        where, args = self.box_where(lo, hi)
+        return [int(r[0]) for r in self.con.execute(
+            f"SELECT r.id FROM tentative_rtree r WHERE {where} ORDER BY r.id", args)]
+
+    def boxes_in_box(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(ids (N,), bounds (N, 6): min_x, max_x, min_y, max_y, min_z, max_z) of the R*Tree boxes that
+        meet [lo, hi]: the index's nodes alone (no position read)."""
+        where, args = self.box_where(lo, hi)
+        rows = self.con.execute(f"SELECT r.id, r.min_x, r.max_x, r.min_y, r.max_y, r.min_z, r.max_z "
+                                f"FROM landmark_rtree r WHERE {where}", args).fetchall()
+        a = np.array(rows, np.float64).reshape(-1, 7)
+        return a[:, 0].astype(np.int64), a[:, 1:]
+
+    def positions(self, ids: Sequence[int]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids (N,), positions (N, 3), sizes (N, 2)) of the positioned landmarks among ``ids``, by id."""
+        ids = sorted(int(i) for i in ids)
+        rows: List[tuple] = []
+        for k in range(0, len(ids), 500):
+            part = ids[k:k + 500]
+            rows += self.con.execute(f"SELECT id, x, y, z, width_m, height_m FROM landmarks WHERE x IS NOT NULL "
+                                     f"AND id IN ({','.join('?' * len(part))}) ORDER BY id", part).fetchall()
+        a = np.array(rows, np.float64).reshape(-1, 6)
+        return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
+
     _COLS = ("id, origin, category, x, y, z, sigma_m, width_m, height_m, views, survey_views, embedding, status,"
              " confidence, n_same, n_changed, n_missed, n_appeared")
 
@@ -288,14 +372,37 @@ class MapStore:
                                          f"({','.join('?' * len(part))}) ORDER BY id", part).fetchall()
         out = [self._landmark(r) for r in rows]
         if with_survey_obs and out:
-            by_id = {lm.id: lm for lm in out}
-            for k in range(0, len(out), 500):
-                part = [lm.id for lm in out[k:k + 500]]
-                for lid, s, x1, y1, x2, y2, cat, sc in self.con.execute(
-                        "SELECT landmark_id, stamp_ns, x1, y1, x2, y2, category, score FROM observations "
-                        f"WHERE source = 'map' AND landmark_id IN ({','.join('?' * len(part))}) ORDER BY id", part):
-                    by_id[lid].observations.append(Observation("map", int(s), (x1, y1, x2, y2), cat, float(sc)))
+            self._survey_obs(out)
         return out
+
+    def _survey_obs(self, lms: List[Landmark]) -> None:
+        """Each landmark's survey observations, at most ``MAX_SURVEY_OBS`` (its first by id): the cut is
+        found in SQL (the id of its (MAX + 1)-th, through the (landmark, source, id) index), so a
+        landmark with millions of rows costs no more to read than one with MAX. The landmarks cut are
+        counted (``survey_obs_capped``) and said in one line (``warn``)."""
+        by_id = {lm.id: lm for lm in lms}
+        capped = []
+        for k in range(0, len(lms), 500):
+            part = [lm.id for lm in lms[k:k + 500]]
+            marks = ",".join("?" * len(part))
+            over = {int(r[0]) for r in self.con.execute(
+                f"SELECT l.id, (SELECT o.id FROM observations o WHERE o.landmark_id = l.id AND o.source = 'map'"
+                f" ORDER BY o.id LIMIT 1 OFFSET ?) AS cut FROM landmarks l WHERE l.id IN ({marks})",
+                [MAX_SURVEY_OBS, *part]) if r[1] is not None}
+            few = [i for i in part if i not in over]
+            cols = "landmark_id, stamp_ns, x1, y1, x2, y2, category, score FROM observations"
+            rows = list(self.con.execute(f"SELECT {cols} WHERE source = 'map' AND landmark_id IN "
+                                         f"({','.join('?' * len(few))}) ORDER BY id", few)) if few else []
+            for lid in sorted(over):
+                rows += self.con.execute(f"SELECT {cols} WHERE landmark_id = ? AND source = 'map' ORDER BY id "
+                                         f"LIMIT ?", (lid, MAX_SURVEY_OBS)).fetchall()
+            capped += sorted(over)
+            for lid, s, x1, y1, x2, y2, cat, sc in rows:
+                by_id[lid].observations.append(Observation("map", int(s), (x1, y1, x2, y2), cat, float(sc)))
+        if capped:
+            self.survey_obs_capped += len(capped)
+            self.warn(f"{self.path}: {len(capped)} landmarks have more than {MAX_SURVEY_OBS} survey observations "
+                      f"(landmark {capped[0]} first): the first {MAX_SURVEY_OBS} of each are read")
 
     def evidence_totals(self, con: sqlite3.Connection, landmark_id: int) -> Counts:
         r = con.execute("SELECT COALESCE(SUM(same), 0), COALESCE(SUM(changed), 0), COALESCE(SUM(missed), 0),"

@@ -98,11 +98,14 @@ def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
 
 
 class LandmarkCache:
-    """Landmarks read from the store by R*Tree box, each once per drive (with survey observations)."""
+    """Landmarks read from the store by R*Tree box, each once per drive (with survey observations); the
+    tentative survey landmarks by their ray boxes (``tentative_near``), each once per drive."""
 
     def __init__(self, store: MapStore) -> None:
         self.store = store
         self.by_id: Dict[int, Landmark] = {}
+        self._rays: Optional[Tuple[Dict[int, tuple], Dict[str, float], bool]] = None
+        self._tentative_seen: set = set()
 
     def __call__(self, lo: np.ndarray, hi: np.ndarray) -> List[Landmark]:
         ids = self.store.ids_in_box(lo, hi)
@@ -113,20 +116,33 @@ class LandmarkCache:
         return [self.by_id[i] for i in ids if i in self.by_id]
 
     def tentative(self) -> Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]:
-        """What the observer's rays need (``tentative_survey``)."""
+        """What the observer's rays need (``tentative_survey``), all of them."""
         return tentative_survey(self.store)
+
+    def tentative_near(self, lo: np.ndarray, hi: np.ndarray, far_m: float
+                       ) -> Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]:
+        """The tentative survey landmarks whose ray box meets [lo, hi] (a frame's ``rays.search_box``)
+        and were not given before, with the keyframes and size prior (read once per drive). A store whose
+        ray boxes span less than ``far_m`` (``MapStore.tentative_depth``) gives all of them at once."""
+        if self._rays is None:
+            _lms, keyframes, prior = tentative_survey(self.store, [])
+            self._rays = (keyframes, prior, self.store.tentative_depth() >= far_m)
+        keyframes, prior, indexed = self._rays
+        ids = self.store.tentative_ids_in_box(lo, hi) if indexed else self.store.tentative_ids()
+        new = [i for i in ids if i not in self._tentative_seen]
+        self._tentative_seen.update(new)
+        return (self.store.landmarks(new, with_survey_obs=True) if new else []), keyframes, prior
 
 
 def tentative_ids(store: MapStore) -> List[int]:
     """Ids of the tentative survey landmarks (no position: not in the R*Tree)."""
-    return [int(r[0]) for r in store.con.execute(
-        "SELECT id FROM landmarks WHERE origin = 'map' AND x IS NULL ORDER BY id")]
+    return store.tentative_ids()
 
 
 def tentative_survey(store: MapStore, ids: Optional[List[int]] = None
                      ) -> Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]:
-    """The tentative survey landmarks (with survey observations), the keyframes by stamp ((h, w), K, T)
-    and the category size prior: what the observer's rays need (rays.py)."""
+    """The tentative survey landmarks (``ids``, all when None; with survey observations), the keyframes
+    by stamp ((h, w), K, T) and the category size prior: what the observer's rays need (rays.py)."""
     from .rays import size_prior
 
     ids = tentative_ids(store) if ids is None else ids

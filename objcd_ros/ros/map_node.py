@@ -65,7 +65,7 @@ class NodeMap:
         try:
             reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
             lms = load_near(store, views, reach, int(self.values["map_max_landmarks"]))
-            self.tentative = load_tentative(store, int(self.values["map_max_landmarks"]))
+            self.tentative = load_tentative(store, int(self.values["map_max_landmarks"]), views, reach, self.cfg.far_m)
         except store.errors + (ValueError,) as exc:
             raise ValueError(f"map_db {display(self.spec)}: {exc}") from None
         finally:
