@@ -32,6 +32,7 @@ W, H = 640, 360
 K = intrinsics(W, H, 90.0)
 SIZE = (H, W)
 CATS = ("traffic_sign", "trash_bin", "bollard")
+RAY_BOXES = "SELECT id, min_x, max_x, min_y, max_y, min_z, max_z FROM tentative_rtree ORDER BY id"
 STREETS = (0.0, 2000.0)  # two streets far apart: a drive on the first never needs the second's landmarks
 
 
@@ -152,7 +153,7 @@ def _downgrade(st):
 def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  # noqa: F811
     tentative = _survey(spec)
     with open_store(spec) as st:
-        built = st.con.execute("SELECT id, min_x, max_x, min_y, max_y, min_z, max_z FROM tentative_rtree ORDER BY id").fetchall()
+        built = st.con.execute(RAY_BOXES).fetchall()
         _downgrade(st)
     with open_store(spec) as st:  # opening migrates
         if spec.startswith("postgresql"):
@@ -160,7 +161,7 @@ def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  
         else:
             assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
         assert st.tentative_depth() == 200.0
-        got = st.con.execute("SELECT id, min_x, max_x, min_y, max_y, min_z, max_z FROM tentative_rtree ORDER BY id").fetchall()
+        got = st.con.execute(RAY_BOXES).fetchall()
         assert [r[0] for r in got] == [r[0] for r in built] == sorted(tentative)
         assert np.allclose(np.array(got)[:, 1:], np.array(built)[:, 1:])
         lo, hi = search_box(K, camera_pose(10.0, -1.5, 1.5), SIZE, MapConfig())

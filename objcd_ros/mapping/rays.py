@@ -13,7 +13,9 @@ Per live frame (``RayLandmark.evidence``):
   along the ray it is, the camera should see it;
 - otherwise nothing.
 So a tentative landmark can still be decided UNCHANGED or DISAPPEARED (evidence.decide)
-and it explains a live detection on its ray (no duplicate new object).
+and it explains a live detection on its ray (no duplicate new object). ``RaySet`` checks every
+ray in view at once with exactly these answers; ``ray_extent`` is a landmark's box in the
+store's ``tentative_rtree`` and ``search_box`` a frame's query box of it.
 """
 from __future__ import annotations
 

@@ -62,6 +62,7 @@ class NodeMap:
             store = open_store(self.spec)
         except (OSError, ValueError) as exc:
             raise ValueError(f"map_db: {exc}") from None
+        store.warn = lambda text: self.log("warn", f"map_db: {text}")  # survey observations capped
         try:
             reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
             lms = load_near(store, views, reach, int(self.values["map_max_landmarks"]))
