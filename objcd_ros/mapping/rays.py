@@ -102,7 +102,8 @@ class RaySet:
         self.prior = np.concatenate([r.prior for r in self.rays]).astype(bool) if self.rays else np.zeros(0, bool)
         self.ray_of = np.repeat(np.arange(len(self.rays)), n)
         self.count = np.array(n, int)
-        self.category = np.array([r.lm.category for r in self.rays], dtype=object)
+        self._code = {c: k for k, c in enumerate(sorted({r.lm.category for r in self.rays}))}
+        self.code = np.array([self._code[r.lm.category] for r in self.rays], int)
         self.map_views = np.array([sum(1 for o in r.lm.observations if o.source == "map") for r in self.rays], int)
         self._px_size = np.sqrt(self.sizes.prod(1))  # metric sqrt(w h) per sample
         self._on: Dict[Tuple[float, float, float, float], np.ndarray] = {}
@@ -162,7 +163,8 @@ class RaySet:
         if not m:
             return {}
         radius = self._radius(cfg)
-        elig = self.category[todo][:, None] == np.array(list(categories), dtype=object)[None]
+        codes = np.array([self._code.get(c, -1) for c in categories], int)
+        elig = self.code[todo][:, None] == codes[None]
         for j in range(min(m, len(owners))):
             if owners[j] is not None and elig[:, j].any():
                 elig[:, j] &= self._on_ray(owners[j], radius)[todo]
@@ -170,15 +172,19 @@ class RaySet:
         if not len(rows):
             return {}
         rs = todo[rows]
-        sel, counts = self._samples(rs)
-        seg = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+        mask = np.zeros(len(self.rays), bool)
+        mask[rs] = True
+        sel = np.flatnonzero(mask[self.ray_of] & front)  # only samples in front can be "seen"
+        pos = np.searchsorted(rs, self.ray_of[sel])  # each sample's ray among rs (each has one in front)
+        seg = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(rs)))[:-1]]).astype(int)
         b = np.asarray(boxes, np.float64).reshape(-1, 4)
         bs = box_size(b)  # (m,)
+        c = centre(b)
         px = self._px_size[sel] * K[0, 0] / np.maximum(z[sel], 1e-3)
-        e = np.linalg.norm(uv[sel][:, None] - centre(b)[None], axis=2) / bs[None]
-        ok = front[sel][:, None] & (e <= cfg.assoc_gate) & \
+        dx, dy = uv[sel, 0][:, None] - c[None, :, 0], uv[sel, 1][:, None] - c[None, :, 1]
+        e = np.sqrt(dx * dx + dy * dy) / bs[None]  # (np.linalg.norm's arithmetic: the same floats)
+        ok = (e <= cfg.assoc_gate) & elig[rows][pos] & \
             (np.abs(np.log(bs[None] / np.maximum(px, 1e-6)[:, None])) <= math.log(cfg.size_ratio_gate))
-        ok &= np.repeat(elig[rows], counts, axis=0)
         any_ok = np.logical_or.reduceat(ok.any(1), seg)
         best = np.minimum.reduceat(np.where(ok, e, np.inf), seg, axis=0)  # (rays, m)
         return {int(r): int(np.argmin(best[k])) for k, r in enumerate(rs) if any_ok[k]}
