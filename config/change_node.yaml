@@ -26,6 +26,7 @@ change_node:
     map_db_batch_frames: 10
     map_db_queue_batches: 4
     map_max_landmarks: 200000
+    map_params: ""             # the map's thresholds from a YAML file (docs/map.md); empty = defaults
     map_frame: ""              # empty = the live pose's frame_id
     keyframe_capacity: 200
     keyframe_memory_mb: 2048     # about 1 MiB per 640x360 keyframe + 20 kB per object

@@ -217,3 +217,37 @@ def test_visible_query_with_the_bounds_cull_is_the_full_scan(spec):  # noqa: F81
             assert sorted(ids.tolist()) == sorted(rows[full.visible, 0].astype(int).tolist())
             seen += len(ids)
         assert seen > 100
+
+
+def test_map_params_file_sets_thresholds_and_refuses_bad_ones(tmp_path):
+    from objcd_ros.mapping.map_params import load_map_params
+    from objcd_ros.pipeline.params import validate
+
+    good = tmp_path / "map.yaml"
+    good.write_text("track_gate: 0.5\nmap_assoc_gate: 1.5\nmin_visible: 4\n")
+    cfg = load_map_params(str(good))
+    assert (cfg.track_gate, cfg.assoc_gate, cfg.min_visible) == (0.5, 1.5, 4)
+    assert cfg.far_m == MapConfig().far_m and validate("map_params", str(good)) is None
+    for text, why in (("nope: 1\n", "unknown map threshold 'nope'"), ("min_visible: 2.5\n", "expected int"),
+                      ("track_gate: -1\n", "outside"), ("- 1\n", "must be a mapping"), ("a: [\n", "not YAML"),
+                      ("track_gate: {a: 1}\n", "needs a number")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=why):
+            load_map_params(str(bad))
+        assert validate("map_params", str(bad)).startswith(f"map_params: {bad}")
+    assert "cannot read" in validate("map_params", str(tmp_path / "missing.yaml"))
+
+
+def test_map_update_settings_read_map_params_then_set(tmp_path):
+    import argparse
+
+    from objcd_ros.mapping.commands import _settings
+
+    (tmp_path / "map.yaml").write_text("track_gate: 0.5\nassoc_gate: 1.5\n")
+    (tmp_path / "node.yaml").write_text("change_node:\n  ros__parameters:\n    map_params: %s\n"
+                                        % (tmp_path / "map.yaml"))
+    args = argparse.Namespace(params=str(tmp_path / "node.yaml"), set=["assoc_gate=2.0", "gamma=0.3"],
+                              detections_topic="")
+    values, cfg = _settings(args)
+    assert (cfg.track_gate, cfg.assoc_gate) == (0.5, 2.0) and values["gamma"] == 0.3

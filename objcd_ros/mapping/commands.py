@@ -92,21 +92,26 @@ def _settings(args: argparse.Namespace, topic_param: str = "") -> Tuple[Dict[str
     from ..replay.commands import _parse_value
     from . import seams
     from .config import MapConfig, map_field, set_value
+    from .map_params import load_map_params
 
-    cfg = MapConfig()
     overrides: Dict[str, Any] = {}
+    sets = []
     for item in args.set:
         if "=" not in item:
             raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         f = map_field(name)
         if f:
-            set_value(cfg, f, value)
+            sets.append((f, value))
         else:
             overrides[name] = _parse_value(value)
     if topic_param and getattr(args, "detections_topic", ""):
         overrides[topic_param] = args.detections_topic
-    return seams.load_params(args.params, overrides), cfg
+    values = seams.load_params(args.params, overrides)
+    cfg = load_map_params(values["map_params"]) if values.get("map_params") else MapConfig()  # then --set
+    for f, value in sets:
+        set_value(cfg, f, value)
+    return values, cfg
 
 
 def _threads() -> None:

@@ -85,6 +85,8 @@ PARAMS: Dict[str, Param] = {
                                        "in the next batch (counted in map_db_batches_deferred)", (1, 1000)),
     "map_max_landmarks": _p(int, 200000, "map_db: landmarks loaded at configure at most (counted before they are "
                                          "read; more is a configure error)", (1, 10_000_000)),
+    "map_params": _p(str, "", "map_db: the object map's thresholds (docs/map.md, Thresholds) from a YAML file of "
+                              "NAME: VALUE, read at configure; empty = the defaults"),
     "map_frame": _p(str, "", "frame id of map_markers and map_changes positions; empty = the live pose's "
                              "frame_id (\"map\" without one)"),
     "keyframe_capacity": _p(int, 200, "keyframes held (oldest dropped first; also bounded by keyframe_memory_mb)",
@@ -163,6 +165,13 @@ def validate(name: str, value: Any) -> Optional[str]:
         return f"{name} must be one of {[c for c in p.choices if c] or list(p.choices)}, got {value!r}"
     if p.pattern is not None and not re.fullmatch(p.pattern, value):
         return f"{name} {value!r} is not valid ({p.description})"
+    if name == "map_params" and value:
+        from ..mapping.map_params import load_map_params
+
+        try:
+            load_map_params(value)
+        except ValueError as exc:
+            return f"map_params: {exc}"
     if name == "class_map":
         from .class_map import parse_class_map
 

@@ -20,6 +20,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..mapping.config import MapConfig
 from ..mapping.live import LiveSession, MapWriter, Tentative, load_near, load_tentative, new_drive_id
+from ..mapping.map_params import load_map_params
 from . import map_msgs
 
 FLUSH_TIMEOUT_S = 60.0
@@ -38,7 +39,7 @@ class NodeMap:
     def __init__(self, values: Dict[str, Any], pipeline: Any, node_name: str,
                  log: Callable[[str, str], None]) -> None:
         self.values, self.pipeline, self.node_name, self.log = values, pipeline, node_name, log
-        self.cfg = MapConfig()
+        self.cfg = load_map_params(values["map_params"]) if values.get("map_params") else MapConfig()
         self.spec = str(values["map_db"])
         self.lock = threading.Lock()  # the session: worker thread (frames) vs lifecycle (start / stop)
         self.session: Optional[LiveSession] = None
