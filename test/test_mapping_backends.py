@@ -74,6 +74,8 @@ def _content(spec: str, rtree: bool = True) -> dict:
         if rtree:
             out["landmark_rtree"] = st.con.execute("SELECT id, min_x, max_x, min_y, max_y, min_z, max_z "
                                                    "FROM landmark_rtree ORDER BY id").fetchall()
+            out["tentative_rtree"] = st.con.execute("SELECT id, min_x, max_x, min_y, max_y, min_z, max_z "
+                                                    "FROM tentative_rtree ORDER BY id").fetchall()
     return out
 
 

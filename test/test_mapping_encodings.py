@@ -71,7 +71,7 @@ def test_build_stores_one_encoding_per_keyframe(street):
         n = st.con.execute("SELECT COUNT(*), COUNT(DISTINCT model_key), MAX(length(data)) FROM survey_encodings"
                            ).fetchone()
         assert n[0] == len(st.keyframes()) > 0 and n[1] == 1 and 0 < n[2] < E.MAX_BLOB_BYTES
-        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
 
 
 def test_update_from_stored_encodings_equals_re_detecting(street, tmp_path):
@@ -90,12 +90,15 @@ def test_update_from_stored_encodings_equals_re_detecting(street, tmp_path):
 
 
 def test_store_of_schema_1_is_migrated_and_re_detects(street, tmp_path):
-    old = _copy(street, tmp_path, "V1.db", "DROP TABLE survey_encodings; PRAGMA user_version = 1;")
+    old = _copy(street, tmp_path, "V1.db", "DROP TABLE survey_encodings; DROP TABLE tentative_rtree; "  # a schema-1 store
+                "DROP INDEX observations_landmark_source; DELETE FROM meta WHERE key = 'tentative_ray_depth_m'; "
+                "PRAGMA user_version = 1;")
     lines = _update(street, old)
     assert sum("holds none (built before schema 2)" in ln for ln in lines) == 1, lines
     with open_store(old) as st:
-        assert st.con.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         assert st.counts()["survey_encodings"] == 0
+        assert st.counts()["tentative_rtree"] == len(st.tentative_ids()) > 0  # migration 3 indexed them
     cached = _copy(street, tmp_path, "CACHED.db")
     _update(street, cached)
     _same(cached, old)
