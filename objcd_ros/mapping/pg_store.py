@@ -213,6 +213,8 @@ class PgMapStore(MapStore):
                 raise ValueError(f"{exc}; the update was rolled back") from None
             raise
 
+    _POSITIONS = "SELECT id, x, y, z, width_m, height_m FROM landmark_rtree WHERE id IN ({}) ORDER BY id"
+
     def box_where(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[str, tuple]:
         """The GiST-indexed x/y box overlap, z beside it (the R*Tree's condition)."""
         return ("r.xy && box(point(?, ?), point(?, ?)) AND r.max_z >= ? AND r.min_z <= ?",

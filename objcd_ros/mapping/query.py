@@ -3,8 +3,8 @@
 ``visible_ids`` asks the R*Tree for the boxes that meet the frustum's bounds (``frustum_aabb``),
 drops from the bounds alone the landmarks ``visibility`` surely calls not visible (``may_be_visible``:
 every point of its box out of the depth range, or too small there even at the largest size its box
-allows), reads the exact position and size of the rest from ``landmarks`` and runs ``visibility`` on
-them. The answer is the one of ``visibility`` on every landmark in the frustum's bounds: a landmark
+allows), reads the exact position and size of the rest (the R*Tree's auxiliary columns, by id:
+``MapStore.positions``) and runs ``visibility`` on them. The answer is the one of ``visibility`` on every landmark in the frustum's bounds: a landmark
 dropped is neither visible nor an occluder (occluders are the landmarks that pass the range, frame
 and size tests). Reading the bounds is cheap (they live in the R*Tree's nodes); the positions are read
 for a fraction of the rows (at 100,000 landmarks, about a quarter).

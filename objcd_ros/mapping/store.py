@@ -337,14 +337,19 @@ class MapStore:
         a = np.array(rows, np.float64).reshape(-1, 7)
         return a[:, 0].astype(np.int64), a[:, 1:]
 
+    #: where ``positions`` reads the R*Tree's auxiliary columns by id: SQLite keeps them in the R*Tree's
+    #: ``%_rowid`` shadow table (a0.. in declaration order; compact rows that stay cached, where the
+    #: ``landmarks`` rows, embeddings and all, are ten times larger and read cold)
+    _POSITIONS = "SELECT rowid, a0, a1, a2, a3, a4 FROM landmark_rtree_rowid WHERE rowid IN ({}) ORDER BY rowid"
+
     def positions(self, ids: Sequence[int]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ids (N,), positions (N, 3), sizes (N, 2)) of the positioned landmarks among ``ids``, by id."""
+        """(ids (N,), positions (N, 3), sizes (N, 2)) of the landmarks among ``ids`` in the R*Tree (its
+        auxiliary columns: what ``positions_in_box`` reads), by id."""
         ids = sorted(int(i) for i in ids)
         rows: List[tuple] = []
         for k in range(0, len(ids), 500):
             part = ids[k:k + 500]
-            rows += self.con.execute(f"SELECT id, x, y, z, width_m, height_m FROM landmarks WHERE x IS NOT NULL "
-                                     f"AND id IN ({','.join('?' * len(part))}) ORDER BY id", part).fetchall()
+            rows += self.con.execute(self._POSITIONS.format(",".join("?" * len(part))), part).fetchall()
         a = np.array(rows, np.float64).reshape(-1, 6)
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 
