@@ -13,6 +13,7 @@ store is left unchanged.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import Counter
@@ -28,9 +29,9 @@ from .encodings import from_store
 from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
 from .store import MapStore, open_store
-from .tracks import Track, View
-from .geometry import box_size, centre
-from .visibility import VISIBLE, visibility
+from .tracks import Detection, Track, View, fit
+from .geometry import box_size, centre, metric_size, project
+from .visibility import VISIBLE, covered_by, visibility
 
 
 @dataclass
@@ -138,40 +139,109 @@ def tentative_survey(store: MapStore, ids: Optional[List[int]] = None
 
 
 def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occluders: List[Landmark],
-                 cfg: MapConfig) -> int:
-    """Survey keyframes that could have seen an object at X (survey landmarks as occluders)."""
+                 cfg: MapConfig, detections: Optional[Dict[int, np.ndarray]] = None) -> int:
+    """Survey keyframes that could have seen an object at X (survey landmarks as occluders; with
+    ``detections``, per keyframe stamp its detected boxes, a keyframe where a detected object in front
+    covers the place does not count: ``visibility.covered_by``, as for a live *missed* view)."""
     pts = np.vstack([X[None]] + [o.X[None] for o in occluders if o.X is not None])
     sz = np.vstack([size_m[None]] + [o.size_m[None] for o in occluders if o.X is not None])
-    return sum(int(visibility(pts, sz, K, T, size, cfg).reason[0] == VISIBLE) for _s, _f, size, K, T in keyframes)
+    n = 0
+    for stamp, _f, size, K, T in keyframes:
+        vis = visibility(pts, sz, K, T, size, cfg)
+        if vis.reason[0] == VISIBLE:
+            by = (detections or {}).get(stamp)
+            n += int(by is None or not covered_by(vis.boxes[:1], by, cfg)[0])
+    return n
+
+
+def survey_boxes(store: MapStore) -> Dict[int, np.ndarray]:
+    """Per survey keyframe stamp its detected boxes (the survey observations), (n, 4)."""
+    out: Dict[int, list] = {}
+    for stamp, *box in store.con.execute("SELECT stamp_ns, x1, y1, x2, y2 FROM observations WHERE source = 'map'"):
+        out.setdefault(int(stamp), []).append(box)
+    return {k: np.array(v, np.float64) for k, v in out.items()}
 
 
 def survey_detection_near(X: np.ndarray, size_m: np.ndarray, category: str, store: MapStore,
                           keyframes: List[tuple], cfg: MapConfig) -> bool:
     """Some survey keyframe that should see an object at X has a same-category detection there (within
-    two tracking gates, of the expected size): the survey saw it, though it may not have triangulated it
-    (a tentative landmark)."""
+    two tracking gates, of the expected size): the survey saw something there, though it may not have
+    triangulated it (a tentative landmark)."""
+    return bool(survey_detections_near(X, size_m, category, store, keyframes, cfg))
+
+
+def survey_detections_near(X: np.ndarray, size_m: np.ndarray, category: str, store: MapStore,
+                           keyframes: List[tuple], cfg: MapConfig) -> List[int]:
+    """Ids of the survey landmarks owning a same-category detection where a survey keyframe that should
+    see an object at X would see it (within two tracking gates, of the expected size), nearest first."""
+    out: Dict[int, float] = {}
     for stamp, _f, size, K, T in keyframes:
         vis = visibility(X[None], size_m[None], K, T, size, cfg)
         if vis.reason[0] != VISIBLE:
             continue
-        rows = store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND stamp_ns = ?"
-                                 " AND category = ?", (stamp, category)).fetchall()
+        rows = store.con.execute("SELECT landmark_id, x1, y1, x2, y2 FROM observations WHERE source = 'map' AND"
+                                 " stamp_ns = ? AND category = ?", (stamp, category)).fetchall()
         if rows:
-            b = np.array(rows, np.float64)
+            b = np.array([r[1:] for r in rows], np.float64)
             bs, ps = box_size(b), float(box_size(vis.boxes[0]))
-            near = np.linalg.norm(centre(b) - centre(vis.boxes[0]), axis=1) / bs <= 2 * cfg.track_gate
-            if np.any(near & (np.abs(np.log(bs / ps)) <= np.log(cfg.size_ratio_gate))):
-                return True
-    return False
+            e = np.linalg.norm(centre(b) - centre(vis.boxes[0]), axis=1) / bs
+            for (lid, *_), ek, ok in zip(rows, e, np.abs(np.log(bs / ps)) <= np.log(cfg.size_ratio_gate)):
+                if ok and ek <= 2 * cfg.track_gate:
+                    out[int(lid)] = min(out.get(int(lid), math.inf), float(ek))
+    return sorted(out, key=out.get)
+
+
+def overlaps(t: Track, lm: Landmark) -> bool:
+    """A candidate and a landmark that cannot be two objects: their centres closer on the ground (x, y of
+    the map frame; partial views move a box centre up or down) than 0.75 of the wider of the two, or
+    than twice their combined 1-sigma position uncertainty."""
+    sig = math.hypot(t.sigma_m, lm.sigma_m)
+    d = ground_distance(lm.X, t.X)
+    w = max(float(t.size_m[0]), float(lm.size_m[0]))
+    return d <= max(0.75 * w, 2 * sig if math.isfinite(sig) else 0.0)
+
+
+def same_object(t: Track, lm: Landmark, keyframes: Dict[int, tuple], cfg: MapConfig) -> bool:
+    """The candidate's live views and the survey landmark's keyframe boxes are one object: triangulated
+    together, at least half of the keyframe boxes and the median live view reproject within
+    ``track_gate`` box sizes, and the median metric sizes of the two agree within ``size_ratio_gate``.
+    A metric radius cannot tell a new cone 1.2 m beside a surveyed one (or a landmark the survey placed
+    a metre off in a row of look-alikes) from the surveyed one itself; the survey's own boxes can."""
+    views: List[View] = []
+    dets: List[Detection] = []
+    for o in lm.observations:
+        kf = keyframes.get(o.stamp_ns)
+        if o.source == "map" and kf is not None:
+            views.append(View(o.stamp_ns, kf[1], kf[2], kf[0]))
+            dets.append(Detection(np.asarray(o.box, np.float64), o.category))
+    n = len(views)
+    if not n:
+        return False
+    X, errs, _ = fit(views + list(t.views), dets + list(t.dets), cfg)
+    if X is None:
+        return False
+    if np.mean(errs[:n] <= cfg.track_gate) < 0.5 or np.median(errs[n:]) > cfg.track_gate:
+        return False
+    sizes = [np.sqrt(np.prod(metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)))
+             for v, d in zip(views + list(t.views), dets + list(t.dets))]
+    a, b = float(np.median(sizes[:n])), float(np.median(sizes[n:]))
+    return max(a, b) <= cfg.size_ratio_gate * max(min(a, b), 1e-9)
 
 
 def explain_radius(size_m: np.ndarray, cfg: MapConfig) -> float:
     return max(cfg.explain_radius_m, 0.75 * float(np.max(size_m)))
 
 
+def ground_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance of two map-frame points on the ground (x, y): objects stand on the street, and a box
+    centre's height is the object's (a bollard where a street light stood) or its visible part's."""
+    return float(np.linalg.norm((np.asarray(a, np.float64) - np.asarray(b, np.float64))[:2]))
+
+
 def replace_radius(a: np.ndarray, b: np.ndarray, cfg: MapConfig) -> float:
-    """How near an object of another category must be to a survey landmark to have replaced it: the
-    explain radius of the smaller of the two (a pedestrian beside a street light did not replace it)."""
+    """How near (on the ground) an object of another category must be to a survey landmark to have
+    replaced it: the explain radius of the smaller of the two (a pedestrian beside a street light did
+    not replace it)."""
     return min(explain_radius(a, cfg), explain_radius(b, cfg))
 
 
@@ -181,37 +251,76 @@ def co_seen(stamps: set, seen: Dict[int, set], share: float = 0.5) -> Callable[[
     return lambda lid: len(stamps & seen.get(lid, set())) >= share * max(1, len(stamps))
 
 
+def seen_again(t: Track, lm: Landmark) -> Landmark:
+    """An earlier drive's new object found again by a candidate (off its projection, so its views were
+    missed, not associated): the candidate's views are *same* evidence for it (else a new object whose
+    position is a metre off is missed by every later drive and decided transient)."""
+    obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "same")
+           for v, d in zip(t.views, t.dets)]
+    return Landmark(lm.category, lm.X, lm.size_m, origin="drive", id=lm.id, counts=Counts(same=len(obs)),
+                    observations=obs)
+
+
+def mostly_same(evidence: Dict[int, Counts]) -> Callable[[int], bool]:
+    """Landmark id -> True when the drive's evidence (``evidence``) for it is more often *same* than
+    changed or missed: the object is still there, and something of another category near it did not
+    replace it (a bollard below a street light's arm, a sign in front of a billboard)."""
+    def f(lid: int) -> bool:
+        c = evidence.get(lid)
+        return c is not None and c.same > c.changed + c.missed
+    return f
+
+
 def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary,
-                  seen: Optional[Dict[int, set]] = None) -> Optional[Landmark]:
+                  seen: Optional[Dict[int, set]] = None, boxes: Optional[Dict[int, np.ndarray]] = None,
+                  evidence: Optional[Dict[int, Counts]] = None) -> Optional[Landmark]:
     """A triangulated candidate: None when a survey landmark or survey detection explains it, else a
     drive-born landmark. ``seen``: per landmark the stamps of this drive where it was associated; a
-    landmark seen beside the candidate in its frames is another object and explains nothing."""
+    landmark seen beside the candidate in its frames is another object and explains nothing; ``boxes``:
+    the survey's detections per keyframe (``survey_boxes``); ``evidence``: this drive's counts per landmark
+    (a landmark the drive saw unchanged more often than not was not replaced)."""
     distinct = co_seen({v.stamp_ns for v in t.views}, seen or {})
+    seen_unchanged = mostly_same(evidence or {})
     rad = explain_radius(t.size_m, cfg)
     r = np.full(3, rad)
-    near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5))
-            if lm.X is not None and not distinct(lm.id)]
-    # a drive-born landmark of the category (an earlier drive's new object) explains it within twice the
-    # radius: a big object's split tracks triangulate metres apart (merge_split)
+    near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5), with_survey_obs=True)
+            if lm.X is not None]
+    # nearest first: a survey landmark of the category anywhere in the query box when the two cannot be two
+    # objects (overlaps: also one seen beside it, the detector's second box on one car), or when its keyframe
+    # boxes are the candidate's object (same_object; not for one seen beside it: along the street the survey's
+    # views cannot tell a cone from the next in the row); a drive-born one (an earlier drive's new object)
+    # within twice the radius (a big object's split tracks triangulate metres apart: merge_split); a survey
+    # landmark of another category within the replace radius on the ground: a replacement. Distance rules
+    # leave out the landmarks seen beside the candidate (co_seen)
     close = sorted((float(np.linalg.norm(lm.X - t.X)), k) for k, lm in enumerate(near)
-                   if np.linalg.norm(lm.X - t.X) <= max(rad, explain_radius(lm.size_m, cfg))
-                   * (2 if lm.origin == "drive" and lm.category == t.category else 1))
+                   if lm.category == t.category and (lm.origin == "map" or not distinct(lm.id) and np.linalg.norm(
+                       lm.X - t.X) <= 2 * max(rad, explain_radius(lm.size_m, cfg)))
+                   or lm.origin == "map" and lm.category != t.category and not distinct(lm.id)
+                   and not seen_unchanged(lm.id) and ground_distance(lm.X, t.X) <= replace_radius(t.size_m, lm.size_m, cfg))
+    kf = {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}
     for dist, k in close:  # nearest first: the same object again, or one that replaced a survey landmark
         lm = near[k]
         if lm.category == t.category:
-            summ.candidates["explained by a survey landmark"] += 1
-            return None
-        if lm.origin == "map" and dist <= replace_radius(t.size_m, lm.size_m, cfg):
-            # another object where the survey had one (and that one not seen beside it)
-            summ.candidates["another category at a survey landmark: changed evidence"] += 1
-            obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "changed")
-                   for v, d in zip(t.views, t.dets)]
-            return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
-                            observations=obs)
-    if survey_detection_near(t.X, t.size_m, t.category, store, keyframes, cfg):
+            if lm.origin == "drive":
+                summ.candidates["explained by a survey landmark"] += 1
+                return seen_again(t, lm)
+            if overlaps(t, lm) or not distinct(lm.id) and same_object(t, lm, kf, cfg):
+                summ.candidates["explained by a survey landmark"] += 1
+                return None
+            continue  # a look-alike beside it (its survey boxes are elsewhere)
+        # another object where the survey had one (and that one not seen beside it)
+        summ.candidates["another category at a survey landmark: changed evidence"] += 1
+        obs = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score, "changed")
+               for v, d in zip(t.views, t.dets)]
+        return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
+                        observations=obs)
+    tested = {lm.id for lm in near if lm.category == t.category}
+    owners = [i for i in survey_detections_near(t.X, t.size_m, t.category, store, keyframes, cfg)
+              if i not in tested and not distinct(i)]
+    if any(same_object(t, lm, kf, cfg) for lm in store.landmarks(owners, with_survey_obs=True)):
         summ.candidates["explained by a survey detection"] += 1
         return None
-    sv = survey_views(t.X, t.size_m, keyframes, near, cfg)
+    sv = survey_views(t.X, t.size_m, keyframes, near, cfg, boxes)
     summ.candidates["new, survey should have seen it" if sv >= cfg.appeared_survey_views
                     else "new, survey could not see it"] += 1
     lm = Landmark(t.category, t.X, t.size_m, t.sigma_m, t.embedding(), origin="drive", views=len(t.views),
@@ -224,6 +333,7 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
 
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
+    boxes = survey_boxes(store)
     seen = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
     for lid, stamps in getattr(obs, "moved_stamps", {}).items():  # still a detection beside a candidate
         seen[lid] = seen.get(lid, set()) | stamps
@@ -232,7 +342,7 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
             continue
-        lm = _new_landmark(t, store, keyframes, cfg, summ, seen)
+        lm = _new_landmark(t, store, keyframes, cfg, summ, seen, boxes, obs.evidence)
         if lm is not None:
             out.append(lm)
     born, merged = merge_split([lm for lm in out if not lm.id], cfg)
