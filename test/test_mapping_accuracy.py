@@ -277,3 +277,101 @@ def test_another_object_behind_a_removed_sign_is_no_change_of_the_sign(tmp_path)
     assert obs.evidence[ids["sign"]].changed == 0 and summ.candidates["changed views of another object: missed"] >= 3
     assert not [o for o in obs.observations.get(ids["sign"], []) if o.category == "car"]
     assert lms[ids["bin_a"]].status == "UNCHANGED" and lms[ids["bin_b"]].status == "UNCHANGED"
+
+
+def test_a_new_bollard_next_in_a_row_is_not_the_mapped_one(tmp_path):
+    """A bollard appears 1.2 m further along the street than a mapped one. The survey looks along the
+    street, so the mapped one's keyframe boxes lie where the new one would be: a radius (1.5 m) or a
+    survey detection near its projection explained it away. Only the same object explains a candidate
+    (update.same_object: its views and the landmark's keyframe boxes triangulate together; or the two
+    overlap on the ground)."""
+    old = ((20.0, 3.0, 0.6), (0.6, 1.2), "bollard")
+    new = ((21.2, 3.0, 0.6), (0.6, 1.2), "bollard")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "old": old})
+    obs, status, born = _run(db, _drive({**BINS, "old": old, "new": new}))
+    assert status[ids["old"]] == "UNCHANGED"
+    assert [lm.category for lm in born] == ["bollard"] and born[0].status == "APPEARED"
+    assert float(np.linalg.norm(born[0].X - np.array(new[0]))) < 0.3
+
+
+def test_the_mapped_object_found_off_its_landmark_is_no_new_object(tmp_path):
+    """The survey placed a bin 2 m off (its keyframe boxes are of the bin): the drive's detections are
+    not associated with it, but they triangulate with its keyframe boxes: the same object, not new."""
+    X, wh, cat = BINS["bin_a"]
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {"bin_b": BINS["bin_b"]})
+    with MapStore(db) as st, st.transaction() as con:  # bin_a's landmark: its boxes, its position 1.2 m off
+        lm = Landmark(cat, np.asarray(X, float) + [2.0, 0.0, 0.0], np.array(wh), 0.05, None, views=3)
+        lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in KEYS[:6]]
+        lid = st.insert_landmark(con, lm, 1)
+        st.add_observations(con, lid, 1, lm.observations)
+    obs, status, born = _run(db, _drive(BINS))
+    assert not born
+
+
+def _tentative_car(db, keys):
+    """A survey with BINS and a parked car at x 20 the survey saw in ``keys`` but could not place."""
+    car = ((20.0, 2.5, 0.8), (4.0, 1.6), "car")
+    _survey(db, BINS)
+    with MapStore(db) as st, st.transaction() as con:
+        lm = Landmark("car", None, np.zeros(2), views=len(keys))
+        lm.observations = [Observation("map", v.stamp_ns, tuple(_box(car[0], car[1], v.T)), "car") for v in keys]
+        st.add_observations(con, st.insert_landmark(con, lm, 1), 1, lm.observations)
+    return car
+
+
+def test_a_new_object_the_survey_saw_only_behind_a_car_is_unobserved(tmp_path):
+    """A bin appears behind a parked car (from the survey's path): every survey keyframe that would see
+    its place has the car's detection in front of it, so the survey could not have seen it (UNOBSERVED,
+    not APPEARED). The car is no positioned landmark, so only the keyframes' detections know it
+    (update.survey_views with the survey's boxes, as visibility.covered_by for a live missed view)."""
+    new = ((24.0, 3.3, 0.5), (0.8, 1.0), "trash_bin")
+    db = str(tmp_path / "m.db")
+    _tentative_car(db, KEYS)
+    obs, status, born = _run(db, _drive({**BINS, "new": new}))
+    assert [lm.category for lm in born] == ["trash_bin"] and born[0].status == "UNOBSERVED"
+    db2 = str(tmp_path / "m2.db")  # the car in the first keyframes only: the later ones saw the place
+    _tentative_car(db2, KEYS[:2])
+    obs, status, born = _run(db2, _drive({**BINS, "new": new}))
+    assert [lm.category for lm in born] == ["trash_bin"] and born[0].status == "APPEARED"
+
+
+LIGHT = ((22.0, 4.0, 3.5), (0.6, 7.0), "street_light")
+
+
+def test_a_bin_where_a_street_light_stood_replaced_it(tmp_path):
+    """The new object stands on the old one's ground spot; their box centres are 3 m apart in height
+    (update.ground_distance): a replacement (CHANGED), not a removal plus a new object."""
+    new = ((22.0, 4.0, 0.5), (0.8, 1.0), "trash_bin")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "light": LIGHT})
+    obs, status, born = _run(db, _drive({**BINS, "new": new}))
+    assert status[ids["light"]] == "CHANGED" and not born
+
+
+def test_a_bin_at_the_foot_of_a_street_light_still_there_is_new(tmp_path):
+    """The light is seen beside the bin (update.co_seen): the bin replaced nothing, also with the replace
+    radius on the ground."""
+    new = ((22.0, 3.4, 0.5), (0.8, 1.0), "trash_bin")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "light": LIGHT})
+    obs, status, born = _run(db, _drive({**BINS, "light": LIGHT, "new": new}))
+    assert status[ids["light"]] == "UNCHANGED"
+    assert [lm.category for lm in born] == ["trash_bin"] and born[0].status == "APPEARED"
+
+
+def test_an_earlier_drives_new_object_found_again_off_its_place_is_seen(tmp_path):
+    """An earlier drive placed a new bin 1.5 m off: this drive's boxes are not associated with it (it is
+    missed there) but triangulate within twice its radius (update.seen_again): seen views, so it stays
+    APPEARED instead of being decided transient (UNCHANGED) on missed views alone."""
+    X, wh = (28.0, 3.0, 0.5), (0.8, 1.0)
+    db = str(tmp_path / "m.db")
+    _survey(db, BINS)
+    with MapStore(db) as st, st.transaction() as con:
+        lm = Landmark("trash_bin", np.asarray(X, float) + [0.0, 1.5, 0.0], np.array(wh), 0.1, None,
+                      origin="drive", views=20, survey_views=5, status="APPEARED")
+        lid = st.insert_landmark(con, lm, 1)
+    obs, status, born = _run(db, _drive({**BINS, "new": (X, wh, "trash_bin")}))
+    assert [b.id for b in born] == [lid] and obs.evidence[lid].same >= 5
+    assert status[lid] == "APPEARED"

@@ -261,26 +261,14 @@ def seen_again(t: Track, lm: Landmark) -> Landmark:
                     observations=obs)
 
 
-def mostly_same(evidence: Dict[int, Counts]) -> Callable[[int], bool]:
-    """Landmark id -> True when the drive's evidence (``evidence``) for it is more often *same* than
-    changed or missed: the object is still there, and something of another category near it did not
-    replace it (a bollard below a street light's arm, a sign in front of a billboard)."""
-    def f(lid: int) -> bool:
-        c = evidence.get(lid)
-        return c is not None and c.same > c.changed + c.missed
-    return f
-
-
 def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary,
-                  seen: Optional[Dict[int, set]] = None, boxes: Optional[Dict[int, np.ndarray]] = None,
-                  evidence: Optional[Dict[int, Counts]] = None) -> Optional[Landmark]:
+                  seen: Optional[Dict[int, set]] = None, boxes: Optional[Dict[int, np.ndarray]] = None
+                  ) -> Optional[Landmark]:
     """A triangulated candidate: None when a survey landmark or survey detection explains it, else a
     drive-born landmark. ``seen``: per landmark the stamps of this drive where it was associated; a
     landmark seen beside the candidate in its frames is another object and explains nothing; ``boxes``:
-    the survey's detections per keyframe (``survey_boxes``); ``evidence``: this drive's counts per landmark
-    (a landmark the drive saw unchanged more often than not was not replaced)."""
+    the survey's detections per keyframe (``survey_boxes``)."""
     distinct = co_seen({v.stamp_ns for v in t.views}, seen or {})
-    seen_unchanged = mostly_same(evidence or {})
     rad = explain_radius(t.size_m, cfg)
     r = np.full(3, rad)
     near = [lm for lm in store.landmarks(store.ids_in_box(t.X - r - 5, t.X + r + 5), with_survey_obs=True)
@@ -296,7 +284,7 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
                    if lm.category == t.category and (lm.origin == "map" or not distinct(lm.id) and np.linalg.norm(
                        lm.X - t.X) <= 2 * max(rad, explain_radius(lm.size_m, cfg)))
                    or lm.origin == "map" and lm.category != t.category and not distinct(lm.id)
-                   and not seen_unchanged(lm.id) and ground_distance(lm.X, t.X) <= replace_radius(t.size_m, lm.size_m, cfg))
+                   and ground_distance(lm.X, t.X) <= replace_radius(t.size_m, lm.size_m, cfg))
     kf = {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}
     for dist, k in close:  # nearest first: the same object again, or one that replaced a survey landmark
         lm = near[k]
@@ -342,7 +330,7 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
             continue
-        lm = _new_landmark(t, store, keyframes, cfg, summ, seen, boxes, obs.evidence)
+        lm = _new_landmark(t, store, keyframes, cfg, summ, seen, boxes)
         if lm is not None:
             out.append(lm)
     born, merged = merge_split([lm for lm in out if not lm.id], cfg)
