@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from objcd_ros.data.camera import camera_pose, intrinsics
 from objcd_ros.mapping import update as U
@@ -162,11 +163,17 @@ def test_occluders_argument_keeps_alternatives_from_hiding_each_other():
     assert not wall.visible.any()
 
 
-def test_two_bollards_side_by_side_are_two_objects(tmp_path):
+@pytest.mark.parametrize("old, new", [
+    (((30.0, 3.0, 0.6), (0.4, 1.2), "bollard"), ((30.0, 4.2, 0.6), (0.4, 1.2), "bollard")),  # beside it
+    (((20.0, 3.0, 0.6), (0.6, 1.2), "bollard"), ((21.2, 3.0, 0.6), (0.6, 1.2), "bollard")),  # next in a row
+])
+def test_two_bollards_side_by_side_are_two_objects(tmp_path, old, new):
     """A bollard appears 1.2 m from a mapped one: both are seen in the same frames, so the mapped one
-    does not explain it (a duplicate would be seen alone)."""
-    old = ((30.0, 3.0, 0.6), (0.4, 1.2), "bollard")
-    new = ((30.0, 4.2, 0.6), (0.4, 1.2), "bollard")
+    does not explain it (a duplicate would be seen alone). Next in a row along the street, the survey
+    (looking along the street) has the mapped one's keyframe boxes where the new one would be: a radius
+    (1.5 m) or a survey detection near its projection explained it away. Only the same object explains
+    a candidate (update.same_object: its views and the landmark's keyframe boxes triangulate together;
+    or update.overlaps: the two overlap on the ground)."""
     db = str(tmp_path / "m.db")
     ids = _survey(db, {**BINS, "old": old})
     obs, status, born = _run(db, _drive({**BINS, "old": old, "new": new}))
@@ -277,22 +284,6 @@ def test_another_object_behind_a_removed_sign_is_no_change_of_the_sign(tmp_path)
     assert obs.evidence[ids["sign"]].changed == 0 and summ.candidates["changed views of another object: missed"] >= 3
     assert not [o for o in obs.observations.get(ids["sign"], []) if o.category == "car"]
     assert lms[ids["bin_a"]].status == "UNCHANGED" and lms[ids["bin_b"]].status == "UNCHANGED"
-
-
-def test_a_new_bollard_next_in_a_row_is_not_the_mapped_one(tmp_path):
-    """A bollard appears 1.2 m further along the street than a mapped one. The survey looks along the
-    street, so the mapped one's keyframe boxes lie where the new one would be: a radius (1.5 m) or a
-    survey detection near its projection explained it away. Only the same object explains a candidate
-    (update.same_object: its views and the landmark's keyframe boxes triangulate together; or the two
-    overlap on the ground)."""
-    old = ((20.0, 3.0, 0.6), (0.6, 1.2), "bollard")
-    new = ((21.2, 3.0, 0.6), (0.6, 1.2), "bollard")
-    db = str(tmp_path / "m.db")
-    ids = _survey(db, {**BINS, "old": old})
-    obs, status, born = _run(db, _drive({**BINS, "old": old, "new": new}))
-    assert status[ids["old"]] == "UNCHANGED"
-    assert [lm.category for lm in born] == ["bollard"] and born[0].status == "APPEARED"
-    assert float(np.linalg.norm(born[0].X - np.array(new[0]))) < 0.3
 
 
 def test_the_mapped_object_found_off_its_landmark_is_no_new_object(tmp_path):
