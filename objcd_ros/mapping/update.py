@@ -302,9 +302,9 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
                for v, d in zip(t.views, t.dets)]
         return Landmark(lm.category, lm.X, lm.size_m, origin="map", id=lm.id, counts=Counts(changed=len(obs)),
                         observations=obs)
-    tested = {lm.id for lm in near if lm.category == t.category}
-    owners = [i for i in survey_detections_near(t.X, t.size_m, t.category, store, keyframes, cfg)
-              if i not in tested and not distinct(i)]
+    tested = {lm.id for lm in near if lm.category == t.category}  # a tentative one seen beside it may be the
+    # object itself (its ray took the detector's other box, or a neighbour's): only same_object decides
+    owners = [i for i in survey_detections_near(t.X, t.size_m, t.category, store, keyframes, cfg) if i not in tested]
     if any(same_object(t, lm, kf, cfg) for lm in store.landmarks(owners, with_survey_obs=True)):
         summ.candidates["explained by a survey detection"] += 1
         return None
