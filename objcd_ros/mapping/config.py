@@ -44,7 +44,7 @@ class MapConfig:
     min_changed: int = 3
     appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
-    explain_radius_m: float = 1.5  # a survey landmark this close explains a new object (not APPEARED)
+    explain_radius_m: float = 1.5  # an earlier drive's new object this close (x2) explains a new one; replace radius
     full_confidence_views: int = 10  # confidence saturates at this many expected observations
 
 
