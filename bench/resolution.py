@@ -6,6 +6,7 @@ recall per class, and the detector's time per frame (ratios against the first si
 first weights, measured in the same run).
 
     PYTHONPATH=. python bench/resolution.py --frames 48 --sizes 256,360 [--weights A.safetensors,B.safetensors]
+        [--set rpn_post_nms_test=300 ...]
 """
 from __future__ import annotations
 
@@ -67,10 +68,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=24, help="live frames (viewpoint sets 1-4 of the held-out town)")
     ap.add_argument("--sizes", default="256,360", help="detector input short sides (max side 16:9 of it)")
-    ap.add_argument("--weights", default="", help="comma-separated model files (default: the shipped model)")
+    ap.add_argument("--weights", default="", help="comma-separated model files (default: the shipped model); "
+                    "FILE+key=value+... gives that entry its own detector settings (shipped+rpn_post_nms_test=300)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--min-height", type=float, default=16.0)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a detector setting for every model, e.g. rpn_post_nms_test=300 (repeatable)")
     args = ap.parse_args()
+    import yaml
+
+    sets = {k: yaml.safe_load(v) for k, v in (x.split("=", 1) for x in args.set)}
     from objcd_ros.data.generator import SynthConfig, generate_pairs
     from objcd_ros.model import load_default
     from objcd_ros.model.objcdnet import OBJCDNet
@@ -81,10 +88,12 @@ def main() -> int:
     names = [w for w in args.weights.split(",") if w] or ["shipped"]
     rows = []
     for name in names:
-        base = load_default() if name == "shipped" else load_weights(name)
+        path, *extra = name.split("+")  # "FILE+key=value+...": this entry's own settings
+        base = load_default() if path == "shipped" else load_weights(path)
+        own = {**sets, **{k: yaml.safe_load(v) for k, v in (x.split("=", 1) for x in extra)}}
         for size in [int(x) for x in args.sizes.split(",")]:
             cfg = dataclasses.replace(base.cfg, min_size=size, max_size=int(round(size * 640 / 360)) + 1,
-                                      score_threshold=float(SCORES[0]))
+                                      score_threshold=float(SCORES[0]), **own)
             model = OBJCDNet(cfg, load_pretrained=False)
             model.load_state_dict(base.state_dict())
             model.eval()

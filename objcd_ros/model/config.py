@@ -44,6 +44,11 @@ class ModelConfig:
     # one box: a duplicate would be reported as an appeared object); 0 = off (torchvision: per class)
     class_agnostic_nms: float = 0.0
     proposals: int = 300  # RPN proposals kept at inference (torchvision: 1000; the tiny model uses 100)
+    # the CPU-sized detectors (tiny, mobilenet_v2_imagenet) at inference: RPN proposals kept per level
+    # before NMS and per image after it (0: their defaults 300 / 100; issue 16: more proposals find
+    # the small objects the 100 missed)
+    rpn_pre_nms_test: int = 0
+    rpn_post_nms_test: int = 0
     tiny_channels: List[int] = field(default_factory=lambda: [16, 32, 64, 96, 128])
     tiny_fpn_channels: int = 64
     method: str = "egmnet_dt"  # nn | enn | gmn | egmnet_fc | egmnet_dt
@@ -125,6 +130,9 @@ class ModelConfig:
             raise ValueError(f"change_threshold must be >= 0, got {self.change_threshold}")
         if int(self.detections_per_image) < 1:
             raise ValueError(f"detections_per_image must be >= 1, got {self.detections_per_image}")
+        for name in ("rpn_pre_nms_test", "rpn_post_nms_test"):
+            if not 0 <= int(getattr(self, name)) <= 10000:  # a cap: each proposal costs a box-head pass
+                raise ValueError(f"{name} must be in [0, 10000] (0: the default), got {getattr(self, name)}")
         if not 0.0 <= float(self.class_agnostic_nms) <= 1.0:
             raise ValueError(f"class_agnostic_nms must be an IoU in [0, 1] (0 = off), got {self.class_agnostic_nms}")
         if len(self.tiny_channels) != 5:

@@ -63,7 +63,8 @@ def build_rcnn(cfg: ModelConfig, load_pretrained: bool = True) -> nn.Module:
         rep = 256
         kw.update(box_head=TwoMLPHead(C * 49, rep), box_predictor=FastRCNNPredictor(rep, num_classes),
                   rpn_pre_nms_top_n_train=600, rpn_post_nms_top_n_train=300,
-                  rpn_pre_nms_top_n_test=300, rpn_post_nms_top_n_test=100, box_batch_size_per_image=128)
+                  rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test or 300,
+                  rpn_post_nms_top_n_test=cfg.rpn_post_nms_test or 100, box_batch_size_per_image=128)
         kw["num_classes"] = None
     else:
         kw.update(num_classes=num_classes, rpn_post_nms_top_n_test=cfg.proposals)
@@ -136,7 +137,10 @@ class ObjectDetector(nn.Module):
         if self.training and tv_targets is None:
             raise ValueError("the detector needs targets in training mode")
         batch, tv_targets = self.rcnn.transform(images, tv_targets)
-        features = self.rcnn.backbone(batch.tensors)
+        x = batch.tensors
+        if not self.training:  # channels-last: the same convolutions, 1.3-1.45x faster on this CPU (issue 16)
+            x = x.contiguous(memory_format=torch.channels_last)
+        features = self.rcnn.backbone(x)
         out = DetectorPass(features, [tuple(s) for s in batch.image_sizes], original)
         if not (detect or self.training):
             return out

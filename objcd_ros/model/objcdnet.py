@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Dict, Iterator, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -208,6 +208,13 @@ class OBJCDNet(nn.Module):
     # ------------------------------------------------------------------ inference
     @contextlib.contextmanager
     def _eval(self) -> Iterator[None]:
+        """Eval mode and no gradients for one inference call. A model already in eval mode (the
+        node, replay) is left as it is: ``train(False)`` walks and re-sets every module, which cost
+        13 ms per call on this machine, several calls per frame."""
+        if not any(m.training for m in self.modules()):
+            with torch.no_grad():
+                yield
+            return
         was = self.training
         self.eval()
         try:
@@ -234,14 +241,42 @@ class OBJCDNet(nn.Module):
                 d = dpass.detections[0]
                 b, l, s = d["boxes"], d["labels"], d["scores"]
             else:
-                b = torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4)
-                l = torch.zeros(len(b), dtype=torch.long) if labels is None else torch.as_tensor(labels).long()
-                s = torch.ones(len(b)) if scores is None else torch.as_tensor(scores).float()
-                if len(l) != len(b) or len(s) != len(b):
-                    raise ValueError(f"{len(b)} boxes but {len(l)} labels and {len(s)} scores")
-                if len(l) and (l.min() < 0 or l.max() >= len(self.cfg.classes)):
-                    raise ValueError(f"labels must index the {len(self.cfg.classes)} classes")
+                b, l, s = self._given_boxes(boxes, labels, scores)
             return self._encode(dpass, 0, b, l, s, graph_kind=method_graph_kind(opts.method), image=x)
+
+    def encode_several(self, image: ImageLike, box_sets: Sequence[Union[float, Tuple[Any, Any, Any]]],
+                       settings: Optional[InferenceSettings] = None) -> List[EncodedView]:
+        """Several encodings of one image from ONE backbone pass (``objcd eval``: ground-truth boxes,
+        detections at two thresholds): the detections at ``settings``' score threshold first, then one
+        view per ``box_sets`` entry: ``(boxes, labels, scores)`` given (labels / scores may be None),
+        or a float t: the detections with a score >= t. Each view equals its own ``encode`` call."""
+        opts = settings or self.settings()
+        kind = method_graph_kind(opts.method)
+        with self._eval():
+            x = image_to_tensor(image)
+            dpass = self.detector([x], detect=True, score_threshold=opts.score_threshold,
+                                  max_detections=opts.max_objects)
+            d = dpass.detections[0]
+            views = [self._encode(dpass, 0, d["boxes"], d["labels"], d["scores"], graph_kind=kind, image=x)]
+            for entry in box_sets:
+                if isinstance(entry, (int, float)):
+                    keep = d["scores"] >= float(entry)
+                    b, l, s = d["boxes"][keep], d["labels"][keep], d["scores"][keep]
+                else:
+                    b, l, s = self._given_boxes(*entry)
+                views.append(self._encode(dpass, 0, b, l, s, graph_kind=kind, image=x))
+            return views
+
+    def _given_boxes(self, boxes: Any, labels: Any = None, scores: Any = None) -> Tuple[Tensor, Tensor, Tensor]:
+        """Given (N, 4) xyxy boxes with optional labels (default 0) and scores (default 1) as tensors, checked."""
+        b = torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4)
+        l = torch.zeros(len(b), dtype=torch.long) if labels is None else torch.as_tensor(labels).long()
+        s = torch.ones(len(b)) if scores is None else torch.as_tensor(scores).float()
+        if len(l) != len(b) or len(s) != len(b):
+            raise ValueError(f"{len(b)} boxes but {len(l)} labels and {len(s)} scores")
+        if len(l) and (l.min() < 0 or l.max() >= len(self.cfg.classes)):
+            raise ValueError(f"labels must index the {len(self.cfg.classes)} classes")
+        return b, l, s
 
     def infer(self, live_image: Union[ImageLike, EncodedView], keyframe: Union[ImageLike, EncodedView],
               F: Optional[np.ndarray], H: Optional[np.ndarray] = None,

@@ -114,7 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 #: model settings export-model --set may change: inference decisions only, never the architecture
 EXPORT_SETTINGS = ("score_threshold", "class_agnostic_nms", "detections_per_image", "gamma", "change_threshold",
-                   "mask_threshold", "sinkhorn_threshold", "training_data")
+                   "mask_threshold", "sinkhorn_threshold", "rpn_pre_nms_test", "rpn_post_nms_test", "training_data")
 
 
 def _key_values(items: List[str], flag: str) -> Dict[str, Any]:

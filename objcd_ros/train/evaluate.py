@@ -179,12 +179,6 @@ def _masks_update(meter: MaskIoUMeter, r, s) -> None:
         meter.update(r.live_mask, s.change_mask1)
 
 
-def _filtered_view(model, image, ev, threshold: float):
-    keep = (ev.scores >= threshold).cpu().numpy()  # (encode runs the backbone again for the kept boxes)
-    return model.encode(image, boxes=ev.boxes[keep].cpu().numpy(), labels=ev.labels[keep].cpu().numpy(),
-                        scores=ev.scores[keep].cpu().numpy())
-
-
 def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, label: str = "",
                     gt_only: bool = False, export: Any = None) -> List[Dict[str, Any]]:
     """Rows (one per viewpoint set, plus 'all') of every figure for one model
@@ -206,9 +200,15 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
         n, m = len(s.boxes0), len(s.boxes1)
         for key in (s.set_id, "all"):
             per[key]["pairs"] += 1
-        # ground-truth boxes
-        kv = model.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
-        lv = model.encode(s.image1, boxes=s.boxes1, labels=s.labels1)
+        # ground-truth boxes; detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold
+        # for the rest): one backbone pass per image for the three views
+        if gt_only:
+            kv = model.encode(s.image0, boxes=s.boxes0, labels=s.labels0)
+            lv = model.encode(s.image1, boxes=s.boxes1, labels=s.labels1)
+        else:
+            low = low_threshold(model, min(AP_SCORE_THRESHOLD, cfg.score_threshold))
+            k_all, kv, kd = model.encode_several(s.image0, [(s.boxes0, s.labels0, None), cfg.score_threshold], low)
+            l_all, lv, ld = model.encode_several(s.image1, [(s.boxes1, s.labels1, None), cfg.score_threshold], low)
         r = model.infer(lv, kv, F, H)
         c, t = matching_counts(r.matches, s.matches, n, m)
         P = r.extras.get("P")
@@ -225,12 +225,6 @@ def evaluate_method(model, ds, indices: Sequence[int], progress: bool = True, la
                 per[key]["gate_neg"].extend(P[~gt_mask].tolist())
         if gt_only:
             continue
-        # detections (all down to AP_SCORE_THRESHOLD for AP, the configured threshold for the rest)
-        low = low_threshold(model, min(AP_SCORE_THRESHOLD, cfg.score_threshold))
-        k_all = model.encode(s.image0, settings=low)
-        l_all = model.encode(s.image1, settings=low)
-        kd = _filtered_view(model, s.image0, k_all, cfg.score_threshold)
-        ld = _filtered_view(model, s.image1, l_all, cfg.score_threshold)
         rd = model.infer(ld, kd, F, H)
         assignment = detection_assignment(rd, s)
         cd, td = detected_matching_counts(rd.matches, *assignment, s.matches, n, m)
