@@ -17,7 +17,7 @@ shipped model: 17 live / 15 keyframe objects on this scene). Figures: docs/node.
 Reported: p50 / p95 latency (ms), throughput (frames/s), node / in-process p50 ratio,
 and where the in-process time goes (pipeline stages). Same torch thread count both sides.
 
-    PYTHONPATH=. python bench/node.py [--frames 15] [--threads 1] [--objects 20]
+    PYTHONPATH=. python bench/node.py [--frames 15] [--threads 1] [--objects 20] [--model M.safetensors]
 """
 from __future__ import annotations
 
@@ -109,11 +109,13 @@ def in_process(args, K, kf_img, T_kf, lives):
     from objcd_ros.ros import convert
 
     torch.set_num_threads(args.threads)
-    lm = load_model("", warn=lambda m: print(f"note: {m}", file=sys.stderr))
+    lm = load_model(args.model, warn=lambda m: print(f"note: {m}", file=sys.stderr))
     pipe = ChangePipeline(lm.model)
     pipe.set_thresholds(score_threshold=0.0, max_objects=args.objects)
     pipe.add_keyframe(Frame(1, "map_cam", kf_img, K, T_kf))
-    out = {"model": lm.source}
+    c = lm.model.cfg
+    out = {"model": f"{lm.source} (detector input {c.min_size}-{c.max_size} px, RPN proposals "
+                    f"{c.rpn_post_nms_test or 'default'})"}
     for mode in ("estimated", "poses"):
         lat, full, stages = [], [], []
         t_start = None
@@ -172,6 +174,7 @@ def node(args, K, kf_img, T_kf, lives, mode):
     exe = Path(sys.executable).parent / "change_node"
     proc = subprocess.Popen([str(exe), "--ros-args", "-p", "score_threshold:=0.0", "-p", f"max_objects:={args.objects}",
                              "-p", f"threads:={args.threads}", "-p", "sync_tolerance_s:=0.0",
+                             *(["-p", f"model_path:={args.model}"] if args.model else []),
                              # reliable input: 640x360 bgr8 (691 kB) under best effort lost frames here
                              "-p", "input_reliability:=reliable"],
                             env=env, stdout=subprocess.DEVNULL, stderr=(log := tempfile.TemporaryFile("w+")), text=True)
@@ -266,6 +269,8 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--objects", type=int, default=20)
+    ap.add_argument("--model", default="", help="model .safetensors (its .yaml beside it) for both sides "
+                    "(default: the shipped model), e.g. the shipped weights with another input size")
     ap.add_argument("--dds", choices=("tuned", "default"), default="tuned",
                     help="Fast DDS settings of the node and the bench peer: tuned = FASTDDS_BUILTIN_TRANSPORTS="
                          "LARGE_DATA + config/fastdds_large_images.xml (50 ms heartbeat); default = Fast DDS' own. "

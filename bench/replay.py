@@ -5,7 +5,7 @@ Baseline (same run): the drive's recorded rate (10 frames/s): a ratio >= 1 is fa
 than real time. Also prints the pipeline's own time per frame (ChangePipeline.process)
 so the replay overhead (reading, converting, serializing, writing) is visible, for the
 model's own detector and for the external (ground-truth) boxes. Run:
-    PYTHONPATH=. python bench/replay.py [--frames 40] [--threads 1]
+    PYTHONPATH=. python bench/replay.py [--frames 40] [--threads 1] [--model M.safetensors] [--only-model-detector]
 """
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on this shared 2-core machine 2 threads were 2-7x slower)")
     ap.add_argument("--no-debug-image", action="store_true", help="do not render/write debug_image")
+    ap.add_argument("--model", default="", help="model .safetensors (its .yaml beside it; default: the shipped model)")
+    ap.add_argument("--only-model-detector", action="store_true", help="skip the two external-boxes runs")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
     import torch
@@ -37,14 +39,16 @@ def main() -> None:
     cfg = replace(DEMO_BAG, live_frames=a.frames)
     with tempfile.TemporaryDirectory() as tmp:
         bags = ensure_demo_bags(Path(tmp) / "bags", cfg)
-        lm = load_model(warn=lambda s: None)
-        print(f"model: {lm.source} (method {lm.model.cfg.method}); torch threads {a.threads}; drive "
+        lm = load_model(a.model, warn=lambda s: None)
+        c = lm.model.cfg
+        print(f"model: {lm.source} (method {c.method}, detector input {c.min_size}-{c.max_size} px, RPN proposals "
+              f"{c.rpn_post_nms_test or 'default'}); torch threads {a.threads}; drive "
               f"{cfg.width}x{cfg.height}, {cfg.live_frames} frames at 10 Hz; load average {os.getloadavg()[0]:.1f}")
         rows = []
         ext = {"detection_source": "external", "map_detections_topic": "/map/camera/detections"}
-        for name, over, dets in (("model detector", {}, ""),
-                                 ("external boxes", ext, "/camera/detections"),
-                                 ("external + enn", dict(ext, method="enn"), "/camera/detections")):
+        runs = (("model detector", {}, ""), ("external boxes", ext, "/camera/detections"),
+                ("external + enn", dict(ext, method="enn"), "/camera/detections"))
+        for name, over, dets in runs[:1] if a.only_model_detector else runs:
             over = dict(over, publish_debug_image=not a.no_debug_image)
             # warm-up run (first-call costs: torch kernels, texture caches), then the measured one
             for i in range(2):

@@ -18,6 +18,8 @@ score_threshold: 0.6
 detections_per_image: 50
 class_agnostic_nms: 0.5
 proposals: 300
+rpn_pre_nms_test: 0
+rpn_post_nms_test: 300
 tiny_channels:
 - 16
 - 32
