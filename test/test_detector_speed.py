@@ -69,8 +69,11 @@ def test_inference_leaves_an_eval_model_as_it_is_and_restores_a_training_one(shi
     assert model.training and model.detector.rcnn.rpn.training
     model.eval()
     seen = []
-    model.detector.rcnn.rpn.register_forward_pre_hook(lambda m, a: seen.append(m.training))
-    model.encode(s.image1)
+    hook = model.detector.rcnn.rpn.register_forward_pre_hook(lambda m, a: seen.append(m.training))
+    try:
+        model.encode(s.image1)
+    finally:
+        hook.remove()
     assert seen == [False]
 
 
