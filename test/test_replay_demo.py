@@ -21,7 +21,8 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
     """The shipped model's own detector on a 10-frame drive at 384x192 (the model was trained
     at 512x256; at 192x96 it finds little). A queue of 20 keeps every frame however loaded
     the machine is, so the report is the same on every run: measured 2026-12-18 (three runs,
-    identical) precision 17 %, recall 40 % of the 5 changed objects, 12 confirmed changes.
+    identical) precision 17 %, recall 40 % of the 5 changed objects, 12 confirmed changes; with
+    300 RPN proposals (issue 16, 18:29, one run) 32 % / 80 % with 19 confirmed.
     Flagging every matched pair CHANGED gave 13 % / 60 % with 23 confirmed: the cap on
     confirmed changes and the precision floor catch a demo that reports everything."""
     small = BagConfig(width=384, height=192, live_frames=10, keyframe_spacing=3.0, seed=1, detections=True)
@@ -37,7 +38,7 @@ def test_demo_runs_the_node_and_reports_against_ground_truth(tmp_path):
                   r"(\d+) truly changed", out)
     assert m, out[-3000:]
     precision, recall, confirmed, truly = map(int, m.groups())
-    assert truly == 5 and 3 <= confirmed <= 18 and precision >= 12 and recall >= 20, m.group(0)
+    assert truly == 5 and 3 <= confirmed <= 21 and precision >= 12 and recall >= 20, m.group(0)
     for line in ("output bag:", "change report:", "contact sheets:"):
         assert line in out
     # the object map of the same bags, its per-object figures beside the report's
