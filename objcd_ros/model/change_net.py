@@ -1,11 +1,15 @@
 """Change detection network: change attention beta and contrastive feature distance."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
+
+#: what a projection head's probability is computed from (``change_features``)
+CHANGE_FEATURES = ("distance", "difference")
 
 
 @dataclass
@@ -19,6 +23,7 @@ class ChangeOutput:
     c2: Tensor
     distance: Tensor
     probability: Optional[Tensor] = None
+    raw: Optional[Tensor] = None  # the calibrated head's score before ``logit`` (d, or the difference MLP's)
 
     def score(self, kind: str) -> Tensor:
         """What ``change_threshold`` is compared with: ``distance`` or ``probability``."""
@@ -75,12 +80,18 @@ class ProjectionChangeNet(ChangeNet):
     ``beta_v`` as the paper's on ``[Q_v; Q_1 - Q_2]`` but with a 1x1 first convolution; ``c_v = sum beta_v Q_v``; with
     ``pixels`` a small CNN embeds the object's RoIAligned, per-object contrast-normalised
     RGB patch (``roi_pixels``) and its vector is concatenated before the unit-length scaling;
-    ``d = ||c_1 - c_2||^2`` in [0, 4]; ``p = sigmoid(w_d d + b_d)`` is the probability of a change
-    (``w_d``, ``b_d`` trained with a class-balanced BCE, refit on validation).
+    ``d = ||c_1 - c_2||^2`` in [0, 4]. The probability of a change is ``p = sigmoid(w_d z + b_d)``
+    with ``z = d`` (``features: distance``) or, with ``features: difference``, z the output of a
+    small MLP on ``[(c_1 - c_2)^2, c_1 * c_2, d]`` (symmetric in the two views); ``w_d``, ``b_d``
+    are trained with a class-balanced BCE and refit on validation. ``dropout`` (training only)
+    drops channels of the embedded vectors.
     """
 
-    def __init__(self, channels: int, hidden: int = 64, dim: int = 128, pixels: bool = False) -> None:
+    def __init__(self, channels: int, hidden: int = 64, dim: int = 128, pixels: bool = False,
+                 features: str = "distance", dropout: float = 0.0) -> None:
         super().__init__(dim, hidden, kernel=1)  # 1x1: the CPU budget of issue 16 (a 3x3 cost 5x the time)
+        if features not in CHANGE_FEATURES:
+            raise ValueError(f"change features must be one of {CHANGE_FEATURES}, got {features!r}")
         self.proj = nn.Sequential(nn.Conv2d(channels, dim, 1), nn.ReLU(), nn.Conv2d(dim, dim, 1))
         self.pixel_net = None
         if pixels:
@@ -88,22 +99,26 @@ class ProjectionChangeNet(ChangeNet):
                 nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
                 nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
                 nn.Conv2d(32, dim // 2, 3, padding=1), nn.AdaptiveAvgPool2d(1), nn.Flatten())
-        self.w_d = nn.Parameter(torch.tensor(8.0))
-        self.b_d = nn.Parameter(torch.tensor(-4.0))
+        width = dim + (dim // 2 if pixels else 0)
+        self.diff_net = None
+        if features == "difference":
+            self.diff_net = nn.Sequential(nn.Linear(2 * width + 1, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        start = (8.0, -4.0) if features == "distance" else (1.0, 0.0)
+        self.w_d = nn.Parameter(torch.tensor(start[0]))
+        self.b_d = nn.Parameter(torch.tensor(start[1]))
 
-    def logit(self, distance: Tensor) -> Tensor:
-        return self.w_d * distance + self.b_d
+    def logit(self, raw: Tensor) -> Tensor:
+        """The calibrated logit of the raw score (``ChangeOutput.raw``: d, or the difference MLP's)."""
+        return self.w_d * raw + self.b_d
 
     def _pixel_vector(self, P: Tensor) -> Tensor:
         mu = P.mean((1, 2, 3), keepdim=True)
         sd = P.std((1, 2, 3), keepdim=True).clamp_min(0.02)
         return self.pixel_net((P - mu) / sd)
 
-    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
-                ) -> ChangeOutput:
-        _check_shapes(O1, O2)
-        if O1.shape[0] == 0:
-            return self._empty(self.proj(O1))
+    def _vectors(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor], P2: Optional[Tensor]) -> tuple:
+        """(beta1, beta2, v1, v2): the attention maps and the embedded vectors before unit scaling."""
         Q1, Q2 = self.proj(O1), self.proj(O2)
         diff = Q1 - Q2
         b1, b2 = self._beta(Q1, diff), self._beta(Q2, diff)
@@ -114,16 +129,28 @@ class ProjectionChangeNet(ChangeNet):
                 raise ValueError("this change head needs the objects' pixels (roi_pixels of both views)")
             v1 = torch.cat([v1, self._pixel_vector(P1)], 1)
             v2 = torch.cat([v2, self._pixel_vector(P2)], 1)
+        return b1, b2, self.dropout(v1), self.dropout(v2)
+
+    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
+                ) -> ChangeOutput:
+        _check_shapes(O1, O2)
+        if O1.shape[0] == 0:
+            e = self._empty(self.proj(O1))
+            return dataclasses.replace(e, raw=e.distance)
+        b1, b2, v1, v2 = self._vectors(O1, O2, P1, P2)
         c1, c2 = nn.functional.normalize(v1, dim=1), nn.functional.normalize(v2, dim=1)
         d = ((c1 - c2) ** 2).sum(1)
-        return ChangeOutput(b1, b2, c1, c2, d, torch.sigmoid(self.logit(d)))
+        raw = d
+        if self.diff_net is not None:
+            raw = self.diff_net(torch.cat([(c1 - c2) ** 2, c1 * c2, d[:, None]], 1)).squeeze(1)
+        return ChangeOutput(b1, b2, c1, c2, d, torch.sigmoid(self.logit(raw)), raw)
 
 
 def build_change_net(channels: int, cfg) -> ChangeNet:
     """The change head a model config names (``change_head``)."""
     if cfg.change_head == "paper":
         return ChangeNet(channels, cfg.change_hidden)
-    return ProjectionChangeNet(channels, cfg.change_hidden, cfg.change_dim, cfg.change_pixels)
+    return ProjectionChangeNet(channels, cfg.change_hidden, cfg.change_dim, cfg.change_pixels, cfg.change_features)
 
 
 def _check_shapes(O1: Tensor, O2: Tensor) -> None:

@@ -75,6 +75,10 @@ class ModelConfig:
     change_head: str = "paper"
     change_dim: int = 128  # projection head: width of the learned projection
     change_pixels: bool = False  # projection head: also embed the object's RoIAligned pixels
+    change_pixel_size: int = 16  # side of those pixel patches
+    # projection head: its probability from the distance d ("distance") or from an MLP on the
+    # difference and product of the two embedded vectors ("difference")
+    change_features: str = "distance"
     # what change_threshold compares with: "distance" d in [0, 4] | "probability" (projection head)
     change_score: str = "distance"
     change_threshold: float = 0.05  # changed when the change score (d, or p) > this
@@ -113,6 +117,10 @@ class ModelConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.change_head not in CHANGE_HEADS:
             raise ValueError(f"change_head must be one of {CHANGE_HEADS}, got {self.change_head!r}")
+        if self.change_features not in ("distance", "difference"):
+            raise ValueError(f"change_features must be 'distance' or 'difference', got {self.change_features!r}")
+        if not 4 <= int(self.change_pixel_size) <= 64:
+            raise ValueError(f"change_pixel_size must be 4-64 pixels, got {self.change_pixel_size}")
         if self.change_score not in CHANGE_SCORES:
             raise ValueError(f"change_score must be one of {CHANGE_SCORES}, got {self.change_score!r}")
         if self.change_score == "probability" and self.change_head == "paper":

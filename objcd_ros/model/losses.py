@@ -81,4 +81,5 @@ def change_loss(head, out, unchanged: Tensor, margin: float = 0.1) -> Tensor:
     terms = [d[t > 0.5].mean() if (t > 0.5).any() else None,
              torch.clamp(margin - d[t < 0.5], min=0).mean() if (t < 0.5).any() else None]
     l_cd = torch.stack([x for x in terms if x is not None]).mean()
-    return l_cd + balanced_bce(head.logit(d), t < 0.5)
+    raw = getattr(out, "raw", None)
+    return l_cd + balanced_bce(head.logit(d if raw is None else raw), t < 0.5)

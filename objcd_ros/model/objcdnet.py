@@ -61,7 +61,7 @@ class EncodedView:
     alpha: Tensor
     graph: ObjectGraph
     mask: Optional[Tensor] = None  # OBJ-CDSegNet: the mask branch's (N, 28, 28) masks for the change masks
-    pixels: Optional[Tensor] = None  # change_pixels: each object's RoIAligned RGB patch (N, 3, 16, 16)
+    pixels: Optional[Tensor] = None  # change_pixels: each object's RoIAligned RGB patch (N, 3, S, S), S = change_pixel_size
 
     def detections(self, class_names: Sequence[str]) -> Detections:
         return Detections(self.boxes.detach().cpu().numpy().astype(np.float32),
@@ -108,7 +108,7 @@ class OBJCDNet(nn.Module):
         if self.cfg.change_pixels:
             if image is None:
                 raise ValueError("this model's change head embeds the objects' pixels: _encode needs the image")
-            pixels = roi_pixels(image, boxes)
+            pixels = roi_pixels(image, boxes, self.cfg.change_pixel_size)
         return EncodedView((H, W), boxes, labels.long().reshape(-1), scores.float().reshape(-1), O, alpha, graph, mask,
                            pixels)
 

@@ -74,7 +74,8 @@ def load(path: Union[str, Path], config: Optional[Union[str, Path, ModelConfig]]
         raise WeightsError(f"{path}: embedded config is not JSON ({exc})") from exc
     # settings that change the architecture must agree; thresholds etc. may be tuned
     arch = ("classes", "backbone", "segnet", "tiny_channels", "tiny_fpn_channels", "change_hidden",
-            "normalization", "change_head", "change_dim", "change_pixels")
+            "normalization", "change_head", "change_dim", "change_pixels", "change_pixel_size",
+            "change_features")
     cur = cfg.to_dict()
     diff = [k for k in arch if k in saved and saved[k] != cur[k]]
     if diff:

@@ -15,31 +15,51 @@ import json
 import sys
 from collections import OrderedDict
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
 PIXELS = 16  # side of the cached pixel RoI
+PIXELS_LARGE = 32  # side of the second, larger cached pixel RoI (``pixels32``)
 PAIR_COLUMNS = ("row0", "row1", "changed", "same_category", "set", "label0", "label1", "pair")
+
+
+def photometric(x: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """A lighting change of a 3xHxW [0, 1] image: gamma in [0.6, 1.6], gain in [0.6, 1.4],
+    per-channel colour cast of up to 12 %, a horizontal brightness ramp of up to +-20 %."""
+    gamma = float(np.exp(rng.uniform(np.log(0.6), np.log(1.6))))
+    gain = rng.uniform(0.6, 1.4) * (1.0 + rng.uniform(-0.12, 0.12, 3))
+    W = x.shape[-1]
+    ramp = 1.0 + rng.uniform(-0.2, 0.2) * torch.linspace(-1.0, 1.0, W)
+    y = x.clamp_min(0).pow(gamma) * torch.as_tensor(gain, dtype=x.dtype)[:, None, None] * ramp[None, None, :]
+    return y.clamp(0.0, 1.0)
 
 
 @torch.no_grad()
 def image_objects(model, image: np.ndarray, boxes: np.ndarray, variants: int, sigma: float,
-                  rng: np.random.Generator) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(O, pixels) of every box, variant-major: rows ``v * N + k`` for variant v (0 = exact box)."""
+                  rng: np.random.Generator, photo: int = 0) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(O, pixels, pixels32) of every box, variant-major: rows ``v * N + k`` for variant v (0 = exact box,
+    1 .. variants-1 jittered boxes, then ``photo`` variants: the exact box on a ``photometric`` copy of the
+    image, which costs one more backbone pass each)."""
     from ..model.change_net import roi_pixels
     from ..model.objcdnet import image_to_tensor, jitter_boxes
 
     x = image_to_tensor(image)
     dpass = model.detector([x], detect=False)
     b0 = torch.as_tensor(np.asarray(boxes, np.float32)).reshape(-1, 4)
-    Os, Ps = [], []
+    Os, Ps, Ls = [], [], []
     for v in range(variants):
         b = b0 if v == 0 else jitter_boxes(b0.float(), tuple(x.shape[-2:]), sigma, rng)
         Os.append(model.detector.roi_features(dpass, 0, b))
         Ps.append(roi_pixels(x, b, PIXELS))
-    return torch.cat(Os), torch.cat(Ps)
+        Ls.append(roi_pixels(x, b, PIXELS_LARGE))
+    for _ in range(photo):
+        y = photometric(x, rng)
+        Os.append(model.detector.roi_features(model.detector([y], detect=False), 0, b0))
+        Ps.append(roi_pixels(y, b0, PIXELS))
+        Ls.append(roi_pixels(y, b0, PIXELS_LARGE))
+    return torch.cat(Os), torch.cat(Ps), torch.cat(Ls)
 
 
 def _pairs_of(ds, limit: Optional[int]) -> List[int]:
@@ -49,7 +69,7 @@ def _pairs_of(ds, limit: Optional[int]) -> List[int]:
 
 def build_cache(weights: Path, data: Path, out: Path, variants: int = 1, sigma: float = 0.05,
                 limit: Optional[int] = None, chunk_pairs: int = 100, seed: int = 0,
-                progress: bool = True) -> Path:
+                progress: bool = True, photo: int = 0) -> Path:
     """Write ``out/chunk-NNNN.safetensors`` (O, pixels, pairs) for the pairs of ``data``;
     chunks already written are kept (an interrupted build continues where it stopped)."""
     from safetensors.torch import save_file
@@ -62,8 +82,14 @@ def build_cache(weights: Path, data: Path, out: Path, variants: int = 1, sigma: 
     ds = load_dataset(data, load_depth=False)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "cache.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "variants": variants,
-                                                 "sigma": sigma, "seed": seed}, indent=1) + "\n")
+    meta = {"weights": str(weights), "data": str(data), "variants": variants, "photo": photo, "sigma": sigma,
+            "seed": seed}
+    have = json.loads((out / "cache.json").read_text()) if (out / "cache.json").is_file() else None
+    if have is not None and any(have.get(k, 0) != meta[k] for k in ("variants", "photo", "sigma")):
+        raise ValueError(f"{out} holds a cache of variants={have.get('variants')} photo={have.get('photo', 0)} "
+                         f"sigma={have.get('sigma')}, not variants={variants} photo={photo} sigma={sigma}: "
+                         f"choose another folder")
+    (out / "cache.json").write_text(json.dumps(meta, indent=1) + "\n")
     idx = _pairs_of(ds, limit)
     for c0 in tqdm(range(0, len(idx), chunk_pairs), desc="cache", unit="chunk", disable=not progress,
                    file=sys.stderr):
@@ -71,17 +97,19 @@ def build_cache(weights: Path, data: Path, out: Path, variants: int = 1, sigma: 
         if path.is_file():
             continue
         rng = np.random.default_rng([seed, c0])
-        tensors = _chunk(model, ds, idx[c0:c0 + chunk_pairs], variants, sigma, rng)
+        tensors = _chunk(model, ds, idx[c0:c0 + chunk_pairs], variants, sigma, rng, photo)
         tmp = path.with_suffix(".tmp")
-        save_file(tensors, str(tmp), metadata={"variants": str(variants)})
+        save_file(tensors, str(tmp), metadata={"variants": str(variants), "photo": str(photo)})
         tmp.replace(path)
     return out
 
 
-def _chunk(model, ds, pairs: List[int], variants: int, sigma: float, rng) -> Dict[str, torch.Tensor]:
+def _chunk(model, ds, pairs: List[int], variants: int, sigma: float, rng, photo: int = 0
+           ) -> Dict[str, torch.Tensor]:
     """One chunk: the objects of every image the pairs use (each image once) and the pair table."""
     images: "OrderedDict[str, Tuple[int, int]]" = OrderedDict()  # image path -> (first row, objects)
-    Os, Ps, table = [], [], []
+    Os, Ps, Ls, table = [], [], [], []
+    total = variants + photo
     rows = 0
     for i in pairs:
         s, rec = ds[i], ds.records[i]
@@ -89,9 +117,10 @@ def _chunk(model, ds, pairs: List[int], variants: int, sigma: float, rng) -> Dic
         for v, (img, boxes) in enumerate(((s.image0, s.boxes0), (s.image1, s.boxes1))):
             key = rec["views"][v]["image"]
             if key not in images:
-                O, P = image_objects(model, img, boxes, variants, sigma, rng)
+                O, P, L = image_objects(model, img, boxes, variants, sigma, rng, photo)
                 Os.append(O.half())
                 Ps.append(P.half())
+                Ls.append(L.half())
                 images[key] = (rows, len(boxes))
                 rows += O.shape[0]
             base.append(images[key])
@@ -106,52 +135,69 @@ def _chunk(model, ds, pairs: List[int], variants: int, sigma: float, rng) -> Dic
     # variant v of the object at row r lies at r + v * (objects of its image): store that stride
     strides = torch.zeros(rows, dtype=torch.int64)
     for first, n in images.values():
-        strides[first:first + n * variants] = n
-    return {"O": torch.cat(Os), "pixels": torch.cat(Ps), "pairs": t, "stride": strides}
+        strides[first:first + n * total] = n
+    return {"O": torch.cat(Os), "pixels": torch.cat(Ps), "pixels32": torch.cat(Ls), "pairs": t, "stride": strides}
 
 
 class ChangeCache:
-    """All chunks of a cache folder in memory: ``O`` (R, C, 7, 7), ``pixels``, and the pair table."""
+    """All chunks of one or more cache folders in memory: ``O`` (R, C, 7, 7), the pixel patches
+    (16 px, or with ``pixels32`` the 32 px ones of caches built since they were added) and the
+    pair table. Per object ``variants`` box variants (0 = exact), then ``photo`` photometric
+    variants; joined caches must agree on both."""
 
-    def __init__(self, root: Path) -> None:
-        from safetensors.torch import load_file
+    def __init__(self, root: Union[Path, Sequence[Path]], pixels32: bool = False) -> None:
+        from safetensors import safe_open
 
-        files = sorted(Path(root).glob("chunk-*.safetensors"))
-        if not files:
-            raise FileNotFoundError(f"{root}: no cached chunks (run build_cache first)")
-        meta = json.loads((Path(root) / "cache.json").read_text())
-        self.variants = int(meta["variants"])
-        Os, Ps, Ts, Ss = [], [], [], []
-        off = 0
-        for f in files:
-            d = load_file(str(f))
-            t = d["pairs"].clone()
-            t[:, :2] += off
-            Os.append(d["O"])
-            Ps.append(d["pixels"])
-            Ts.append(t)
-            Ss.append(d["stride"])
-            off += d["O"].shape[0]
-        self.O, self.pixels, self.stride = torch.cat(Os), torch.cat(Ps), torch.cat(Ss)
+        roots = [Path(root)] if isinstance(root, (str, Path)) else [Path(r) for r in root]
+        Os, Ps, Ls, Ts, Ss = [], [], [], [], []
+        off, kinds = 0, set()
+        for r in roots:
+            files = sorted(r.glob("chunk-*.safetensors"))
+            if not files:
+                raise FileNotFoundError(f"{r}: no cached chunks (run build_cache first)")
+            meta = json.loads((r / "cache.json").read_text())
+            kinds.add((int(meta["variants"]), int(meta.get("photo", 0))))
+            for f in files:
+                with safe_open(str(f), framework="pt") as h:
+                    names = set(h.keys()) - ({"pixels"} if pixels32 else {"pixels32"})
+                    d = {k: h.get_tensor(k) for k in names}
+                t = d["pairs"].clone()
+                t[:, :2] += off
+                Os.append(d["O"])
+                Ps.append(d.get("pixels"))
+                Ls.append(d.get("pixels32"))
+                Ts.append(t)
+                Ss.append(d["stride"])
+                off += d["O"].shape[0]
+        if len(kinds) != 1:
+            raise ValueError(f"caches {[str(r) for r in roots]} differ in (variants, photo): {sorted(kinds)}")
+        self.variants, self.photo = kinds.pop()
+        self.O, self.stride = torch.cat(Os), torch.cat(Ss)
+        self.pixels = None if pixels32 else torch.cat(Ps)
+        if pixels32 and any(x is None for x in Ls):
+            raise ValueError(f"{[str(r) for r in roots]}: a cache without 32 px pixel patches (built before them)")
+        self.pixels32 = torch.cat(Ls) if pixels32 else None
         self.pairs = torch.cat(Ts)
         col = {c: k for k, c in enumerate(PAIR_COLUMNS)}
         self.changed = self.pairs[:, col["changed"]].bool()
         self.same_category = self.pairs[:, col["same_category"]].bool()
         self.set_id = self.pairs[:, col["set"]]
+        self.pixel_size = PIXELS_LARGE if pixels32 else PIXELS
 
     def __len__(self) -> int:
         return int(self.pairs.shape[0])
 
     def batch(self, idx: torch.Tensor, variant0: Optional[torch.Tensor] = None,
               variant1: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, ...]:
-        """(O1, O2, pixels1, pixels2, changed) of pairs ``idx`` (float32), at the given box variants."""
+        """(O1, O2, pixels1, pixels2, changed) of pairs ``idx`` (float32), at the given variants;
+        the pixels at ``pixel_size`` (32 when the cache was loaded with ``pixels32``, else 16)."""
         r0, r1 = self.pairs[idx, 0], self.pairs[idx, 1]
         if variant0 is not None:
             r0 = r0 + variant0 * self.stride[r0]
         if variant1 is not None:
             r1 = r1 + variant1 * self.stride[r1]
-        return (self.O[r0].float(), self.O[r1].float(), self.pixels[r0].float(), self.pixels[r1].float(),
-                self.changed[idx])
+        P = self.pixels if self.pixel_size == PIXELS else self.pixels32
+        return (self.O[r0].float(), self.O[r1].float(), P[r0].float(), P[r1].float(), self.changed[idx])
 
 
 def iterate_balanced(cache: ChangeCache, batch: int, seed: int) -> Iterator[torch.Tensor]:

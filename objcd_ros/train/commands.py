@@ -78,21 +78,33 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "pairs, keep the step of the best validation ROC AUC, calibrate its "
                                    "probability on validation, and write the model with the new head.")
     p.add_argument("--weights", required=True, help="model .safetensors whose detector, attention and matcher are kept")
-    p.add_argument("--data", required=True, help="training dataset folder")
+    p.add_argument("--data", required=True, help="training dataset folder(s), comma-separated")
     p.add_argument("--val", required=True, help="validation dataset folder (best step and calibration)")
     p.add_argument("--out", required=True, help="run folder: cache/, log.jsonl, model/default.safetensors")
-    p.add_argument("--limit", type=int, help="use the first N training pairs")
+    p.add_argument("--cache", help="cache folder, one sub-folder per dataset folder name (default OUT/cache)")
+    p.add_argument("--limit", type=int, help="use the first N pairs of each training folder")
     p.add_argument("--variants", type=int, default=3, help="box variants per training object (1 = exact only)")
+    p.add_argument("--photo", type=int, default=0, help="photometric variants per training object (one more "
+                                                        "backbone pass each; default 0)")
     p.add_argument("--jitter", type=float, default=0.05, help="box jitter sigma, a fraction of the box size")
     p.add_argument("--dim", type=int, default=64, help="width of the learned projection")
     p.add_argument("--hidden", type=int, default=32, help="width of the change attention's hidden layer")
     p.add_argument("--no-pixels", action="store_true", help="do not embed the objects' pixels")
+    p.add_argument("--pixel-size", type=int, default=16, choices=(16, 32), help="side of the pixel patches")
+    p.add_argument("--features", default="distance", choices=("distance", "difference"),
+                   help="the probability from the distance, or from an MLP on the embeddings' difference")
+    p.add_argument("--dropout", type=float, default=0.0, help="dropout of the embedded vectors in training")
     p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000)")
     p.add_argument("--batch-size", type=int, default=128, help="pairs per batch, half changed (default 128)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default 1e-4)")
     p.add_argument("--margin", type=float, default=1.0, help="contrastive margin on d in [0, 4] (the paper's 0.1 "
                                                              "is inactive at this scale)")
+    p.add_argument("--photo-prob", type=float, default=0.0, help="share of pairs with one photometric view")
+    p.add_argument("--hard-share", type=float, default=0.0, help="share of the unchanged half of a batch drawn "
+                                                                 "from the highest-scoring unchanged pairs")
     p.add_argument("--eval-every", type=int, default=250, help="validation every N steps (default 250)")
+    p.add_argument("--patience", type=int, default=0, help="stop after N validations without a better AUC")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
@@ -158,13 +170,20 @@ def _shipped() -> Path:
 
 
 def _train_change(args: argparse.Namespace) -> int:
-    from .change_head import ChangeHeadConfig, run_change_training
+    from .change_head import CacheSpec, ChangeHeadConfig, HeadSpec, run_change_training
 
     cfg = ChangeHeadConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, margin=args.margin,
-                           eval_every=args.eval_every, seed=args.seed, threads=args.threads)
-    s = run_change_training(Path(args.weights), Path(args.data), Path(args.val), Path(args.out), cfg,
-                            dim=args.dim, hidden=args.hidden, pixels=not args.no_pixels, variants=args.variants,
-                            jitter=args.jitter, limit=args.limit, progress=not args.no_progress)
+                           weight_decay=args.weight_decay, eval_every=args.eval_every, seed=args.seed,
+                           threads=args.threads, patience=args.patience, photo_prob=args.photo_prob,
+                           hard_share=args.hard_share)
+    spec = HeadSpec(args.dim, args.hidden, not args.no_pixels, args.pixel_size, args.features, args.dropout)
+    caches = CacheSpec(args.variants, args.photo, args.jitter, args.limit, Path(args.cache) if args.cache else None)
+    data = [Path(d.strip()) for d in args.data.split(",") if d.strip()]
+    for d in data + [Path(args.val)]:
+        if not (d / "dataset.json").is_file():
+            raise FileNotFoundError(f"not a dataset folder (no dataset.json): {d}")
+    s = run_change_training(Path(args.weights), data, Path(args.val), Path(args.out), cfg, spec, caches,
+                            progress=not args.no_progress)
     print(f"change head: best validation AUC {s['best']['auc']:.3f} at step {s['best']['step']} "
           f"({s['wall_s']:.0f} s); calibrated w_d {s['calibration']['w_d']:.3f}, b_d {s['calibration']['b_d']:.3f}; "
           f"wrote {s['model']}")
