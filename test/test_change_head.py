@@ -56,6 +56,31 @@ def test_projection_head_outputs_and_config_rules():
         ModelConfig(change_head="mlp")
 
 
+def test_difference_head_is_symmetric_calibrated_and_trainable():
+    """``change_features: difference``: an MLP on the embeddings' squared difference and product;
+    p = sigmoid(w_d raw + b_d), dropout only in training, and the loss reaches the MLP."""
+    from objcd_ros.model import ModelConfig
+    from objcd_ros.model.change_net import ProjectionChangeNet, build_change_net
+    from objcd_ros.model.losses import change_loss
+
+    torch.manual_seed(1)
+    head = ProjectionChangeNet(8, hidden=4, dim=16, pixels=True, features="difference", dropout=0.5).eval()
+    O1, O2, P1, P2 = torch.randn(6, 8, 7, 7), torch.randn(6, 8, 7, 7), torch.rand(6, 3, 32, 32), torch.rand(6, 3, 32, 32)
+    a, b = head(O1, O2, P1, P2), head(O1, O2, P1, P2)
+    assert torch.equal(a.probability, b.probability) and a.raw.shape == (6,)  # eval: no dropout
+    assert torch.allclose(a.probability, torch.sigmoid(head.logit(a.raw)))
+    head.train()
+    change_loss(head, head(O1, O2, P1, P2), torch.tensor([1.0, 1, 1, 0, 0, 0]), 1.0).backward()
+    assert head.diff_net[0].weight.grad.abs().sum() > 0
+    cfg = ModelConfig(change_head="projection", change_dim=16, change_hidden=4, change_pixels=True,
+                      change_features="difference", change_pixel_size=32, change_score="probability")
+    assert build_change_net(8, cfg).diff_net is not None
+    with pytest.raises(ValueError, match="change_features"):
+        ModelConfig(change_features="ratio")
+    with pytest.raises(ValueError, match="change_pixel_size"):
+        ModelConfig(change_pixel_size=0)
+
+
 def test_change_loss_weighs_the_rare_changed_pairs_like_the_common_ones():
     """With 1 changed pair among 9, the paper's L_cd (margin 0.1, mean over pairs) hardly sees it;
     the projection head's loss averages each class apart and adds a balanced BCE."""
@@ -120,6 +145,30 @@ def test_cache_rows_are_the_model_own_roi_features(tiny_setup):
     first = (out / "chunk-0000.safetensors").stat().st_mtime_ns
     build_cache(w, train, out, variants=2, limit=4, chunk_pairs=2, progress=False)
     assert (out / "chunk-0000.safetensors").stat().st_mtime_ns == first
+    with pytest.raises(ValueError, match="variants=2"):  # the same folder with other variants: refused
+        build_cache(w, train, out, variants=3, limit=4, chunk_pairs=2, progress=False)
+
+
+def test_cache_photometric_variants_large_pixels_and_joined_folders(tiny_setup):
+    """A photometric variant is the exact box on a relit copy of the image (other features, other
+    pixels); 32 px patches are stored beside the 16 px ones; two folders load as one cache."""
+    from objcd_ros.train.change_cache import ChangeCache, build_cache, photometric
+
+    root, w, train, val = tiny_setup
+    x = torch.rand(3, 20, 30)
+    y = photometric(x, np.random.default_rng(0))
+    assert y.shape == x.shape and 0 <= float(y.min()) and float(y.max()) <= 1 and not torch.allclose(x, y)
+    a = build_cache(w, train, root / "photo" / "train", variants=2, photo=1, limit=2, chunk_pairs=2, progress=False)
+    b = build_cache(w, val, root / "photo" / "val", variants=2, photo=1, limit=2, chunk_pairs=2, progress=False)
+    one, both = ChangeCache(a, pixels32=True), ChangeCache([a, b])
+    assert (one.variants, one.photo) == (2, 1) and len(both) == len(one) + len(ChangeCache(b))
+    rows = torch.arange(len(one))
+    exact = one.batch(rows, torch.zeros_like(rows), torch.zeros_like(rows))
+    relit = one.batch(rows, torch.full_like(rows, 2), torch.zeros_like(rows))
+    assert exact[2].shape[1:] == (3, 32, 32) and torch.equal(exact[1], relit[1])
+    assert not torch.allclose(exact[0], relit[0]) and not torch.allclose(exact[2], relit[2])
+    with pytest.raises(ValueError, match="differ"):
+        ChangeCache([a, root / "cache"])
 
 
 def test_train_change_command_writes_a_model_with_a_calibrated_change_probability(tiny_setup):

@@ -82,7 +82,7 @@ class ProjectionChangeNet(ChangeNet):
     RGB patch (``roi_pixels``) and its vector is concatenated before the unit-length scaling;
     ``d = ||c_1 - c_2||^2`` in [0, 4]. The probability of a change is ``p = sigmoid(w_d z + b_d)``
     with ``z = d`` (``features: distance``) or, with ``features: difference``, z the output of a
-    small MLP on ``[(c_1 - c_2)^2, c_1 * c_2, d]`` (symmetric in the two views); ``w_d``, ``b_d``
+    small MLP on ``[(c_1 - c_2)^2, c_1 * c_2, d]`` (its input symmetric in c_1, c_2); ``w_d``, ``b_d``
     are trained with a class-balanced BCE and refit on validation. ``dropout`` (training only)
     drops channels of the embedded vectors.
     """
