@@ -72,7 +72,9 @@ def test_shipped_files_small_safetensors_and_yaml(card):
 
 
 # Measured on these 24 pairs with the shipped model (issue 16; 191-220 s on the loaded 2-core machine):
-# AP50 0.589, acc gt 0.852 (gamma 0.5), change-net AUC 0.762 (24 changed of 280 correct pairs),
-# CHANGED P 0.243 / R 0.375, object-level change F1 0.265. The issue-8 model on the same pairs:
-# acc gt 0.650 (gamma 0.9), change-net AUC 0.613 and R 0.0 (it never fired), change F1 0.254.
-FLOORS = {"ap50": 0.55, "acc_gt": 0.80, "cn_auc": 0.70, "cn_p": 0.15, "cn_r": 0.25, "change_f1": 0.22}
+# AP50 0.589, acc gt 0.852 (gamma 0.5), change-net AUC 0.813 (24 changed of 280 correct pairs),
+# CHANGED P 0.225 / R 0.375, object-level change F1 0.303 (the change head retrained on train +
+# train640, docs/results.md "second round"; the first issue-16 head: AUC 0.762, P 0.243 / R 0.375,
+# F1 0.265). The issue-8 model on the same pairs: acc gt 0.650 (gamma 0.9), change-net AUC 0.613
+# and R 0.0 (it never fired), change F1 0.254.
+FLOORS = {"ap50": 0.55, "acc_gt": 0.80, "cn_auc": 0.79, "cn_p": 0.20, "cn_r": 0.33, "change_f1": 0.22}

@@ -46,6 +46,8 @@ change_hidden: 32
 change_head: projection
 change_dim: 64
 change_pixels: true
+change_pixel_size: 16
+change_features: distance
 change_score: probability
 change_threshold: 0.5
 margin: 0.1
