@@ -65,7 +65,8 @@ def test_difference_head_is_symmetric_calibrated_and_trainable():
 
     torch.manual_seed(1)
     head = ProjectionChangeNet(8, hidden=4, dim=16, pixels=True, features="difference", dropout=0.5).eval()
-    O1, O2, P1, P2 = torch.randn(6, 8, 7, 7), torch.randn(6, 8, 7, 7), torch.rand(6, 3, 32, 32), torch.rand(6, 3, 32, 32)
+    O1, O2 = torch.randn(6, 8, 7, 7), torch.randn(6, 8, 7, 7)
+    P1, P2 = torch.rand(6, 3, 32, 32), torch.rand(6, 3, 32, 32)
     a, b = head(O1, O2, P1, P2), head(O1, O2, P1, P2)
     assert torch.equal(a.probability, b.probability) and a.raw.shape == (6,)  # eval: no dropout
     assert torch.allclose(a.probability, torch.sigmoid(head.logit(a.raw)))
@@ -79,6 +80,17 @@ def test_difference_head_is_symmetric_calibrated_and_trainable():
         ModelConfig(change_features="ratio")
     with pytest.raises(ValueError, match="change_pixel_size"):
         ModelConfig(change_pixel_size=0)
+
+
+def test_balanced_draw_takes_its_share_of_hard_negatives():
+    from objcd_ros.train.change_cache import balanced_draw
+
+    g = torch.Generator().manual_seed(0)
+    pos, neg, hard = torch.arange(0, 10), torch.arange(10, 100), torch.tensor([97, 98, 99])
+    b = balanced_draw(pos, neg, hard, 20, 0.4, g)
+    assert len(b) == 20 and bool((b[:10] < 10).all()) and bool((b[10:] >= 10).all())
+    assert set(b[-4:].tolist()) <= {97, 98, 99}  # 40 % of the 10 unchanged: from the hard pool
+    assert len(balanced_draw(pos, neg, None, 20, 0.4, g)) == 20  # no pool yet: all uniform
 
 
 def test_change_loss_weighs_the_rare_changed_pairs_like_the_common_ones():

@@ -200,6 +200,19 @@ class ChangeCache:
         return (self.O[r0].float(), self.O[r1].float(), P[r0].float(), P[r1].float(), self.changed[idx])
 
 
+def balanced_draw(pos: torch.Tensor, neg: torch.Tensor, hard: Optional[torch.Tensor], batch: int, share: float,
+                  g: torch.Generator) -> torch.Tensor:
+    """Half changed (``pos``), half unchanged pair indices, drawn with replacement; ``share`` of the
+    unchanged half from ``hard`` (e.g. the highest-scoring unchanged pairs) when given."""
+    h = batch // 2
+    k = int(round((batch - h) * share)) if hard is not None and len(hard) else 0
+    parts = [pos[torch.randint(len(pos), (h,), generator=g)],
+             neg[torch.randint(len(neg), (batch - h - k,), generator=g)]]
+    if k:
+        parts.append(hard[torch.randint(len(hard), (k,), generator=g)])
+    return torch.cat(parts)
+
+
 def iterate_balanced(cache: ChangeCache, batch: int, seed: int) -> Iterator[torch.Tensor]:
     """Endless batches of pair indices, half changed and half unchanged (drawn with replacement)."""
     g = torch.Generator().manual_seed(seed)
@@ -207,10 +220,8 @@ def iterate_balanced(cache: ChangeCache, batch: int, seed: int) -> Iterator[torc
     neg = self_nonzero(~cache.changed)
     if not len(pos) or not len(neg):
         raise ValueError("the cache needs both changed and unchanged matched pairs")
-    h = batch // 2
     while True:
-        yield torch.cat([pos[torch.randint(len(pos), (h,), generator=g)],
-                         neg[torch.randint(len(neg), (batch - h,), generator=g)]])
+        yield balanced_draw(pos, neg, None, batch, 0.0, g)
 
 
 def self_nonzero(mask: torch.Tensor) -> torch.Tensor:

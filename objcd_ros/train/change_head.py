@@ -4,9 +4,10 @@ The change network only reads the 7x7 RoI features (and, with ``change_pixels``,
 the pixels) of matched objects, so with the detector frozen its training does not
 need the backbone again: ``change_cache.build_cache`` pools every object once, and
 here Adam steps over balanced batches (half changed, half unchanged matched pairs,
-each side at a random one of the cached box jitters). The validation cache's ROC
-AUC picks the best step; the head's two output scalars are then refit on it so its
-probability is calibrated (class-balanced, like the match gate).
+each side at a random one of the cached box variants, optionally one side relit and a
+share of the unchanged pairs mined among the highest-scoring ones). The validation
+cache's ROC AUC picks the best step; the head's two output scalars are then refit on it
+so its probability is calibrated (class-balanced, like the match gate).
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 import torch
 
-from .change_cache import ChangeCache
+from .change_cache import ChangeCache, balanced_draw
 from .metrics import recall_at_precision, roc_auc
 
 
@@ -93,7 +94,8 @@ def calibrate_head(head, cache: ChangeCache, steps: int = 300) -> Dict[str, floa
         with torch.no_grad():
             head.w_d.copy_(p[0])
             head.b_d.copy_(p[1])
-    return {"bce_before": before, "bce_after": min(before, after), "w_d": float(head.w_d), "b_d": float(head.b_d)}
+    return {"bce_before": before, "bce_after": min(before, after), "w_d": float(head.w_d.detach()),
+            "b_d": float(head.b_d.detach())}
 
 
 def _variants(train: ChangeCache, n: int, cfg: ChangeHeadConfig, g: torch.Generator) -> tuple:
@@ -107,17 +109,6 @@ def _variants(train: ChangeCache, n: int, cfg: ChangeHeadConfig, g: torch.Genera
         pv = train.variants + torch.randint(train.photo, (n,), generator=g)
         v0, v1 = torch.where(use & first, pv, v0), torch.where(use & ~first, pv, v1)
     return v0, v1
-
-
-def _draw(pos: torch.Tensor, neg: torch.Tensor, hard: Optional[torch.Tensor], batch: int, share: float,
-          g: torch.Generator) -> torch.Tensor:
-    """Half changed, half unchanged pair indices (with replacement); ``share`` of the unchanged from ``hard``."""
-    h = batch // 2
-    k = int(round((batch - h) * share)) if hard is not None and len(hard) else 0
-    parts = [pos[torch.randint(len(pos), (h,), generator=g)], neg[torch.randint(len(neg), (batch - h - k,), generator=g)]]
-    if k:
-        parts.append(hard[torch.randint(len(hard), (k,), generator=g)])
-    return torch.cat(parts)
 
 
 def _mine(head, train: ChangeCache, neg: torch.Tensor, pool: float) -> torch.Tensor:
@@ -163,7 +154,8 @@ def train_head(head, train: ChangeCache, val: Optional[ChangeCache], cfg: Change
     t0 = time.perf_counter()
     head.train()
     for step in range(1, cfg.steps + 1):
-        loss = _step(head, opt, sched, train, _draw(pos, neg, hard, cfg.batch_size, cfg.hard_share, g), cfg, g)
+        idx = balanced_draw(pos, neg, hard, cfg.batch_size, cfg.hard_share, g)
+        loss = _step(head, opt, sched, train, idx, cfg, g)
         if val is None or not (step % cfg.eval_every == 0 or step == cfg.steps):
             continue
         m = head_metrics(head, val)
