@@ -172,6 +172,39 @@ def test_batches_written_by_the_writer_thread_equal_the_update(survey, live_fram
     assert _drive_rows(live_db) == _drive_rows(updated)
 
 
+def test_the_final_batch_knows_every_frame_a_landmark_was_seen_in(survey, live_frames):
+    """The session hands its observations on batch by batch; the end-of-drive candidates still need
+    every frame of the drive where each landmark had a detection (a landmark seen beside a candidate
+    is another object: ``update.co_seen``), as ``objcd map update`` derives them from its one batch."""
+    from objcd_ros.mapping.observe import Observer
+    from objcd_ros.mapping.update import LandmarkCache, observe_frame
+
+    street, db, _updated, _v = survey
+    frames, views, reach = live_frames
+    store = open_store(str(db))
+    try:
+        obs = Observer(MapConfig(), LandmarkCache(store), MapConfig().live_max_gap)
+        summ = DriveSummary("d")
+        for lf in frames:
+            observe_frame(obs, lf, summ)
+    finally:
+        store.close()
+    # the update's derivation from its observations and moved views
+    want = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
+    for lid, stamps in obs.moved_stamps.items():
+        want[lid] = want.get(lid, set()) | stamps
+    want = {lid: v for lid, v in want.items() if v}
+    assert obs.drive_stamps == want and sum(map(len, want.values())) > len(want)
+    sess = _session(db, views, reach)
+    for k, lf in enumerate(frames):
+        sess.step(lf)
+        if (k + 1) % 2 == 0:
+            sess.take_batch()
+    final = sess.take_batch(final=True)
+    assert final.observer.observations == {}  # handed on with the batches
+    assert final.observer.drive_stamps == want
+
+
 def test_a_full_writer_queue_refuses_and_a_cap_on_landmarks_is_one_error(survey, live_frames, tmp_path):
     street, db, _u, _v = survey
     frames, views, reach = live_frames

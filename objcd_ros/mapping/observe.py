@@ -111,6 +111,9 @@ class Observer:
         self.changed_views: Dict[int, List[list]] = {}
         self.moved_views = 0
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
+        # per landmark every frame of this drive where a live detection was associated to it; unlike
+        # ``observations`` a live session's batches never reset it (update._candidates: seen beside)
+        self.drive_stamps: Dict[int, set] = {}
         self.withdrawn: List[Tuple[int, Observation]] = []  # moved views a live session already handed on
 
     def _ray_set(self, view: View) -> RaySet:
@@ -142,6 +145,8 @@ class Observer:
         self.stamps[lid] = (min(a, stamp), max(b, stamp))
         if obs is not None:
             self.observations.setdefault(lid, []).append(obs)
+            if obs.source == "drive":
+                self.drive_stamps.setdefault(lid, set()).add(int(obs.stamp_ns))
 
     def step(self, live: LiveFrame) -> FrameStats:
         """Fold one live frame into the drive's evidence."""

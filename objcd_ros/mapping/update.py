@@ -129,6 +129,8 @@ class LandmarkCache:
             _lms, keyframes, prior = tentative_survey(self.store, [])
             self._rays = (keyframes, prior, self.store.tentative_depth() >= far_m)
         keyframes, prior, indexed = self._rays
+        if not indexed and self._tentative_seen:
+            return [], keyframes, prior  # all of them were given at the first frame
         ids = self.store.tentative_ids_in_box(lo, hi) if indexed else self.store.tentative_ids()
         new = [i for i in ids if i not in self._tentative_seen]
         self._tentative_seen.update(new)
@@ -155,7 +157,7 @@ def tentative_survey(store: MapStore, ids: Optional[List[int]] = None
 
 
 def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occluders: List[Landmark],
-                 cfg: MapConfig, detections: Optional[Dict[int, np.ndarray]] = None) -> int:
+                 cfg: MapConfig, detections: Optional[Any] = None) -> int:
     """Survey keyframes that could have seen an object at X (survey landmarks as occluders; with
     ``detections``, per keyframe stamp its detected boxes, a keyframe where a detected object in front
     covers the place does not count: ``visibility.covered_by``, as for a live *missed* view)."""
@@ -170,12 +172,27 @@ def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occl
     return n
 
 
-def survey_boxes(store: MapStore) -> Dict[int, np.ndarray]:
-    """Per survey keyframe stamp its detected boxes (the survey observations), (n, 4)."""
-    out: Dict[int, list] = {}
-    for stamp, *box in store.con.execute("SELECT stamp_ns, x1, y1, x2, y2 FROM observations WHERE source = 'map'"):
-        out.setdefault(int(stamp), []).append(box)
-    return {k: np.array(v, np.float64) for k, v in out.items()}
+class SurveyBoxes:
+    """Per survey keyframe stamp its detected boxes (the survey observations), (n, 4), or None: read
+    from the store by stamp when first asked (the stamp index), so a drive reads only the keyframes a
+    candidate's place is visible from, not every survey observation of the store."""
+
+    def __init__(self, store: MapStore) -> None:
+        self.store = store
+        self._by_stamp: Dict[int, Optional[np.ndarray]] = {}
+
+    def get(self, stamp: int) -> Optional[np.ndarray]:
+        stamp = int(stamp)
+        if stamp not in self._by_stamp:
+            rows = self.store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND"
+                                          " stamp_ns = ?", (stamp,)).fetchall()
+            self._by_stamp[stamp] = np.array(rows, np.float64).reshape(-1, 4) if rows else None
+        return self._by_stamp[stamp]
+
+
+def survey_boxes(store: MapStore) -> SurveyBoxes:
+    """The survey's detections per keyframe stamp (``SurveyBoxes``: ``.get(stamp)``, read lazily)."""
+    return SurveyBoxes(store)
 
 
 def survey_detection_near(X: np.ndarray, size_m: np.ndarray, category: str, store: MapStore,
@@ -278,7 +295,7 @@ def seen_again(t: Track, lm: Landmark) -> Landmark:
 
 
 def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapConfig, summ: DriveSummary,
-                  seen: Optional[Dict[int, set]] = None, boxes: Optional[Dict[int, np.ndarray]] = None
+                  seen: Optional[Dict[int, set]] = None, boxes: Optional[SurveyBoxes] = None
                   ) -> Optional[Landmark]:
     """A triangulated candidate: None when a survey landmark or survey detection explains it, else a
     drive-born landmark. ``seen``: per landmark the stamps of this drive where it was associated; a
@@ -338,9 +355,11 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
     boxes = survey_boxes(store)
-    seen = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
-    for lid, stamps in getattr(obs, "moved_stamps", {}).items():  # still a detection beside a candidate
-        seen[lid] = seen.get(lid, set()) | stamps
+    seen = getattr(obs, "drive_stamps", None)  # every frame of the drive with a detection of the landmark
+    if seen is None:  # an observer without it: this batch's observations and the moved views
+        seen = {lid: {o.stamp_ns for o in v if o.source == "drive"} for lid, v in obs.observations.items()}
+        for lid, stamps in getattr(obs, "moved_stamps", {}).items():  # still a detection beside a candidate
+            seen[lid] = seen.get(lid, set()) | stamps
     out = []
     for t in obs.tracker.finish():
         if not t.ok or len(t.views) < cfg.appeared_min_views:
