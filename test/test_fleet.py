@@ -142,7 +142,7 @@ def test_killed_worker_is_retried_and_nothing_applied_twice(street, tmp_path):
     while killed is None and time.time() - t0 < 240 and p.poll() is None:
         pids = _ray_worker_pids()
         if pids:
-            time.sleep(1.0)  # well inside the drive
+            time.sleep(0.2)  # inside the drive (a drive of this street is a few seconds of observe)
             if pids[0] in _ray_worker_pids():
                 os.kill(pids[0], signal.SIGKILL)
                 killed = pids[0]
