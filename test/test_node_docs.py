@@ -93,10 +93,18 @@ def test_the_node_declares_exactly_the_parameters_of_the_file(tmp_path):
         node = rclpy.create_node("docs_peer", context=ctx)
         cli = node.create_client(ListParameters, "/docs/change_node/list_parameters")
         assert cli.wait_for_service(timeout_sec=90), (tmp_path / "n.log").read_text()
-        fut = cli.call_async(ListParameters.Request())
         ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
-        ex.spin_until_future_complete(fut, timeout_sec=30)
+        # ask again while there is no answer: a node still starting answers late, and a request sent
+        # before the DDS reply channel has matched gets a reply nobody receives (seen once in CI)
+        t0 = time.monotonic()
+        fut = cli.call_async(ListParameters.Request())
+        while not fut.done() and time.monotonic() - t0 < 150:
+            ex.spin_until_future_complete(fut, timeout_sec=10)
+            if not fut.done():
+                cli.remove_pending_request(fut)
+                fut = cli.call_async(ListParameters.Request())
+        assert fut.done(), "list_parameters got no answer in 150 s:\n" + (tmp_path / "n.log").read_text()
         names = set(fut.result().result.names) - {"use_sim_time", "start_type_description_service"}
         assert names == set(P.PARAMS)
     finally:
