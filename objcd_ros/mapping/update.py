@@ -28,6 +28,7 @@ from .config import MapConfig
 from .encodings import from_store
 from .evidence import Counts, Landmark, Observation, decide
 from .observe import LiveFrame, Observer
+from .schema import MAX_SURVEY_OBS
 from .store import MapStore, open_store
 from .tracks import Detection, Track, View, fit
 from .geometry import box_size, centre, metric_size, project
@@ -175,7 +176,8 @@ def survey_views(X: np.ndarray, size_m: np.ndarray, keyframes: List[tuple], occl
 class SurveyBoxes:
     """Per survey keyframe stamp its detected boxes (the survey observations), (n, 4), or None: read
     from the store by stamp when first asked (the stamp index), so a drive reads only the keyframes a
-    candidate's place is visible from, not every survey observation of the store."""
+    candidate's place is visible from, not every survey observation of the store; at most
+    ``MAX_SURVEY_OBS`` per keyframe (a hostile store's rows are not read whole)."""
 
     def __init__(self, store: MapStore) -> None:
         self.store = store
@@ -185,7 +187,7 @@ class SurveyBoxes:
         stamp = int(stamp)
         if stamp not in self._by_stamp:
             rows = self.store.con.execute("SELECT x1, y1, x2, y2 FROM observations WHERE source = 'map' AND"
-                                          " stamp_ns = ?", (stamp,)).fetchall()
+                                          " stamp_ns = ? ORDER BY id LIMIT ?", (stamp, MAX_SURVEY_OBS)).fetchall()
             self._by_stamp[stamp] = np.array(rows, np.float64).reshape(-1, 4) if rows else None
         return self._by_stamp[stamp]
 
