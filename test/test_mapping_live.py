@@ -276,3 +276,78 @@ def test_the_writer_on_postgresql_gives_the_same_store(survey, live_frames, requ
     assert w.put(sess.take_batch(final=True)) and w.close()
     assert w.failed == 0, w.last_error
     assert _rows_of(url) == _rows_of(str(updated))
+
+
+def test_landmarks_added_before_the_first_frame_give_the_same_session(survey, live_frames):
+    """A session that starts empty and is given the landmarks (``LiveSession.add``) is the session made
+    with them: the same evidence (positioned and tentative ones, the rays given through
+    ``HeldLandmarks.tentative_near``); adding them again adds nothing."""
+    _street, db, _u, _v = survey
+    frames, views, reach = live_frames
+    whole = _session(db, views, reach)
+    store = open_store(str(db))
+    try:
+        lms, tent = L.load_near(store, views, reach, 100_000), L.load_tentative(store, 100_000)
+        held = {lm.id for lm in lms}
+        assert L.load_near(store, views, reach, 100_000, held) == []
+        assert L.load_tentative(store, 100_000, held=held | {lm.id for lm in tent[0]})[0] == []
+        with pytest.raises(ValueError, match=r"\(and 1 held\), more than map_max_landmarks"):
+            L.load_near(store, views, reach, len(lms), {-1})
+    finally:
+        store.close()
+    late = L.LiveSession([], MapConfig(), L.new_drive_id("/test/change_node"))
+    assert len(late.held) == 0 and late.add(lms, tent) == len(lms) + len(tent[0]) > len(lms) > 0
+    assert late.add(lms, tent) == 0 and late.held.ids() == whole.held.ids()
+    for lf in frames:
+        a, b = whole.step(lf), late.step(lf)
+        assert [(s.landmark.id, s.status, s.frame_kind) for s in a.landmarks] == \
+               [(s.landmark.id, s.status, s.frame_kind) for s in b.landmarks]
+    assert {k: vars(c) for k, c in whole.session.items()} == {k: vars(c) for k, c in late.session.items()}
+
+
+def test_the_node_map_reads_the_landmarks_of_a_keyframe_that_comes_later(survey, live_frames, tmp_path):
+    """change_node's NodeMap configured with no keyframe holds no landmark; the survey keyframes that
+    come later (as on the keyframes topic) have their landmarks read at the next frame (counted in the
+    diagnostics), and the frames after give evidence as a session loaded with them from the start."""
+    from objcd_ros.ros.map_node import NodeMap
+
+    street, db, _u, values = survey
+    frames, views, reach = live_frames
+    store = open_store(str(db))
+    values = {**survey_values(values, store), "map_db": str(db), "map_params": "", "map_db_write": False,
+              "map_max_landmarks": 100_000}
+    store.close()
+    logs = []
+    pipe = seams.open_pipeline(values, None, lambda s: None)
+    try:
+        nm = NodeMap(values, pipe, "/test/late", lambda level, text: logs.append((level, text)))
+        assert nm.landmarks == [] and any("until one arrives on the keyframes topic" in t for _l, t in logs)
+        nm.start()
+        nm._load_new_keyframes(nm.session)
+        assert len(nm.session.held) == 0 and nm.diagnostics()["map_keyframes_mapped_later"] == "0"
+        load_survey_keyframes(pipe, str(street / "map"), values)  # the keyframes arrive
+        nm._load_new_keyframes(nm.session)
+        d = nm.diagnostics()
+        assert int(d["map_keyframes_mapped_later"]) == len(pipe.store.keyframes()) and d["map_keyframes_not_mapped"] == "0"
+        whole = _session(db, views, reach)
+        assert nm.session.held.ids() == whole.held.ids()
+        nm._load_new_keyframes(nm.session)  # nothing new: the store is not read again
+        assert nm.diagnostics()["map_keyframes_mapped_later"] == d["map_keyframes_mapped_later"]
+        for lf in frames:
+            a, b = whole.step(lf), nm.session.step(lf)
+            assert [(s.landmark.id, s.status) for s in a.landmarks] == [(s.landmark.id, s.status) for s in b.landmarks]
+        nm.stop()
+        nm.start()  # the next activation holds them from the start
+        assert nm.session.held.ids() == whole.held.ids()
+        nm.stop()
+        # a keyframe whose landmarks are more than map_max_landmarks: logged, counted, not held
+        capped = NodeMap({**values, "map_max_landmarks": 1}, seams.open_pipeline(values, pipe.model, lambda s: None),
+                         "/test/capped", lambda level, text: logs.append((level, text)))
+        capped.start()
+        capped.pipeline.store.add(pipe.store.keyframes()[0])
+        capped._load_new_keyframes(capped.session)
+        assert capped.diagnostics()["map_keyframes_not_mapped"] == "1" and len(capped.session.held) == 0
+        assert any(lv == "error" and "more than map_max_landmarks 1" in t for lv, t in logs)
+        capped.stop()
+    finally:
+        pipe.close()

@@ -3,8 +3,9 @@
 ``objcd map update`` reads a whole drive and then writes it; a live node has no end of
 the drive to wait for. ``LiveSession`` runs the same per-frame pieces as the update
 (``update.live_frame`` gives the map's view of a pipeline result, ``Observer.step``
-the visibility, association and evidence) over landmarks loaded once, near the
-keyframes the node holds (``load_near``), and after every frame says, per landmark
+the visibility, association and evidence) over landmarks held in memory: those near the
+keyframes the node holds (``load_near``), more when a keyframe comes later
+(``LiveSession.add``), and after every frame says, per landmark
 with evidence from that frame, its status decided (``evidence.decide``) from the
 store's totals plus this session's evidence.
 
@@ -27,7 +28,7 @@ import queue
 import threading
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Collection, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -47,15 +48,18 @@ def near_boxes(views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_m: float) -
     return [(T[:3, 3] - reach_m, T[:3, 3] + reach_m) for _K, T in views]
 
 
-def load_near(store: Any, views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_m: float, max_landmarks: int
-              ) -> List[Landmark]:
+def load_near(store: Any, views: Sequence[Tuple[np.ndarray, np.ndarray]], reach_m: float, max_landmarks: int,
+              held: Collection[int] = ()) -> List[Landmark]:
     """The positioned landmarks of ``store`` near the keyframe poses (``near_boxes``), with their survey
-    observations, by id; ValueError when more than ``max_landmarks`` (counted before they are read)."""
+    observations, by id, but those in ``held`` (already in memory); ValueError when they and ``held``
+    are more than ``max_landmarks`` (counted before they are read)."""
     ids = set()
     for lo, hi in near_boxes(views, reach_m):
         ids.update(store.ids_in_box(lo, hi))
-    if len(ids) > max_landmarks:
-        raise ValueError(f"{len(ids)} landmarks near the keyframes, more than map_max_landmarks {max_landmarks}")
+    ids.difference_update(held)
+    if len(ids) + len(held) > max_landmarks:
+        more = f" (and {len(held)} held)" if held else ""
+        raise ValueError(f"{len(ids)} landmarks near the keyframes{more}, more than map_max_landmarks {max_landmarks}")
     return store.landmarks(sorted(ids), with_survey_obs=True)
 
 
@@ -63,30 +67,55 @@ Tentative = Tuple[List[Landmark], Dict[int, tuple], Dict[str, float]]
 
 
 def load_tentative(store: Any, max_landmarks: int, views: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None,
-                   reach_m: float = 0.0, far_m: float = float("inf")) -> Tentative:
+                   reach_m: float = 0.0, far_m: float = float("inf"), held: Collection[int] = ()) -> Tentative:
     """The store's tentative survey landmarks with what their rays need (``update.tentative_survey``):
     with ``views``, those whose ray box (``tentative_rtree``) meets a keyframe's cube (``near_boxes``,
-    as ``load_near``), else (or when the store's ray boxes span less than ``far_m``) all of them;
-    ValueError when more than ``max_landmarks`` (counted before they are read)."""
+    as ``load_near``), else (or when the store's ray boxes span less than ``far_m``) all of them; never
+    those in ``held``; ValueError when they and ``held`` are more than ``max_landmarks`` (counted before
+    they are read)."""
     if views is not None and store.tentative_depth() >= far_m:
         ids = sorted({i for lo, hi in near_boxes(views, reach_m) for i in store.tentative_ids_in_box(lo, hi)})
     else:
         ids = tentative_ids(store)
-    if len(ids) > max_landmarks:
-        raise ValueError(f"{len(ids)} tentative landmarks, more than map_max_landmarks {max_landmarks}")
+    ids = [i for i in ids if i not in held]
+    if len(ids) + len(held) > max_landmarks:
+        more = f" (and {len(held)} held)" if held else ""
+        raise ValueError(f"{len(ids)} tentative landmarks{more}, more than map_max_landmarks {max_landmarks}")
     return tentative_survey(store, ids)
 
 
 class HeldLandmarks:
     """The query ``Observer`` needs (landmarks whose index box meets [lo, hi], by id) over landmarks in
-    memory: the same boxes as the store's R*Tree (position +- half the larger side, at least 0.1 m)."""
+    memory: the same boxes as the store's R*Tree (position +- half the larger side, at least 0.1 m).
+    ``add`` takes more (landmarks near a keyframe the node got later); ``tentative_near`` gives each
+    tentative survey landmark to the observer once, so rays added later are checked from then on."""
 
     def __init__(self, landmarks: Sequence[Landmark], tentative: Optional[Tentative] = None) -> None:
-        self.landmarks = sorted((lm for lm in landmarks if lm.X is not None), key=lambda lm: lm.id)
-        self._tentative: Tentative = tentative if tentative is not None else ([], {}, {})
+        self.landmarks: List[Landmark] = []
+        self._tentative: Tentative = ([], {}, {})
+        self._given = 0  # tentative landmarks handed to the observer (tentative_near)
+        self.add(landmarks, tentative)
+
+    def add(self, landmarks: Sequence[Landmark], tentative: Optional[Tentative] = None) -> List[Landmark]:
+        """Hold more landmarks (positioned ones and tentative ones, each id once); the ones added."""
+        have = self.ids()
+        new = [lm for lm in landmarks if lm.X is not None and lm.id not in have]
+        self.landmarks = sorted(self.landmarks + new, key=lambda lm: lm.id)
         X = np.array([lm.X for lm in self.landmarks], np.float64).reshape(-1, 3)
         r = np.array([max(0.1, 0.5 * float(np.max(lm.size_m))) for lm in self.landmarks]).reshape(-1, 1)
         self.lo, self.hi = X - r, X + r
+        if tentative is not None:
+            lms, keyframes, prior = tentative
+            tent = [lm for lm in lms if lm.id not in have]
+            have.update(lm.id for lm in tent)
+            old, old_kf, old_prior = self._tentative
+            self._tentative = (old + tent, {**old_kf, **keyframes}, old_prior or prior)
+            new += tent
+        return new
+
+    def ids(self) -> set:
+        """Ids of every held landmark, tentative ones included."""
+        return {lm.id for lm in self.landmarks} | {lm.id for lm in self._tentative[0]}
 
     def __len__(self) -> int:
         return len(self.landmarks)
@@ -98,6 +127,13 @@ class HeldLandmarks:
     def tentative(self) -> Tentative:
         """The tentative survey landmarks, keyframes and size prior the observer's rays need."""
         return self._tentative
+
+    def tentative_near(self, lo: np.ndarray, hi: np.ndarray, far_m: float) -> Tentative:
+        """``Observer._ray_set``'s query: the held tentative landmarks not given before (all of them at
+        the first frame: they were chosen near the keyframes), with the keyframes and size prior."""
+        lms, keyframes, prior = self._tentative
+        new, self._given = lms[self._given:], len(lms)
+        return new, keyframes, prior
 
 
 # ------------------------------------------------------------------ one frame's answer
@@ -169,16 +205,23 @@ class LiveSession:
                  tentative: Optional[Tentative] = None) -> None:
         self.cfg = cfg
         self.drive_id = drive_id
-        self.held = HeldLandmarks(landmarks, tentative)
-        every = list(self.held.landmarks) + list(self.held.tentative()[0])
-        self.by_id = {lm.id: lm for lm in every}
-        self.base = {lm.id: Counts(lm.counts.same, lm.counts.changed, lm.counts.missed, lm.counts.appeared)
-                     for lm in every}
+        self.held = HeldLandmarks([], None)
+        self.by_id: Dict[int, Landmark] = {}
+        self.base: Dict[int, Counts] = {}  # the store's totals at load, per landmark
+        self.add(landmarks, tentative)
         self.session: Dict[int, Counts] = {}  # this activation's evidence, all frames
         self.observer = Observer(cfg, self.held, cfg.live_max_gap)
         self.pending: List[int] = []  # stamps of the frames since the last batch
         self.seq = 0
         self.frames = 0
+
+    def add(self, landmarks: Sequence[Landmark], tentative: Optional[Tentative] = None) -> int:
+        """Hold more landmarks from now on (those near a keyframe that came later); how many were new."""
+        new = self.held.add(landmarks, tentative)
+        for lm in new:
+            self.by_id[lm.id] = lm
+            self.base[lm.id] = Counts(lm.counts.same, lm.counts.changed, lm.counts.missed, lm.counts.appeared)
+        return len(new)
 
     def status(self, lid: int) -> Tuple[str, float, Counts]:
         """(status, confidence, totals) of a held landmark now."""

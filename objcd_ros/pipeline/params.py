@@ -76,15 +76,15 @@ PARAMS: Dict[str, Param] = {
     "map_detections_topic": _p(str, "", "map bag: keyframe Detection2DArray topic (external detections)"),
     # the object map (docs/node.md "The node on the map")
     "map_db": _p(str, "", "object map store (MAP.db path or postgresql:// URL) read at configure: landmarks near the "
-                          "held keyframes, map_changes / map_markers per frame; empty = off"),
+                          "held keyframes (and later ones), map_changes / map_markers per frame; empty = off"),
     "map_db_write": _p(bool, False, "append this node's map evidence to map_db (one live drive per activation, "
                                     "a writer thread, one transaction per map_db_batch_frames frames)"),
     "map_db_batch_frames": _p(int, 10, "map_db_write: frames per store transaction (a killed node loses at most "
                                        "the batch not yet committed)", (1, 100000)),
     "map_db_queue_batches": _p(int, 4, "map_db_write: batches waiting for the writer; when full the evidence stays "
                                        "in the next batch (counted in map_db_batches_deferred)", (1, 1000)),
-    "map_max_landmarks": _p(int, 200000, "map_db: landmarks loaded at configure at most (counted before they are "
-                                         "read; more is a configure error)", (1, 10_000_000)),
+    "map_max_landmarks": _p(int, 200000, "map_db: landmarks held at most (counted before they are read; more "
+                                         "is a configure error, or a logged error for a keyframe received later)", (1, 10_000_000)),
     "map_params": _p(str, "", "map_db: the object map's thresholds (docs/map.md, Thresholds) from a YAML file of "
                               "NAME: VALUE, read at configure; empty = the defaults"),
     "map_frame": _p(str, "", "frame id of map_markers and map_changes positions; empty = the live pose's "

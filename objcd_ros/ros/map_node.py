@@ -3,7 +3,10 @@
 ``NodeMap(values, pipeline, node_name, log)`` at configure opens the store (a path or a
 ``postgresql://`` URL, ``mapping.store.open_store``), reads the landmarks near the keyframes
 the pipeline holds (``mapping.live.load_near``) and closes it again (a missing, corrupt or
-foreign store is a ValueError with one line: the configure fails). ``start()`` at activate
+foreign store is a ValueError with one line: the configure fails). A posed keyframe that
+comes later (the ``keyframes`` topic) has the landmarks near it read at the next frame, on the
+worker thread (``_load_new_keyframes``: counted; a failed read or one over
+``map_max_landmarks`` is logged and that keyframe's landmarks are not held, the frame goes on). ``start()`` at activate
 begins a live drive (``mapping.live.LiveSession``; with ``map_db_write`` a ``MapWriter``
 thread with its own connection); ``frame_msgs`` runs one processed frame through the session
 on the node's worker thread and gives ``map_changes`` and ``map_markers``; every
@@ -16,7 +19,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 
 from ..mapping.config import MapConfig
 from ..mapping.live import LiveSession, MapWriter, Tentative, load_near, load_tentative, new_drive_id
@@ -49,34 +52,52 @@ class NodeMap:
         self.last: Tuple[int, int, int] = (0, 0, 0)  # held, visible, associated of the last frame
         self.wrote = False
         self.tentative: Tentative = ([], {}, {})  # set by _load
+        self.covered: Set[str] = set()  # keyframe ids whose landmarks were read (_load, _load_new_keyframes)
         self.landmarks = self._load()
 
-    def _views(self) -> List[Tuple[Any, Any]]:
-        return [(kf.frame.K, kf.frame.pose) for kf in self.pipeline.store.keyframes()
-                if kf.frame.K is not None and kf.frame.pose is not None]
+    def _posed(self) -> List[Any]:
+        return [kf for kf in self.pipeline.store.keyframes() if kf.frame.K is not None and kf.frame.pose is not None]
 
-    def _load(self) -> List[Any]:
-        from ..mapping.store import display, open_store
+    def _open(self) -> Any:
+        from ..mapping.store import open_store
 
-        views = self._views()
         try:
             store = open_store(self.spec)
         except (OSError, ValueError) as exc:
             raise ValueError(f"map_db: {exc}") from None
         store.warn = lambda text: self.log("warn", f"map_db: {text}")  # survey observations capped
+        return store
+
+    def _read(self, store: Any, views: List[Tuple[Any, Any]], held: Set[int] = frozenset(),
+              held_tentative: Set[int] = frozenset()) -> Tuple[List[Any], Tentative]:
+        """The landmarks and tentative landmarks near ``views`` that are not held yet (each kind capped at
+        map_max_landmarks with the held ones)."""
+        from ..mapping.store import display
+
+        reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
+        cap = int(self.values["map_max_landmarks"])
         try:
-            reach = self.cfg.far_m + float(self.values["keyframe_max_distance_m"])
-            lms = load_near(store, views, reach, int(self.values["map_max_landmarks"]))
-            self.tentative = load_tentative(store, int(self.values["map_max_landmarks"]), views, reach, self.cfg.far_m)
+            lms = load_near(store, views, reach, cap, held)
+            return lms, load_tentative(store, cap, views, reach, self.cfg.far_m, held_tentative)
         except store.errors + (ValueError,) as exc:
             raise ValueError(f"map_db {display(self.spec)}: {exc}") from None
+
+    def _load(self) -> List[Any]:
+        from ..mapping.store import display
+
+        kfs = self._posed()
+        views = [(kf.frame.K, kf.frame.pose) for kf in kfs]
+        store = self._open()
+        try:
+            lms, self.tentative = self._read(store, views)
         finally:
             store.close()
+        self.covered = {kf.keyframe_id for kf in kfs}
         self.where = (f"map_db {display(self.spec)}: {len(lms)} landmarks near the {len(views)} held keyframes "
                       f"with a pose, {len(self.tentative[0])} tentative ones (decided along their keyframe rays)")
         if not views:
             self.log("warn", f"map_db {display(self.spec)}: no held keyframe has a pose and camera_info: no landmark "
-                             f"is loaded (map_changes stay empty)")
+                             f"is loaded until one arrives on the keyframes topic (map_changes stay empty)")
         return lms
 
     def describe(self) -> str:
@@ -138,6 +159,7 @@ class NodeMap:
             sess = self.session
             if sess is None:
                 return {}
+            self._load_new_keyframes(sess)
             fm = sess.step(live_frame(frame, result, view, self.pipeline))
             self.counts["frames"] += 1
             self.last = (fm.held, fm.stats.visible, fm.stats.associated)
@@ -149,6 +171,33 @@ class NodeMap:
                 out["map_markers"] = map_msgs.markers_msg(
                     ((lm, *sess.status(lm.id)[:2]) for lm in sess.held.landmarks), mh)
         return out
+
+    def _load_new_keyframes(self, sess: LiveSession) -> None:
+        """The landmarks near posed keyframes the pipeline got since the last read, into the session (and
+        kept for the next activation). A failed read (store gone, more than map_max_landmarks) is logged
+        and counted; those keyframes are not read again."""
+        kfs = [kf for kf in self._posed() if kf.keyframe_id not in self.covered]
+        if not kfs:
+            return
+        self.covered.update(kf.keyframe_id for kf in kfs)
+        try:
+            store = self._open()
+            try:
+                lms, tent = self._read(store, [(kf.frame.K, kf.frame.pose) for kf in kfs],
+                                       {lm.id for lm in sess.held.landmarks}, {lm.id for lm in sess.held.tentative()[0]})
+            finally:
+                store.close()
+        except Exception as exc:
+            self.counts["keyframes_not_mapped"] += len(kfs)
+            self.log("error", f"map: the landmarks near {len(kfs)} new keyframe(s) were not read: {exc}")
+            return
+        added = sess.add(lms, tent)
+        self.landmarks = list(sess.held.landmarks)
+        self.tentative = sess.held.tentative()
+        self.counts["keyframes_mapped"] += len(kfs)
+        self.counts["landmarks_added"] += added
+        self.log("info", f"map: {added} landmarks ({len(tent[0])} tentative) near {len(kfs)} new keyframe(s) held, "
+                         f"{len(sess.held)} positioned in all")
 
     def _maybe_batch(self, sess: LiveSession) -> None:
         w, n = self.writer, int(self.values["map_db_batch_frames"])
@@ -176,6 +225,8 @@ class NodeMap:
         kv = {"map_landmarks_held": str(held or len(self.landmarks)), "map_landmarks_visible": str(vis),
               "map_landmarks_associated": str(assoc), "map_frames": str(c["frames"]),
               "map_frames_without_pose": str(c["frames_without_pose"]), "map_errors": str(c["errors"]),
+              "map_keyframes_mapped_later": str(c["keyframes_mapped"]),
+              "map_keyframes_not_mapped": str(c["keyframes_not_mapped"]),
               "map_drive_id": self.drive_id}
         if self.values["map_db_write"]:
             for k in ("batches_written", "batches_failed", "batches_deferred", "batches_dropped", "frames_written",
