@@ -4,8 +4,8 @@
 
 # status values (0 = UNKNOWN, so a default-constructed message says nothing)
 uint8 UNKNOWN=0      # not decided
-uint8 UNCHANGED=1    # matched in both images, change distance <= threshold
-uint8 CHANGED=2      # matched in both images, change distance > threshold (e.g. replaced, damaged)
+uint8 UNCHANGED=1    # matched in both images, change score <= threshold (see change_probability)
+uint8 CHANGED=2      # matched in both images, change score > threshold (e.g. replaced, damaged)
 uint8 APPEARED=3     # seen in the live image only (no match in the keyframe)
 uint8 DISAPPEARED=4  # seen in the keyframe only, and the live camera could have seen it
 uint8 OUT_OF_VIEW=5  # seen in the keyframe only, but (by the camera poses) its viewing ray between the
@@ -40,8 +40,10 @@ string map_object_id
 float32 match_confidence
 
 # Change distance d = ||c_live - c_keyframe||^2 of the change network's attended
-# features (unitless, squared L2, >= 0); an object pair is CHANGED when d exceeds the
-# node's change threshold (the paper's 0.05).
+# features (unitless, squared L2, >= 0). It is the score the node's change threshold is
+# compared with only for a model without a calibrated change head (change_score: distance,
+# the paper's threshold 0.05); the shipped model compares change_probability instead, and
+# d is then for information (the head's input, not a decision).
 # NO_DISTANCE (-1) when the object is unmatched (APPEARED, DISAPPEARED, OUT_OF_VIEW).
 float32 NO_DISTANCE=-1.0
 float32 change_distance
