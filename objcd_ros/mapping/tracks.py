@@ -137,11 +137,7 @@ def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: Map
         return (z[0] > 0) & (np.linalg.norm(centres - p[0], axis=1) <= lim)
     if len(t.views) != 1:
         return np.ones(len(centres), bool)
-    if t.ray_ends is None:  # the first view's ray between near_m and far_m, map frame (once per track)
-        va = t.views[0]
-        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
-        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
-    Xc = (t.ray_ends - view.T[:3, 3]) @ view.T[:3, :3]
+    Xc = (_ray_ends(t, cfg) - view.T[:3, 3]) @ view.T[:3, :3]
     if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
         return np.zeros(len(centres), bool)
     for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
@@ -149,6 +145,74 @@ def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: Map
             Xc[i] = Xc[i] + (1e-3 - Xc[i, 2]) / (Xc[j, 2] - Xc[i, 2]) * (Xc[j] - Xc[i])
     a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([view.K[0, 0], view.K[1, 1]]) + view.K[:2, 2]
     return _segment_distance(a, b, centres) <= lim
+
+
+def _ray_ends(t: Track, cfg: MapConfig) -> np.ndarray:
+    """(2, 3) a single-view track's viewing ray between near_m and far_m, map frame (cached on the track)."""
+    if t.ray_ends is None:
+        va = t.views[0]
+        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
+        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
+    return t.ray_ends
+
+
+def gate_all(tracks: Sequence[Track], view: View, centres: np.ndarray, sizes: np.ndarray, cfg: MapConfig
+             ) -> np.ndarray:
+    """(tracks, N) bool: ``_gate`` of every track at once (one numpy pass for the tracks with a point, one
+    for the single-view rays; the same arithmetic per element, so the same answers)."""
+    n, N = len(tracks), len(centres)
+    out = np.ones((n, N), bool)
+    if not n or not N:
+        return out
+    lim = 2 * cfg.track_gate * sizes
+    pts = [k for k, t in enumerate(tracks) if t.X is not None]
+    if pts:
+        p, z = _project_each(np.array([tracks[k].X for k in pts]), view)  # (P, 2), (P,)
+        dx, dy = centres[None, :, 0] - p[:, None, 0], centres[None, :, 1] - p[:, None, 1]
+        out[pts] = (z[:, None] > 0) & (np.sqrt(dx * dx + dy * dy) <= lim[None])
+    rays = [k for k, t in enumerate(tracks) if t.X is None and len(t.views) == 1]
+    if rays:
+        ends = np.array([_ray_ends(tracks[k], cfg) for k in rays])  # (M, 2, 3)
+        out[rays] = _ray_gate(ends, view, centres, lim)
+    return out
+
+
+def _project_each(X: np.ndarray, view: View) -> Tuple[np.ndarray, np.ndarray]:
+    """``geometry.project`` of each point (P, 3) on its own: one stacked (1, 3) @ (3, 3) product per point,
+    the floats of P single-point calls (a (P, 3) product may round differently)."""
+    R, t = view.T[:3, :3], view.T[:3, 3]
+    Xc = np.matmul((X - t)[:, None, :], R)[:, 0]
+    z = Xc[:, 2]
+    zc = np.where(np.abs(z) < 1e-3, 1e-3, z)
+    uv = (Xc[:, :2] / zc[:, None]) * np.array([view.K[0, 0], view.K[1, 1]]) + np.array([view.K[0, 2], view.K[1, 2]])
+    return uv, z
+
+
+def _ray_gate(ends: np.ndarray, view: View, centres: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """(M, N) bool: detections within ``lim`` of the image of each ray segment ``ends`` (M, 2, 3), clipped
+    to the front of the camera (``_gate``'s single-view branch for M rays at once)."""
+    R, t = view.T[:3, :3], view.T[:3, 3]
+    Xc = np.matmul(ends - t, R)  # (M, 2, 3): one (2, 3) @ (3, 3) product per ray, as in _gate
+    za, zb = Xc[:, 0, 2], Xc[:, 1, 2]
+    behind = (za < 1e-3) & (zb < 1e-3)
+    for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
+        zi, zj = Xc[:, i, 2], Xc[:, j, 2]
+        cut = (zi < 1e-3) & ~behind
+        if cut.any():
+            k = np.flatnonzero(cut)
+            Xc[k, i] = Xc[k, i] + ((1e-3 - zi[k]) / (zj[k] - zi[k]))[:, None] * (Xc[k, j] - Xc[k, i])
+    z = np.where(behind[:, None], 1.0, Xc[:, :, 2])
+    f, c0 = np.array([view.K[0, 0], view.K[1, 1]]), view.K[:2, 2]
+    ab = (Xc[:, :, :2] / z[:, :, None]) * f + c0  # (M, 2, 2)
+    a, b = ab[:, 0], ab[:, 1]
+    d = b - a  # (M, 2)
+    dd = np.maximum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], 1e-12)
+    ca = centres[None] - a[:, None]  # (M, N, 2)
+    # one (N, 2) @ (2, 1) product per ray: the floats of _segment_distance's (N, 2) @ (2,)
+    u = np.clip(np.matmul(ca, d[:, :, None])[..., 0] / dd[:, None], 0.0, 1.0)
+    ex = a[:, None, 0] + u * d[:, None, 0] - centres[None, :, 0]
+    ey = a[:, None, 1] + u * d[:, None, 1] - centres[None, :, 1]
+    return ~behind[:, None] & (np.sqrt(ex * ex + ey * ey) <= lim[None])
 
 
 def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
@@ -218,10 +282,11 @@ class Tracker:
             cs = centre(np.array([d.box for d in dets]))
             bs = box_size(np.array([d.box for d in dets]))
             cats = np.array([d.category for d in dets])
-            for r, i in enumerate(live):
-                t = self.tracks[i]
-                for c in np.flatnonzero((cats == t.category) & _gate(t, view, cs, bs, self.cfg)):
-                    C[r, c] = self._cost(t, view, dets[c], ahead)
+            tracks = [self.tracks[i] for i in live]
+            tcats = np.array([t.category for t in tracks])
+            ok = (tcats[:, None] == cats[None]) & gate_all(tracks, view, cs, bs, self.cfg)
+            for r, c in zip(*np.nonzero(ok)):
+                C[r, c] = self._cost(tracks[r], view, dets[c], ahead)
             rows, cols = linear_sum_assignment(C)
             for r, c in zip(rows, cols):
                 if C[r, c] < _INF:
