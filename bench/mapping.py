@@ -14,15 +14,23 @@
    read, the same visibility test). Target: <= 5 ms.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/mapping.py [--landmarks 300] [--big 100000] [--frames 60]
-        [--tentative 0.4]
+        [--tentative 0.4] [--against TREE] [--skip-query]
+
+``--against TREE`` (e.g. a checkout of main) steps the same frames with that tree's ``objcd_ros`` in a child
+process, in turns with this tree's observers, and checks that both end with the same evidence and tracks.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Tuple
 
 import numpy as np
 
@@ -77,6 +85,7 @@ def live_frames(store: MapStore, keys, length: float, frames: int, change_net, C
     import torch
 
     rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)  # the RoI features: the same frames in every process (--against)
     cfg = MapConfig()
     cache = LandmarkCache(store)
     out = []
@@ -146,6 +155,66 @@ class PerRayObserver(Observer):
         return explained
 
 
+def _digest(obs: Observer) -> str:
+    """The drive's evidence and candidate tracks of an observer, as text (the same in two trees = the same
+    decisions)."""
+    ev = {int(k): v.as_dict() for k, v in sorted(obs.evidence.items())}
+    tracks = [[int(v.stamp_ns) for v in t.views] for t in obs.tracker.tracks]
+    return json.dumps([ev, tracks], sort_keys=True)
+
+
+def serve_steps(n: int, frames: int, tentative: float) -> None:
+    """The other tree's side of ``--against``: build the same store and frames, then step frame i on each
+    request line "i" and answer "wall_ms cpu_ms"; "digest" answers the evidence (``_digest``)."""
+    import torch
+
+    from objcd_ros.pipeline import load_model
+
+    torch.set_num_threads(1)
+    model = load_model(warn=lambda s: None).model
+    with tempfile.TemporaryDirectory() as d:
+        db = Path(d) / "MAP.db"
+        keys, length = make_store(db, n, tentative=tentative)
+        store = MapStore(str(db))
+        lives = live_frames(store, keys, length, frames, model.change_net, model.detector.out_channels)
+        obs = Observer(MapConfig(), LandmarkCache(store))
+        print("ready", flush=True)
+        for line in sys.stdin:
+            if line.strip() == "digest":
+                print(_digest(obs), flush=True)
+                break
+            c0 = time.process_time()
+            st = obs.step(lives[int(line)])
+            print(f"{st.ms} {(time.process_time() - c0) * 1000}", flush=True)
+        store.close()
+
+
+class Against:
+    """The same step in another source tree (``--against TREE``, e.g. main's), in a child process stepped in
+    turns with this one's frames."""
+
+    def __init__(self, tree: str, n: int, frames: int, tentative: float) -> None:
+        env = dict(os.environ, PYTHONPATH=tree)
+        self.proc = subprocess.Popen([sys.executable, __file__, "--serve-step", "--landmarks", str(n), "--frames",
+                                      str(frames), "--tentative", str(tentative)], env=env, text=True,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        if self.proc.stdout.readline().strip() != "ready":
+            raise SystemExit(f"--against {tree}: the child did not start")
+
+    def step(self, i: int) -> Tuple[float, float]:
+        self.proc.stdin.write(f"{i}\n")
+        self.proc.stdin.flush()
+        wall, cpu = self.proc.stdout.readline().split()
+        return float(wall), float(cpu)
+
+    def digest(self) -> str:
+        self.proc.stdin.write("digest\n")
+        self.proc.stdin.flush()
+        out = self.proc.stdout.readline().strip()
+        self.proc.wait()
+        return out
+
+
 def pipeline_baseline(model, repeat: int) -> float:
     """ms of ChangePipeline.process on a 640x360 frame with 20 external boxes (the step the map adds to)."""
     from objcd_ros.pipeline import ChangePipeline, ExternalDetections, Frame, PipelineConfig
@@ -166,8 +235,9 @@ def pipeline_baseline(model, repeat: int) -> float:
     return float(np.median(ms[1:]))
 
 
-def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
+def step_bench(n: int, frames: int, model, tentative: float = 0.0, against: str = "") -> None:
     C = model.detector.out_channels
+    other = Against(against, n, frames, tentative) if against else None
     with tempfile.TemporaryDirectory() as d:
         db = Path(d) / "MAP.db"
         keys, length = make_store(db, n, tentative=tentative)
@@ -177,9 +247,17 @@ def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
         ref = PerRayObserver(MapConfig(), LandmarkCache(store))
         for o in (obs, ref):
             o.step(lives[0])  # imports, caches
-        ms, cpu, ref_ms, ref_cpu, vis, cn = [], [], [], [], [], []
+        if other is not None:
+            other.step(0)
+        ms, cpu, ref_ms, ref_cpu, vis, cn, oth_ms, oth_cpu = [], [], [], [], [], [], [], []
         for i, lf in enumerate(lives[1:]):
-            for o, wall, proc in ((obs, ms, cpu), (ref, ref_ms, ref_cpu))[::1 if i % 2 else -1]:
+            turns = [(obs, ms, cpu), (ref, ref_ms, ref_cpu)] + ([(other, oth_ms, oth_cpu)] if other else [])
+            for o, wall, proc in turns[i % len(turns):] + turns[:i % len(turns)]:  # each goes first in turn
+                if o is other:
+                    w, c = other.step(i + 1)
+                    wall.append(w)
+                    proc.append(c)
+                    continue
                 c0 = time.process_time()
                 st = o.step(lf)
                 proc.append((time.process_time() - c0) * 1000)
@@ -188,6 +266,7 @@ def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
                     vis.append(st.visible)
                     cn.append(st.change_net_ms)
         assert obs.evidence == ref.evidence, "the vectorised and the per-ray ray check disagree"
+        same = other is None or other.digest() == _digest(obs)
         n_tent = len(store.tentative_ids())
         n_rays = len(obs.rays or [])
         store.close()
@@ -201,6 +280,11 @@ def step_bench(n: int, frames: int, model, tentative: float = 0.0) -> None:
     print(f"  baseline, same frames in turns, per-ray check: median {ref_med:.2f} ms (CPU {np.median(ref_cpu):.2f} ms);"
           f" ratio vectorised / per-ray {med / ref_med:.3f} (CPU {np.median(cpu) / np.median(ref_cpu):.3f}); "
           f"the same evidence")
+    if other is not None:
+        om = float(np.median(oth_ms))
+        print(f"  baseline, same frames in turns, the tree {against}: median {om:.2f} ms (CPU "
+              f"{np.median(oth_cpu):.2f} ms); ratio this tree / that {med / om:.3f} (CPU "
+              f"{np.median(cpu) / np.median(oth_cpu):.3f}); {'the same' if same else 'DIFFERENT'} evidence and tracks")
     print(f"  baseline ChangePipeline.process (640x360, 20 external boxes): {base:.1f} ms/frame")
     print(f"  ratio mapping / pipeline: {med / base:.3f}  (target: <= 10 ms absolute; "
           f"{'met' if med <= 10 else 'NOT met'} on this machine now)")
@@ -259,8 +343,13 @@ def main() -> None:
     ap.add_argument("--tentative", type=float, default=0.4,
                     help="share of the step bench's landmarks left tentative (the streets of issue 15: 55 of 124)")
     ap.add_argument("--skip-step", action="store_true", help="only the query bench")
+    ap.add_argument("--skip-query", action="store_true", help="only the step bench")
+    ap.add_argument("--against", default="", metavar="TREE",
+                    help="also step the same frames in turns with the objcd_ros of another source tree (e.g. main's)")
+    ap.add_argument("--serve-step", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    import os
+    if args.serve_step:
+        return serve_steps(args.landmarks, args.frames, args.tentative)
 
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     import torch
@@ -270,8 +359,9 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_model(warn=lambda s: None).model
     if not args.skip_step:
-        step_bench(args.landmarks, args.frames, model, args.tentative)
-    query_bench(args.big, args.poses)
+        step_bench(args.landmarks, args.frames, model, args.tentative, args.against)
+    if not args.skip_query:
+        query_bench(args.big, args.poses)
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -139,3 +139,34 @@ def test_tracker_with_the_vectorised_gate_makes_the_per_track_tracks():
             dets.append(_det(rng))
         assert a.add(v, dets) == b.add(v, dets)
     assert len(a.tracks) == len(b.tracks) and sum(len(t.views) > 1 for t in a.tracks) > 10
+
+
+class FullScanTracker(Tracker):
+    """The tracker scanning every track for the open ones at each view (before ``_open_tracks``' list)."""
+
+    def _open_tracks(self, index):
+        return [i for i, t in enumerate(self.tracks) if index - t.last_index <= self.max_gap]
+
+
+def test_open_track_list_gives_the_full_scan_tracks_also_out_of_order():
+    rng = np.random.default_rng(18)
+    objs = [np.array([rng.uniform(8, 80), rng.choice([-1, 1]) * rng.uniform(3, 8), rng.uniform(0.3, 2.5)])
+            for _ in range(30)]
+    for order in ("ascending", "shuffled"):
+        idx = list(range(40))
+        if order == "shuffled":  # views a few late (k, k+1, k+3, k+4, k+2: within the gap), far late, repeated
+            idx = [j for k in range(0, 40, 5) for j in (k, k + 1, k + 3, k + 4, k + 2)]
+            idx.insert(20, idx[10])
+            idx.insert(30, 3)
+        a, b = Tracker(MapConfig(), max_gap=3), FullScanTracker(MapConfig(), max_gap=3)
+        for k in idx:
+            v = View(10**9 * k, K, camera_pose(1.5 * k, -1.5, 1.5), (H, W), k)
+            dets = []
+            for i, X in enumerate(objs):
+                p, z = project(X[None], v.K, v.T)
+                if z[0] > 1 and 0 < p[0, 0] < W and 0 < p[0, 1] < H and rng.random() < 0.5:
+                    s = 0.8 * K[0, 0] / z[0]
+                    dets.append(Detection(np.r_[p[0] - s / 2, p[0] + s / 2] + rng.normal(0, 0.5, 4), CATS[i % 3]))
+            assert a.add(v, dets) == b.add(v, dets), (order, k)
+        assert [[w.index for w in t.views] for t in a.finish()] == [[w.index for w in t.views] for t in b.finish()]
+        assert sum(len(t.views) > 2 for t in a.tracks) > 5

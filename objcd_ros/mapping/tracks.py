@@ -229,6 +229,8 @@ class Tracker:
         self.cfg = cfg
         self.max_gap = cfg.max_gap_views if max_gap is None else int(max_gap)
         self.tracks: List[Track] = []
+        self._open: List[int] = []  # tracks that may still take a view (ascending), see _open_tracks
+        self._high = -math.inf  # the highest view index added so far
 
     def _cost(self, t: Track, view: View, det: Detection, ahead: Sequence[Tuple[View, Sequence[Detection]]]
               ) -> float:
@@ -275,7 +277,7 @@ class Tracker:
         and after): a two-view pairing must then be confirmed by them."""
         from scipy.optimize import linear_sum_assignment
 
-        live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]
+        live = self._open_tracks(view.index)
         out = [-1] * len(dets)
         if live and dets:
             C = np.full((len(live), len(dets)), _INF)
@@ -295,6 +297,7 @@ class Tracker:
             if out[j] < 0:
                 self.tracks.append(Track())
                 out[j] = len(self.tracks) - 1
+                self._open.append(out[j])
             t = self.tracks[out[j]]
             t.views.append(view)
             t.dets.append(d)
@@ -303,6 +306,17 @@ class Tracker:
                 if X is not None:
                     t.X = X
         return out
+
+    def _open_tracks(self, index: int) -> List[int]:
+        """Indices of the tracks whose last view is at most ``max_gap`` views before ``index``, ascending.
+        Views come in ascending index order (a survey, a drive), so a track that fell out stays out and the
+        scan covers the open tracks only, not the drive's every track; a view out of order scans them all."""
+        if index < self._high:
+            self._open = list(range(len(self.tracks)))  # this view may extend any of them: rescan next time
+            return [i for i, t in enumerate(self.tracks) if index - t.last_index <= self.max_gap]
+        self._high = index
+        self._open = [i for i in self._open if index - self.tracks[i].last_index <= self.max_gap]
+        return list(self._open)
 
     def finish(self) -> List[Track]:
         """Final triangulation with reprojection gating; returns all tracks (split-off views included)."""
@@ -314,6 +328,7 @@ class Tracker:
             done.append(t)
             queue.extend(split)
         self.tracks = done
+        self._open, self._high = list(range(len(done))), -math.inf  # the tracks are in a new order
         return done
 
     def _refine(self, t: Track) -> List[Track]:
