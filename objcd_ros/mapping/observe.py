@@ -115,6 +115,7 @@ class Observer:
         # ``observations`` a live session's batches never reset it (update._candidates: seen beside)
         self.drive_stamps: Dict[int, set] = {}
         self.withdrawn: List[Tuple[int, Observation]] = []  # moved views a live session already handed on
+        self._ki: Optional[np.ndarray] = None
 
     def _ray_set(self, view: View) -> RaySet:
         """The tentative survey landmarks as rays. ``query.tentative_near(lo, hi)`` gives those whose
@@ -162,6 +163,7 @@ class Observer:
         m = len(live.boxes)
         vis_idx: np.ndarray = np.zeros(0, int)
         pairs: List[Tuple[int, int]] = []
+        self._ki = None  # this frame's _kf_index of the visible landmarks (_costs)
         if lms:
             vis_idx = np.flatnonzero(vis.visible)
             st.visible = len(vis_idx)
@@ -266,6 +268,13 @@ class Observer:
                     out[a] = int(ov.argmax())
         return out
 
+    def _pair_kf_index(self, vis_lms: List[Landmark], pairs: List[Tuple[int, int]], live: LiveFrame) -> np.ndarray:
+        """``_kf_index`` of the paired landmarks: from this frame's ``_costs`` when it computed it for all."""
+        rows = [r for r, _ in pairs]
+        if self._ki is not None and len(self._ki) == len(vis_lms):
+            return self._ki[rows]
+        return self._kf_index([vis_lms[r] for r in rows], live)
+
     def _costs(self, lms: List[Landmark], proj: np.ndarray, live: LiveFrame) -> np.ndarray:
         cfg = self.cfg
         dc = centre(live.boxes)  # (m, 2)
@@ -282,7 +291,7 @@ class Observer:
             C += cfg.appearance_weight * (1.0 - cos)
         p = np.zeros_like(C)
         if live.P is not None:
-            ki = self._kf_index(lms, live)
+            ki = self._ki = self._kf_index(lms, live)
             ok = ki >= 0
             p[ok] = live.P[ki[ok]]
         C += cfg.egmnet_weight * (1.0 - p)
@@ -301,7 +310,7 @@ class Observer:
         stamp = live.view.stamp_ns
         dist: Dict[int, float] = {}
         if pairs and self.cfg.use_change_net and live.change_distance is not None:
-            ki = self._kf_index([vis_lms[r] for r, _ in pairs], live)
+            ki = self._pair_kf_index(vis_lms, pairs, live)
             todo = []
             for k, (_, c) in enumerate(pairs):
                 if ki[k] < 0:

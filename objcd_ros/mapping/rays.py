@@ -112,12 +112,16 @@ class RaySet:
         return len(self.rays)
 
     def _radius(self, cfg: MapConfig) -> np.ndarray:
-        """Per ray the explain radius: ``explain_radius_m`` or its largest prior sample size."""
-        big = np.where(self.prior[:, None], self.sizes, 0.0).max(1) if len(self.sizes) else np.zeros(0)
-        out = np.zeros(len(self.rays))
-        if len(big):
-            np.maximum.at(out, self.ray_of, big)
-        return np.maximum(cfg.explain_radius_m, out)
+        """Per ray the explain radius: ``explain_radius_m`` or its largest prior sample size (cached per
+        ``explain_radius_m``: the rays do not change)."""
+        key = float(cfg.explain_radius_m)
+        if getattr(self, "_radius_key", None) != key:
+            big = np.where(self.prior[:, None], self.sizes, 0.0).max(1) if len(self.sizes) else np.zeros(0)
+            out = np.zeros(len(self.rays))
+            if len(big):
+                np.maximum.at(out, self.ray_of, big)
+            self._radius_key, self._radius_m = key, np.maximum(cfg.explain_radius_m, out)
+        return self._radius_m
 
     def _on_ray(self, X: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """(rays,) X within each ray's radius of its samples (``RayLandmark.on_ray``), cached per position."""
@@ -165,9 +169,11 @@ class RaySet:
         radius = self._radius(cfg)
         codes = np.array([self._code.get(c, -1) for c in categories], int)
         elig = self.code[todo][:, None] == codes[None]
-        for j in range(min(m, len(owners))):
-            if owners[j] is not None and elig[:, j].any():
-                elig[:, j] &= self._on_ray(owners[j], radius)[todo]
+        js = [j for j in range(min(m, len(owners))) if owners[j] is not None]
+        if js:
+            js = [j for j, a in zip(js, elig[:, js].any(0)) if a]
+        if js:  # an owned detection is eligible only for the rays its owner lies on
+            elig[:, js] &= np.array([self._on_ray(owners[j], radius) for j in js])[:, todo].T
         rows = np.flatnonzero(elig.any(1))
         if not len(rows):
             return {}
