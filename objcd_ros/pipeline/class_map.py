@@ -18,7 +18,7 @@ import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Mapping, Optional, Sequence
+from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -56,6 +56,16 @@ class ClassMap:
         return (f"class map {self.source}: {', '.join(missing)} not among the model's classes "
                 f"({', '.join(classes)}); such detections are encoded as {classes[0]!r}")
 
+    def unmapped_ids(self, dets: ExternalDetections) -> List[str]:
+        """The class ids of ``dets`` the map does not know (what ``apply`` counts), in order."""
+        return [cid for cid in dets.class_names if cid not in self.mapping]
+
+    def count_unmapped(self, ids: List[str]) -> None:
+        """Count unmapped class ids (``apply(count=True)`` does it itself)."""
+        for cid in ids:
+            self.unmapped_counts[cid] += 1
+            self.unmapped_total += 1
+
     def apply(self, dets: ExternalDetections, count: bool = True) -> ExternalDetections:
         """The detections with our class names (unmapped ones dropped or kept, and counted)."""
         names, keep = [], []
@@ -63,8 +73,7 @@ class ClassMap:
             ours = self.mapping.get(cid)
             if ours is None:
                 if count:
-                    self.unmapped_counts[cid] += 1
-                    self.unmapped_total += 1
+                    self.count_unmapped([cid])
                 if self.unmapped == "drop":
                     continue
                 ours = cid

@@ -93,6 +93,32 @@ class PipelineResult:
 PipelineOutput = Union[PipelineResult, Skip]
 
 
+@dataclass
+class _Tally:
+    """What encoding a live frame counts (clipped boxes, classes the model or the class map lacks), kept
+    apart so an encoding made ahead counts only when ``process`` uses it."""
+
+    clipped: int = 0
+    unknown: int = 0
+    unmapped: List[str] = field(default_factory=list)
+
+
+@dataclass
+class LiveEncoding:
+    """A live frame's encoding made ahead of its ``process`` call (``ChangePipeline.encode_ahead``, e.g. on
+    another thread): the view and class names, or the error the encoder raised; the settings version it
+    was made with (``process`` encodes again when they changed); ``ms`` its time."""
+
+    frame: Frame
+    version: int
+    settings: Any
+    view: Any = None
+    names: Optional[List[str]] = None
+    error: Optional[BaseException] = None
+    tally: _Tally = field(default_factory=_Tally)
+    ms: float = 0.0
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1000.0
 
@@ -177,23 +203,68 @@ class ChangePipeline:
         A detection of a class the model does not know is encoded with label 0
         (``classes[0]``: that class's mask channel); the result keeps the detector's
         own class name. Such detections are counted in ``unknown_class_detections``."""
+        tally = _Tally()
+        try:
+            return self._encode_with(frame, self.settings, tally)
+        finally:
+            if count_unknown:
+                self._count(tally)
+
+    def _encode_with(self, frame: Frame, settings: Any, tally: _Tally) -> Tuple[Any, Optional[List[str]]]:
+        """``_encode`` with given settings; its counts go to ``tally`` (before the model runs)."""
         if self.config.detection_source == "external":
             dets = frame.detections
             if dets is None:
                 raise LookupError("detection source is 'external' but the frame has no detections")
             if self.config.class_map is not None:
-                dets = self.config.class_map.apply(dets, count=count_unknown)
-            dets, clipped = clip_to_image(dets, frame.size)
-            if count_unknown:
-                self.clipped_detections += clipped
-            dets = dets.top(self.settings.max_objects)
+                tally.unmapped = self.config.class_map.unmapped_ids(dets)
+                dets = self.config.class_map.apply(dets, count=False)
+            dets, tally.clipped = clip_to_image(dets, frame.size)
+            dets = dets.top(settings.max_objects)
             classes = self.model.cfg.classes
             labels = np.array([classes.index(n) if n in classes else 0 for n in dets.class_names], np.int64)
-            if count_unknown:
-                self.unknown_class_detections += sum(1 for n in dets.class_names if n not in classes)
-            return (self.model.encode(frame.image, dets.boxes, labels, dets.scores, settings=self.settings),
+            tally.unknown = sum(1 for n in dets.class_names if n not in classes)
+            return (self.model.encode(frame.image, dets.boxes, labels, dets.scores, settings=settings),
                     list(dets.class_names))
-        return self.model.encode(frame.image, settings=self.settings), None
+        return self.model.encode(frame.image, settings=settings), None
+
+    def _count(self, tally: _Tally) -> None:
+        if self.config.class_map is not None:
+            self.config.class_map.count_unmapped(tally.unmapped)
+        self.clipped_detections += tally.clipped
+        self.unknown_class_detections += tally.unknown
+
+    def encode_ahead(self, frame: Frame) -> Optional[LiveEncoding]:
+        """The live encoding ``process(frame)`` would make, made now (thread-safe beside ``process``: the
+        pipeline's lock is not taken; the detector has its own); None when ``process`` would not reach the
+        encoder (the frame too large, no keyframe near it, external detections missing). Counted only
+        when ``process(frame, ahead=...)`` uses it, so the pipeline's counters and results are those of
+        ``process(frame)``."""
+        settings, version = self.settings, self._version
+        if self._too_large(frame) is not None or (
+                self.config.detection_source == "external" and frame.detections is None):
+            return None
+        if self.store.associate(frame)[0] is None:
+            return None
+        enc = LiveEncoding(frame, version, settings)
+        t0 = time.perf_counter()
+        try:
+            enc.view, enc.names = self._encode_with(frame, settings, enc.tally)
+        except Exception as exc:  # raised by process, where the serial encode would have raised it
+            enc.error = exc
+        enc.ms = _ms(t0)
+        return enc
+
+    def _live_encoding(self, frame: Frame, ahead: Optional[LiveEncoding]) -> Tuple[Any, Optional[List[str]]]:
+        """The live frame's encoding: ``ahead``'s when it was made for this frame with the current settings,
+        else made now."""
+        if ahead is None or ahead.frame is not frame or ahead.version != self._version or \
+                ahead.settings != self.settings:
+            return self._encode(frame)
+        self._count(ahead.tally)
+        if ahead.error is not None:
+            raise ahead.error
+        return ahead.view, ahead.names
 
     def _too_large(self, frame: Frame) -> Optional[Skip]:
         h, w = frame.size
@@ -276,13 +347,15 @@ class ChangePipeline:
         return estimated(kf.frame.image, kf.features, frame.image, s)
 
     # ------------------------------------------------------------------ processing
-    def process(self, frame: Frame) -> PipelineOutput:
-        """Compare one live frame with its keyframe; a ``Skip`` says why not."""
+    def process(self, frame: Frame, ahead: Optional[LiveEncoding] = None) -> PipelineOutput:
+        """Compare one live frame with its keyframe; a ``Skip`` says why not. ``ahead``: the frame's
+        ``encode_ahead`` (the same result; ``timings_ms["encode"]`` is then its time, not part of
+        ``total``)."""
         with self._lock:
             big = self._too_large(frame)
-            return big if big is not None else self._process(frame)
+            return big if big is not None else self._process(frame, ahead)
 
-    def _process(self, frame: Frame) -> PipelineOutput:
+    def _process(self, frame: Frame, ahead: Optional[LiveEncoding] = None) -> PipelineOutput:
         t_all = time.perf_counter()
         timings: Dict[str, float] = {}
         t0 = time.perf_counter()
@@ -309,13 +382,13 @@ class ChangePipeline:
         timings["fundamental"] = _ms(t0)
         t0 = time.perf_counter()
         try:
-            live_view, live_names = self._encode(frame)
+            live_view, live_names = self._live_encoding(frame, ahead)
         except (LookupError, ValueError, RuntimeError) as exc:
             if future is not None:
                 future.result()  # never leave the estimation running past this call
             reason = SkipReason.MISSING_DETECTIONS if isinstance(exc, LookupError) else SkipReason.MODEL_ERROR
             return Skip(frame.stamp_ns, frame.frame_id, reason, str(exc))
-        timings["encode"] = _ms(t0)
+        timings["encode"] = ahead.ms if ahead is not None and ahead.view is live_view else _ms(t0)
         if future is not None:
             t1 = time.perf_counter()
             fchoice = future.result()
@@ -421,5 +494,5 @@ def _remove_from_mask(result: Any, kf: Keyframe, indices: List[int], thr: float)
 
 
 __all__ = ["ChangePipeline", "DETECTION_SOURCES", "ENCODING_SETTINGS",
-           "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo",
+           "clip_to_image", "ExternalDetections", "Frame", "KeyframeInfo", "LiveEncoding",
            "PipelineConfig", "PipelineOutput", "PipelineResult"]

@@ -17,12 +17,14 @@ the change report (JSON Lines, see ``report``).
 """
 from __future__ import annotations
 
+import queue
 import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, Generator, Iterator, List, Optional, Tuple
 
 import numpy as np
 
@@ -40,6 +42,7 @@ OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 LIVE_DEFAULTS = ("/camera/image_raw", "/camera/camera_info", "/camera/pose")
+MAX_ENCODE_AHEAD = 16  # frames decoded ahead (memory: each holds its image and encoding)
 
 
 @dataclass
@@ -60,6 +63,7 @@ class ReplayOptions:
     overrides: Dict[str, Any] = field(default_factory=dict)  # parameter values over the YAML's
     model: Any = None  # a ready model (tests); None: load as the node does (model_path / default)
     should_stop: Callable[[], bool] = lambda: False  # e.g. SIGINT: stop, keep what was done (a partial report)
+    encode_ahead: int = 0  # > 0: read, decode and encode up to this many live frames ahead on a second thread
 
 
 @dataclass
@@ -249,6 +253,8 @@ class _Run:
 def _resolve(opts: ReplayOptions) -> _Run:
     """Parameters, topics and paths of a replay, checked before anything is written."""
     values = load_values(opts)
+    if not 0 <= int(opts.encode_ahead) <= MAX_ENCODE_AHEAD:
+        raise ValueError(f"encode_ahead must be 0..{MAX_ENCODE_AHEAD} frames, got {opts.encode_ahead}")
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
@@ -305,13 +311,14 @@ def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[st
     summ.keyframes, summ.keyframes_skipped, summ.keyframes_evicted = got.loaded, got.skipped, got.evicted
 
 
-def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
-    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip."""
+def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any, ahead: Any = None) -> Any:
+    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip; ``ahead``:
+    its ``encode_ahead`` or None."""
     from ..ros.convert import result_msgs, scores_are_probabilities
 
     if isinstance(fr, tuple):
         return fr[0].value, fr[1]
-    res = pipe.process(fr)
+    res = pipe.process(fr, ahead)
     if not res.ok:
         return res.reason.value, res.detail
     kf = pipe.store.get(res.keyframe.keyframe_id)
@@ -333,25 +340,82 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
         bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
     stamps: List[int] = []
     t_loop = time.perf_counter()
+    frames = frames_ahead(src.frames(), pipe, o.encode_ahead) if o.encode_ahead > 0 else \
+        ((ns, fr, img, None) for ns, fr, img in src.frames())
     try:
-        for ns, fr, img in src.frames():
+        for ns, fr, img, ahead in frames:
             if o.should_stop():
                 summ.stopped = True
                 break
             summ.frames_read += 1
             stamps.append(ns)
-            _replay_frame(run, pipe, out, summ, rb, ns, fr, img)
+            _replay_frame(run, pipe, out, summ, rb, ns, fr, img, ahead)
             if bar is not None:
                 bar.update(1)
     finally:
+        frames.close()  # the worker stops (frames_ahead) before anything else is closed
         summ.loop_s = time.perf_counter() - t_loop
         if bar is not None:
             bar.close()
         summ.drive_span_s = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
 
 
+class _Raised:
+    """An exception of the reader or the encoder on the worker thread, raised in the replay's thread where the
+    serial replay would have met it."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+_END = object()
+
+
+def frames_ahead(items: Iterator[Tuple[int, Any, Any]], pipe: Any, depth: int
+                 ) -> Generator[Tuple[int, Any, Any, Any], None, None]:
+    """``(stamp, frame or skip, image message)`` items with each frame's ``pipe.encode_ahead`` (None for a
+    skip), in order: a worker thread reads, decodes and encodes them at most ``depth`` items ahead of the
+    consumer (a bounded queue: at most depth + 2 decoded frames in memory) while the consumer runs the
+    rest of the pipeline on the previous frame. An exception of the reader is raised at its place.
+    Closing the generator (or leaving it) stops the worker and waits for it."""
+    q: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, int(depth)))
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for ns, fr, img in items:
+                if stop.is_set() or not put((ns, fr, img, None if isinstance(fr, tuple) else pipe.encode_ahead(fr))):
+                    return
+            put(_END)
+        except BaseException as exc:  # noqa: B902 - handed to the consumer, raised there
+            put(_Raised(exc))
+
+    worker = threading.Thread(target=work, name="objcd-replay-ahead", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, _Raised):
+                raise item.exc
+            yield item
+    finally:
+        stop.set()
+        worker.join()
+
+
 def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, ns: int, fr: Any,
-                  img: Any) -> None:
+                  img: Any, ahead: Any = None) -> None:
     """One live frame: its outputs, or a counted skip with a /diagnostics message (OutputError: writing failed)."""
     from ..ros.convert import header_msg, label_info_msg, skip_diagnostics_msg
 
@@ -360,7 +424,7 @@ def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repo
     if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
         out.write("/label_info", ns, label_info_msg(pipe.model.cfg.classes, header_msg(ns, frame_id, types),
                                                     pipe.settings.score_threshold, types))
-    got = _frame_outputs(pipe, fr, bool(run.values["publish_debug_image"]), types)
+    got = _frame_outputs(pipe, fr, bool(run.values["publish_debug_image"]), types, ahead)
     if isinstance(got[0], str):
         summ.skipped[got[0]] += 1
         out.write("/diagnostics", ns, skip_diagnostics_msg(ns, frame_id, got[0], got[1], types))
