@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
-from objcd_ros.replay.offline import ReplayOptions, frames_ahead, replay
+from objcd_ros.replay.ahead import frames_ahead
+from objcd_ros.replay.offline import ReplayOptions, replay
 
 CFG = dict(width=192, height=96, live_frames=10, keyframe_spacing=3.0, seed=5, detections=True, bad_frames=True)
 EXTERNAL = {"detection_source": "external", "map_detections_topic": "/map/camera/detections"}
@@ -64,11 +65,12 @@ def _same(a, b, out_a, out_b):
         assert da[k] == db[k], k
 
 
-@pytest.mark.parametrize("kind", ["model detector", "external boxes"])
-def test_encode_ahead_gives_the_serial_output(bags, model, tmp_path, kind):
+@pytest.mark.parametrize("kind,worker", [("model detector", "process"), ("model detector", "thread"),
+                                         ("external boxes", "process")])
+def test_encode_ahead_gives_the_serial_output(bags, model, tmp_path, kind, worker):
     over, dets = ({}, "") if kind == "model detector" else (EXTERNAL, "/camera/detections")
     serial = _run(bags, model, tmp_path / "serial", over, dets)
-    ahead = _run(bags, model, tmp_path / "ahead", over, dets, encode_ahead=2)
+    ahead = _run(bags, model, tmp_path / "ahead", over, dets, encode_ahead=2, encode_worker=worker)
     assert serial.processed >= 5 and sum(serial.skipped.values()) >= 1  # bad frames among them
     assert sum(serial.statuses.values()) > 0
     _same(serial, ahead, tmp_path / "serial", tmp_path / "ahead")
@@ -93,13 +95,8 @@ def test_interrupted_replay_with_encode_ahead_stops_where_the_serial_one_does(ba
     assert not [t for t in threading.enumerate() if t.name == "objcd-replay-ahead"]
 
 
-class _Pipe:
-    def __init__(self):
-        self.encoded = []
-
-    def encode_ahead(self, fr):
-        self.encoded.append(fr)
-        return f"enc{fr}"
+def _encode(fr):
+    return f"enc{fr}"
 
 
 def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_ahead():
@@ -109,10 +106,9 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
         yield 3, ("skip", "detail"), None
         raise OSError("the bag broke")
 
-    pipe = _Pipe()
     got = []
     with pytest.raises(OSError, match="the bag broke"):
-        for item in frames_ahead(items(), pipe, 2):
+        for item in frames_ahead(items(), _encode, 2):
             got.append(item)
     assert got == [(0, 0, None, "enc0"), (1, 1, None, "enc1"), (2, 2, None, "enc2"), (3, ("skip", "detail"), None, None)]
 
@@ -125,7 +121,7 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
             yield i, i, None
             i += 1
 
-    gen = frames_ahead(endless(), _Pipe(), 2)
+    gen = frames_ahead(endless(), _encode, 2)
     assert next(gen)[0] == 0
     import time
 
@@ -138,6 +134,8 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
 def test_encode_ahead_out_of_range_is_a_clear_error(bags, model, tmp_path):
     with pytest.raises(ValueError, match="encode_ahead must be 0..16"):
         _run(bags, model, tmp_path / "o", {}, encode_ahead=100)
+    with pytest.raises(ValueError, match="encode_worker must be one of"):
+        _run(bags, model, tmp_path / "o2", {}, encode_ahead=1, encode_worker="gpu")
 
 
 def test_pipeline_counts_an_encoding_made_ahead_only_when_it_uses_it(model):

@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encode-ahead", type=int, default=0, metavar="N",
                    help="read, decode and encode up to N live frames ahead on a second thread while the previous "
                         "one is matched and written (a second core; the same output and report); default 0: serial")
+    p.add_argument("--encode-worker", choices=("process", "thread"), default="process",
+                   help="with --encode-ahead: encode in a forked process (default; no GIL shared with the replay) "
+                        "or a thread")
     p.set_defaults(func=_replay)
 
 
@@ -184,7 +187,8 @@ def _replay(args: argparse.Namespace) -> int:
     opts = ReplayOptions(drive=args.drive, out=args.out, map=args.map, params=args.params, image_topic=topics[0],
                          camera_info_topic=topics[1], pose_topic=topics[2], detections_topic=args.detections_topic,
                          storage=args.storage, report=args.report, ground_truth=args.ground_truth, vote_k=k,
-                         vote_n=n, overrides=overrides, should_stop=stop, encode_ahead=args.encode_ahead)
+                         vote_n=n, overrides=overrides, should_stop=stop, encode_ahead=args.encode_ahead,
+                         encode_worker=args.encode_worker)
     summ = replay(opts, progress=not args.no_progress)
     print(summ.format())
     if args.summary_json:

@@ -17,18 +17,17 @@ the change report (JSON Lines, see ``report``).
 """
 from __future__ import annotations
 
-import queue
 import sys
-import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Generator, Iterator, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
 from ..pipeline.map_bag import BagFrames
+from .ahead import ENCODE_WORKERS, MAX_ENCODE_AHEAD, ProcessEncoder, ThreadEncoder, frames_ahead
 from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -42,7 +41,6 @@ OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 LIVE_DEFAULTS = ("/camera/image_raw", "/camera/camera_info", "/camera/pose")
-MAX_ENCODE_AHEAD = 16  # frames decoded ahead (memory: each holds its image and encoding)
 
 
 @dataclass
@@ -63,7 +61,8 @@ class ReplayOptions:
     overrides: Dict[str, Any] = field(default_factory=dict)  # parameter values over the YAML's
     model: Any = None  # a ready model (tests); None: load as the node does (model_path / default)
     should_stop: Callable[[], bool] = lambda: False  # e.g. SIGINT: stop, keep what was done (a partial report)
-    encode_ahead: int = 0  # > 0: read, decode and encode up to this many live frames ahead on a second thread
+    encode_ahead: int = 0  # > 0: read, decode and encode up to this many live frames ahead (replay/ahead.py)
+    encode_worker: str = "process"  # where they are encoded: a forked "process" or a "thread"
 
 
 @dataclass
@@ -255,6 +254,8 @@ def _resolve(opts: ReplayOptions) -> _Run:
     values = load_values(opts)
     if not 0 <= int(opts.encode_ahead) <= MAX_ENCODE_AHEAD:
         raise ValueError(f"encode_ahead must be 0..{MAX_ENCODE_AHEAD} frames, got {opts.encode_ahead}")
+    if opts.encode_worker not in ENCODE_WORKERS:
+        raise ValueError(f"encode_worker must be one of {ENCODE_WORKERS}, got {opts.encode_worker!r}")
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
@@ -340,8 +341,12 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
         bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
     stamps: List[int] = []
     t_loop = time.perf_counter()
-    frames = frames_ahead(src.frames(), pipe, o.encode_ahead) if o.encode_ahead > 0 else \
-        ((ns, fr, img, None) for ns, fr, img in src.frames())
+    encoder = None
+    if o.encode_ahead > 0:
+        encoder = ProcessEncoder(pipe) if o.encode_worker == "process" else ThreadEncoder(pipe)
+        frames = frames_ahead(src.frames(), encoder, o.encode_ahead)
+    else:
+        frames = ((ns, fr, img, None) for ns, fr, img in src.frames())
     try:
         for ns, fr, img, ahead in frames:
             if o.should_stop():
@@ -354,64 +359,12 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
                 bar.update(1)
     finally:
         frames.close()  # the worker stops (frames_ahead) before anything else is closed
+        if encoder is not None:
+            encoder.close()
         summ.loop_s = time.perf_counter() - t_loop
         if bar is not None:
             bar.close()
         summ.drive_span_s = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
-
-
-class _Raised:
-    """An exception of the reader or the encoder on the worker thread, raised in the replay's thread where the
-    serial replay would have met it."""
-
-    def __init__(self, exc: BaseException) -> None:
-        self.exc = exc
-
-
-_END = object()
-
-
-def frames_ahead(items: Iterator[Tuple[int, Any, Any]], pipe: Any, depth: int
-                 ) -> Generator[Tuple[int, Any, Any, Any], None, None]:
-    """``(stamp, frame or skip, image message)`` items with each frame's ``pipe.encode_ahead`` (None for a
-    skip), in order: a worker thread reads, decodes and encodes them at most ``depth`` items ahead of the
-    consumer (a bounded queue: at most depth + 2 decoded frames in memory) while the consumer runs the
-    rest of the pipeline on the previous frame. An exception of the reader is raised at its place.
-    Closing the generator (or leaving it) stops the worker and waits for it."""
-    q: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, int(depth)))
-    stop = threading.Event()
-
-    def put(item: Any) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def work() -> None:
-        try:
-            for ns, fr, img in items:
-                if stop.is_set() or not put((ns, fr, img, None if isinstance(fr, tuple) else pipe.encode_ahead(fr))):
-                    return
-            put(_END)
-        except BaseException as exc:  # noqa: B902 - handed to the consumer, raised there
-            put(_Raised(exc))
-
-    worker = threading.Thread(target=work, name="objcd-replay-ahead", daemon=True)
-    worker.start()
-    try:
-        while True:
-            item = q.get()
-            if item is _END:
-                return
-            if isinstance(item, _Raised):
-                raise item.exc
-            yield item
-    finally:
-        stop.set()
-        worker.join()
 
 
 def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, ns: int, fr: Any,
