@@ -21,10 +21,10 @@ from dataclasses import replace
 from pathlib import Path
 
 
-def _cpu() -> float:
-    """CPU seconds of this process and its finished children (the --encode-ahead encoder process)."""
+def _cpu() -> tuple:
+    """(CPU seconds of this process, of its finished children: the --encode-ahead encoder process)."""
     t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    return t.user + t.system, t.children_user + t.children_system
 
 
 def main() -> None:
@@ -80,7 +80,7 @@ def main() -> None:
                                              out=str(Path(tmp) / f"out_{len(rows)}_{i}_{m}"), model=lm.model,
                                              detections_topic=dets, overrides=over, report=str(rep),
                                              encode_ahead=m, encode_worker=a.encode_worker), progress=False)
-                    cpu = _cpu() - c0
+                    cpu = tuple(b - a for a, b in zip(c0, _cpu()))
                     reports[m] = rep.read_text().splitlines()[1:]  # the records (the header names the output)
                     if i:
                         got[m].append((s, cpu))
@@ -89,19 +89,21 @@ def main() -> None:
                 s = got[m][0][0]
                 recorded = (s.frames_read - 1) / s.drive_span_s if s.drive_span_s else float("nan")
                 pipe_ms = float(np.median([s.as_dict()["ms_per_frame_mean"] for s, _ in got[m]]))
-                cpu_ms = float(np.median([1000 * c / s.frames_read for s, c in got[m]]))
+                cpu_ms = float(np.median([1000 * sum(c) / s.frames_read for s, c in got[m]]))
+                # the busier of the replay process and the encoder process: the frame time with two free cores
+                crit_ms = float(np.median([1000 * max(c) / s.frames_read for s, c in got[m]]))
                 label = name + (f", ahead {m} {a.encode_worker}" if m else "")
                 rows.append((label, fps, recorded, pipe_ms, 1000 / fps, sum(s.statuses.values()) / max(1, s.processed),
-                             cpu_ms))
+                             cpu_ms, crit_ms))
             if len(modes) > 1:
                 same = reports[modes[0]] == reports[modes[1]]
                 print(f"{name}: --encode-ahead {modes[1]} / serial frames/s {rows[-1][1] / rows[-2][1]:.2f} "
                       f"({a.rounds} run(s) each, in turns); report records {'identical' if same else 'DIFFERENT'}")
         print(f"{'detections':<26}{'frames/s':>9}{'recorded':>10}{'ratio':>7}{'pipeline ms':>13}{'replay ms':>11}"
-              f"{'overhead':>10}{'objects/frame':>15}{'CPU ms/frame':>14}")
-        for name, fps, rec, pipe_ms, rep_ms, objs, cpu_ms in rows:
+              f"{'overhead':>10}{'objects/frame':>15}{'CPU ms/frame':>14}{'busiest ms':>12}")
+        for name, fps, rec, pipe_ms, rep_ms, objs, cpu_ms, crit_ms in rows:
             print(f"{name:<26}{fps:>9.2f}{rec:>10.1f}{fps / rec:>7.2f}{pipe_ms:>13.0f}{rep_ms:>11.0f}"
-                  f"{rep_ms / pipe_ms:>10.2f}{objs:>15.1f}{cpu_ms:>14.0f}")
+                  f"{rep_ms / pipe_ms:>10.2f}{objs:>15.1f}{cpu_ms:>14.0f}{crit_ms:>12.0f}")
         print(f"ratio = replay frames/s / recorded frames/s (>= 1: faster than real time); overhead = replay ms / "
               f"pipeline ms per frame (reading, converting, debug image, serializing, writing); load average now "
               f"{os.getloadavg()[0]:.1f}")

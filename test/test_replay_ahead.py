@@ -14,19 +14,10 @@ import pytest
 from objcd_ros.data.synth_bag import BagConfig, write_demo_bags
 from objcd_ros.replay.ahead import frames_ahead
 from objcd_ros.replay.offline import ReplayOptions, replay
+from test_replay_offline import model  # noqa: F401 - the shipped model on one torch thread (fixture)
 
 CFG = dict(width=192, height=96, live_frames=10, keyframe_spacing=3.0, seed=5, detections=True, bad_frames=True)
 EXTERNAL = {"detection_source": "external", "map_detections_topic": "/map/camera/detections"}
-
-
-@pytest.fixture(scope="module")
-def model():
-    import torch
-
-    from objcd_ros.pipeline import load_model
-
-    torch.set_num_threads(1)
-    return load_model(warn=lambda s: None).model
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +86,17 @@ def test_interrupted_replay_with_encode_ahead_stops_where_the_serial_one_does(ba
     assert not [t for t in threading.enumerate() if t.name == "objcd-replay-ahead"]
 
 
-def _encode(fr):
-    return f"enc{fr}"
+class _Encoder:
+    def submit(self, fr):
+        return _Value(f"enc{fr}")
+
+
+class _Value:
+    def __init__(self, v):
+        self.v = v
+
+    def result(self):
+        return self.v
 
 
 def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_ahead():
@@ -108,7 +108,7 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
 
     got = []
     with pytest.raises(OSError, match="the bag broke"):
-        for item in frames_ahead(items(), _encode, 2):
+        for item in frames_ahead(items(), _Encoder(), 2):
             got.append(item)
     assert got == [(0, 0, None, "enc0"), (1, 1, None, "enc1"), (2, 2, None, "enc2"), (3, ("skip", "detail"), None, None)]
 
@@ -121,7 +121,7 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
             yield i, i, None
             i += 1
 
-    gen = frames_ahead(endless(), _encode, 2)
+    gen = frames_ahead(endless(), _Encoder(), 2)
     assert next(gen)[0] == 0
     import time
 

@@ -14,10 +14,20 @@ from __future__ import annotations
 import pickle
 import queue
 import threading
-from typing import Any, Callable, Generator, Iterator, Optional, Tuple
+from typing import Any, Generator, Iterator, Optional, Tuple
 
 ENCODE_WORKERS = ("process", "thread")
 MAX_ENCODE_AHEAD = 16  # frames decoded ahead at most (memory: each holds its image and encoding)
+
+
+class _Done:
+    """A value already there (``ThreadEncoder.submit``)."""
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def result(self) -> Any:
+        return self.value
 
 
 class ThreadEncoder:
@@ -26,8 +36,8 @@ class ThreadEncoder:
     def __init__(self, pipe: Any) -> None:
         self.pipe = pipe
 
-    def __call__(self, frame: Any) -> Any:
-        return self.pipe.encode_ahead(frame)
+    def submit(self, frame: Any) -> _Done:
+        return _Done(self.pipe.encode_ahead(frame))
 
     def close(self) -> None:
         pass
@@ -64,18 +74,29 @@ class ProcessEncoder:
         _CHILD_PIPE = pipe
         self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
 
-    def __call__(self, frame: Any) -> Any:
-        data = self.pool.submit(_encode_in_child, frame).result()
-        if data is None:
-            return None
-        enc = pickle.loads(data)
-        enc.frame = frame
-        return enc
+    def submit(self, frame: Any) -> "_Pending":
+        """The frame sent to the encoder process (it queues the next ones while it encodes)."""
+        return _Pending(self.pool.submit(_encode_in_child, frame), frame)
 
     def close(self) -> None:
         global _CHILD_PIPE
         self.pool.shutdown(wait=True, cancel_futures=True)
         _CHILD_PIPE = None
+
+
+class _Pending:
+    """An encoding on its way back from the encoder process."""
+
+    def __init__(self, future: Any, frame: Any) -> None:
+        self.future, self.frame = future, frame
+
+    def result(self) -> Any:
+        data = self.future.result()
+        if data is None:
+            return None
+        enc = pickle.loads(data)
+        enc.frame = self.frame
+        return enc
 
 
 class _Raised:
@@ -89,12 +110,13 @@ class _Raised:
 _END = object()
 
 
-def frames_ahead(items: Iterator[Tuple[int, Any, Any]], encode: Callable[[Any], Any], depth: int
+def frames_ahead(items: Iterator[Tuple[int, Any, Any]], encoder: Any, depth: int
                  ) -> Generator[Tuple[int, Any, Any, Any], None, None]:
-    """``(stamp, frame or skip, image message)`` items with each frame's ``encode(frame)`` (None for a skip),
-    in order: a worker thread reads, decodes and encodes them at most ``depth`` items ahead of the consumer
-    (a bounded queue: at most depth + 2 decoded frames in memory). An exception of the reader or the encoder
-    is raised at its place. Closing the generator (or leaving it) stops the worker and waits for it."""
+    """``(stamp, frame or skip, image message)`` items with each frame's encoding (``encoder.submit(frame)
+    .result()``; None for a skip), in order: a worker thread reads and decodes them and hands each frame to
+    the encoder, at most ``depth`` items ahead of the consumer (a bounded queue: at most depth + 3 decoded
+    frames in memory). An exception of the reader or the encoder is raised at its place. Closing the
+    generator (or leaving it) stops the worker and waits for it."""
     q: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, int(depth)))
     stop = threading.Event()
 
@@ -110,7 +132,7 @@ def frames_ahead(items: Iterator[Tuple[int, Any, Any]], encode: Callable[[Any], 
     def work() -> None:
         try:
             for ns, fr, img in items:
-                if stop.is_set() or not put((ns, fr, img, None if isinstance(fr, tuple) else encode(fr))):
+                if stop.is_set() or not put((ns, fr, img, None if isinstance(fr, tuple) else encoder.submit(fr))):
                     return
             put(_END)
         except BaseException as exc:  # noqa: B902 - handed to the consumer, raised there
@@ -125,7 +147,8 @@ def frames_ahead(items: Iterator[Tuple[int, Any, Any]], encode: Callable[[Any], 
                 return
             if isinstance(item, _Raised):
                 raise item.exc
-            yield item
+            ns, fr, img, pending = item
+            yield ns, fr, img, None if pending is None else pending.result()
     finally:
         stop.set()
         worker.join()
