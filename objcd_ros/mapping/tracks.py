@@ -10,7 +10,8 @@ in front of every camera, and gives metric sizes that agree within
 the RoI embeddings to break ties. ``finish()`` re-triangulates every track with
 all its views, removes views that fail the reprojection gate (each becomes a
 single-view track: kept, never dropped) and says which tracks are triangulated
-(>= ``min_views`` views, parallax >= ``min_parallax_deg``).
+(>= ``min_views`` views, parallax >= ``min_parallax_deg``). Per view only the open tracks
+(``max_gap``) are gated, all at once (``gate_all``: the per-track ``_gate``'s very answers).
 """
 from __future__ import annotations
 

@@ -56,14 +56,15 @@ def _encode_in_child(frame: Any) -> Optional[bytes]:
     if enc.error is not None:
         try:
             pickle.dumps(enc.error)
-        except Exception:  # noqa: BLE001 - any unpicklable error: its text
-            enc.error = RuntimeError(f"{type(enc.error).__name__}: {enc.error}")
+        except Exception:  # noqa: BLE001 - any unpicklable error: its text, in the kind process() tells apart
+            kind = next((k for k in (LookupError, ValueError, RuntimeError) if isinstance(enc.error, k)), Exception)
+            enc.error = kind(f"{type(enc.error).__name__}: {enc.error}")
     return pickle.dumps(enc, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 class ProcessEncoder:
-    """``pipe.encode_ahead`` in one forked process: the pipeline, its keyframes and model as they are at the
-    first frame (copy on write); frames go there and encodings come back pickled (plain pickle: tensors as
+    """``pipe.encode_ahead`` in one forked process: the pipeline, its keyframes and model as they are when it
+    is made (copy on write); frames go there and encodings come back pickled (plain pickle: tensors as
     bytes, the same values)."""
 
     def __init__(self, pipe: Any) -> None:
@@ -73,6 +74,7 @@ class ProcessEncoder:
         global _CHILD_PIPE
         _CHILD_PIPE = pipe
         self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
+        self.pool.submit(int).result()  # fork now, from this thread, before the reader thread starts
 
     def submit(self, frame: Any) -> "_Pending":
         """The frame sent to the encoder process (it queues the next ones while it encodes)."""
