@@ -181,3 +181,27 @@ def test_pipeline_counts_an_encoding_made_ahead_only_when_it_uses_it(model):
     assert b.encode_ahead(Frame(3, "cam", img, K, camera_pose(500, 0, 1.5), dets)) is None
     a.close()
     b.close()
+
+
+class _Unpicklable(ValueError):
+    def __init__(self, text):
+        super().__init__(text)
+        self.hook = lambda: None  # a lambda does not pickle
+
+
+def test_an_encoder_error_that_does_not_pickle_keeps_its_kind_and_text():
+    import pickle
+
+    import objcd_ros.replay.ahead as ahead
+    from objcd_ros.pipeline.core import LiveEncoding
+
+    class FakePipe:
+        def encode_ahead(self, frame):
+            return LiveEncoding(frame, 0, None, error=_Unpicklable("bad boxes"))
+
+    saved, ahead._CHILD_PIPE = ahead._CHILD_PIPE, FakePipe()
+    try:
+        enc = pickle.loads(ahead._encode_in_child("frame"))
+    finally:
+        ahead._CHILD_PIPE = saved
+    assert enc.frame is None and type(enc.error) is ValueError and str(enc.error) == "_Unpicklable: bad boxes"
