@@ -10,7 +10,8 @@ in front of every camera, and gives metric sizes that agree within
 the RoI embeddings to break ties. ``finish()`` re-triangulates every track with
 all its views, removes views that fail the reprojection gate (each becomes a
 single-view track: kept, never dropped) and says which tracks are triangulated
-(>= ``min_views`` views, parallax >= ``min_parallax_deg``).
+(>= ``min_views`` views, parallax >= ``min_parallax_deg``). Per view only the open tracks
+(``max_gap``) are gated, all at once (``gate_all``: the per-track ``_gate``'s very answers).
 """
 from __future__ import annotations
 
@@ -137,11 +138,7 @@ def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: Map
         return (z[0] > 0) & (np.linalg.norm(centres - p[0], axis=1) <= lim)
     if len(t.views) != 1:
         return np.ones(len(centres), bool)
-    if t.ray_ends is None:  # the first view's ray between near_m and far_m, map frame (once per track)
-        va = t.views[0]
-        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
-        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
-    Xc = (t.ray_ends - view.T[:3, 3]) @ view.T[:3, :3]
+    Xc = (_ray_ends(t, cfg) - view.T[:3, 3]) @ view.T[:3, :3]
     if Xc[0, 2] < 1e-3 and Xc[1, 2] < 1e-3:
         return np.zeros(len(centres), bool)
     for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
@@ -149,6 +146,74 @@ def _gate(t: Track, view: View, centres: np.ndarray, sizes: np.ndarray, cfg: Map
             Xc[i] = Xc[i] + (1e-3 - Xc[i, 2]) / (Xc[j, 2] - Xc[i, 2]) * (Xc[j] - Xc[i])
     a, b = (Xc[:, :2] / Xc[:, 2:3]) * np.array([view.K[0, 0], view.K[1, 1]]) + view.K[:2, 2]
     return _segment_distance(a, b, centres) <= lim
+
+
+def _ray_ends(t: Track, cfg: MapConfig) -> np.ndarray:
+    """(2, 3) a single-view track's viewing ray between near_m and far_m, map frame (cached on the track)."""
+    if t.ray_ends is None:
+        va = t.views[0]
+        ray = ray_directions(centre(t.dets[0].box)[None], va.K, va.T)[0]
+        t.ray_ends = va.T[:3, 3] + ray[None] * np.array([[cfg.near_m], [cfg.far_m]])
+    return t.ray_ends
+
+
+def gate_all(tracks: Sequence[Track], view: View, centres: np.ndarray, sizes: np.ndarray, cfg: MapConfig
+             ) -> np.ndarray:
+    """(tracks, N) bool: ``_gate`` of every track at once (one numpy pass for the tracks with a point, one
+    for the single-view rays; the same arithmetic per element, so the same answers)."""
+    n, N = len(tracks), len(centres)
+    out = np.ones((n, N), bool)
+    if not n or not N:
+        return out
+    lim = 2 * cfg.track_gate * sizes
+    pts = [k for k, t in enumerate(tracks) if t.X is not None]
+    if pts:
+        p, z = _project_each(np.array([tracks[k].X for k in pts]), view)  # (P, 2), (P,)
+        dx, dy = centres[None, :, 0] - p[:, None, 0], centres[None, :, 1] - p[:, None, 1]
+        out[pts] = (z[:, None] > 0) & (np.sqrt(dx * dx + dy * dy) <= lim[None])
+    rays = [k for k, t in enumerate(tracks) if t.X is None and len(t.views) == 1]
+    if rays:
+        ends = np.array([_ray_ends(tracks[k], cfg) for k in rays])  # (M, 2, 3)
+        out[rays] = _ray_gate(ends, view, centres, lim)
+    return out
+
+
+def _project_each(X: np.ndarray, view: View) -> Tuple[np.ndarray, np.ndarray]:
+    """``geometry.project`` of each point (P, 3) on its own: one stacked (1, 3) @ (3, 3) product per point,
+    the floats of P single-point calls (a (P, 3) product may round differently)."""
+    R, t = view.T[:3, :3], view.T[:3, 3]
+    Xc = np.matmul((X - t)[:, None, :], R)[:, 0]
+    z = Xc[:, 2]
+    zc = np.where(np.abs(z) < 1e-3, 1e-3, z)
+    uv = (Xc[:, :2] / zc[:, None]) * np.array([view.K[0, 0], view.K[1, 1]]) + np.array([view.K[0, 2], view.K[1, 2]])
+    return uv, z
+
+
+def _ray_gate(ends: np.ndarray, view: View, centres: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """(M, N) bool: detections within ``lim`` of the image of each ray segment ``ends`` (M, 2, 3), clipped
+    to the front of the camera (``_gate``'s single-view branch for M rays at once)."""
+    R, t = view.T[:3, :3], view.T[:3, 3]
+    Xc = np.matmul(ends - t, R)  # (M, 2, 3): one (2, 3) @ (3, 3) product per ray, as in _gate
+    za, zb = Xc[:, 0, 2], Xc[:, 1, 2]
+    behind = (za < 1e-3) & (zb < 1e-3)
+    for i, j in ((0, 1), (1, 0)):  # clip the segment to the front of the camera
+        zi, zj = Xc[:, i, 2], Xc[:, j, 2]
+        cut = (zi < 1e-3) & ~behind
+        if cut.any():
+            k = np.flatnonzero(cut)
+            Xc[k, i] = Xc[k, i] + ((1e-3 - zi[k]) / (zj[k] - zi[k]))[:, None] * (Xc[k, j] - Xc[k, i])
+    z = np.where(behind[:, None], 1.0, Xc[:, :, 2])
+    f, c0 = np.array([view.K[0, 0], view.K[1, 1]]), view.K[:2, 2]
+    ab = (Xc[:, :, :2] / z[:, :, None]) * f + c0  # (M, 2, 2)
+    a, b = ab[:, 0], ab[:, 1]
+    d = b - a  # (M, 2)
+    dd = np.maximum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], 1e-12)
+    ca = centres[None] - a[:, None]  # (M, N, 2)
+    # one (N, 2) @ (2, 1) product per ray: the floats of _segment_distance's (N, 2) @ (2,)
+    u = np.clip(np.matmul(ca, d[:, :, None])[..., 0] / dd[:, None], 0.0, 1.0)
+    ex = a[:, None, 0] + u * d[:, None, 0] - centres[None, :, 0]
+    ey = a[:, None, 1] + u * d[:, None, 1] - centres[None, :, 1]
+    return ~behind[:, None] & (np.sqrt(ex * ex + ey * ey) <= lim[None])
 
 
 def cosine(a: Optional[np.ndarray], b: Optional[np.ndarray]) -> float:
@@ -165,6 +230,8 @@ class Tracker:
         self.cfg = cfg
         self.max_gap = cfg.max_gap_views if max_gap is None else int(max_gap)
         self.tracks: List[Track] = []
+        self._open: List[int] = []  # tracks that may still take a view (ascending), see _open_tracks
+        self._high = -math.inf  # the highest view index added so far
 
     def _cost(self, t: Track, view: View, det: Detection, ahead: Sequence[Tuple[View, Sequence[Detection]]]
               ) -> float:
@@ -211,17 +278,18 @@ class Tracker:
         and after): a two-view pairing must then be confirmed by them."""
         from scipy.optimize import linear_sum_assignment
 
-        live = [i for i, t in enumerate(self.tracks) if view.index - t.last_index <= self.max_gap]
+        live = self._open_tracks(view.index)
         out = [-1] * len(dets)
         if live and dets:
             C = np.full((len(live), len(dets)), _INF)
             cs = centre(np.array([d.box for d in dets]))
             bs = box_size(np.array([d.box for d in dets]))
             cats = np.array([d.category for d in dets])
-            for r, i in enumerate(live):
-                t = self.tracks[i]
-                for c in np.flatnonzero((cats == t.category) & _gate(t, view, cs, bs, self.cfg)):
-                    C[r, c] = self._cost(t, view, dets[c], ahead)
+            tracks = [self.tracks[i] for i in live]
+            tcats = np.array([t.category for t in tracks])
+            ok = (tcats[:, None] == cats[None]) & gate_all(tracks, view, cs, bs, self.cfg)
+            for r, c in zip(*np.nonzero(ok)):
+                C[r, c] = self._cost(tracks[r], view, dets[c], ahead)
             rows, cols = linear_sum_assignment(C)
             for r, c in zip(rows, cols):
                 if C[r, c] < _INF:
@@ -230,6 +298,7 @@ class Tracker:
             if out[j] < 0:
                 self.tracks.append(Track())
                 out[j] = len(self.tracks) - 1
+                self._open.append(out[j])
             t = self.tracks[out[j]]
             t.views.append(view)
             t.dets.append(d)
@@ -238,6 +307,17 @@ class Tracker:
                 if X is not None:
                     t.X = X
         return out
+
+    def _open_tracks(self, index: int) -> List[int]:
+        """Indices of the tracks whose last view is at most ``max_gap`` views before ``index``, ascending.
+        Views come in ascending index order (a survey, a drive), so a track that fell out stays out and the
+        scan covers the open tracks only, not the drive's every track; a view out of order scans them all."""
+        if index < self._high:
+            self._open = list(range(len(self.tracks)))  # this view may extend any of them: rescan next time
+            return [i for i, t in enumerate(self.tracks) if index - t.last_index <= self.max_gap]
+        self._high = index
+        self._open = [i for i in self._open if index - self.tracks[i].last_index <= self.max_gap]
+        return list(self._open)
 
     def finish(self) -> List[Track]:
         """Final triangulation with reprojection gating; returns all tracks (split-off views included)."""
@@ -249,6 +329,7 @@ class Tracker:
             done.append(t)
             queue.extend(split)
         self.tracks = done
+        self._open, self._high = list(range(len(done))), -math.inf  # the tracks are in a new order
         return done
 
     def _refine(self, t: Track) -> List[Track]:

@@ -27,6 +27,7 @@ from typing import Any, Callable, Dict, List, Optional
 import numpy as np
 
 from ..pipeline.map_bag import BagFrames
+from .ahead import ENCODE_WORKERS, MAX_ENCODE_AHEAD, ProcessEncoder, ThreadEncoder, frames_ahead
 from ..report.changes import ReportBuilder, frame_from_msg, write_report
 
 OUTPUT_TOPICS = {  # node topic (root namespace) -> message type
@@ -60,6 +61,8 @@ class ReplayOptions:
     overrides: Dict[str, Any] = field(default_factory=dict)  # parameter values over the YAML's
     model: Any = None  # a ready model (tests); None: load as the node does (model_path / default)
     should_stop: Callable[[], bool] = lambda: False  # e.g. SIGINT: stop, keep what was done (a partial report)
+    encode_ahead: int = 0  # > 0: read, decode and encode up to this many live frames ahead (replay/ahead.py)
+    encode_worker: str = "process"  # where they are encoded: a forked "process" or a "thread"
 
 
 @dataclass
@@ -249,6 +252,10 @@ class _Run:
 def _resolve(opts: ReplayOptions) -> _Run:
     """Parameters, topics and paths of a replay, checked before anything is written."""
     values = load_values(opts)
+    if not 0 <= int(opts.encode_ahead) <= MAX_ENCODE_AHEAD:
+        raise ValueError(f"encode_ahead must be 0..{MAX_ENCODE_AHEAD} frames, got {opts.encode_ahead}")
+    if opts.encode_worker not in ENCODE_WORKERS:
+        raise ValueError(f"encode_worker must be one of {ENCODE_WORKERS}, got {opts.encode_worker!r}")
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
@@ -305,13 +312,14 @@ def _load_keyframes(run: _Run, pipe: Any, summ: ReplaySummary, log: Callable[[st
     summ.keyframes, summ.keyframes_skipped, summ.keyframes_evicted = got.loaded, got.skipped, got.evicted
 
 
-def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any) -> Any:
-    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip."""
+def _frame_outputs(pipe: Any, fr: Any, debug: bool, types: Any, ahead: Any = None) -> Any:
+    """(result, the node's output messages) of one frame, or the (reason, detail) of its skip; ``ahead``:
+    its ``encode_ahead`` or None."""
     from ..ros.convert import result_msgs, scores_are_probabilities
 
     if isinstance(fr, tuple):
         return fr[0].value, fr[1]
-    res = pipe.process(fr)
+    res = pipe.process(fr, ahead)
     if not res.ok:
         return res.reason.value, res.detail
     kf = pipe.store.get(res.keyframe.keyframe_id)
@@ -333,17 +341,26 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
         bar = tqdm(total=max(0, src.count), unit="frame", file=sys.stderr, desc="replay", leave=False)
     stamps: List[int] = []
     t_loop = time.perf_counter()
+    encoder = None
+    if o.encode_ahead > 0:
+        encoder = ProcessEncoder(pipe) if o.encode_worker == "process" else ThreadEncoder(pipe)
+        frames = frames_ahead(src.frames(), encoder, o.encode_ahead)
+    else:
+        frames = ((ns, fr, img, None) for ns, fr, img in src.frames())
     try:
-        for ns, fr, img in src.frames():
+        for ns, fr, img, ahead in frames:
             if o.should_stop():
                 summ.stopped = True
                 break
             summ.frames_read += 1
             stamps.append(ns)
-            _replay_frame(run, pipe, out, summ, rb, ns, fr, img)
+            _replay_frame(run, pipe, out, summ, rb, ns, fr, img, ahead)
             if bar is not None:
                 bar.update(1)
     finally:
+        frames.close()  # the worker stops (frames_ahead) before anything else is closed
+        if encoder is not None:
+            encoder.close()
         summ.loop_s = time.perf_counter() - t_loop
         if bar is not None:
             bar.close()
@@ -351,7 +368,7 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
 
 
 def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: ReportBuilder, ns: int, fr: Any,
-                  img: Any) -> None:
+                  img: Any, ahead: Any = None) -> None:
     """One live frame: its outputs, or a counted skip with a /diagnostics message (OutputError: writing failed)."""
     from ..ros.convert import header_msg, label_info_msg, skip_diagnostics_msg
 
@@ -360,7 +377,7 @@ def _replay_frame(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repo
     if summ.frames_read == 1:  # like the node's latched label_info, once, before the first result
         out.write("/label_info", ns, label_info_msg(pipe.model.cfg.classes, header_msg(ns, frame_id, types),
                                                     pipe.settings.score_threshold, types))
-    got = _frame_outputs(pipe, fr, bool(run.values["publish_debug_image"]), types)
+    got = _frame_outputs(pipe, fr, bool(run.values["publish_debug_image"]), types, ahead)
     if isinstance(got[0], str):
         summ.skipped[got[0]] += 1
         out.write("/diagnostics", ns, skip_diagnostics_msg(ns, frame_id, got[0], got[1], types))
