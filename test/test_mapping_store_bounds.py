@@ -139,8 +139,11 @@ def test_tentative_landmarks_read_near_the_path_give_the_evidence_of_reading_all
 
 
 def _downgrade(st):
-    """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index."""
+    """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index, no
+    decision / reason columns (schema 4)."""
     with st.transaction() as con:
+        con.execute("ALTER TABLE landmarks DROP COLUMN decision")
+        con.execute("ALTER TABLE events DROP COLUMN reason")
         con.execute("DROP TABLE tentative_rtree")
         con.execute("DROP INDEX observations_landmark_source")
         con.execute("DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
@@ -157,9 +160,9 @@ def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  
         _downgrade(st)
     with open_store(spec) as st:  # opening migrates
         if spec.startswith("postgresql"):
-            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "3"
+            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"
         else:
-            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
         assert st.tentative_depth() == 200.0
         got = st.con.execute(RAY_BOXES).fetchall()
         assert [r[0] for r in got] == [r[0] for r in built] == sorted(tentative)

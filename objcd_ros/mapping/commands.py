@@ -230,19 +230,25 @@ def _history(args: argparse.Namespace) -> int:
                          " e.last_stamp_ns FROM evidence e JOIN drives d ON d.id = e.drive_id WHERE landmark_id = ?"
                          " ORDER BY e.drive_id", (lid,)).fetchall()
         events = con.execute("SELECT e.drive_id, d.kind, e.old_status, e.new_status, e.confidence, e.first_stamp_ns,"
-                             " e.last_stamp_ns, e.created_utc FROM events e JOIN drives d ON d.id = e.drive_id"
+                             " e.last_stamp_ns, e.created_utc, e.reason FROM events e JOIN drives d ON d.id = e.drive_id"
                              " WHERE landmark_id = ? ORDER BY e.id", (lid,)).fetchall()
+        decision = st.decision(lid)
         nobs = con.execute("SELECT source, COUNT(*) FROM observations WHERE landmark_id = ? GROUP BY source",
                            (lid,)).fetchall()
     pos = "tentative (no position)" if lm.X is None else "at ({:.2f}, {:.2f}, {:.2f}) +- {:.2f} m".format(
         *lm.X, lm.sigma_m)
     print(f"landmark {lid}: {lm.category} {pos}, {lm.origin}-born, status {lm.status} "
           f"(confidence {lm.confidence:.2f}); observations " + ", ".join(f"{s} {n}" for s, n in nobs))
+    votes = dict(decision["votes"]) if decision else {}
     for did, bag, s, c, m, a, t0, t1 in ev:
-        print(f"  drive {did} {bag}: same {s}, changed {c}, missed {m}, appeared {a} (stamps {t0}..{t1})")
-    for did, kind, old, new, conf, t0, t1, when in events:
+        v = votes.get(int(did))
+        say = "" if v is None else f"; votes {v}" if v else "; too few views to vote"
+        print(f"  drive {did} {bag}: same {s}, changed {c}, missed {m}, appeared {a} (stamps {t0}..{t1}){say}")
+    if decision:
+        print(f"  decision: {decision['reason']}")
+    for did, kind, old, new, conf, t0, t1, when, why in events:
         print(f"  event: {old or 'created'} -> {new} (confidence {conf:.2f}) by {kind} {did} at {when}"
-              + (f", stamps {t0}..{t1}" if t0 is not None else ""))
+              + (f", stamps {t0}..{t1}" if t0 is not None else "") + (f" ({why})" if why else ""))
     return 0
 
 

@@ -18,17 +18,24 @@ Decision over the sums of all drives (n = same + changed + missed, the expected 
   (``survey_views >= appeared_survey_views``) is APPEARED, otherwise UNOBSERVED.
 Confidence: the share of the expected views that support the status, times
 min(1, n / ``full_confidence_views``); 0 for UNOBSERVED.
+
+Then the per-drive vote (``vote``, over the evidence rows of each drive): a drive with at least
+``vote_min_views`` expected views of the landmark votes with the status its own counts give; a
+CHANGED or DISAPPEARED of the sums stands only when every voting drive calls it a change (a drive
+that saw it less does not veto), else UNCHANGED. A second drive is no second chance for a
+systematic error of one drive's views.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .config import MapConfig
 
 STATUSES = ("UNCHANGED", "CHANGED", "APPEARED", "DISAPPEARED", "UNOBSERVED")
+VOTED = ("CHANGED", "DISAPPEARED")  # the changes of a survey landmark that need every voting drive
 KINDS = ("same", "changed", "missed", "appeared")
 
 
@@ -48,6 +55,11 @@ class Counts:
 
     def __bool__(self) -> bool:
         return any(getattr(self, k) for k in KINDS)
+
+    @property
+    def expected(self) -> int:
+        """Views in which the landmark was visible (same + changed + missed)."""
+        return self.same + self.changed + self.missed
 
 
 @dataclass
@@ -81,6 +93,7 @@ class Landmark:
     confidence: float = 0.0
     counts: Counts = field(default_factory=Counts)
     observations: List[Observation] = field(default_factory=list)  # survey ones loaded for association
+    drive_counts: List[Tuple[int, Counts]] = field(default_factory=list)  # the store's evidence rows per drive
 
     @property
     def tentative(self) -> bool:
@@ -108,3 +121,44 @@ def decide(lm: Landmark, total: Counts, cfg: MapConfig) -> Tuple[str, float]:
     if total.changed >= cfg.min_changed and total.changed / max(1, seen) >= cfg.changed_share:
         return "CHANGED", round(total.changed / max(1, seen) * sat, 4)
     return "UNCHANGED", round(total.same / n * sat, 4)
+
+
+@dataclass
+class Verdict:
+    """A landmark's decision with its per-drive votes: ``votes`` is (drive id, the status that drive's
+    own counts give, or "" when it saw the landmark in fewer than ``vote_min_views`` views)."""
+
+    status: str
+    confidence: float
+    total: Counts
+    votes: List[Tuple[int, str]]
+    reason: str
+
+
+def total_of(per_drive: Sequence[Tuple[int, Counts]]) -> Counts:
+    out = Counts()
+    for _d, c in per_drive:
+        out = out.add(c)
+    return out
+
+
+def vote(lm: Landmark, per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig) -> Verdict:
+    """The decision of ``decide`` over the sums of ``per_drive`` ((drive id, counts) per drive), then the
+    per-drive vote: a CHANGED / DISAPPEARED stands only when every drive with at least
+    ``vote_min_views`` expected views calls it a change on its own counts; else UNCHANGED."""
+    total = total_of(per_drive)
+    status, conf = decide(lm, total, cfg)
+    votes = [(int(d), decide(lm, c, cfg)[0] if cfg.vote_min_views and c.expected >= cfg.vote_min_views else "")
+             for d, c in per_drive]
+    if status not in VOTED or not cfg.vote_min_views:
+        return Verdict(status, conf, total, votes, f"{status} on the sums")
+    voting = [(d, s) for d, s in votes if s]
+    against = [(d, s) for d, s in voting if s not in VOTED]
+    if not against:
+        return Verdict(status, conf, total, votes, f"{status}: the sums, and every drive that saw it in >= "
+                       f"{cfg.vote_min_views} views ({len(voting)}) calls it a change")
+    n = max(1, total.expected)
+    sat = min(1.0, n / max(1, cfg.full_confidence_views))
+    why = ", ".join(f"drive {d} {s}" for d, s in against)
+    return Verdict("UNCHANGED", round(total.same / n * sat, 4), total, votes,
+                   f"UNCHANGED: the sums say {status}, but {why} (a drive that saw it in >= {cfg.vote_min_views} views)")

@@ -5,15 +5,15 @@ the drive to wait for. ``LiveSession`` runs the same per-frame pieces as the upd
 (``update.live_frame`` gives the map's view of a pipeline result, ``Observer.step``
 the visibility, association and evidence) over landmarks loaded once, near the
 keyframes the node holds (``load_near``), and after every frame says, per landmark
-with evidence from that frame, its status decided (``evidence.decide``) from the
-store's totals plus this session's evidence.
+with evidence from that frame, its status decided (``evidence.vote``) from the
+store's evidence per drive plus this session's as one more drive.
 
 The drive of a live node is one activation: ``LiveSession.drive_id``
 ("live:<node>:<start UTC>:<random>") is its fingerprint in the store. With writing on,
 ``take_batch`` hands the evidence of the last frames to a ``MapWriter`` (its own thread
 and store connection), which appends it in one transaction per batch to that drive
 (``update.apply_evidence``: the evidence rows of the drive are summed into, statuses
-re-decided from the sums over all drives, an event per status change). The drive row's
+re-decided from the evidence per drive, ``evidence.vote``, an event per status change). The drive row's
 ``stats`` holds the last batch written (``batches``), so a batch is never applied twice.
 The final batch (``final=True``, at deactivate / shutdown) also carries the candidate
 new objects (``update._candidates``, as at the end of an updated drive). A killed node
@@ -32,7 +32,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .config import MapConfig
-from .evidence import Counts, Landmark, Observation, decide
+from .evidence import Counts, Landmark, Observation, vote
 from .observe import FrameStats, LiveFrame, Observer
 from .update import tentative_ids, tentative_survey
 
@@ -172,8 +172,7 @@ class LiveSession:
         self.held = HeldLandmarks(landmarks, tentative)
         every = list(self.held.landmarks) + list(self.held.tentative()[0])
         self.by_id = {lm.id: lm for lm in every}
-        self.base = {lm.id: Counts(lm.counts.same, lm.counts.changed, lm.counts.missed, lm.counts.appeared)
-                     for lm in every}
+        self.base = {lm.id: list(lm.drive_counts) for lm in every}  # the store's evidence per drive
         self.session: Dict[int, Counts] = {}  # this activation's evidence, all frames
         self.observer = Observer(cfg, self.held, cfg.live_max_gap)
         self.pending: List[int] = []  # stamps of the frames since the last batch
@@ -182,9 +181,9 @@ class LiveSession:
 
     def status(self, lid: int) -> Tuple[str, float, Counts]:
         """(status, confidence, totals) of a held landmark now."""
-        total = self.base.get(lid, Counts()).add(self.session.get(lid, Counts()))
-        status, conf = decide(self.by_id[lid], total, self.cfg)
-        return status, conf, total
+        v = vote(self.by_id[lid], self.base.get(lid, []) + [(0, self.session.get(lid, Counts()))],
+                 self.cfg)  # drive 0: this activation
+        return v.status, v.confidence, v.total
 
     def step(self, live: LiveFrame) -> FrameMap:
         """One processed live frame (with pose and K) into the session; the landmarks it gave evidence for."""

@@ -13,7 +13,7 @@ import sqlite3
 from typing import Any, Callable, Dict, List, Union
 
 APPLICATION_ID = 0x6F626A6D  # "objm"
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 #: depth (m) along a tentative landmark's keyframe rays that its index box spans (``tentative_rtree``;
 #: kept in ``meta`` as ``tentative_ray_depth_m``): a query with ``far_m`` beyond it reads them all
 TENTATIVE_RAY_DEPTH_M = 200.0
@@ -100,6 +100,12 @@ MIGRATIONS: Dict[int, List[Step]] = {
         # a landmark's survey observations in id order without reading its others (the capped read)
         """CREATE INDEX observations_landmark_source ON observations(landmark_id, source, id)""",
         index_tentative,
+    ],
+    4: [
+        # the per-drive vote of a landmark's current status (``evidence.vote``: JSON {"reason", "votes":
+        # [[drive id, that drive's status or ""], ...]}) and the reason of every status change; NULL before
+        """ALTER TABLE landmarks ADD COLUMN decision TEXT""",
+        """ALTER TABLE events ADD COLUMN reason TEXT""",
     ],
 }
 TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events",

@@ -283,10 +283,33 @@ class MapStore:
               float(o.score), o.kind, o.match_p, o.change_distance) for o in obs])
 
     def add_event(self, con: sqlite3.Connection, landmark_id: int, drive_id: int, old: Optional[str], new: str,
-                  confidence: float, stamps: Tuple[Optional[int], Optional[int]]) -> None:
+                  confidence: float, stamps: Tuple[Optional[int], Optional[int]], reason: Optional[str] = None) -> None:
         con.execute("INSERT INTO events(landmark_id, drive_id, old_status, new_status, confidence, first_stamp_ns,"
-                    " last_stamp_ns, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (landmark_id, drive_id, old, new, float(confidence), stamps[0], stamps[1], utc_now()))
+                    " last_stamp_ns, created_utc, reason) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (landmark_id, drive_id, old, new, float(confidence), stamps[0], stamps[1], utc_now(), reason))
+
+    def set_decision(self, con: sqlite3.Connection, landmark_id: int, drive_id: int, verdict: Any) -> None:
+        """A landmark's evidence totals, status and confidence from ``verdict`` (``evidence.vote``), its
+        per-drive votes and reason in ``decision`` (JSON), ``updated_drive_id`` = ``drive_id``."""
+        t = verdict.total
+        decision = json.dumps({"reason": verdict.reason, "votes": [[int(d), s] for d, s in verdict.votes]})
+        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
+                    " confidence = ?, updated_drive_id = ?, decision = ? WHERE id = ?",
+                    (t.same, t.changed, t.missed, t.appeared, verdict.status, float(verdict.confidence), drive_id,
+                     decision, landmark_id))
+
+    def decision(self, landmark_id: int) -> Optional[Dict[str, Any]]:
+        """The stored per-drive vote of a landmark's status ({"reason", "votes"}), None before schema 4 or
+        a drive; a row that is not that JSON reads as {"reason": "unreadable decision", "votes": []}."""
+        r = self.con.execute("SELECT decision FROM landmarks WHERE id = ?", (int(landmark_id),)).fetchone()
+        if r is None or r[0] is None:
+            return None
+        try:
+            d = json.loads(str(r[0])[:1_000_000])
+            votes = [(int(v[0]), str(v[1])) for v in d["votes"]]
+            return {"reason": str(d["reason"]), "votes": votes}
+        except (ValueError, TypeError, KeyError, IndexError):
+            return {"reason": "unreadable decision", "votes": []}
 
     def box_where(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[str, tuple]:
         """(SQL condition on ``landmark_rtree r``, parameters): its box meets [lo, hi] (the R*Tree here)."""
@@ -376,8 +399,24 @@ class MapStore:
                 rows += self.con.execute(f"SELECT {self._COLS} FROM landmarks WHERE id IN "
                                          f"({','.join('?' * len(part))}) ORDER BY id", part).fetchall()
         out = [self._landmark(r) for r in rows]
+        if out:
+            per = self.drive_evidence([lm.id for lm in out])
+            for lm in out:
+                lm.drive_counts = per.get(lm.id, [])
         if with_survey_obs and out:
             self._survey_obs(out)
+        return out
+
+    def drive_evidence(self, ids: Sequence[int]) -> Dict[int, List[Tuple[int, Counts]]]:
+        """Per landmark id its evidence rows, (drive id, counts) by drive id (what ``evidence.vote`` takes)."""
+        out: Dict[int, List[Tuple[int, Counts]]] = {}
+        ids = [int(i) for i in ids]
+        for k in range(0, len(ids), 500):
+            part = ids[k:k + 500]
+            for lid, did, s, c, m, a in self.con.execute(
+                    f"SELECT landmark_id, drive_id, same, changed, missed, appeared FROM evidence WHERE landmark_id IN"
+                    f" ({','.join('?' * len(part))}) ORDER BY landmark_id, drive_id", part):
+                out.setdefault(int(lid), []).append((int(did), Counts(int(s), int(c), int(m), int(a))))
         return out
 
     def _survey_obs(self, lms: List[Landmark]) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 from . import seams
 from .config import MapConfig
 from .encodings import from_store
-from .evidence import Counts, Landmark, Observation, decide
+from .evidence import Counts, Landmark, Observation, vote
 from .observe import LiveFrame, Observer
 from .schema import MAX_SURVEY_OBS
 from .store import MapStore, open_store
@@ -444,7 +444,7 @@ def fold_new_landmarks(store: MapStore, con: Any, did: int, obs: Any, new: List[
 def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig, summ: DriveSummary) -> None:
     """Inside drive ``did``'s transaction: ``obs``' evidence and observations per landmark added to the
     drive's evidence rows (a row the drive already has, e.g. an earlier batch of a live drive, is summed
-    with), each touched landmark re-decided from its evidence summed over all drives, an event per
+    with), each touched landmark re-decided from its evidence per drive (``evidence.vote``), an event per
     status change. ``obs.withdrawn`` (a live drive): observations an earlier batch wrote that are no longer
     the landmark's (``Observer._check_place``) are deleted."""
     for lid, o in getattr(obs, "withdrawn", []):
@@ -466,14 +466,12 @@ def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig
                         " last_stamp_ns = ? WHERE landmark_id = ? AND drive_id = ?",
                         (s.same, s.changed, s.missed, s.appeared, a, b, lid, did))
         store.add_observations(con, lid, did, obs.observations.get(lid, []))
-        lm = store.landmarks([lid])[0]
-        total = store.evidence_totals(con, lid)
-        status, conf = decide(lm, total, cfg)
-        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
-                    " confidence = ?, updated_drive_id = ? WHERE id = ?",
-                    (total.same, total.changed, total.missed, total.appeared, status, conf, did, lid))
+        lm = store.landmarks([lid])[0]  # with its evidence rows per drive, this drive's included
+        v = vote(lm, lm.drive_counts, cfg)
+        status, conf = v.status, v.confidence
+        store.set_decision(con, lid, did, v)
         if status != lm.status:
-            store.add_event(con, lid, did, lm.status, status, conf, (a, b))
+            store.add_event(con, lid, did, lm.status, status, conf, (a, b), v.reason)
             summ.events[f"{lm.status} -> {status}"] += 1
         summ.evidence = summ.evidence.add(c)
     summ.landmarks_touched = len(obs.evidence)

@@ -1,0 +1,141 @@
+"""The per-drive vote (``evidence.vote``): a change of the sums stands only where every drive that saw the
+landmark enough calls it a change; a drive that saw it less does not veto. Hand-built counts, then drives
+written by the real update path (``update.write_drive``) on both backends, the votes and reason in
+``objcd map history``, and a store of schema version 3 migrated to 4."""
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from objcd_ros.mapping import update as U
+from objcd_ros.mapping.commands import _history
+from objcd_ros.mapping.config import MapConfig
+from objcd_ros.mapping.evidence import Counts, Landmark, decide, vote
+from objcd_ros.mapping.observe import Observer
+from objcd_ros.mapping.schema import SCHEMA_VERSION
+from objcd_ros.mapping.store import open_store
+
+from pg_server import pg_server  # noqa: F401  (the session's PostgreSQL server)
+from test_mapping_backends import _survey, spec  # noqa: F401
+
+import numpy as np
+
+CFG = MapConfig()
+
+
+def _lm(origin="map", X=(10.0, 4.0, 1.0)):
+    return Landmark("traffic_sign", None if X is None else np.array(X), np.array([0.8, 1.0]), 0.1, origin=origin,
+                    survey_views=3)
+
+
+def test_a_drive_that_saw_it_enough_vetoes_a_change_of_the_sums():
+    lm = _lm()
+    # drive 1: 2 same + 1 changed (UNCHANGED on its own); drive 2: 6 changed. Sums 2 / 7: CHANGED (0.78)
+    per = [(2, Counts(same=2, changed=1)), (3, Counts(changed=6))]
+    assert decide(lm, Counts(same=2, changed=7), CFG)[0] == "CHANGED"
+    v = vote(lm, per, CFG)
+    assert v.status == "UNCHANGED" and v.votes == [(2, "UNCHANGED"), (3, "CHANGED")]
+    assert "drive 2 UNCHANGED" in v.reason and v.total == Counts(same=2, changed=7)
+    assert 0.0 <= v.confidence <= 1.0
+    # DISAPPEARED: drive 1 saw it 3 times, drive 2 missed it 15 times (sums 15 / 18 missed)
+    per = [(2, Counts(same=3)), (3, Counts(missed=15))]
+    assert decide(lm, Counts(same=3, missed=15), CFG)[0] == "DISAPPEARED"
+    assert vote(lm, per, CFG).status == "UNCHANGED"
+    # a tentative landmark's ray evidence votes the same way
+    assert vote(_lm(X=None), per, CFG).status == "UNCHANGED"
+    # vote_min_views 0: the sums alone, as before
+    assert vote(lm, per, MapConfig(vote_min_views=0)).status == "DISAPPEARED"
+
+
+def test_a_drive_that_saw_it_less_does_not_veto_and_agreeing_drives_keep_the_change():
+    lm = _lm()
+    v = vote(lm, [(2, Counts(same=1, changed=1)), (3, Counts(changed=6))], CFG)  # drive 1: 2 views, no vote
+    assert v.status == "CHANGED" and v.votes == [(2, ""), (3, "CHANGED")]
+    v = vote(lm, [(2, Counts(same=1, changed=4)), (3, Counts(changed=6))], CFG)  # both CHANGED on their own
+    assert v.status == "CHANGED" and v.votes == [(2, "CHANGED"), (3, "CHANGED")]
+    v = vote(lm, [(2, Counts(changed=4)), (3, Counts(missed=6))], CFG)  # a change of another kind: a change
+    assert v.status == decide(lm, Counts(changed=4, missed=6), CFG)[0]
+    one = vote(lm, [(2, Counts(same=2, changed=1))], CFG)  # one drive: exactly the sums' decision
+    assert (one.status, one.confidence) == decide(lm, Counts(same=2, changed=1), CFG)
+    # an APPEARED drive-born object is not put to the vote (its birth drive has no expected views)
+    new = _lm("drive")
+    assert vote(new, [(2, Counts(appeared=6)), (3, Counts(same=4, missed=1))], CFG).status == "APPEARED"
+
+
+def _drive(store, fp, evidence):
+    obs = Observer(CFG, lambda lo, hi: [])
+    for lid, c in evidence.items():
+        obs.evidence[lid] = c
+        obs.stamps[lid] = (5, 9)
+    summ = U.DriveSummary(bag=fp)
+    U.write_drive(store, "/nonexistent/" + fp, fp, obs, [], CFG, summ, [5, 9])
+    assert summ.outcome == "written"
+    return summ
+
+
+def _hist(spec, lid, capsys):  # noqa: F811
+    assert _history(argparse.Namespace(db=spec, id=str(lid), map_command="history")) == 0
+    return capsys.readouterr().out
+
+
+def test_drives_written_by_update_vote_and_history_says_why(spec, capsys):  # noqa: F811
+    _survey(spec)
+    with open_store(spec) as st:
+        a, b = [lm.id for lm in st.landmarks() if lm.X is not None][:2]
+        _drive(st, "drive-1", {a: Counts(same=2, changed=1), b: Counts(same=1, changed=1)})
+        s2 = _drive(st, "drive-2", {a: Counts(changed=6), b: Counts(changed=6)})
+        got = {lm.id: lm for lm in st.landmarks([a, b])}
+        assert got[a].status == "UNCHANGED"  # drive 1 saw it in 3 views and says so: no change
+        assert got[b].status == "CHANGED"  # drive 1 saw it in 2: it does not veto
+        assert (got[a].counts, got[b].counts) == (Counts(same=2, changed=7), Counts(same=1, changed=7))
+        assert s2.events == {"UNOBSERVED -> CHANGED": 1}
+        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGED")]
+        reason = st.con.execute("SELECT reason FROM events WHERE landmark_id = ? ORDER BY id DESC LIMIT 1",
+                                (b,)).fetchone()[0]
+        assert reason.startswith("CHANGED: the sums, and every drive")
+    out = _hist(spec, a, capsys)
+    assert "same 2, changed 1, missed 0, appeared 0 (stamps 5..9); votes UNCHANGED" in out
+    assert "votes CHANGED" in out and "decision: UNCHANGED: the sums say CHANGED, but drive 2 UNCHANGED" in out
+    out = _hist(spec, b, capsys)
+    assert "too few views to vote" in out and "-> CHANGED" in out and "every drive that saw it" in out
+
+
+def _to_version_3(st):
+    """The store as schema version 3 wrote it: no decision / reason columns."""
+    with st.transaction() as con:
+        con.execute("ALTER TABLE landmarks DROP COLUMN decision")
+        con.execute("ALTER TABLE events DROP COLUMN reason")
+        if st.path.startswith("postgresql"):
+            con.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    if not st.path.startswith("postgresql"):
+        st.con.execute("PRAGMA user_version = 3")
+
+
+def test_a_version_3_store_migrates_and_then_votes(spec, capsys):  # noqa: F811
+    _survey(spec)
+    with open_store(spec) as st:
+        a = next(lm.id for lm in st.landmarks() if lm.X is not None)
+        _drive(st, "drive-1", {a: Counts(same=2, changed=1)})
+        _to_version_3(st)
+    with open_store(spec) as st:  # opening migrates; the old rows stay, undecided by a vote
+        if spec.startswith("postgresql"):
+            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"
+        else:
+            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+        assert st.decision(a) is None and st.landmarks([a])[0].status == "UNCHANGED"
+    assert "decision:" not in _hist(spec, a, capsys)
+    with open_store(spec) as st:
+        _drive(st, "drive-2", {a: Counts(changed=6)})  # the first vote: over both drives' rows
+        assert st.landmarks([a])[0].status == "UNCHANGED"
+        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGED")]
+
+
+@pytest.mark.parametrize("bad", ["not json", '{"reason": 1}', '{"reason": "x", "votes": [[1]]}'])
+def test_an_unreadable_decision_is_said_not_raised(tmp_path, bad):
+    db = str(tmp_path / "MAP.db")
+    _survey(db)
+    with open_store(db) as st:
+        st.con.execute("UPDATE landmarks SET decision = ? WHERE id = 1", (bad,))
+        d = st.decision(1)
+    assert d["votes"] == [] and (d["reason"] == "unreadable decision" or d["reason"] == "1")
