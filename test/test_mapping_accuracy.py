@@ -249,6 +249,24 @@ def test_split_tracks_of_one_big_object_merge():
     assert merged == 0 and len(out) == 2
 
 
+def test_split_tracks_placed_with_uncertainty_merge_within_their_sigma():
+    """A bollard's second track from a few far views (sigma 1.2 m) 3.4 m from its first was a second
+    APPEARED on one object (street 24, drive 2): twice the explain radius (3 m) plus twice the combined
+    sigma merges it; the same two tracks placed precisely stay two objects."""
+    cfg = MapConfig()
+
+    def born(x, stamps, sigma):
+        lm = Landmark("bollard", np.array([x, -4.0, 0.5]), np.array([0.3, 0.9]), sigma, origin="drive",
+                      views=len(stamps))
+        lm.observations = [Observation("drive", s, (0, 0, 1, 1), "bollard", kind="appeared") for s in stamps]
+        return lm
+
+    out, merged = U.merge_split([born(30.0, range(0, 14), 0.05), born(33.4, range(20, 29), 1.15)], cfg)
+    assert merged == 1 and len(out) == 1 and out[0].X[0] == 30.0
+    out, merged = U.merge_split([born(30.0, range(0, 14), 0.05), born(33.4, range(20, 29), 0.05)], cfg)
+    assert merged == 0 and len(out) == 2
+
+
 def test_only_a_box_reaching_lower_hides():
     """Of two standing objects the nearer reaches lower in the image: a billboard behind a bollard (its
     bottom higher) does not hide it, a car in front (its bottom lower) does."""

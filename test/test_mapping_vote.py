@@ -31,16 +31,16 @@ def _lm(origin="map", X=(10.0, 4.0, 1.0)):
 
 def test_a_drive_that_saw_it_enough_vetoes_a_change_of_the_sums():
     lm = _lm()
-    # drive 1: 2 same + 1 changed (UNCHANGED on its own); drive 2: 6 changed. Sums 2 / 7: CHANGED (0.78)
-    per = [(2, Counts(same=2, changed=1)), (3, Counts(changed=6))]
-    assert decide(lm, Counts(same=2, changed=7), CFG)[0] == "CHANGED"
+    # drive 1: 3 same + 1 changed (saw it as surveyed); drive 2: 9 changed. Sums 3 / 10: CHANGED (0.77)
+    per = [(2, Counts(same=3, changed=1)), (3, Counts(changed=9))]
+    assert decide(lm, Counts(same=3, changed=10), CFG)[0] == "CHANGED"
     v = vote(lm, per, CFG)
-    assert v.status == "UNCHANGED" and v.votes == [(2, "UNCHANGED"), (3, "CHANGED")]
-    assert "drive 2 UNCHANGED" in v.reason and v.total == Counts(same=2, changed=7)
+    assert v.status == "UNCHANGED" and v.votes == [(2, "UNCHANGED"), (3, "CHANGE")]
+    assert "drive 2 saw it unchanged in 3 of 4 views" in v.reason and v.total == Counts(same=3, changed=10)
     assert 0.0 <= v.confidence <= 1.0
-    # DISAPPEARED: drive 1 saw it 3 times, drive 2 missed it 15 times (sums 15 / 18 missed)
-    per = [(2, Counts(same=3)), (3, Counts(missed=15))]
-    assert decide(lm, Counts(same=3, missed=15), CFG)[0] == "DISAPPEARED"
+    # DISAPPEARED: drive 1 saw it 4 times, drive 2 missed it 20 times (sums 20 / 24 missed)
+    per = [(2, Counts(same=4)), (3, Counts(missed=20))]
+    assert decide(lm, Counts(same=4, missed=20), CFG)[0] == "DISAPPEARED"
     assert vote(lm, per, CFG).status == "UNCHANGED"
     # a tentative landmark's ray evidence votes the same way
     assert vote(_lm(X=None), per, CFG).status == "UNCHANGED"
@@ -48,16 +48,21 @@ def test_a_drive_that_saw_it_enough_vetoes_a_change_of_the_sums():
     assert vote(lm, per, MapConfig(vote_min_views=0)).status == "DISAPPEARED"
 
 
-def test_a_drive_that_saw_it_less_does_not_veto_and_agreeing_drives_keep_the_change():
+def test_a_drive_that_saw_it_less_does_not_veto_and_changed_or_missed_views_are_no_veto():
     lm = _lm()
-    v = vote(lm, [(2, Counts(same=1, changed=1)), (3, Counts(changed=6))], CFG)  # drive 1: 2 views, no vote
-    assert v.status == "CHANGED" and v.votes == [(2, ""), (3, "CHANGED")]
-    v = vote(lm, [(2, Counts(same=1, changed=4)), (3, Counts(changed=6))], CFG)  # both CHANGED on their own
-    assert v.status == "CHANGED" and v.votes == [(2, "CHANGED"), (3, "CHANGED")]
-    v = vote(lm, [(2, Counts(changed=4)), (3, Counts(missed=6))], CFG)  # a change of another kind: a change
-    assert v.status == decide(lm, Counts(changed=4, missed=6), CFG)[0]
-    one = vote(lm, [(2, Counts(same=2, changed=1))], CFG)  # one drive: exactly the sums' decision
-    assert (one.status, one.confidence) == decide(lm, Counts(same=2, changed=1), CFG)
+    v = vote(lm, [(2, Counts(same=2, changed=1)), (3, Counts(changed=9))], CFG)  # drive 1: 3 views, no vote
+    assert v.status == "CHANGED" and v.votes == [(2, ""), (3, "CHANGE")]
+    v = vote(lm, [(2, Counts(same=1, changed=4)), (3, Counts(changed=6))], CFG)  # same 1 of 5 <= 0.3: a change
+    assert v.status == "CHANGED" and v.votes == [(2, "CHANGE"), (3, "CHANGE")]
+    # a replaced car: drive 1 all changed, drive 2 mostly missed and a few same (11 of 38 <= 0.3): no veto
+    per = [(2, Counts(changed=39)), (3, Counts(same=11, changed=3, missed=24))]
+    assert vote(lm, per, CFG).status == decide(lm, Counts(same=11, changed=42, missed=24), CFG)[0] == "CHANGED"
+    one = vote(lm, [(2, Counts(same=1, changed=4))], CFG)  # one drive: exactly the sums' decision
+    assert (one.status, one.confidence) == decide(lm, Counts(same=1, changed=4), CFG)
+    one = vote(lm, [(2, Counts(same=2, changed=5))], CFG)  # (one drive cannot veto itself: 2 of 7 <= 0.3)
+    assert one.status == "CHANGED"
+    few = [(2, Counts(missed=2)), (3, Counts(missed=2))]  # no drive votes: the sums decide
+    assert vote(lm, few, CFG).status == "DISAPPEARED"
     # an APPEARED drive-born object is not put to the vote (its birth drive has no expected views)
     new = _lm("drive")
     assert vote(new, [(2, Counts(appeared=6)), (3, Counts(same=4, missed=1))], CFG).status == "APPEARED"
@@ -83,22 +88,22 @@ def test_drives_written_by_update_vote_and_history_says_why(spec, capsys):  # no
     _survey(spec)
     with open_store(spec) as st:
         a, b = [lm.id for lm in st.landmarks() if lm.X is not None][:2]
-        _drive(st, "drive-1", {a: Counts(same=2, changed=1), b: Counts(same=1, changed=1)})
-        s2 = _drive(st, "drive-2", {a: Counts(changed=6), b: Counts(changed=6)})
+        _drive(st, "drive-1", {a: Counts(same=3, changed=1), b: Counts(same=1, changed=1)})
+        s2 = _drive(st, "drive-2", {a: Counts(changed=9), b: Counts(changed=6)})
         got = {lm.id: lm for lm in st.landmarks([a, b])}
-        assert got[a].status == "UNCHANGED"  # drive 1 saw it in 3 views and says so: no change
+        assert got[a].status == "UNCHANGED"  # drive 1 saw it as surveyed in 3 of 4 views: no change
         assert got[b].status == "CHANGED"  # drive 1 saw it in 2: it does not veto
-        assert (got[a].counts, got[b].counts) == (Counts(same=2, changed=7), Counts(same=1, changed=7))
+        assert (got[a].counts, got[b].counts) == (Counts(same=3, changed=10), Counts(same=1, changed=7))
         assert s2.events == {"UNOBSERVED -> CHANGED": 1}
-        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGED")]
+        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGE")]
         reason = st.con.execute("SELECT reason FROM events WHERE landmark_id = ? ORDER BY id DESC LIMIT 1",
                                 (b,)).fetchone()[0]
-        assert reason.startswith("CHANGED: the sums, and every drive")
+        assert reason.startswith("CHANGED: the sums, and no drive that saw it in >= 4 views (1) saw it unchanged")
     out = _hist(spec, a, capsys)
-    assert "same 2, changed 1, missed 0, appeared 0 (stamps 5..9); votes UNCHANGED" in out
-    assert "votes CHANGED" in out and "decision: UNCHANGED: the sums say CHANGED, but drive 2 UNCHANGED" in out
+    assert "same 3, changed 1, missed 0, appeared 0 (stamps 5..9); votes UNCHANGED" in out
+    assert "votes CHANGE" in out and "decision: UNCHANGED: the sums say CHANGED, but drive 2 saw it unchanged" in out
     out = _hist(spec, b, capsys)
-    assert "too few views to vote" in out and "-> CHANGED" in out and "every drive that saw it" in out
+    assert "too few views to vote" in out and "-> CHANGED" in out and "no drive that saw it" in out
 
 
 def _to_version_3(st):
@@ -116,7 +121,7 @@ def test_a_version_3_store_migrates_and_then_votes(spec, capsys):  # noqa: F811
     _survey(spec)
     with open_store(spec) as st:
         a = next(lm.id for lm in st.landmarks() if lm.X is not None)
-        _drive(st, "drive-1", {a: Counts(same=2, changed=1)})
+        _drive(st, "drive-1", {a: Counts(same=3, changed=1)})
         _to_version_3(st)
     with open_store(spec) as st:  # opening migrates; the old rows stay, undecided by a vote
         if spec.startswith("postgresql"):
@@ -126,9 +131,9 @@ def test_a_version_3_store_migrates_and_then_votes(spec, capsys):  # noqa: F811
         assert st.decision(a) is None and st.landmarks([a])[0].status == "UNCHANGED"
     assert "decision:" not in _hist(spec, a, capsys)
     with open_store(spec) as st:
-        _drive(st, "drive-2", {a: Counts(changed=6)})  # the first vote: over both drives' rows
+        _drive(st, "drive-2", {a: Counts(changed=9)})  # the first vote: over both drives' rows
         assert st.landmarks([a])[0].status == "UNCHANGED"
-        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGED")]
+        assert st.decision(a)["votes"] == [(2, "UNCHANGED"), (3, "CHANGE")]
 
 
 @pytest.mark.parametrize("bad", ["not json", '{"reason": 1}', '{"reason": "x", "votes": [[1]]}'])

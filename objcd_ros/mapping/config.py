@@ -42,8 +42,9 @@ class MapConfig:
     min_missed: int = 3
     changed_share: float = 0.7  # changed / seen at least this (and >= min_changed): CHANGED
     min_changed: int = 3
-    vote_min_views: int = 3  # a drive with this many expected views of a landmark votes on a change (evidence.vote);
-    # a CHANGED / DISAPPEARED of the sums stands only when every voting drive's own counts call it a change; 0: sums only
+    vote_min_views: int = 4  # a drive with this many expected views of a landmark votes on a change (evidence.vote):
+    vote_same_share: float = 0.3  # UNCHANGED when more than this share of them were same (a CHANGED / DISAPPEARED of
+    # the sums then becomes UNCHANGED), else CHANGE; vote_min_views 0: the sums alone
     appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
     explain_radius_m: float = 1.5  # an earlier drive's new object this close (x2) explains a new one; replace radius

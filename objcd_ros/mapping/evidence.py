@@ -20,14 +20,14 @@ Confidence: the share of the expected views that support the status, times
 min(1, n / ``full_confidence_views``); 0 for UNOBSERVED.
 
 Then the per-drive vote (``vote``, over the evidence rows of each drive): a drive with at least
-``vote_min_views`` expected views of the landmark votes with the status its own counts give; a
-CHANGED or DISAPPEARED of the sums stands only when every voting drive calls it a change (a drive
-that saw it less does not veto), else UNCHANGED. A second drive is no second chance for a
+``vote_min_views`` expected views of the landmark votes UNCHANGED when more than ``vote_same_share``
+of them were *same*, else CHANGE; a CHANGED or DISAPPEARED of the sums stands only when no voting
+drive says UNCHANGED (a drive that saw it less does not veto), else UNCHANGED. A second drive is no second chance for a
 systematic error of one drive's views.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -142,23 +142,33 @@ def total_of(per_drive: Sequence[Tuple[int, Counts]]) -> Counts:
     return out
 
 
+def drive_vote(c: Counts, cfg: MapConfig) -> str:
+    """One drive's vote on a landmark from its own counts: "UNCHANGED" when it saw the surveyed object as it
+    was in more than ``vote_same_share`` of its expected views, "CHANGE" otherwise (its changed and missed
+    views together: a removed car one drive misses and sees a neighbour's box for is a change in both), ""
+    when it saw the landmark in fewer than ``vote_min_views`` expected views (or the vote is off)."""
+    if not cfg.vote_min_views or c.expected < cfg.vote_min_views:
+        return ""
+    return "UNCHANGED" if c.same > cfg.vote_same_share * c.expected else "CHANGE"
+
+
 def vote(lm: Landmark, per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig) -> Verdict:
     """The decision of ``decide`` over the sums of ``per_drive`` ((drive id, counts) per drive), then the
     per-drive vote: a CHANGED / DISAPPEARED stands only when every drive with at least
-    ``vote_min_views`` expected views calls it a change on its own counts; else UNCHANGED."""
+    ``vote_min_views`` expected views saw it unchanged (``drive_vote``); else UNCHANGED."""
     total = total_of(per_drive)
     status, conf = decide(lm, total, cfg)
-    votes = [(int(d), decide(lm, c, cfg)[0] if cfg.vote_min_views and c.expected >= cfg.vote_min_views else "")
-             for d, c in per_drive]
+    votes = [(int(d), drive_vote(c, cfg)) for d, c in per_drive]
     if status not in VOTED or not cfg.vote_min_views:
         return Verdict(status, conf, total, votes, f"{status} on the sums")
-    voting = [(d, s) for d, s in votes if s]
-    against = [(d, s) for d, s in voting if s not in VOTED]
-    if not against:
-        return Verdict(status, conf, total, votes, f"{status}: the sums, and every drive that saw it in >= "
-                       f"{cfg.vote_min_views} views ({len(voting)}) calls it a change")
+    voting = [d for d, s in votes if s]
+    against = [d for d, s in votes if s == "UNCHANGED"]
     n = max(1, total.expected)
     sat = min(1.0, n / max(1, cfg.full_confidence_views))
-    why = ", ".join(f"drive {d} {s}" for d, s in against)
+    if not against:
+        return Verdict(status, conf, total, votes, f"{status}: the sums, and no drive that saw it in >= "
+                       f"{cfg.vote_min_views} views ({len(voting)}) saw it unchanged")
+    counts = dict(per_drive)
+    why = ", ".join(f"drive {d} saw it unchanged in {counts[d].same} of {counts[d].expected} views" for d in against)
     return Verdict("UNCHANGED", round(total.same / n * sat, 4), total, votes,
-                   f"UNCHANGED: the sums say {status}, but {why} (a drive that saw it in >= {cfg.vote_min_views} views)")
+                   f"UNCHANGED: the sums say {status}, but {why}")

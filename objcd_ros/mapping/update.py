@@ -375,18 +375,27 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
     return [lm for lm in out if lm.id] + born
 
 
+def split_radius(a: Landmark, b: Landmark, cfg: MapConfig) -> float:
+    """How far apart two new objects of one drive (never in the same frame) may be and still be one object
+    seen in turns: twice the larger explain radius, plus twice their combined 1-sigma position uncertainty
+    (a track of a few views far from the camera triangulates a metre or more off: a bollard's second track
+    3.4 m from its first, sigma 1.2 m, was a second APPEARED on one object)."""
+    sig = math.hypot(a.sigma_m, b.sigma_m)
+    return 2 * max(explain_radius(a.size_m, cfg), explain_radius(b.size_m, cfg)) + (2 * sig if math.isfinite(sig)
+                                                                                    else 0.0)
+
+
 def merge_split(new: List[Landmark], cfg: MapConfig) -> Tuple[List[Landmark], int]:
     """New objects of one drive that are one object seen in turns: the same category, never in the same
-    frame, and within twice the explain radius of each other (a big object whose visible part, and so
-    its box centre, shifts as the camera passes splits into tracks that triangulate metres apart).
+    frame, and within ``split_radius`` of each other (a big object whose visible part, and so its box
+    centre, shifts as the camera passes splits into tracks that triangulate metres apart).
     Returns the merged list (the one with more views keeps its position) and how many were merged."""
     out: List[Landmark] = []
     merged = 0
     for lm in sorted(new, key=lambda x: -len(x.observations)):
         stamps = {o.stamp_ns for o in lm.observations}
         for big in out:
-            rad = 2 * max(explain_radius(big.size_m, cfg), explain_radius(lm.size_m, cfg))
-            if (big.category == lm.category and float(np.linalg.norm(big.X - lm.X)) <= rad
+            if (big.category == lm.category and float(np.linalg.norm(big.X - lm.X)) <= split_radius(big, lm, cfg)
                     and not stamps & {o.stamp_ns for o in big.observations}):
                 big.observations += lm.observations
                 big.counts = big.counts.add(lm.counts)
