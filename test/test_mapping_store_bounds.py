@@ -138,19 +138,27 @@ def test_tentative_landmarks_read_near_the_path_give_the_evidence_of_reading_all
         assert len(L.load_tentative(st, 10_000, views, reach, far.far_m)[0]) == len(tentative)
 
 
+#: what schema 4 added (``to_version`` drops it for an older store)
+UNDO_4 = ("ALTER TABLE landmarks DROP COLUMN decision", "ALTER TABLE events DROP COLUMN reason")
+
+
+def to_version(st, version, *statements):
+    """The store as an older schema ``version`` wrote it: ``statements`` undo the later migrations, then
+    the version is set (``meta`` on PostgreSQL, ``PRAGMA user_version`` on SQLite)."""
+    with st.transaction() as con:
+        for q in statements:
+            con.execute(q)
+        if st.path.startswith("postgresql"):
+            con.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+    if not st.path.startswith("postgresql"):
+        st.con.execute(f"PRAGMA user_version = {int(version)}")
+
+
 def _downgrade(st):
     """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index, no
     decision / reason columns (schema 4)."""
-    with st.transaction() as con:
-        con.execute("ALTER TABLE landmarks DROP COLUMN decision")
-        con.execute("ALTER TABLE events DROP COLUMN reason")
-        con.execute("DROP TABLE tentative_rtree")
-        con.execute("DROP INDEX observations_landmark_source")
-        con.execute("DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
-        if st.path.startswith("postgresql"):
-            con.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
-    if not st.path.startswith("postgresql"):
-        st.con.execute("PRAGMA user_version = 2")
+    to_version(st, 2, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
+               "DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
 
 
 def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  # noqa: F811

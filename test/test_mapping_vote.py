@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
 import pytest
 
 from objcd_ros.mapping import update as U
@@ -18,8 +19,7 @@ from objcd_ros.mapping.store import open_store
 
 from pg_server import pg_server  # noqa: F401  (the session's PostgreSQL server)
 from test_mapping_backends import _survey, spec  # noqa: F401
-
-import numpy as np
+from test_mapping_store_bounds import UNDO_4, to_version
 
 CFG = MapConfig()
 
@@ -106,23 +106,12 @@ def test_drives_written_by_update_vote_and_history_says_why(spec, capsys):  # no
     assert "too few views to vote" in out and "-> CHANGED" in out and "no drive that saw it" in out
 
 
-def _to_version_3(st):
-    """The store as schema version 3 wrote it: no decision / reason columns."""
-    with st.transaction() as con:
-        con.execute("ALTER TABLE landmarks DROP COLUMN decision")
-        con.execute("ALTER TABLE events DROP COLUMN reason")
-        if st.path.startswith("postgresql"):
-            con.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
-    if not st.path.startswith("postgresql"):
-        st.con.execute("PRAGMA user_version = 3")
-
-
 def test_a_version_3_store_migrates_and_then_votes(spec, capsys):  # noqa: F811
     _survey(spec)
     with open_store(spec) as st:
         a = next(lm.id for lm in st.landmarks() if lm.X is not None)
         _drive(st, "drive-1", {a: Counts(same=3, changed=1)})
-        _to_version_3(st)
+        to_version(st, 3, *UNDO_4)  # the store as schema 3 wrote it: no decision / reason columns
     with open_store(spec) as st:  # opening migrates; the old rows stay, undecided by a vote
         if spec.startswith("postgresql"):
             assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"

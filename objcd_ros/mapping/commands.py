@@ -230,8 +230,8 @@ def _history(args: argparse.Namespace) -> int:
                          " e.last_stamp_ns FROM evidence e JOIN drives d ON d.id = e.drive_id WHERE landmark_id = ?"
                          " ORDER BY e.drive_id", (lid,)).fetchall()
         events = con.execute("SELECT e.drive_id, d.kind, e.old_status, e.new_status, e.confidence, e.first_stamp_ns,"
-                             " e.last_stamp_ns, e.created_utc, e.reason FROM events e JOIN drives d ON d.id = e.drive_id"
-                             " WHERE landmark_id = ? ORDER BY e.id", (lid,)).fetchall()
+                             " e.last_stamp_ns, e.created_utc, e.reason FROM events e JOIN drives d ON"
+                             " d.id = e.drive_id WHERE landmark_id = ? ORDER BY e.id", (lid,)).fetchall()
         decision = st.decision(lid)
         nobs = con.execute("SELECT source, COUNT(*) FROM observations WHERE landmark_id = ? GROUP BY source",
                            (lid,)).fetchall()
