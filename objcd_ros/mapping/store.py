@@ -448,11 +448,6 @@ class MapStore:
             self.warn(f"{self.path}: {len(capped)} landmarks have more than {MAX_SURVEY_OBS} survey observations "
                       f"(landmark {capped[0]} first): the first {MAX_SURVEY_OBS} of each are read")
 
-    def evidence_totals(self, con: sqlite3.Connection, landmark_id: int) -> Counts:
-        r = con.execute("SELECT COALESCE(SUM(same), 0), COALESCE(SUM(changed), 0), COALESCE(SUM(missed), 0),"
-                        " COALESCE(SUM(appeared), 0) FROM evidence WHERE landmark_id = ?", (landmark_id,)).fetchone()
-        return Counts(*(int(v) for v in r))
-
     def counts(self) -> Dict[str, int]:
         """Rows per table (for summaries and tests)."""
         return {t: int(self.con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]) for t in TABLES}
