@@ -26,7 +26,7 @@ import numpy as np
 from . import seams
 from .config import MapConfig
 from .encodings import from_store
-from .evidence import Counts, Landmark, Observation, decide
+from .evidence import Counts, Landmark, Observation, vote
 from .observe import LiveFrame, Observer
 from .schema import MAX_SURVEY_OBS
 from .store import MapStore, open_store
@@ -375,18 +375,27 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
     return [lm for lm in out if lm.id] + born
 
 
+def split_radius(a: Landmark, b: Landmark, cfg: MapConfig) -> float:
+    """How far apart two new objects of one drive (never in the same frame) may be and still be one object
+    seen in turns: twice the larger explain radius, plus twice their combined 1-sigma position uncertainty
+    (a track of a few views far from the camera triangulates a metre or more off: a bollard's second track
+    3.4 m from its first, sigma 1.2 m, was a second APPEARED on one object)."""
+    sig = math.hypot(a.sigma_m, b.sigma_m)
+    return 2 * max(explain_radius(a.size_m, cfg), explain_radius(b.size_m, cfg)) + (2 * sig if math.isfinite(sig)
+                                                                                    else 0.0)
+
+
 def merge_split(new: List[Landmark], cfg: MapConfig) -> Tuple[List[Landmark], int]:
     """New objects of one drive that are one object seen in turns: the same category, never in the same
-    frame, and within twice the explain radius of each other (a big object whose visible part, and so
-    its box centre, shifts as the camera passes splits into tracks that triangulate metres apart).
+    frame, and within ``split_radius`` of each other (a big object whose visible part, and so its box
+    centre, shifts as the camera passes splits into tracks that triangulate metres apart).
     Returns the merged list (the one with more views keeps its position) and how many were merged."""
     out: List[Landmark] = []
     merged = 0
     for lm in sorted(new, key=lambda x: -len(x.observations)):
         stamps = {o.stamp_ns for o in lm.observations}
         for big in out:
-            rad = 2 * max(explain_radius(big.size_m, cfg), explain_radius(lm.size_m, cfg))
-            if (big.category == lm.category and float(np.linalg.norm(big.X - lm.X)) <= rad
+            if (big.category == lm.category and float(np.linalg.norm(big.X - lm.X)) <= split_radius(big, lm, cfg)
                     and not stamps & {o.stamp_ns for o in big.observations}):
                 big.observations += lm.observations
                 big.counts = big.counts.add(lm.counts)
@@ -444,7 +453,7 @@ def fold_new_landmarks(store: MapStore, con: Any, did: int, obs: Any, new: List[
 def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig, summ: DriveSummary) -> None:
     """Inside drive ``did``'s transaction: ``obs``' evidence and observations per landmark added to the
     drive's evidence rows (a row the drive already has, e.g. an earlier batch of a live drive, is summed
-    with), each touched landmark re-decided from its evidence summed over all drives, an event per
+    with), each touched landmark re-decided from its evidence per drive (``evidence.vote``), an event per
     status change. ``obs.withdrawn`` (a live drive): observations an earlier batch wrote that are no longer
     the landmark's (``Observer._check_place``) are deleted."""
     for lid, o in getattr(obs, "withdrawn", []):
@@ -466,14 +475,12 @@ def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig
                         " last_stamp_ns = ? WHERE landmark_id = ? AND drive_id = ?",
                         (s.same, s.changed, s.missed, s.appeared, a, b, lid, did))
         store.add_observations(con, lid, did, obs.observations.get(lid, []))
-        lm = store.landmarks([lid])[0]
-        total = store.evidence_totals(con, lid)
-        status, conf = decide(lm, total, cfg)
-        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
-                    " confidence = ?, updated_drive_id = ? WHERE id = ?",
-                    (total.same, total.changed, total.missed, total.appeared, status, conf, did, lid))
+        lm = store.landmarks([lid])[0]  # with its evidence rows per drive, this drive's included
+        v = vote(lm, lm.drive_counts, cfg)
+        status, conf = v.status, v.confidence
+        store.set_decision(con, lid, did, v)
         if status != lm.status:
-            store.add_event(con, lid, did, lm.status, status, conf, (a, b))
+            store.add_event(con, lid, did, lm.status, status, conf, (a, b), v.reason)
             summ.events[f"{lm.status} -> {status}"] += 1
         summ.evidence = summ.evidence.add(c)
     summ.landmarks_touched = len(obs.evidence)
