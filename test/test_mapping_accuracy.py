@@ -366,3 +366,62 @@ def test_an_earlier_drives_new_object_found_again_off_its_place_is_seen(tmp_path
     obs, status, born = _run(db, _drive({**BINS, "new": (X, wh, "trash_bin")}))
     assert [b.id for b in born] == [lid] and obs.evidence[lid].same >= 5
     assert status[lid] == "APPEARED"
+
+
+def _row(ax, bx, y=-4.0):
+    return ((ax, y, 0.5), (0.8, 1.0), "trash_bin"), ((bx, y, 0.5), (0.8, 1.0), "trash_bin")
+
+
+def test_a_removed_bin_does_not_keep_the_next_in_the_row_as_its_own(tmp_path):
+    """Two bins 1.2 m apart in a row along the street; the nearer one was removed. Seen along the street the
+    nearer landmark "occludes" the farther one (visibility's z-ordering), so the farther bin's detections were
+    all the removed one's "same" views (UNCHANGED). Now the farther bin's own landmark takes them."""
+    a, b = _row(30.0, 31.2)
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {"bin_b": BINS["bin_b"], "a": a, "b": b})
+    obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "b": b}, frames=12))
+    assert obs.evidence[ids["a"]].same == 0 and obs.evidence[ids["a"]].missed >= 10
+    assert status[ids["a"]] == "DISAPPEARED" and status[ids["b"]] == "UNCHANGED" and not born
+    db = str(tmp_path / "m2.db")
+    ids = _survey(db, {"bin_b": BINS["bin_b"], "a": a, "b": b})
+    obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "a": a, "b": b}, frames=12))
+    assert status[ids["a"]] == "UNCHANGED" and obs.evidence[ids["a"]].missed == 0  # both there: both seen
+
+
+def test_a_fragment_of_one_objects_survey_track_keeps_its_views(tmp_path):
+    """One bin, two survey landmarks that never shared a keyframe (the survey's track of it broke in two, one
+    placed 1.2 m nearer): its detections are nearer the farther one's projection, but the nearer one is no
+    second object: it keeps them too, and is not decided DISAPPEARED."""
+    a, b = _row(30.0, 31.2)
+    db = str(tmp_path / "m.db")
+    lms = []
+    for (X, wh, cat), keys in ((a, KEYS[:3]), (b, KEYS[3:6])):
+        lm = Landmark(cat, np.asarray(X, float), np.array(wh), 0.05, None, views=3)
+        lm.observations = [Observation("map", v.stamp_ns, tuple(_box(b[0], wh, v.T)), cat) for v in keys]
+        lms.append(lm)
+    write_survey(db, "/survey", "fp", [(v, "cam") for v in KEYS], lms, {})
+    with MapStore(db) as st:
+        ia, ib = (lm.id for lm in st.landmarks())
+    obs, status, born = _run(db, _drive({"b": b}, frames=12))
+    assert obs.evidence[ib].same >= 10 and obs.evidence[ia].same >= 10
+    assert status[ia] == "UNCHANGED" and status[ib] == "UNCHANGED"
+
+
+def test_a_new_bin_on_a_removed_bins_ray_is_no_sight_of_it(tmp_path):
+    """A tentative bin (two survey views, no position) was removed; a new bin 8 m farther and 1.5 m nearer the
+    path lies on its ray's image in 10 frames, so the ray took it as "same". The new bin's track (its live
+    views alone) triangulates where it does not explain the survey boxes: those views leave the tentative
+    landmark (missed: DISAPPEARED) and the new bin is APPEARED. A bin that lies on the ray itself stays the
+    tentative one's (one survey baseline cannot tell)."""
+    new = ((30.0, -3.0, 1.0), (0.8, 1.0), "trash_bin")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {**BINS, "lone": LONE}, tentative=("lone",))
+    obs, status, born = _run(db, _drive({**BINS, "new": new}))
+    assert obs.evidence[ids["lone"]].same == 0 and obs.ray_withdrawn >= 5
+    assert status[ids["lone"]] == "DISAPPEARED"
+    assert [b.status for b in born] == ["APPEARED"] and np.linalg.norm(born[0].X - new[0]) < 0.5
+    on_ray = ((29.6, -4.5, 1.0), (0.8, 1.0), "trash_bin")  # on the ray from keyframe 1 at 1.4 times the depth
+    db = str(tmp_path / "m2.db")
+    ids = _survey(db, {**BINS, "lone": LONE}, tentative=("lone",))
+    obs, status, born = _run(db, _drive({**BINS, "new": on_ray}))
+    assert status[ids["lone"]] == "UNCHANGED" and not born and obs.ray_withdrawn == 0

@@ -29,7 +29,7 @@ from .evidence import Counts, Landmark, Observation
 from .geometry import box_size, centre, iou, parallax_deg, project, projection_matrix, triangulate
 from .rays import RayLandmark, RaySet, ray_landmark, search_box
 from .tracks import Detection, Tracker, View
-from .visibility import Visibility, covered_by, frustum_aabb, visibility
+from .visibility import OCCLUDED, Visibility, covered_by, frustum_aabb, visibility
 
 _INF = 1e9
 _MAX_LOG_SIZE = math.log(3.0)
@@ -86,6 +86,58 @@ def visible_ids(store: Any, view: View, cfg: MapConfig) -> Tuple[np.ndarray, Opt
     return query(store, view, cfg)
 
 
+def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Landmark], vis: Visibility,
+               live: LiveFrame, cfg: MapConfig) -> Tuple[np.ndarray, np.ndarray, List[Tuple[int, int]]]:
+    """A detection assigned to a visible landmark that lies nearer the projection of a landmark of the same
+    category this one occludes (``visibility``'s z-ordering: a prediction, and the nearer object may be gone)
+    is that landmark's: in a row of bollards seen along the street a removed bollard "occludes" the next one,
+    whose detections were all the removed one's "same" views (it stayed UNCHANGED). Nearer: the reprojection
+    distance plus half the |log size ratio| (what tells two look-alikes apart; appearance and EGMNet do not),
+    within ``assoc_gate``. A visible landmark that never shared a survey keyframe with the occluded one may be a
+    fragment of its survey track (one object, two landmarks): it keeps the detection too. Returns the landmark
+    indices extended by the occluded ones, a flag per index (occluded: never *missed*), and the pairs (row into
+    the extended indices, detection)."""
+    occ = np.flatnonzero(vis.reason == OCCLUDED)
+    hid = np.concatenate([np.zeros(len(vis_idx), bool), np.ones(len(occ), bool)])
+    ext = np.concatenate([vis_idx, occ]).astype(int)
+    if not len(occ) or not pairs:
+        return ext, hid, pairs
+    dc, ds = centre(live.boxes), box_size(live.boxes)
+
+    def geo(i: int, j: int) -> float:
+        b = vis.boxes[i]
+        e = float(np.linalg.norm(centre(b[None])[0] - dc[j]) / ds[j])
+        return e + 0.5 * abs(math.log(ds[j] / max(float(box_size(b[None])[0]), 1e-6)))
+
+    taken: set = set()
+    out = []
+    for r, j in pairs:
+        i = int(vis_idx[r])
+        best, alt = geo(i, j), None
+        for k, o in enumerate(occ):
+            if k in taken or lms[o].category != lms[i].category or live.categories[j] != lms[o].category:
+                continue
+            if vis.depth[o] <= vis.depth[i] or iou(vis.boxes[i][None], vis.boxes[o][None])[0, 0] <= 0:
+                continue  # only one this landmark may hide (behind it, overlapping it)
+            g = geo(int(o), j)
+            if g < best and g <= cfg.assoc_gate:
+                best, alt = g, k
+        if alt is None:
+            out.append((r, j))
+        else:
+            taken.add(alt)
+            out.append((len(vis_idx) + alt, j))
+            if not _survey_co_seen(lms[i], lms[occ[alt]]):
+                out.append((r, j))  # not two objects in the survey (a fragment of the other's track): both
+    return ext, hid, out
+
+
+def _survey_co_seen(a: Landmark, b: Landmark) -> bool:
+    """Two landmarks with boxes in one survey keyframe: the survey saw two objects there."""
+    return bool({o.stamp_ns for o in a.observations if o.source == "map"}
+                & {o.stamp_ns for o in b.observations if o.source == "map"})
+
+
 def _aspect(boxes: np.ndarray) -> np.ndarray:
     """(N,) height / width of xyxy boxes."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
@@ -115,6 +167,11 @@ class Observer:
         # ``observations`` a live session's batches never reset it (update._candidates: seen beside)
         self.drive_stamps: Dict[int, set] = {}
         self.withdrawn: List[Tuple[int, Observation]] = []  # moved views a live session already handed on
+        # per live detection (stamp, index) a tentative landmark's ray took as "same": [landmark id, the
+        # observation, the ray would have been "missed" in that frame without it] (``settle_ray``)
+        self.ray_claims: Dict[Tuple[int, int], list] = {}
+        self.ray_tracker = Tracker(cfg, max_gap=live_max_gap)  # the claimed detections' tracks
+        self.ray_withdrawn = 0
 
     def _ray_set(self, view: View) -> RaySet:
         """The tentative survey landmarks as rays. ``query.tentative_near(lo, hi)`` gives those whose
@@ -171,7 +228,11 @@ class Observer:
 
                 rows, cols = linear_sum_assignment(C)
                 pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if C[r, c] < _INF]
+                n_vis = len(vis_idx)
+                vis_idx, hid, pairs = _to_hidden(vis_idx, pairs, lms, vis, live, cfg)
+                self._p = np.vstack([self._p, np.zeros((len(vis_idx) - n_vis, m))])  # no EGMNet term for those
         used = {c for _, c in pairs}
+        hid = np.arange(len(vis_idx)) >= st.visible  # occluded landmarks ``_to_hidden`` added: never missed
         self._certain = np.ones(len(vis_idx), bool)
         if len(vis_idx):  # a landmark placed less well than a box size here cannot be "missed"
             sig = np.array([lms[i].sigma_m for i in vis_idx]) * v.K[0, 0] / np.maximum(vis.depth[vis_idx], 1e-3)
@@ -179,11 +240,18 @@ class Observer:
             # hidden by a detected object in front (a landmark's box in ``visibility`` may be too small: a
             # car is a front-facing box there)
             self._certain &= ~covered_by(vis.boxes[vis_idx], live.boxes, cfg)
+            self._certain &= ~hid
         self._evidence([lms[i] for i in vis_idx], pairs, live, st)
         owners: List[Optional[np.ndarray]] = [None] * m
         for r, c in pairs:
             owners[c] = lms[vis_idx[r]].X
-        used |= self._ray_evidence(lms, live, owners)
+        explained = self._ray_evidence(lms, live, owners)
+        used |= explained
+        claimed = [j for j in sorted(explained) if (int(v.stamp_ns), j) in self.ray_claims]
+        if claimed:  # tracked on their own: at the end their track decides whether they were the ray's object
+            self.ray_tracker.add(View(v.stamp_ns, v.K, v.T, v.size, self.frames), [
+                Detection(live.boxes[j], live.categories[j], float(live.scores[j]),
+                          None if live.emb is None else live.emb[j], j) for j in claimed])
         left = [j for j in range(m) if j not in used]
         st.unassociated = len(left)
         if left:
@@ -242,16 +310,37 @@ class Observer:
         v, stamp = live.view, live.view.stamp_ns
         occ = (np.array([lm.X for lm in lms]).reshape(-1, 3), np.array([lm.size_m for lm in lms]).reshape(-1, 2))
         explained = set()
-        for k, kind, j in rays.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners):
+        ev = rays.evidence(live.boxes, live.categories, v.K, v.T, v.size, occ, self.cfg, owners)
+        same = np.array([k for k, kind, _ in ev if kind == "same" and rays.map_views[k] >= self.cfg.ray_min_views_missed],
+                        int)
+        would_miss = set(rays._missed(same, live.boxes, v.K, v.T, v.size, occ, self.cfg)) if len(same) else set()
+        for k, kind, j in ev:
             ray = rays.rays[k]
             if kind == "same":
                 explained.add(j)
-                self._count(ray.lm.id, "same", stamp, Observation(
-                    "drive", stamp, tuple(float(x) for x in live.boxes[j]), live.categories[j],
-                    float(live.scores[j]), "same"))
+                o = Observation("drive", stamp, tuple(float(x) for x in live.boxes[j]), live.categories[j],
+                                float(live.scores[j]), "same")
+                self._count(ray.lm.id, "same", stamp, o)
+                if owners[j] is None:  # a free detection: its candidate track decides (update.settle_rays)
+                    self.ray_claims.setdefault((int(stamp), int(j)), []).append([ray.lm, o, k in would_miss])
             elif kind == "missed":
                 self._count(ray.lm.id, "missed", stamp)
         return explained
+
+    def withdraw_ray_view(self, lid: int, o: Observation, missed: bool) -> None:
+        """A ray's "same" view that was another object (its candidate track is not the tentative landmark's
+        object: ``update.settle_rays``): it leaves the landmark's observations and counts, as *missed* when
+        the ray's missed test held in that frame without it. A live session's earlier batch may have written it
+        (``withdrawn``; the counts are deltas summed with the drive's row)."""
+        held = self.observations.get(lid, [])
+        if any(x is o for x in held):
+            self.observations[lid] = [x for x in held if x is not o]
+        else:
+            self.withdrawn.append((lid, o))
+        c = self.evidence.setdefault(lid, Counts())
+        c.same -= 1
+        c.missed += int(missed)
+        self.ray_withdrawn += 1
 
     def _kf_index(self, lms: List[Landmark], live: LiveFrame) -> np.ndarray:
         """Per landmark, the index of its own box among the nearest keyframe's detections (-1: none)."""

@@ -354,6 +354,67 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
     return lm
 
 
+def at_survey_boxes(t: Track, lm: Landmark, keyframes: Dict[int, tuple], cfg: MapConfig) -> bool:
+    """A triangulated candidate's own position (its live views alone) explains a tentative landmark's survey
+    boxes: projected into at least half of their keyframes within ``track_gate`` box sizes of the box, and the
+    box's metric size at that depth within ``size_ratio_gate`` of the candidate's. (``same_object`` fits the
+    survey boxes and the live views together: with a tentative landmark's short survey baseline along the
+    street that fit finds a far compromise point every view agrees with.)"""
+    rows = [(o, keyframes[o.stamp_ns]) for o in lm.observations if o.source == "map" and o.stamp_ns in keyframes]
+    if not rows or t.X is None:
+        return False
+    ok = 0
+    want = float(np.sqrt(np.prod(t.size_m))) if t.size_m is not None else 0.0
+    for o, (_size, K, T) in rows:
+        b = np.asarray(o.box, np.float64)
+        uv, z = project(np.asarray(t.X, np.float64)[None], K, T)
+        if z[0] <= cfg.near_m:
+            continue
+        e = float(np.linalg.norm(uv[0] - centre(b)) / box_size(b))
+        got = float(np.sqrt(np.prod(metric_size(b, z[0], K))))
+        ok += int(e <= cfg.track_gate and (want <= 0 or max(got, want) <= cfg.size_ratio_gate * max(min(got, want), 1e-9)))
+    return ok >= 0.5 * len(rows)
+
+
+def settle_rays(obs: Any, tracks: List[Track], keyframes: Dict[int, tuple], cfg: MapConfig,
+                summ: DriveSummary) -> List[Track]:
+    """The candidate tracks left once the tentative landmarks' rays are settled. A ray's "same" test takes
+    any detection of the category near the ray's image between a wide range of depths, so from the moving
+    camera a look-alike further along the street, or a new object, lies on it in some frames (a removed
+    street light "seen" on 36 views of a new one 30 m away: neither was found). The free detections a ray
+    took are tracked on their own (``Observer.ray_claims``, ``ray_tracker``; ``tracks`` are its tracks); a
+    track of at least ``appeared_min_views`` views that is not the landmark's object gives those views back
+    (triangulated: its position does not explain the survey boxes, ``at_survey_boxes``; not triangulated, too
+    little parallax: its views and the survey boxes do not even fit one point together, ``same_object``): they leave the landmark (*missed* where its
+    ray's missed test held without them, ``Observer.withdraw_ray_view``) and the track is a candidate. A track
+    that is the object, or cannot tell (too few views, not triangulated), keeps the ray's views and is no
+    candidate (a tentative landmark seen on its ray explains its detections). Returns the candidates."""
+    claims = getattr(obs, "ray_claims", None) or {}
+    out = []
+    for t in tracks:
+        mine: Dict[int, list] = {}
+        for v, d in zip(t.views, t.dets):
+            for row in claims.get((int(v.stamp_ns), int(d.det_index)), ()):
+                mine.setdefault(row[0].id, []).append(row)
+        if not mine:
+            out.append(t)
+            continue
+        judged = len(t.views) >= cfg.appeared_min_views
+        kept = False
+        for rows in mine.values():
+            if judged and not (at_survey_boxes(t, rows[0][0], keyframes, cfg) if t.ok
+                               else same_object(t, rows[0][0], keyframes, cfg)):
+                for lm, o, missed in rows:
+                    obs.withdraw_ray_view(lm.id, o, missed)
+            else:
+                kept = True
+        if kept:
+            summ.candidates["explained by a tentative landmark's ray"] += 1
+        else:
+            out.append(t)
+    return out
+
+
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
     boxes = survey_boxes(store)
@@ -363,7 +424,12 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
         for lid, stamps in getattr(obs, "moved_stamps", {}).items():  # still a detection beside a candidate
             seen[lid] = seen.get(lid, set()) | stamps
     out = []
-    for t in obs.tracker.finish():
+    tracks = obs.tracker.finish()
+    ray_tracker = getattr(obs, "ray_tracker", None)
+    if ray_tracker is not None:
+        tracks += settle_rays(obs, ray_tracker.finish(), {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes},
+                              cfg, summ)
+    for t in tracks:
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
             continue
