@@ -425,3 +425,21 @@ def test_a_new_bin_on_a_removed_bins_ray_is_no_sight_of_it(tmp_path):
     ids = _survey(db, {**BINS, "lone": LONE}, tentative=("lone",))
     obs, status, born = _run(db, _drive({**BINS, "new": on_ray}))
     assert status[ids["lone"]] == "UNCHANGED" and not born and obs.ray_withdrawn == 0
+
+
+def test_a_removed_bin_does_not_take_the_next_bins_detection_in_a_chain(tmp_path):
+    """Bins at 30 and 33 m in a row, the first removed, a new bin (not mapped) at 36 m. The Hungarian
+    matches as many pairs as it can: the removed bin took the 33 m bin's detection while the 33 m bin took
+    the new one's. The pair of a detection nearer another mapped bin that took a detection is dropped: the
+    removed bin is missed."""
+    a, b = _row(30.0, 33.0)
+    x = ((36.0, -4.0, 0.5), (0.8, 1.0), "trash_bin")
+    db = str(tmp_path / "m.db")
+    ids = _survey(db, {"bin_b": BINS["bin_b"], "a": a, "b": b})
+    obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "b": b, "x": x}, frames=12))
+    assert obs.evidence[ids["a"]].same == 0 and status[ids["a"]] == "DISAPPEARED"
+    assert status[ids["b"]] == "UNCHANGED"
+    db = str(tmp_path / "m2.db")
+    ids = _survey(db, {"bin_b": BINS["bin_b"], "a": a, "b": b})
+    obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "a": a, "b": b, "x": x}, frames=12))
+    assert status[ids["a"]] == "UNCHANGED" and status[ids["b"]] == "UNCHANGED"  # all there: none missed

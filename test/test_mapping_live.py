@@ -116,20 +116,26 @@ def test_session_evidence_and_statuses_are_the_updates(survey, live_frames):
     cand = json.loads(sqlite3.connect(updated).execute(
         "SELECT stats FROM drives WHERE kind = 'drive'").fetchone()[0])["candidates"]
     replaced = cand.get("another category at a survey landmark: changed evidence", 0)
+    # and less the ray views the end of the drive gave back (update.settle_rays: same -> missed or nothing)
+    given_back = cand.get("a ray's views of another object: given back", 0)
     session = {lid: (c.same, c.changed, c.missed, c.appeared) for lid, c in sess.session.items()}
+    back = 0
     for lid, (s, c, m, a) in rows.items():
         if lid not in sess.by_id:  # a drive-born landmark (candidates)
             continue
         got = session.get(lid, (0, 0, 0, 0))
-        assert (got[0], got[2]) == (s, m), lid
+        if (got[0], got[2]) != (s, m):
+            assert got[0] > s and 0 <= m - got[2] <= got[0] - s, lid
+            back += got[0] - s
         assert got[1] <= c
+    assert back <= given_back
     assert sum(1 for lid in rows if lid in sess.by_id) == len(session)
     # tentative survey landmarks get their ray evidence in the session as in the update
     assert {lm.id for lm in sess.held.tentative()[0]} & set(session)
     assert sum(rows[lid][1] != session[lid][1] for lid in session) <= replaced
     # statuses: the last state the session published per landmark is the update's decision
     st = _statuses(updated)
-    same = [lid for lid in seen if rows[lid][1] == session[lid][1]]
+    same = [lid for lid in seen if rows[lid][1] == session[lid][1] and rows[lid][0] == session[lid][0]]
     assert same
     for lid in same:
         assert (seen[lid].status, round(seen[lid].confidence, 4)) == st[lid][:2], lid

@@ -219,6 +219,22 @@ class LiveSession:
 
 
 # ------------------------------------------------------------------ the writer
+def late_withdrawals(batch: Batch) -> None:
+    """Into the final batch: what ``update._candidates`` changed in its observer's evidence after the batch was
+    taken (``update.settle_rays`` gives back a ray's "same" views: count deltas, and observations to drop, from
+    this batch when it holds them, else from the store)."""
+    obs = batch.observer
+    for lid, c in obs.evidence.items():
+        batch.evidence[lid] = batch.evidence.get(lid, Counts()).add(c)
+    for lid, o in obs.withdrawn:
+        held = batch.observations.get(lid, [])
+        if any(x is o for x in held):
+            batch.observations[lid] = [x for x in held if x is not o]
+        else:
+            batch.withdrawn.append((lid, o))
+    obs.evidence, obs.withdrawn = {}, []
+
+
 def write_batch(store: Any, drive_id: str, batch: Batch, cfg: MapConfig, stats: Dict[str, Any]) -> str:
     """One batch of a live drive in one transaction (the drive row made by the first); what happened.
     A batch whose number the drive row already holds is not applied again."""
@@ -226,6 +242,8 @@ def write_batch(store: Any, drive_id: str, batch: Batch, cfg: MapConfig, stats: 
 
     summ = DriveSummary(bag=drive_id)
     new = _candidates(batch.observer, store, cfg, summ) if batch.final and batch.observer is not None else []
+    if batch.final and batch.observer is not None:
+        late_withdrawals(batch)
     with store.transaction() as con:
         row = con.execute("SELECT id, stats, first_stamp_ns, last_stamp_ns, frames FROM drives"
                           " WHERE fingerprint = ?", (drive_id,)).fetchone()

@@ -88,8 +88,12 @@ def visible_ids(store: Any, view: View, cfg: MapConfig) -> Tuple[np.ndarray, Opt
 
 def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Landmark], vis: Visibility,
                live: LiveFrame, cfg: MapConfig) -> Tuple[np.ndarray, np.ndarray, List[Tuple[int, int]]]:
-    """A detection assigned to a visible landmark that lies nearer the projection of a landmark of the same
-    category this one occludes (``visibility``'s z-ordering: a prediction, and the nearer object may be gone)
+    """The assignment's pairs checked by geometry alone. A detection assigned to a visible landmark that lies
+    nearer the projection of another visible landmark of its category that took another detection is that
+    other object's: the pair is dropped (the Hungarian matches as many pairs as it can, so in a row of bins a
+    removed bin took the next bin's detection while the next took the one after it); kept when the two
+    landmarks never shared a survey keyframe (fragments of one object, below). A detection assigned to a
+    visible landmark that lies nearer the projection of a landmark of the same category this one occludes (``visibility``'s z-ordering: a prediction, and the nearer object may be gone)
     is that landmark's: in a row of bollards seen along the street a removed bollard "occludes" the next one,
     whose detections were all the removed one's "same" views (it stayed UNCHANGED). Nearer: the reprojection
     distance plus half the |log size ratio| (what tells two look-alikes apart; appearance and EGMNet do not),
@@ -100,7 +104,7 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
     occ = np.flatnonzero(vis.reason == OCCLUDED)
     hid = np.concatenate([np.zeros(len(vis_idx), bool), np.ones(len(occ), bool)])
     ext = np.concatenate([vis_idx, occ]).astype(int)
-    if not len(occ) or not pairs:
+    if not pairs:
         return ext, hid, pairs
     dc, ds = centre(live.boxes), box_size(live.boxes)
 
@@ -111,9 +115,19 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
 
     taken: set = set()
     out = []
+    assigned = {int(vis_idx[r]) for r, _ in pairs}
     for r, j in pairs:
         i = int(vis_idx[r])
         best, alt = geo(i, j), None
+        rival = None
+        for o in vis_idx:
+            if int(o) == i or int(o) not in assigned or lms[o].category != lms[i].category:
+                continue
+            g = geo(int(o), j)
+            if g < best and g <= cfg.assoc_gate:
+                rival = int(o)
+        if rival is not None and _survey_co_seen(lms[i], lms[rival]):
+            continue  # the detection is another mapped object's (which took another detection): none of i's
         for k, o in enumerate(occ):
             if k in taken or lms[o].category != lms[i].category or live.categories[j] != lms[o].category:
                 continue

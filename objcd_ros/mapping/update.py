@@ -406,6 +406,7 @@ def settle_rays(obs: Any, tracks: List[Track], keyframes: Dict[int, tuple], cfg:
                                else same_object(t, rows[0][0], keyframes, cfg)):
                 for lm, o, missed in rows:
                     obs.withdraw_ray_view(lm.id, o, missed)
+                summ.candidates["a ray's views of another object: given back"] += len(rows)
             else:
                 kept = True
         if kept:
