@@ -443,3 +443,21 @@ def test_a_removed_bin_does_not_take_the_next_bins_detection_in_a_chain(tmp_path
     ids = _survey(db, {"bin_b": BINS["bin_b"], "a": a, "b": b})
     obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "a": a, "b": b, "x": x}, frames=12))
     assert status[ids["a"]] == "UNCHANGED" and status[ids["b"]] == "UNCHANGED"  # all there: none missed
+
+
+def test_landmarks_placed_less_well_than_they_are_apart_keep_the_assignment(tmp_path):
+    """The same row of bins, but both landmarks placed with a 1-sigma of 1.5 m (a detector's survey landmark
+    from few views): their projections are nearer than their uncertainty, so which is nearer a detection
+    says nothing; the assignment stands (the removed bin is not decided from it)."""
+    a, b = _row(30.0, 31.2)
+    db = str(tmp_path / "m.db")
+    lms = []
+    for X, wh, cat in (BINS["bin_b"], a, b):
+        lm = Landmark(cat, np.asarray(X, float), np.array(wh), 1.5, None, views=3)
+        lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in KEYS[:3]]
+        lms.append(lm)
+    write_survey(db, "/survey", "fp", [(v, "cam") for v in KEYS], lms, {})
+    with MapStore(db) as st:
+        _ib, ia, _i = (lm.id for lm in st.landmarks())
+    obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "b": b}, frames=12))
+    assert obs.evidence[ia].same >= 10 and status[ia] != "DISAPPEARED"

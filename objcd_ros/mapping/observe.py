@@ -97,7 +97,8 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
     is that landmark's: in a row of bollards seen along the street a removed bollard "occludes" the next one,
     whose detections were all the removed one's "same" views (it stayed UNCHANGED). Nearer: the reprojection
     distance plus half the |log size ratio| (what tells two look-alikes apart; appearance and EGMNet do not),
-    within ``assoc_gate``. A visible landmark that never shared a survey keyframe with the occluded one may be a
+    within ``assoc_gate``, and only between landmarks the detection can tell apart (``apart``). A visible
+    landmark that never shared a survey keyframe with the occluded one may be a
     fragment of its survey track (one object, two landmarks): it keeps the detection too. Returns the landmark
     indices extended by the occluded ones, a flag per index (occluded: never *missed*), and the pairs (row into
     the extended indices, detection)."""
@@ -113,6 +114,15 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
         e = float(np.linalg.norm(centre(b[None])[0] - dc[j]) / ds[j])
         return e + 0.5 * abs(math.log(ds[j] / max(float(box_size(b[None])[0]), 1e-6)))
 
+    f = float(live.view.K[0, 0])
+
+    def apart(i: int, o: int) -> bool:
+        """Two landmarks a detection can tell apart: their projections farther apart than the sum of their
+        projected 1-sigma position uncertainties (a detector's survey landmark from two views is often placed a
+        metre off: then the nearer projection says nothing)."""
+        d = float(np.linalg.norm(centre(vis.boxes[i][None])[0] - centre(vis.boxes[o][None])[0]))
+        return d > sum(lms[k].sigma_m * f / max(float(vis.depth[k]), 1e-3) for k in (i, o))
+
     taken: set = set()
     out = []
     assigned = {int(vis_idx[r]) for r, _ in pairs}
@@ -124,7 +134,7 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
             if int(o) == i or int(o) not in assigned or lms[o].category != lms[i].category:
                 continue
             g = geo(int(o), j)
-            if g < best and g <= cfg.assoc_gate:
+            if g < best and g <= cfg.assoc_gate and apart(i, int(o)):
                 rival = int(o)
         if rival is not None and _survey_co_seen(lms[i], lms[rival]):
             continue  # the detection is another mapped object's (which took another detection): none of i's
@@ -134,7 +144,7 @@ def _to_hidden(vis_idx: np.ndarray, pairs: List[Tuple[int, int]], lms: List[Land
             if vis.depth[o] <= vis.depth[i] or iou(vis.boxes[i][None], vis.boxes[o][None])[0, 0] <= 0:
                 continue  # only one this landmark may hide (behind it, overlapping it)
             g = geo(int(o), j)
-            if g < best and g <= cfg.assoc_gate:
+            if g < best and g <= cfg.assoc_gate and apart(i, int(o)):
                 best, alt = g, k
         if alt is None:
             out.append((r, j))
