@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Union
@@ -55,6 +56,15 @@ class ModelConfig:
     # epipolar weight spread: mu_D = 2 (sec. 5.1) or "std" of D (sec. 3.4). Default 2: it is the
     # value the experiments state, and "std" lets one far-off detection loosen the constraint for all.
     mu: Union[float, str] = 2.0
+    # spread of the epipolar weight in the node affinity Mp only (0 = mu); the gate and the position
+    # prior keep mu. Issue 16: D of true pairs has median 0.02 box sizes, of wrong candidates 0.37, so at
+    # mu 2 (W >= 0.98 up to D = 0.4) the epipolar term hardly damped anything in Mp
+    affinity_mu: float = 0.0
+    # the pairs of the graph-matching methods (gmn, egmnet_*) are the mutual argmax of
+    # log S + assignment_node_weight * log(Mp / max Mp) + assignment_gate_weight * gate logit
+    # (0, 0 = the paper: of S); nn / enn are the mutual argmax of Mp either way
+    assignment_node_weight: float = 0.0
+    assignment_gate_weight: float = 0.0
     feature_norm: str = "l2"  # node / edge features before the affinities: "l2" | "none" (literal)
     edge_balance: bool = True  # scale Me by n m / (p q) so node and edge terms weigh alike
     power_iterations: int = 50
@@ -117,6 +127,10 @@ class ModelConfig:
                 raise ValueError(f"mu must be a positive number or 'std', got {self.mu!r}")
         elif not float(self.mu) > 0:
             raise ValueError(f"mu must be positive, got {self.mu}")
+        for name in ("affinity_mu", "assignment_node_weight", "assignment_gate_weight"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+                raise ValueError(f"{name} must be in [0, 100] (0 = off / mu), got {getattr(self, name)}")
         for name in ("score_threshold", "gamma", "sinkhorn_threshold", "mask_threshold"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")

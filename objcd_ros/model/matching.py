@@ -61,6 +61,7 @@ class MatchOutput:
     W: Optional[Tensor] = None
     gate_logits: Optional[Tensor] = None
     P: Optional[Tensor] = None
+    A: Optional[Tensor] = None  # assignment scores whose mutual argmax gives the pairs (None: S)
 
 
 def _max_normalize(v: Tensor) -> Tensor:
@@ -199,14 +200,34 @@ class GraphMatcher(nn.Module):
         cos = nn.functional.normalize(a1, dim=1) @ nn.functional.normalize(a2, dim=1).t()
         return self.gate.logits(cos, self.log_weight(D, W, mu), log_wh)
 
+    def assignment_scores(self, S: Tensor, Mp: Tensor, z: Tensor) -> Optional[Tensor]:
+        """``log S + b_n log(Mp / max Mp) + b_g z`` (config ``assignment_node_weight`` b_n,
+        ``assignment_gate_weight`` b_g), or None when both are 0 (the pairs come from S).
+
+        The spectral vector spreads each node pair's score over its graph neighbours; on our
+        benchmark that blurred the node affinity's own ranking (EGMNet-DT below ENN). The node
+        term and the gate's logit (appearance cosine, epipolar and position terms) put it back."""
+        bn, bg = float(self.cfg.assignment_node_weight), float(self.cfg.assignment_gate_weight)
+        if (bn == 0.0 and bg == 0.0) or S.numel() == 0:
+            return None
+        A = torch.log(S.detach().clamp_min(1e-12))
+        if bn:
+            A = A + bn * torch.log(_max_normalize(Mp.detach()).clamp_min(1e-12))
+        if bg:
+            A = A + bg * z.detach()
+        return A
+
     def forward(self, g1: ObjectGraph, g2: ObjectGraph, F: Optional[Tensor] = None,
                 H: Optional[Tensor] = None, method: Optional[str] = None,
                 mu: Optional[Union[float, str]] = None) -> MatchOutput:
         """``H``: rotation homography keyframe -> live (small baselines, ``position_prior``);
         ``method`` / ``mu``: this call's (None: the matcher's own, from its config)."""
         method = method or self.method
-        D, W = self.epipolar(g1, g2, F, method, mu)
-        log_wh = self.position_log_weight(g1, g2, H, mu)
+        mu_g = self.mu if mu is None else mu  # the gate's and the position prior's
+        mu_a = float(self.cfg.affinity_mu) if float(self.cfg.affinity_mu) > 0 else mu_g  # Mp's epipolar weight
+        D, W = self.epipolar(g1, g2, F, method, mu_a)
+        Wg = W if (W is None or mu_a == mu_g) else epipolar_weight(D.double(), mu_g).to(W.dtype)
+        log_wh = self.position_log_weight(g1, g2, H, mu_g)
         Wn = W
         if log_wh is not None:  # position prior: (W^H) ** w_p with a learned weight w_p
             wh = torch.exp(self.position_weight.clamp_min(0.0) * log_wh)
@@ -222,8 +243,10 @@ class GraphMatcher(nn.Module):
         else:
             v = Mp
         S = _max_normalize(v)
-        z = self.gate_logits(g1, g2, D, W, log_wh, mu)
+        z = self.gate_logits(g1, g2, D, Wg, log_wh, mu_g)
         out = MatchOutput(S=S, D=D, W=W, gate_logits=z, P=torch.sigmoid(z))
+        if METHODS[method][1]:
+            out.A = self.assignment_scores(S, Mp, z)
         if self.normalization == "sinkhorn_dustbin":
             out.log_assignment = log_sinkhorn_dustbin(z + self.dustbin_s_weight * S, self.bin_score,
                                                       self.cfg.sinkhorn_iterations)

@@ -320,7 +320,8 @@ class OBJCDNet(nn.Module):
         cfg = self.cfg
         if cfg.normalization == "sinkhorn_dustbin":  # S is already an assignment probability
             return mutual_matches(out.S, s.sinkhorn_threshold)
-        return mutual_matches(out.S, s.gamma, match_confidence(out.S, cfg.confidence, cfg.tau, out.P))
+        scores = out.S if out.A is None else out.A
+        return mutual_matches(scores, s.gamma, match_confidence(out.S, cfg.confidence, cfg.tau, out.P))
 
     @staticmethod
     def _changes(kd: Detections, ld: Detections, pairs: Tensor, conf: Tensor, dist: Tensor,

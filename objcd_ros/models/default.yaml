@@ -29,6 +29,9 @@ tiny_channels:
 tiny_fpn_channels: 64
 method: egmnet_dt
 mu: 2.0
+affinity_mu: 0.3
+assignment_node_weight: 2.0
+assignment_gate_weight: 0.3
 feature_norm: l2
 edge_balance: true
 power_iterations: 50
