@@ -58,7 +58,8 @@ PARAMS: Dict[str, Param] = {
     "change_threshold": _p(float, MODEL_OWN, "change score above which a matched pair is CHANGED (the "
                                              "model's change_score: the shipped model's is a probability); "
                                              "-1 = the model's own", (0.0, 100.0), runtime=True, model_own=True),
-    "epipolar_mu": _p(float, 2.0, "epipolar weight spread mu_D in box sizes; 0 = the std of D", (0.0, 1000.0),
+    "epipolar_mu": _p(float, 2.0, "epipolar weight spread mu_D in box sizes of the match gate and position prior "
+                      "(and of the node affinity unless the model sets affinity_mu); 0 = the std of D", (0.0, 1000.0),
                       runtime=True),
     "score_threshold": _p(float, MODEL_OWN, "detector score threshold (model detections); -1 = the model's own",
                           (0.0, 1.0), runtime=True, model_own=True),
