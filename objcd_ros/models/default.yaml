@@ -14,7 +14,7 @@ backbone: mobilenet_v2_imagenet
 segnet: false
 min_size: 256
 max_size: 512
-score_threshold: 0.6
+score_threshold: 0.65
 detections_per_image: 50
 class_agnostic_nms: 0.5
 proposals: 300
