@@ -77,4 +77,7 @@ def test_shipped_files_small_safetensors_and_yaml(card):
 # train640, docs/results.md "second round"; the first issue-16 head: AUC 0.762, P 0.243 / R 0.375).
 # The issue-8 model on the same pairs: acc gt 0.650 (gamma 0.9), change-net AUC 0.613 and R 0.0 (it
 # never fired), change F1 0.254.
-FLOORS = {"ap50": 0.61, "acc_gt": 0.80, "cn_auc": 0.79, "cn_p": 0.20, "cn_r": 0.33, "change_f1": 0.22}
+# 2026-12-25 (affinity_mu 0.3, the assignment scores, score threshold 0.65; docs/results.md "Session of
+# 2026-12-25"): acc gt 0.876 (0.852 before), change-net AUC 0.820, CHANGED P 0.209 / R 0.375, change F1
+# 0.294, AP50 0.644.
+FLOORS = {"ap50": 0.61, "acc_gt": 0.86, "cn_auc": 0.79, "cn_p": 0.20, "cn_r": 0.33, "change_f1": 0.22}
