@@ -163,13 +163,15 @@ def test_report_written_and_voted(bags, run):
     from objcd_ros.report.changes import build_report, evaluate, frames_from_bag, read_report
 
     header, recs = read_report(summ.report)
-    # against the sidecar (enn + ground-truth boxes, 2-of-3 voting): measured precision 0.45, recall 0.83
+    # against the sidecar (enn + ground-truth boxes, 2-of-3 voting): measured precision 0.83, recall 0.80
+    # (0.45 / 0.83 before the shipped model's affinity_mu 0.3 of 2026-12-25)
     ev = evaluate(recs, gt)
-    assert ev["true_changes"] >= 3 and ev["recall"] >= 0.5 and ev["precision"] >= 0.3
+    assert ev["true_changes"] >= 3 and ev["recall"] >= 0.5 and ev["precision"] >= 0.6
     # voting removes one-frame alarms: fewer confirmed changes than frame-by-frame decisions
-    # (measured 29 one-frame vs 19 voted with the shipped model, 2x with the untrained stand-in)
+    # (measured 14 one-frame vs 12 voted with the shipped model; 29 vs 19 before affinity_mu, whose
+    # sharper epipolar term leaves fewer one-frame mismatches to remove; 2x with the untrained stand-in)
     frames, _ = frames_from_bag(out)
-    assert evaluate(build_report(frames, 1, 1), gt)["predicted_changes"] >= 1.3 * ev["predicted_changes"]
+    assert evaluate(build_report(frames, 1, 1), gt)["predicted_changes"] > ev["predicted_changes"]
     assert header["k"] == 2 and header["output_bag"] == str(out.resolve()) and Path(header["ground_truth"]).is_file()
     assert recs and all(r["observations"] >= r["agreements"] for r in recs)
     assert {r["record"] for r in recs} <= {"map_object", "new_object"}
