@@ -14,7 +14,7 @@ backbone: mobilenet_v2_imagenet
 segnet: false
 min_size: 256
 max_size: 512
-score_threshold: 0.6
+score_threshold: 0.65
 detections_per_image: 50
 class_agnostic_nms: 0.5
 proposals: 300
@@ -29,6 +29,9 @@ tiny_channels:
 tiny_fpn_channels: 64
 method: egmnet_dt
 mu: 2.0
+affinity_mu: 0.3
+assignment_node_weight: 2.0
+assignment_gate_weight: 0.3
 feature_norm: l2
 edge_balance: true
 power_iterations: 50
