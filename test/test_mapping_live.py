@@ -311,6 +311,12 @@ def test_landmarks_added_before_the_first_frame_give_the_same_session(survey, li
     assert {k: vars(c) for k, c in whole.session.items()} == {k: vars(c) for k, c in late.session.items()}
 
 
+def _shift(x_m: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x_m
+    return T
+
+
 def test_the_node_map_reads_the_landmarks_of_a_keyframe_that_comes_later(survey, live_frames, tmp_path):
     """change_node's NodeMap configured with no keyframe holds no landmark; the survey keyframes that
     come later (as on the keyframes topic) have their landmarks read at the next frame (counted in the
@@ -350,10 +356,26 @@ def test_the_node_map_reads_the_landmarks_of_a_keyframe_that_comes_later(survey,
         capped = NodeMap({**values, "map_max_landmarks": 1}, seams.open_pipeline(values, pipe.model, lambda s: None),
                          "/test/capped", lambda level, text: logs.append((level, text)))
         capped.start()
-        capped.pipeline.store.add(pipe.store.keyframes()[0])
+        kf = pipe.store.keyframes()[0]
+        capped.pipeline.store.add(kf)
         capped._load_new_keyframes(capped.session)
         assert capped.diagnostics()["map_keyframes_not_mapped"] == "1" and len(capped.session.held) == 0
         assert any(lv == "error" and "more than map_max_landmarks 1" in t for lv, t in logs)
+        capped._load_new_keyframes(capped.session)  # not read again at every frame
+        assert capped.diagnostics()["map_keyframes_not_mapped"] == "1"
         capped.stop()
+        capped.start()  # the next activation reads them again: over the cap, one error, the activation goes on
+        d = capped.diagnostics()
+        assert d["map_reloads_failed"] == "1" and capped.session is not None and len(capped.session.held) == 0
+        capped.stop()
+        # a keyframe sent again with a corrected pose is read again; one no longer held is forgotten
+        nm.start()
+        before = int(nm.diagnostics()["map_keyframes_mapped_later"])
+        moved = type(kf)(kf.keyframe_id, type(kf.frame)(**{**vars(kf.frame), "pose": kf.frame.pose @ _shift(30.0)}))
+        pipe.store.add(moved)
+        nm._load_new_keyframes(nm.session)
+        assert int(nm.diagnostics()["map_keyframes_mapped_later"]) == before + 1
+        assert len(nm.covered) == len(pipe.store.keyframes())
+        nm.stop()
     finally:
         pipe.close()

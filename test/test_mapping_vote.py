@@ -133,3 +133,33 @@ def test_an_unreadable_decision_is_said_not_raised(tmp_path, bad):
         st.con.execute("UPDATE landmarks SET decision = ? WHERE id = 1", (bad,))
         d = st.decision(1)
     assert d["votes"] == [] and (d["reason"] == "unreadable decision" or d["reason"] == "1")
+
+
+def test_the_votes_read_per_landmark_are_bounded_and_the_older_drives_summed(spec, monkeypatch):  # noqa: F811
+    """A landmark with more drives than MAX_DRIVE_VOTES: the latest ones are read one by one, the older
+    ones' rows summed into one (drive id OLDER_DRIVES); the totals stay those of every drive (both backends)."""
+    import objcd_ros.mapping.store as S
+    from objcd_ros.mapping.schema import OLDER_DRIVES
+
+    monkeypatch.setattr(S, "MAX_DRIVE_VOTES", 2)
+    _survey(spec)
+    with open_store(spec) as st:
+        a = next(lm.id for lm in st.landmarks() if lm.X is not None)
+        for k in range(5):
+            _drive(st, f"drive-{k}", {a: Counts(same=1 + k, missed=1)})
+        per = st.drive_evidence([a])[a]
+        lm = st.landmarks([a])[0]
+        dec = st.decision(a)
+    assert [d for d, _c in per][0] == OLDER_DRIVES and len(per) == 3
+    assert per[0][1] == Counts(same=1 + 2 + 3, missed=3)  # the three oldest drives, summed
+    assert [c for _d, c in per[1:]] == [Counts(same=4, missed=1), Counts(same=5, missed=1)]
+    assert lm.counts == Counts(same=15, missed=5) and len(dec["votes"]) == 3
+
+
+def test_a_decision_too_long_is_said_not_read_whole(tmp_path):
+    db = str(tmp_path / "MAP.db")
+    _survey(db)
+    with open_store(db) as st:
+        st.con.execute("UPDATE landmarks SET decision = ? WHERE id = 1", ('{"reason": "' + "x" * 1_000_001 + '"}',))
+        d = st.decision(1)
+    assert d["votes"] == [] and d["reason"] == "unreadable decision (1000015 characters)"

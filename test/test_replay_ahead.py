@@ -131,11 +131,40 @@ def test_frames_ahead_raises_the_readers_error_at_its_place_and_bounds_the_read_
     assert not [t for t in threading.enumerate() if t.name == "objcd-replay-ahead"]
 
 
+def test_encode_ahead_in_a_process_with_two_torch_threads_gives_the_serial_output(bags, model, tmp_path):
+    """The parent's torch on two threads: its OpenMP pool does not survive the fork, so the encoder process
+    runs on one thread (without that its first parallel op waited for ever). Its encodings are then those
+    of one thread, not the parent's two: the same frames, skips and counts, floats that may differ in the
+    last bits (byte for byte only with torch on one thread, as the tests above)."""
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        serial = _run(bags, model, tmp_path / "serial", {})
+        got = {}
+        t = threading.Thread(target=lambda: got.setdefault("r", _run(bags, model, tmp_path / "ahead", {},
+                                                                     encode_ahead=2, encode_worker="process")),
+                             daemon=True)
+        t.start()
+        t.join(300)
+        assert not t.is_alive(), "the replay with a forked encoder did not finish (torch threads 2)"
+    finally:
+        torch.set_num_threads(saved)
+    da, db = serial.as_dict(), got["r"].as_dict()
+    for k in ("frames_read", "processed", "skipped", "keyframes", "f_sources", "problems", "partial"):
+        assert da[k] == db[k], k
+    assert [t for t, _s, _r in _messages(tmp_path / "serial")] == [t for t, _s, _r in _messages(tmp_path / "ahead")]
+
+
 def test_encode_ahead_out_of_range_is_a_clear_error(bags, model, tmp_path):
     with pytest.raises(ValueError, match="encode_ahead must be 0..16"):
         _run(bags, model, tmp_path / "o", {}, encode_ahead=100)
     with pytest.raises(ValueError, match="encode_worker must be one of"):
         _run(bags, model, tmp_path / "o2", {}, encode_ahead=1, encode_worker="gpu")
+    with pytest.raises(ValueError, match="--encode-worker process needs device cpu"):
+        _run(bags, model, tmp_path / "o3", {"device": "cuda"}, encode_ahead=1, encode_worker="process")
+    assert not (tmp_path / "o3").exists()  # refused before anything is written
 
 
 def test_pipeline_counts_an_encoding_made_ahead_only_when_it_uses_it(model):
@@ -187,6 +216,29 @@ class _Unpicklable(ValueError):
     def __init__(self, text):
         super().__init__(text)
         self.hook = lambda: None  # a lambda does not pickle
+
+
+class _TwoArgs(RuntimeError):
+    def __init__(self, a, b):  # pickles, but does not unpickle (args is one tuple)
+        super().__init__(f"{a}: {b}")
+
+
+def test_an_encoder_error_that_pickles_but_does_not_unpickle_comes_back_as_its_kind():
+    import pickle
+
+    import objcd_ros.replay.ahead as ahead
+    from objcd_ros.pipeline.core import LiveEncoding
+
+    class FakePipe:
+        def encode_ahead(self, frame):
+            return LiveEncoding(frame, 0, None, error=_TwoArgs("model", "bad"))
+
+    saved, ahead._CHILD_PIPE = ahead._CHILD_PIPE, FakePipe()
+    try:
+        enc = pickle.loads(ahead._encode_in_child("frame"))
+    finally:
+        ahead._CHILD_PIPE = saved
+    assert type(enc.error) is RuntimeError and str(enc.error) == "_TwoArgs: model: bad"
 
 
 def test_an_encoder_error_that_does_not_pickle_keeps_its_kind_and_text():

@@ -19,6 +19,11 @@ SCHEMA_VERSION = 4
 TENTATIVE_RAY_DEPTH_M = 200.0
 #: survey observations read per landmark at most (``MapStore.landmarks``; the rest are counted, logged)
 MAX_SURVEY_OBS = 4096
+#: per landmark the evidence rows of its latest drives read one by one for the per-drive vote; the older
+#: drives' rows are summed (in SQL) into one row, drive id OLDER_DRIVES (a long-lived writing node makes a
+#: drive per activation: reads and the stored decision stay bounded)
+MAX_DRIVE_VOTES = 256
+OLDER_DRIVES = -1
 
 
 def index_tentative(con: Any) -> None:
@@ -128,6 +133,7 @@ def migrate(con: sqlite3.Connection, path: str) -> None:
         return
     con.execute("BEGIN IMMEDIATE")
     try:
+        version = con.execute("PRAGMA user_version").fetchone()[0]  # again: another process may have migrated it
         for v in range(version + 1, SCHEMA_VERSION + 1):
             for step in MIGRATIONS[v]:
                 step(con) if callable(step) else con.execute(step)

@@ -26,7 +26,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .evidence import Counts, Landmark, Observation
-from .schema import MAX_SURVEY_OBS, TABLES, TENTATIVE_RAY_DEPTH_M, migrate
+from .schema import MAX_DRIVE_VOTES, MAX_SURVEY_OBS, OLDER_DRIVES, TABLES, TENTATIVE_RAY_DEPTH_M, migrate
 
 BUSY_TIMEOUT_MS = 120_000
 
@@ -301,11 +301,14 @@ class MapStore:
     def decision(self, landmark_id: int) -> Optional[Dict[str, Any]]:
         """The stored per-drive vote of a landmark's status ({"reason", "votes"}), None before schema 4 or
         a drive; a row that is not that JSON reads as {"reason": "unreadable decision", "votes": []}."""
-        r = self.con.execute("SELECT decision FROM landmarks WHERE id = ?", (int(landmark_id),)).fetchone()
-        if r is None or r[0] is None:
+        r = self.con.execute("SELECT length(decision), substr(decision, 1, 1000000) FROM landmarks WHERE id = ?",
+                             (int(landmark_id),)).fetchone()  # a hostile row is not read whole
+        if r is None or r[1] is None:
             return None
+        if int(r[0]) > 1_000_000:
+            return {"reason": f"unreadable decision ({int(r[0])} characters)", "votes": []}
         try:
-            d = json.loads(str(r[0])[:1_000_000])
+            d = json.loads(str(r[1]))
             votes = [(int(v[0]), str(v[1])) for v in d["votes"]]
             return {"reason": str(d["reason"]), "votes": votes}
         except (ValueError, TypeError, KeyError, IndexError):
@@ -408,14 +411,19 @@ class MapStore:
         return out
 
     def drive_evidence(self, ids: Sequence[int]) -> Dict[int, List[Tuple[int, Counts]]]:
-        """Per landmark id its evidence rows, (drive id, counts) by drive id (what ``evidence.vote`` takes)."""
+        """Per landmark id its evidence rows, (drive id, counts) by drive id (what ``evidence.vote`` takes):
+        those of its latest ``MAX_DRIVE_VOTES`` drives, the older ones summed in SQL into one row of drive
+        id ``OLDER_DRIVES`` (at most MAX_DRIVE_VOTES + 1 rows per landmark are read)."""
         out: Dict[int, List[Tuple[int, Counts]]] = {}
         ids = [int(i) for i in ids]
         for k in range(0, len(ids), 500):
             part = ids[k:k + 500]
             for lid, did, s, c, m, a in self.con.execute(
-                    f"SELECT landmark_id, drive_id, same, changed, missed, appeared FROM evidence WHERE landmark_id IN"
-                    f" ({','.join('?' * len(part))}) ORDER BY landmark_id, drive_id", part):
+                    f"SELECT landmark_id, d, SUM(same), SUM(changed), SUM(missed), SUM(appeared) FROM"
+                    f" (SELECT landmark_id, CASE WHEN ROW_NUMBER() OVER (PARTITION BY landmark_id ORDER BY drive_id"
+                    f" DESC) <= {int(MAX_DRIVE_VOTES)} THEN drive_id ELSE {int(OLDER_DRIVES)} END AS d, same, changed,"
+                    f" missed, appeared FROM evidence WHERE landmark_id IN ({','.join('?' * len(part))})) AS per_drive"
+                    f" GROUP BY landmark_id, d ORDER BY landmark_id, d", part):
                 out.setdefault(int(lid), []).append((int(did), Counts(int(s), int(c), int(m), int(a))))
         return out
 

@@ -55,25 +55,37 @@ def _encode_in_child(frame: Any) -> Optional[bytes]:
     enc.frame = None
     if enc.error is not None:
         try:
-            pickle.dumps(enc.error)
-        except Exception:  # noqa: BLE001 - any unpicklable error: its text, in the kind process() tells apart
+            pickle.loads(pickle.dumps(enc.error))  # some errors pickle but do not unpickle (several init args)
+        except Exception:  # noqa: BLE001 - any such error: its text, in the kind process() tells apart
             kind = next((k for k in (LookupError, ValueError, RuntimeError) if isinstance(enc.error, k)), Exception)
             enc.error = kind(f"{type(enc.error).__name__}: {enc.error}")
     return pickle.dumps(enc, protocol=pickle.HIGHEST_PROTOCOL)
 
 
+def _child_init() -> None:
+    """The forked encoder's torch on one thread: the parent's OpenMP pool does not survive the fork (with
+    more than one thread the child's first parallel op waits for it for ever)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 class ProcessEncoder:
     """``pipe.encode_ahead`` in one forked process: the pipeline, its keyframes and model as they are when it
-    is made (copy on write); frames go there and encodings come back pickled (plain pickle: tensors as
-    bytes, the same values)."""
+    is made (copy on write), torch on one thread there; frames go there and encodings come back pickled
+    (our own child's data, plain pickle: tensors as bytes, the same values). CPU only: a CUDA context does
+    not survive a fork (``device`` other than cpu is a ValueError: use the thread encoder)."""
 
-    def __init__(self, pipe: Any) -> None:
+    def __init__(self, pipe: Any, device: str = "cpu") -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
+        if str(device).split(":")[0] != "cpu":
+            raise ValueError(f"--encode-worker process needs device cpu (a CUDA context does not survive the "
+                             f"fork), got {device!r}: use --encode-worker thread")
         global _CHILD_PIPE
         _CHILD_PIPE = pipe
-        self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
+        self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"), initializer=_child_init)
         self.pool.submit(int).result()  # fork now, from this thread, before the reader thread starts
 
     def submit(self, frame: Any) -> "_Pending":

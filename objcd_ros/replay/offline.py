@@ -256,6 +256,9 @@ def _resolve(opts: ReplayOptions) -> _Run:
         raise ValueError(f"encode_ahead must be 0..{MAX_ENCODE_AHEAD} frames, got {opts.encode_ahead}")
     if opts.encode_worker not in ENCODE_WORKERS:
         raise ValueError(f"encode_worker must be one of {ENCODE_WORKERS}, got {opts.encode_worker!r}")
+    if opts.encode_ahead and opts.encode_worker == "process" and str(values["device"]).split(":")[0] != "cpu":
+        raise ValueError(f"--encode-worker process needs device cpu (a CUDA context does not survive the fork), "
+                         f"got {values['device']!r}: use --encode-worker thread")
     for p in (opts.drive, opts.map):
         if p and not Path(p).exists():
             raise FileNotFoundError(f"{p}: no such bag")
@@ -343,7 +346,7 @@ def _replay_live(run: _Run, pipe: Any, out: _Out, summ: ReplaySummary, rb: Repor
     t_loop = time.perf_counter()
     encoder = None
     if o.encode_ahead > 0:
-        encoder = ProcessEncoder(pipe) if o.encode_worker == "process" else ThreadEncoder(pipe)
+        encoder = ProcessEncoder(pipe, v["device"]) if o.encode_worker == "process" else ThreadEncoder(pipe)
         frames = frames_ahead(src.frames(), encoder, o.encode_ahead)
     else:
         frames = ((ns, fr, img, None) for ns, fr, img in src.frames())

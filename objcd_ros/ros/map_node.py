@@ -6,7 +6,9 @@ the pipeline holds (``mapping.live.load_near``) and closes it again (a missing, 
 foreign store is a ValueError with one line: the configure fails). A posed keyframe that
 comes later (the ``keyframes`` topic) has the landmarks near it read at the next frame, on the
 worker thread (``_load_new_keyframes``: counted; a failed read or one over
-``map_max_landmarks`` is logged and that keyframe's landmarks are not held, the frame goes on). ``start()`` at activate
+``map_max_landmarks`` is logged and that keyframe's landmarks are not held, the frame goes on; the
+next activation reads them again). The read holds the frame (a PostgreSQL store that does not
+answer: up to its connect timeout, once per new keyframe). ``start()`` at activate
 begins a live drive (``mapping.live.LiveSession``; with ``map_db_write`` a ``MapWriter``
 thread with its own connection); ``frame_msgs`` runs one processed frame through the session
 on the node's worker thread and gives ``map_changes`` and ``map_markers``; every
@@ -20,6 +22,8 @@ from __future__ import annotations
 import threading
 from collections import Counter
 from typing import Any, Callable, Dict, List, Optional, Set, Tuple
+
+import numpy as np
 
 from ..mapping.config import MapConfig
 from ..mapping.live import LiveSession, MapWriter, Tentative, load_near, load_tentative, new_drive_id
@@ -52,8 +56,14 @@ class NodeMap:
         self.last: Tuple[int, int, int] = (0, 0, 0)  # held, visible, associated of the last frame
         self.wrote = False
         self.tentative: Tentative = ([], {}, {})  # set by _load
-        self.covered: Set[str] = set()  # keyframe ids whose landmarks were read (_load, _load_new_keyframes)
+        self.covered: Set[Tuple[str, bytes]] = set()  # (keyframe id, pose) of the held keyframes read (_key)
+        self.stale = False  # a later keyframe's read failed: the next activation reads them all again
         self.landmarks = self._load()
+
+    @staticmethod
+    def _key(kf: Any) -> Tuple[str, bytes]:
+        """A keyframe as read: its id and pose (a keyframe sent again with a corrected pose is read again)."""
+        return kf.keyframe_id, np.asarray(kf.frame.pose, np.float64).tobytes()
 
     def _posed(self) -> List[Any]:
         return [kf for kf in self.pipeline.store.keyframes() if kf.frame.K is not None and kf.frame.pose is not None]
@@ -92,7 +102,7 @@ class NodeMap:
             lms, self.tentative = self._read(store, views)
         finally:
             store.close()
-        self.covered = {kf.keyframe_id for kf in kfs}
+        self.covered = {self._key(kf) for kf in kfs}
         self.where = (f"map_db {display(self.spec)}: {len(lms)} landmarks near the {len(views)} held keyframes "
                       f"with a pose, {len(self.tentative[0])} tentative ones (decided along their keyframe rays)")
         if not views:
@@ -104,10 +114,18 @@ class NodeMap:
         return self.where + (", evidence written to the store" if self.values["map_db_write"] else "")
 
     def start(self) -> None:
-        """A new live drive (an activation): landmarks re-read when the last drive was written."""
+        """A new live drive (an activation): landmarks re-read when the last drive was written or a later
+        keyframe's read failed; a re-read that fails (the store gone, more than map_max_landmarks) is
+        logged and counted, and the activation holds the landmarks it held (their totals as read then)."""
         with self.lock:
-            if self.wrote:
-                self.landmarks, self.wrote = self._load(), False
+            if self.wrote or self.stale:
+                try:
+                    self.landmarks = self._load()
+                except ValueError as exc:
+                    self.counts["reloads_failed"] += 1
+                    self.log("error", f"{exc}: this activation holds the {len(self.landmarks)} landmarks of the last "
+                                      f"one (their evidence totals as read then)")
+                self.wrote = self.stale = False
             self.drive_id = new_drive_id(self.node_name)
             self.session = LiveSession(self.landmarks, self.cfg, self.drive_id, self.tentative)
             if self.values["map_db_write"]:
@@ -175,11 +193,15 @@ class NodeMap:
     def _load_new_keyframes(self, sess: LiveSession) -> None:
         """The landmarks near posed keyframes the pipeline got since the last read, into the session (and
         kept for the next activation). A failed read (store gone, more than map_max_landmarks) is logged
-        and counted; those keyframes are not read again."""
-        kfs = [kf for kf in self._posed() if kf.keyframe_id not in self.covered]
+        and counted; those keyframes are read again at the next activation, not at every frame. Keyframes
+        the pipeline no longer holds are forgotten (``covered`` is bounded by the held keyframes)."""
+        posed = self._posed()
+        now = {self._key(kf) for kf in posed}
+        self.covered &= now
+        kfs = [kf for kf in posed if self._key(kf) not in self.covered]
         if not kfs:
             return
-        self.covered.update(kf.keyframe_id for kf in kfs)
+        self.covered.update(self._key(kf) for kf in kfs)
         try:
             store = self._open()
             try:
@@ -189,7 +211,9 @@ class NodeMap:
                 store.close()
         except Exception as exc:
             self.counts["keyframes_not_mapped"] += len(kfs)
-            self.log("error", f"map: the landmarks near {len(kfs)} new keyframe(s) were not read: {exc}")
+            self.stale = True
+            self.log("error", f"map: the landmarks near {len(kfs)} new keyframe(s) were not read (again at the next "
+                              f"activation): {exc}")
             return
         added = sess.add(lms, tent)
         self.landmarks = list(sess.held.landmarks)
@@ -227,6 +251,7 @@ class NodeMap:
               "map_frames_without_pose": str(c["frames_without_pose"]), "map_errors": str(c["errors"]),
               "map_keyframes_mapped_later": str(c["keyframes_mapped"]),
               "map_keyframes_not_mapped": str(c["keyframes_not_mapped"]),
+              "map_landmarks_added_later": str(c["landmarks_added"]), "map_reloads_failed": str(c["reloads_failed"]),
               "map_drive_id": self.drive_id}
         if self.values["map_db_write"]:
             for k in ("batches_written", "batches_failed", "batches_deferred", "batches_dropped", "frames_written",
