@@ -10,7 +10,8 @@ import pytest
 from objcd_ros.data.camera import camera_pose, intrinsics
 from objcd_ros.mapping.config import MapConfig, map_field, set_value
 from objcd_ros.mapping.evidence import Counts, Landmark, decide
-from objcd_ros.mapping.geometry import position_sigma, project, projection_matrix, triangulate
+from objcd_ros.mapping.geometry import (box_sides, centre, fit_box, position_sigma, project, projection_matrix,
+                                        triangulate)
 from objcd_ros.mapping.tracks import Detection, Tracker, View
 from objcd_ros.mapping.visibility import (BEHIND, OCCLUDED, OUT_OF_FRAME, OUT_OF_RANGE, TOO_SMALL, VISIBLE,
                                           frustum_aabb, visibility)
@@ -88,6 +89,36 @@ def test_tracker_separates_a_run_of_identical_bollards_and_places_them():
         err = min(np.linalg.norm(t.X - X) for X in objects)
         assert err < 0.05 and t.sigma_m < 0.5
         assert t.size_m is not None and 0.1 < t.size_m[0] < 1.0
+
+
+def test_landmark_of_an_object_with_depth_is_its_3d_centre():
+    """A parked car (4.4 x 1.8 x 1.5 m, axis-aligned) passed on the left: its box centres' rays meet
+    metres short of its centre (the near end looms larger); the landmark is the 3D box's centre."""
+    cfg = MapConfig()
+    views = _views(10)
+    X, S = np.array([22.0, 4.0, 0.75]), np.array([4.4, 1.8, 1.5])
+    seq = []
+    for v in views:
+        b, zmin = box_sides(X, S, v.K, v.T)
+        if zmin > 1.0 and b[0] > 3 and b[1] > 3 and b[2] < 637 and b[3] < 357:
+            seq.append((v, [Detection(b, "car")]))
+    assert len(seq) >= 4
+    ray = triangulate(centre(np.array([d[0].box for _, d in seq])), [v.P for v, _ in seq])
+    assert np.linalg.norm(ray - X) > 0.5  # what the box centres alone say
+    tr = Tracker(cfg)
+    for k, (v, dets) in enumerate(seq):
+        tr.add(v, dets, seq[max(0, k - 2):k] + seq[k + 1:k + 3])
+    (t,) = [t for t in tr.finish() if t.ok]
+    assert len(t.views) == len(seq)
+    assert np.linalg.norm(t.X - X) < 0.1
+    fit = fit_box(np.array([d[0].box for _, d in seq]), [v.K for v, _ in seq], [v.T for v, _ in seq],
+                  [v.size for v, _ in seq], ray, np.array([1.0, 1.0, 1.0]))
+    assert fit is not None and np.linalg.norm(fit[0] - X) < 0.05 and np.allclose(fit[1], S, atol=0.2)
+    # a side on the image border says nothing: the same fit with the first view's right side cut away
+    cut = np.array([d[0].box for _, d in seq])
+    cut[0, 2] = 639.0
+    fit = fit_box(cut, [v.K for v, _ in seq], [v.T for v, _ in seq], [v.size for v, _ in seq], ray, S * 0 + 1)
+    assert fit is not None and np.linalg.norm(fit[0] - X) < 0.05
 
 
 def test_untriangulable_detection_stays_as_a_tentative_track():

@@ -130,3 +130,48 @@ def position_sigma(X: np.ndarray, Ks: Sequence[np.ndarray], Ts: Sequence[np.ndar
         return float("inf")
     ev = np.linalg.eigvalsh(cov)
     return float(math.sqrt(max(float(ev.max()), 0.0)))
+
+
+_CORNERS = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+
+
+def box_sides(X: np.ndarray, S: np.ndarray, K: np.ndarray, T_map_cam: np.ndarray) -> Tuple[np.ndarray, float]:
+    """(xyxy image box of the axis-aligned 3D box centred at X with size S, its nearest corner depth)."""
+    p, z = project(np.asarray(X, np.float64) + _CORNERS * np.asarray(S, np.float64), K, T_map_cam)
+    return np.concatenate([p.min(0), p.max(0)]), float(z.min())
+
+
+def fit_box(boxes: np.ndarray, Ks: Sequence[np.ndarray], Ts: Sequence[np.ndarray], sizes: Sequence[Tuple[int, int]],
+            X0: np.ndarray, S0: np.ndarray, near_m: float = 0.5, margin: float = 2.0
+            ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """(centre, size) of the map-frame axis-aligned 3D box whose images best bound the boxes of >= 2 views
+    (each side's error in box sizes, robust; a side on the image border says nothing and is left out),
+    from X0, S0; None when it fails or puts a corner closer than ``near_m`` to a camera. The centre of
+    an object with depth (a car seen obliquely) does not project to its box centres: this is its 3D centre."""
+    from scipy.optimize import least_squares
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(boxes) < 2:
+        return None
+    scale = box_size(boxes)
+    keep = np.array([[b[0] > margin, b[1] > margin, b[2] < w - margin, b[3] < h - margin]
+                     for b, (h, w) in zip(boxes, sizes)], bool)
+    if keep.sum() < 6:
+        return None
+
+    def res(q: np.ndarray) -> np.ndarray:
+        X, S = q[:3], np.exp(q[3:])
+        r = [(box_sides(X, S, K, T)[0] - b) / s for b, s, K, T in zip(boxes, scale, Ks, Ts)]
+        return np.asarray(r)[keep]
+
+    q0 = np.concatenate([np.asarray(X0, np.float64), np.log(np.maximum(np.asarray(S0, np.float64), 0.05))])
+    try:
+        sol = least_squares(res, q0, loss="soft_l1", f_scale=0.1, max_nfev=200)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    X, S = sol.x[:3], np.exp(sol.x[3:])
+    if not (np.all(np.isfinite(sol.x)) and sol.success):
+        return None
+    if min(box_sides(X, S, K, T)[1] for K, T in zip(Ks, Ts)) < near_m:
+        return None
+    return X, S
