@@ -111,6 +111,11 @@ def test_landmark_of_an_object_with_depth_is_its_3d_centre():
     (t,) = [t for t in tr.finish() if t.ok]
     assert len(t.views) == len(seq)
     assert np.linalg.norm(t.X - X) < 0.1
+    tr = Tracker(MapConfig(box_position=0))  # the box-centre rays' point, as before
+    for k, (v, dets) in enumerate(seq):
+        tr.add(v, dets, seq[max(0, k - 2):k] + seq[k + 1:k + 3])
+    (t,) = [t for t in tr.finish() if t.ok]
+    assert np.linalg.norm(t.X - X) > 0.5
     fit = fit_box(np.array([d[0].box for _, d in seq]), [v.K for v, _ in seq], [v.T for v, _ in seq],
                   [v.size for v, _ in seq], ray, np.array([1.0, 1.0, 1.0]))
     assert fit is not None and np.linalg.norm(fit[0] - X) < 0.05 and np.allclose(fit[1], S, atol=0.2)
