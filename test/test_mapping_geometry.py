@@ -93,8 +93,9 @@ def test_tracker_separates_a_run_of_identical_bollards_and_places_them():
 
 def test_landmark_of_an_object_with_depth_is_its_3d_centre():
     """A parked car (4.4 x 1.8 x 1.5 m, axis-aligned) passed on the left: its box centres' rays meet
-    metres short of its centre (the near end looms larger); the landmark is the 3D box's centre."""
-    cfg = MapConfig()
+    metres short of its centre (the near end looms larger); with box_position 1 the landmark is the 3D
+    box's centre."""
+    cfg = MapConfig(box_position=1)
     views = _views(10)
     X, S = np.array([22.0, 4.0, 0.75]), np.array([4.4, 1.8, 1.5])
     seq = []
@@ -111,7 +112,7 @@ def test_landmark_of_an_object_with_depth_is_its_3d_centre():
     (t,) = [t for t in tr.finish() if t.ok]
     assert len(t.views) == len(seq)
     assert np.linalg.norm(t.X - X) < 0.1
-    tr = Tracker(MapConfig(box_position=0))  # the box-centre rays' point, as before
+    tr = Tracker(MapConfig())  # the default (box_position 0): the box-centre rays' point, as before
     for k, (v, dets) in enumerate(seq):
         tr.add(v, dets, seq[max(0, k - 2):k] + seq[k + 1:k + 3])
     (t,) = [t for t in tr.finish() if t.ok]

@@ -354,8 +354,9 @@ class Tracker:
                     t.X, t.err, t.ok, t.sigma_m = X, float(errs.mean()), True, sigma
                     t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
                                           for v, d in zip(t.views, t.dets)], 0)
-                    box = None if not cfg.box_position else fit_box(np.array([d.box for d in t.dets]), [v.K for v in t.views], [v.T for v in t.views],
-                                  [v.size for v in t.views], X, t.size_m[[0, 0, 1]], cfg.near_m)
+                    box = None if not cfg.box_position else fit_box(
+                        np.array([d.box for d in t.dets]), [v.K for v in t.views], [v.T for v in t.views],
+                        [v.size for v in t.views], X, t.size_m[[0, 0, 1]], cfg.near_m)
                     if box is not None:  # the object's 3D centre, not the ray of its box centres
                         t.X = box[0]
         return removed
