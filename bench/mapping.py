@@ -317,7 +317,7 @@ def query_bench(n: int, repeat: int) -> None:
             got = {int(i) for i in ids}
             counts.append(len(ids))
             t = time.perf_counter()  # baseline: every position from the store, the same visibility test
-            rows = np.array(store.con.execute("SELECT id, x, y, z, width_m, height_m FROM landmarks "
+            rows = np.array(store.con.execute("SELECT id, assoc_x, assoc_y, assoc_z, width_m, height_m FROM landmarks "
                                               "WHERE x IS NOT NULL").fetchall())
             full = visibility(rows[:, 1:4], rows[:, 4:6], K, T, (H, W), cfg)
             scan.append((time.perf_counter() - t) * 1000)

@@ -93,8 +93,8 @@ def test_tracker_separates_a_run_of_identical_bollards_and_places_them():
 
 def test_landmark_of_an_object_with_depth_is_its_3d_centre():
     """A parked car (4.4 x 1.8 x 1.5 m, axis-aligned) passed on the left: its box centres' rays meet
-    metres short of its centre (the near end looms larger); with box_position 1 the landmark is the 3D
-    box's centre."""
+    metres short of its centre (the near end looms larger); with box_position 1 (the default) the track
+    keeps that point for association and reports the 3D box's centre."""
     cfg = MapConfig(box_position=1)
     views = _views(10)
     X, S = np.array([22.0, 4.0, 0.75]), np.array([4.4, 1.8, 1.5])
@@ -111,12 +111,12 @@ def test_landmark_of_an_object_with_depth_is_its_3d_centre():
         tr.add(v, dets, seq[max(0, k - 2):k] + seq[k + 1:k + 3])
     (t,) = [t for t in tr.finish() if t.ok]
     assert len(t.views) == len(seq)
-    assert np.linalg.norm(t.X - X) < 0.1
-    tr = Tracker(MapConfig())  # the default (box_position 0): the box-centre rays' point, as before
+    assert np.linalg.norm(t.centre - X) < 0.1 and np.linalg.norm(t.X - ray) < 0.05  # reported / associated
+    tr = Tracker(MapConfig(box_position=0))  # box_position 0: no fit, the box-centre rays' point alone
     for k, (v, dets) in enumerate(seq):
         tr.add(v, dets, seq[max(0, k - 2):k] + seq[k + 1:k + 3])
-    (t,) = [t for t in tr.finish() if t.ok]
-    assert np.linalg.norm(t.X - X) > 0.5
+    (t0,) = [t for t in tr.finish() if t.ok]
+    assert t0.centre is None and np.array_equal(t0.X, t.X)
     fit = fit_box(np.array([d[0].box for _, d in seq]), [v.K for v, _ in seq], [v.T for v, _ in seq],
                   [v.size for v, _ in seq], ray, np.array([1.0, 1.0, 1.0]))
     assert fit is not None and np.linalg.norm(fit[0] - X) < 0.05 and np.allclose(fit[1], S, atol=0.2)

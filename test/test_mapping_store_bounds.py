@@ -140,6 +140,8 @@ def test_tentative_landmarks_read_near_the_path_give_the_evidence_of_reading_all
 
 #: what schema 4 added (``to_version`` drops it for an older store)
 UNDO_4 = ("ALTER TABLE landmarks DROP COLUMN decision", "ALTER TABLE events DROP COLUMN reason")
+#: what schema 5 added (the association point's columns)
+UNDO_5 = tuple(f"ALTER TABLE landmarks DROP COLUMN assoc_{c}" for c in "xyz")
 
 
 def to_version(st, version, *statements):
@@ -156,8 +158,8 @@ def to_version(st, version, *statements):
 
 def _downgrade(st):
     """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index, no
-    decision / reason columns (schema 4)."""
-    to_version(st, 2, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
+    decision / reason columns (schema 4), no association point (schema 5)."""
+    to_version(st, 2, *UNDO_5, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
                "DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
 
 
@@ -168,9 +170,9 @@ def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  
         _downgrade(st)
     with open_store(spec) as st:  # opening migrates
         if spec.startswith("postgresql"):
-            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"
+            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "5"
         else:
-            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 5
         assert st.tentative_depth() == 200.0
         got = st.con.execute(RAY_BOXES).fetchall()
         assert [r[0] for r in got] == [r[0] for r in built] == sorted(tentative)
@@ -218,7 +220,8 @@ def test_visible_query_with_the_bounds_cull_is_the_full_scan(spec):  # noqa: F81
     write_survey(spec, "/survey", "fp", [(View(1, K, camera_pose(0, 0, 1.5), SIZE, 0), "cam")], lms, {})
     cfg = MapConfig()
     with open_store(spec) as st:
-        rows = np.array(st.con.execute("SELECT id, x, y, z, width_m, height_m FROM landmarks").fetchall())
+        rows = np.array(st.con.execute("SELECT id, assoc_x, assoc_y, assoc_z, width_m, height_m FROM landmarks"
+                                       ).fetchall())  # the association point: what visibility projects
         seen = 0
         for k in range(40):
             T = camera_pose(rng.uniform(-20, 180), rng.uniform(-8, 8), rng.uniform(0.5, 3),

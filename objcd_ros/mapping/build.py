@@ -104,7 +104,7 @@ def landmarks_from_tracks(tracks: List[Track]) -> List[Landmark]:
     for t in sorted(tracks, key=lambda t: (t.views[0].stamp_ns, t.dets[0].det_index)):
         size = t.size_m if t.size_m is not None else np.zeros(2)
         lm = Landmark(t.category, t.X if t.ok else None, size, t.sigma_m if t.ok else float("inf"), t.embedding(),
-                      views=len(t.views))
+                      views=len(t.views), centre=t.centre if t.ok else None)
         lm.observations = [Observation("map", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score)
                            for v, d in zip(t.views, t.dets)]
         out.append(lm)
@@ -157,7 +157,7 @@ def check_support(lms: List[Landmark], views: List[View], cfg: MapConfig) -> int
     demoted = 0
     for lm, e in zip(pos, expected):
         if e > 0 and lm.views / e < cfg.min_survey_support:
-            lm.X, lm.sigma_m = None, float("inf")
+            lm.X, lm.centre, lm.sigma_m = None, None, float("inf")
             demoted += 1
     return demoted
 

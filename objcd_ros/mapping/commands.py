@@ -236,7 +236,7 @@ def _history(args: argparse.Namespace) -> int:
         nobs = con.execute("SELECT source, COUNT(*) FROM observations WHERE landmark_id = ? GROUP BY source",
                            (lid,)).fetchall()
     pos = "tentative (no position)" if lm.X is None else "at ({:.2f}, {:.2f}, {:.2f}) +- {:.2f} m".format(
-        *lm.X, lm.sigma_m)
+        *lm.position, lm.sigma_m)
     print(f"landmark {lid}: {lm.category} {pos}, {lm.origin}-born, status {lm.status} "
           f"(confidence {lm.confidence:.2f}); observations " + ", ".join(f"{s} {n}" for s, n in nobs))
     votes = dict(decision["votes"]) if decision else {}

@@ -23,7 +23,8 @@ class MapConfig:
     near_m: float = 1.0  # depth range of a landmark in a view, m
     far_m: float = 120.0
     max_sigma_m: float = 2.0  # a triangulated point less certain than this (1 sigma, m) stays tentative
-    box_position: int = 0  # 1: a triangulated landmark is its fitted 3D box's centre; 0: its box-centre rays' point
+    box_position: int = 1  # reported position: 1 its fitted 3D box's centre, 0 its box-centre rays' point (which
+    # association, projection and visibility use either way)
     min_survey_support: float = 0.4  # survey keyframes with the landmark / keyframes that should see it
     ray_min_views_missed: int = 2  # a tentative landmark (rays.py) can be missed once the survey saw it this often
     # ---- visibility

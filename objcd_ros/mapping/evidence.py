@@ -78,7 +78,10 @@ class Observation:
 
 @dataclass
 class Landmark:
-    """A physical object of the map; ``id`` 0 until stored. ``X`` None while tentative."""
+    """A physical object of the map; ``id`` 0 until stored. ``X`` None while tentative. Two points: ``X``
+    is the point of its box-centre rays (association, projection, visibility: what live box centres are
+    compared with); ``centre`` the centre of its fitted 3D box when there is one (``geometry.fit_box``),
+    the reported ``position``."""
 
     category: str
     X: Optional[np.ndarray]
@@ -94,10 +97,19 @@ class Landmark:
     counts: Counts = field(default_factory=Counts)
     observations: List[Observation] = field(default_factory=list)  # survey ones loaded for association
     drive_counts: List[Tuple[int, Counts]] = field(default_factory=list)  # the store's evidence rows per drive
+    centre: Optional[np.ndarray] = None  # the fitted 3D box's centre (None: none fitted, the position is X)
 
     @property
     def tentative(self) -> bool:
         return self.X is None
+
+    @property
+    def position(self) -> Optional[np.ndarray]:
+        """The reported position (store, export, evaluation, show): the fitted 3D centre, else ``X``;
+        None while tentative."""
+        if self.X is None:
+            return None
+        return self.X if self.centre is None else self.centre
 
 
 def decide(lm: Landmark, total: Counts, cfg: MapConfig) -> Tuple[str, float]:

@@ -35,6 +35,7 @@ import numpy as np
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation, vote
 from .observe import FrameStats, LiveFrame, Observer
+from .store import index_box
 from .update import tentative_ids, tentative_survey
 
 LIVE_BAG_PREFIX = "live:"
@@ -86,7 +87,7 @@ def load_tentative(store: Any, max_landmarks: int, views: Optional[Sequence[Tupl
 
 class HeldLandmarks:
     """The query ``Observer`` needs (landmarks whose index box meets [lo, hi], by id) over landmarks in
-    memory: the same boxes as the store's R*Tree (position +- half the larger side, at least 0.1 m).
+    memory: the same boxes as the store's R*Tree (``store.index_box``: both points +- half the larger side).
     ``add`` takes more (landmarks near a keyframe the node got later); ``tentative_near`` gives each
     tentative survey landmark to the observer once, so rays added later are checked from then on."""
 
@@ -101,9 +102,9 @@ class HeldLandmarks:
         have = self.ids()
         new = [lm for lm in landmarks if lm.X is not None and lm.id not in have]
         self.landmarks = sorted(self.landmarks + new, key=lambda lm: lm.id)
-        X = np.array([lm.X for lm in self.landmarks], np.float64).reshape(-1, 3)
-        r = np.array([max(0.1, 0.5 * float(np.max(lm.size_m))) for lm in self.landmarks]).reshape(-1, 1)
-        self.lo, self.hi = X - r, X + r
+        boxes = [index_box(lm) for lm in self.landmarks]
+        self.lo = np.array([b[0] for b in boxes], np.float64).reshape(-1, 3)
+        self.hi = np.array([b[1] for b in boxes], np.float64).reshape(-1, 3)
         if tentative is not None:
             lms, keyframes, prior = tentative
             tent = [lm for lm in lms if lm.id not in have]

@@ -13,7 +13,7 @@ import sqlite3
 from typing import Any, Callable, Dict, List, Union
 
 APPLICATION_ID = 0x6F626A6D  # "objm"
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 #: depth (m) along a tentative landmark's keyframe rays that its index box spans (``tentative_rtree``;
 #: kept in ``meta`` as ``tentative_ray_depth_m``): a query with ``far_m`` beyond it reads them all
 TENTATIVE_RAY_DEPTH_M = 200.0
@@ -111,6 +111,16 @@ MIGRATIONS: Dict[int, List[Step]] = {
         # [[drive id, that drive's status or ""], ...]}) and the reason of every status change; NULL before
         """ALTER TABLE landmarks ADD COLUMN decision TEXT""",
         """ALTER TABLE events ADD COLUMN reason TEXT""",
+    ],
+    5: [
+        # two points per landmark: x, y, z is the reported position (the fitted 3D box's centre, or the
+        # box-centre rays' point), assoc_x, assoc_y, assoc_z the box-centre rays' point that association,
+        # projection and visibility compare with box centres (and the R*Tree's auxiliary columns hold);
+        # a store before it had one point: it is both
+        """ALTER TABLE landmarks ADD COLUMN assoc_x REAL""",
+        """ALTER TABLE landmarks ADD COLUMN assoc_y REAL""",
+        """ALTER TABLE landmarks ADD COLUMN assoc_z REAL""",
+        """UPDATE landmarks SET assoc_x = x, assoc_y = y, assoc_z = z""",
     ],
 }
 TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events",

@@ -58,6 +58,14 @@ def tentative_extent(rows: Sequence[Sequence[Any]], keyframes: Dict[int, Tuple[A
     return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))
 
 
+def index_box(lm: Landmark) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of a positioned landmark's index box: both its points (association ``X``, reported
+    ``position``) +- half its largest metric side, at least 0.1 m (the store's R*Tree, ``HeldLandmarks``)."""
+    r = max(0.1, 0.5 * float(np.max(lm.size_m)))
+    pts = np.array([lm.X, lm.position], np.float64)
+    return pts.min(0) - r, pts.max(0) + r
+
+
 def is_url(spec: str) -> bool:
     """A PostgreSQL URL (``postgresql://...`` / ``postgres://...``) rather than a SQLite path."""
     return str(spec).startswith(("postgresql://", "postgres://"))
@@ -237,22 +245,28 @@ class MapStore:
 
     # ------------------------------------------------------------------ landmarks
     def insert_landmark(self, con: sqlite3.Connection, lm: Landmark, drive_id: int) -> int:
-        X = lm.X
+        """A new landmark row (x, y, z its reported ``position``, assoc_x.. its association point ``X``)
+        and its index entry; sets and returns ``lm.id``."""
+        X, P = lm.X, lm.position
         emb = None if lm.emb is None else np.asarray(lm.emb, np.float32).tobytes()
         sig = None if not np.isfinite(lm.sigma_m) else float(lm.sigma_m)
         lm.id = self.next_id(con, "landmarks")
+        xyz = lambda v: (None,) * 3 if v is None else tuple(float(c) for c in v)  # noqa: E731
         con.execute(
             "INSERT INTO landmarks(id, origin, drive_id, category, x, y, z, sigma_m, width_m, height_m, tentative, views,"
-            " survey_views, embedding, status, confidence, updated_drive_id)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (lm.id, lm.origin, drive_id, lm.category, *((None,) * 3 if X is None else (float(v) for v in X)), sig, float(lm.size_m[0]), float(lm.size_m[1]), int(X is None), int(lm.views), int(lm.survey_views),
-             emb, lm.status, float(lm.confidence), drive_id))
+            " survey_views, embedding, status, confidence, updated_drive_id, assoc_x, assoc_y, assoc_z)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (lm.id, lm.origin, drive_id, lm.category, *xyz(P), sig, float(lm.size_m[0]), float(lm.size_m[1]),
+             int(X is None), int(lm.views), int(lm.survey_views), emb, lm.status, float(lm.confidence), drive_id,
+             *xyz(X)))
         self.index(con, lm)
         return lm.id
 
     def index(self, con: sqlite3.Connection, lm: Landmark) -> None:
-        """(Re)place a landmark's R*Tree box: its position +- half its largest side (at least 0.1 m); a
-        tentative survey landmark's box of its keyframe rays in ``tentative_rtree`` (``tentative_extent``)."""
+        """(Re)place a landmark's R*Tree box: its two points (``X``, ``position``) +- half its largest side
+        (at least 0.1 m), the association point ``X`` and its size as the auxiliary columns (what visibility
+        projects); a tentative survey landmark's box of its keyframe rays in ``tentative_rtree``
+        (``tentative_extent``)."""
         con.execute("DELETE FROM landmark_rtree WHERE id = ?", (lm.id,))
         con.execute("DELETE FROM tentative_rtree WHERE id = ?", (lm.id,))
         if lm.X is None:
@@ -268,10 +282,10 @@ class MapStore:
             if lm.origin == "map" and ext is not None:
                 con.execute("INSERT INTO tentative_rtree VALUES (?, ?, ?, ?, ?, ?, ?)", (lm.id, *ext))
             return
-        r = max(0.1, 0.5 * float(np.max(lm.size_m)))
+        lo, hi = index_box(lm)
         x, y, z = (float(v) for v in lm.X)
         con.execute("INSERT INTO landmark_rtree VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (lm.id, x - r, x + r, y - r, y + r, z - r, z + r, x, y, z, float(lm.size_m[0]),
+                    (lm.id, lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], x, y, z, float(lm.size_m[0]),
                      float(lm.size_m[1])))
 
     def add_observations(self, con: sqlite3.Connection, landmark_id: int, drive_id: int,
@@ -380,11 +394,13 @@ class MapStore:
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 
     _COLS = ("id, origin, category, x, y, z, sigma_m, width_m, height_m, views, survey_views, embedding, status,"
-             " confidence, n_same, n_changed, n_missed, n_appeared")
+             " confidence, n_same, n_changed, n_missed, n_appeared, assoc_x, assoc_y, assoc_z")
 
     def _landmark(self, r: tuple) -> Landmark:
-        (i, origin, cat, x, y, z, sig, w, h, views, sv, emb, status, conf, s, c, m, a) = r
-        return Landmark(category=cat, X=None if x is None else np.array([x, y, z], np.float64),
+        (i, origin, cat, x, y, z, sig, w, h, views, sv, emb, status, conf, s, c, m, a, ax, ay, az) = r
+        P = None if x is None else np.array([x, y, z], np.float64)
+        X = P if ax is None or P is None else np.array([ax, ay, az], np.float64)
+        return Landmark(category=cat, X=X, centre=None if X is P or np.array_equal(X, P) else P,
                         size_m=np.array([w, h], np.float64), sigma_m=float("inf") if sig is None else float(sig),
                         emb=None if emb is None else np.frombuffer(emb, np.float32).astype(np.float64),
                         origin=origin, id=int(i), views=int(views), survey_views=int(sv), status=status,

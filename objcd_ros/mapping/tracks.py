@@ -61,8 +61,11 @@ class Detection:
 
 @dataclass
 class Track:
-    """Views of one object. ``X`` (map frame) once triangulated; ``err`` mean reprojection error in
-    box sizes; ``ok`` after ``finish``: triangulated with enough views and parallax."""
+    """Views of one object. ``X`` (map frame) once triangulated: the point of its box-centre rays (what
+    tracking and association compare with box centres); ``centre`` after ``finish`` (``box_position`` 1)
+    the centre of its fitted 3D box (``geometry.fit_box``, None when the fit fails), the reported
+    position; ``err`` mean reprojection error in box sizes; ``ok`` after ``finish``: triangulated with
+    enough views and parallax."""
 
     views: List[View] = field(default_factory=list)
     dets: List[Detection] = field(default_factory=list)
@@ -73,6 +76,7 @@ class Track:
     size_m: Optional[np.ndarray] = None
     parallax: float = 0.0
     ray_ends: Optional[np.ndarray] = None  # cache of _gate
+    centre: Optional[np.ndarray] = None
 
     @property
     def last_index(self) -> int:
@@ -342,7 +346,7 @@ class Tracker:
                 break
             worst = int(np.argmax(errs)) if X is not None else len(t.views) - 1
             removed.append(Track([t.views.pop(worst)], [t.dets.pop(worst)]))
-        t.X, t.ok = None, False
+        t.X, t.ok, t.centre = None, False, None
         if len(t.views) >= max(2, cfg.min_views):
             X, errs, _ = fit(t.views, t.dets, cfg)
             if X is not None:
@@ -357,6 +361,6 @@ class Tracker:
                     box = None if not cfg.box_position else fit_box(
                         np.array([d.box for d in t.dets]), [v.K for v in t.views], [v.T for v in t.views],
                         [v.size for v in t.views], X, t.size_m[[0, 0, 1]], cfg.near_m)
-                    if box is not None:  # the object's 3D centre, not the ray of its box centres
-                        t.X = box[0]
+                    if box is not None:  # the object's 3D centre (reported), not the ray of its box centres
+                        t.centre = box[0]
         return removed

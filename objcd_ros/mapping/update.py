@@ -347,7 +347,7 @@ def _new_landmark(t: Track, store: MapStore, keyframes: List[tuple], cfg: MapCon
     summ.candidates["new, survey should have seen it" if sv >= cfg.appeared_survey_views
                     else "new, survey could not see it"] += 1
     lm = Landmark(t.category, t.X, t.size_m, t.sigma_m, t.embedding(), origin="drive", views=len(t.views),
-                  survey_views=sv)
+                  survey_views=sv, centre=t.centre)
     lm.observations = [Observation("drive", v.stamp_ns, tuple(float(x) for x in d.box), d.category, d.score,
                                    "appeared") for v, d in zip(t.views, t.dets)]
     lm.counts = Counts(appeared=len(t.views))

@@ -40,7 +40,7 @@ def landmark_msg(st: Any, types: Any = RCLPY) -> Any:
     lm = st.landmark
     t = st.totals
     return types(LANDMARK, status=STATUS_CODES.get(st.status, 0), id=str(lm.id), category=str(lm.category),
-                 position=_point(lm.X, types), tentative=lm.X is None,
+                 position=_point(lm.position, types), tentative=lm.X is None,
                  sigma_m=_f(lm.sigma_m, float(types.const(LANDMARK, "NO_SIGMA"))) if lm.X is not None
                  else float(types.const(LANDMARK, "NO_SIGMA")),
                  width_m=_f(lm.size_m[0], 0.0), height_m=_f(lm.size_m[1], 0.0),
@@ -85,12 +85,13 @@ def markers_msg(landmarks: Iterable[Tuple[Any, str, float]], header: Any, types:
     out = [_marker(header, "", 0, cube, int(types.const(M, "DELETEALL")), None, (0.0, 0.0, 0.0),
                    (0.0, 0.0, 0.0, 0.0), types=types)]
     for lm, status, conf in landmarks:
-        if lm.X is None:
+        P = lm.position  # the reported position (the fitted 3D centre), not the association point
+        if P is None:
             continue
         w, h = (max(0.05, _f(v, 0.5)) for v in lm.size_m)
         colour = COLOURS.get(status, COLOURS["UNOBSERVED"])
-        out.append(_marker(header, NS, lm.id, cube, add, lm.X, (w, w, h), colour, types=types))
-        top = [float(lm.X[0]), float(lm.X[1]), float(lm.X[2]) + h / 2 + LABEL_HEIGHT_M]
+        out.append(_marker(header, NS, lm.id, cube, add, P, (w, w, h), colour, types=types))
+        top = [float(P[0]), float(P[1]), float(P[2]) + h / 2 + LABEL_HEIGHT_M]
         out.append(_marker(header, LABEL_NS, lm.id, text, add, top, (0.0, 0.0, LABEL_HEIGHT_M), (1.0, 1.0, 1.0, 0.9),
                            f"{lm.id} {lm.category} {status} {conf:.2f}", types))
     return types("visualization_msgs/msg/MarkerArray", markers=out)
