@@ -90,8 +90,13 @@ def test_update_from_stored_encodings_equals_re_detecting(street, tmp_path):
     _same(cached, other)
 
 
+#: one point per landmark, the box-centre rays' (as a store before schema 5 held, built with box_position 0)
+ONE_POINT = "UPDATE landmarks SET x = assoc_x, y = assoc_y, z = assoc_z; "
+
+
 def test_store_of_schema_1_is_migrated_and_re_detects(street, tmp_path):
-    old = _copy(street, tmp_path, "V1.db", "DROP TABLE survey_encodings; DROP TABLE tentative_rtree; "  # a schema-1 store
+    old = _copy(street, tmp_path, "V1.db", ONE_POINT  # a schema-1 store
+                + "DROP TABLE survey_encodings; DROP TABLE tentative_rtree; "
                 "DROP INDEX observations_landmark_source; DELETE FROM meta WHERE key = 'tentative_ray_depth_m'; "
                 + "; ".join(UNDO_5 + UNDO_4) + "; PRAGMA user_version = 1;")
     lines = _update(street, old)
@@ -100,7 +105,7 @@ def test_store_of_schema_1_is_migrated_and_re_detects(street, tmp_path):
         assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         assert st.counts()["survey_encodings"] == 0
         assert st.counts()["tentative_rtree"] == len(st.tentative_ids()) > 0  # migration 3 indexed them
-    cached = _copy(street, tmp_path, "CACHED.db")
+    cached = _copy(street, tmp_path, "CACHED.db", ONE_POINT)
     _update(street, cached)
     _same(cached, old)
 
