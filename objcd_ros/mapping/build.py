@@ -171,7 +171,9 @@ def survey_landmarks(survey: List[Tuple[View, str, List[Detection]]], cfg: MapCo
     for k, (view, _fid, dets) in enumerate(survey):
         summ.detections += len(dets)
         tracker.add(view, dets, [(v, d) for v, _f, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
-    lms = landmarks_from_tracks(tracker.finish())
+    tracker.finish()
+    tracker.absorb()
+    lms = landmarks_from_tracks(tracker.tracks)
     summ.demoted = check_support(lms, [v for v, _, _ in survey], cfg)
     return lms
 

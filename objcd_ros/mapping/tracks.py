@@ -332,6 +332,55 @@ class Tracker:
         self._open, self._high = list(range(len(done))), -math.inf  # the tracks are in a new order
         return done
 
+    def absorb(self, anchor_views: int = 3) -> int:
+        """After ``finish``: the views of short tracks (fewer than ``anchor_views`` views) that belong to
+        exactly one triangulated track of ``anchor_views`` or more views (same category, not in that view
+        yet, all its views and this one still within the reprojection and size gates) move to it; the
+        anchors and the tracks they left are refined again. Fragments of one object left by the
+        tracker's gap or a wrong two-view pairing ("scaled copy" of a row) rejoin their object, a
+        look-alike's view (two anchors fit) stays. Returns the views moved."""
+        cfg = self.cfg
+        anchors = [t for t in self.tracks if t.ok and len(t.views) >= anchor_views]
+        moved, touched = 0, set()
+        for s in sorted((t for t in self.tracks if len(t.views) < anchor_views), key=lambda t: len(t.views)):
+            for k in range(len(s.views) - 1, -1, -1):
+                v, d = s.views[k], s.dets[k]
+                fits = [a for a in anchors if a.category == d.category and self._fits(a, v, d)]
+                if len(fits) != 1:
+                    continue
+                a = fits[0]
+                a.views.append(s.views.pop(k))
+                a.dets.append(s.dets.pop(k))
+                moved += 1
+                touched.update((id(a), id(s)))
+        if not moved:
+            return 0
+        queue = [t for t in self.tracks if id(t) in touched and t.views]
+        done = [t for t in self.tracks if id(t) not in touched]
+        while queue:
+            t = queue.pop()
+            order = np.argsort([v.index for v in t.views], kind="stable")
+            t.views, t.dets = [t.views[i] for i in order], [t.dets[i] for i in order]
+            split = self._refine(t)
+            done.append(t)
+            queue.extend(split)
+        self.tracks = done
+        self._open, self._high = list(range(len(done))), -math.inf
+        return moved
+
+    def _fits(self, a: Track, view: View, det: Detection) -> bool:
+        """Whether ``det`` in ``view`` is one more view of the triangulated track ``a``: a has no view of
+        that image, its point projects within ``track_gate`` box sizes of the box, and the joint fit of
+        all its views keeps every view within the reprojection and size gates."""
+        if any(v.stamp_ns == view.stamp_ns for v in a.views):
+            return False
+        p, z = project(a.X[None], view.K, view.T)
+        bs = float(box_size(det.box[None])[0])
+        if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box[None])[0]) > self.cfg.track_gate * bs:
+            return False
+        X, errs, ratio = fit(a.views + [view], a.dets + [det], self.cfg)
+        return X is not None and errs.max() <= self.cfg.track_gate and ratio <= self.cfg.size_ratio_gate
+
     def _refine(self, t: Track) -> List[Track]:
         """Gate t's views (worst first); returns the removed views as single-view tracks."""
         cfg = self.cfg
