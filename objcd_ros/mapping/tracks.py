@@ -122,6 +122,13 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     return X, errs, ratio
 
 
+def _sigma(X: np.ndarray, errs: np.ndarray, views: Sequence[View], dets: Sequence[Detection]) -> float:
+    """1-sigma position uncertainty (m) of X from these views, at their RMS reprojection error in pixels
+    (at least 1 px)."""
+    px = errs * box_size(np.array([d.box for d in dets]))
+    return position_sigma(X, [v.K for v in views], [v.T for v in views], max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+
+
 def _segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(N,) distances of points c (N, 2) from the segment a-b."""
     d = b - a
@@ -333,26 +340,37 @@ class Tracker:
         return done
 
     def absorb(self, anchor_views: int = 3) -> int:
-        """After ``finish``: the views of short tracks (fewer than ``anchor_views`` views) that belong to
-        exactly one triangulated track of ``anchor_views`` or more views (same category, not in that view
-        yet, all its views and this one still within the reprojection and size gates) move to it; the
-        anchors and the tracks they left are refined again. Fragments of one object left by the
-        tracker's gap or a wrong two-view pairing ("scaled copy" of a row) rejoin their object, a
-        look-alike's view (two anchors fit) stays. Returns the views moved."""
-        cfg = self.cfg
-        anchors = [t for t in self.tracks if t.ok and len(t.views) >= anchor_views]
-        moved, touched = 0, set()
-        for s in sorted((t for t in self.tracks if len(t.views) < anchor_views), key=lambda t: len(t.views)):
-            for k in range(len(s.views) - 1, -1, -1):
-                v, d = s.views[k], s.dets[k]
-                fits = [a for a in anchors if a.category == d.category and self._fits(a, v, d)]
-                if len(fits) != 1:
-                    continue
+        """After ``finish``: fragments of one object rejoin it. A track that is tentative, or triangulated
+        from fewer views than a triangulated track it fits, joins that track whole (one of the two with
+        ``anchor_views`` views or more: a third view always fits a two-view track in a row of look-alikes);
+        then each view of the short tracks left (fewer than ``anchor_views`` views) moves to a triangulated
+        track of ``anchor_views`` or more views it fits. "Fits" (``_fits``): same category, no view of the same
+        image, the joint fit keeps every view within the reprojection and size gates; and only when exactly
+        one track fits (a look-alike's view between two stays). The tracks that changed are refined again.
+        Returns the views moved."""
+        touched: set = set()
+        moved = 0
+        ok = sorted((t for t in self.tracks if t.ok), key=lambda t: -len(t.views))
+        for s in sorted(self.tracks, key=lambda t: len(t.views)):
+            if not s.views or (s.ok and id(s) in touched):
+                continue
+            fits = [a for a in ok if a is not s and a.views and (not s.ok or len(s.views) < len(a.views))
+                    and max(len(a.views), len(s.views)) >= anchor_views and self._fits(a, s.views, s.dets)]
+            if len(fits) == 1:
                 a = fits[0]
-                a.views.append(s.views.pop(k))
-                a.dets.append(s.dets.pop(k))
-                moved += 1
+                moved += len(s.views)
+                a.views, a.dets = a.views + s.views, a.dets + s.dets
+                s.views, s.dets = [], []
                 touched.update((id(a), id(s)))
+        anchors = [t for t in ok if len(t.views) >= anchor_views]
+        for s in sorted((t for t in self.tracks if 0 < len(t.views) < anchor_views), key=lambda t: len(t.views)):
+            for k in range(len(s.views) - 1, -1, -1):
+                fits = [a for a in anchors if a is not s and self._fits(a, s.views[k:k + 1], s.dets[k:k + 1])]
+                if len(fits) == 1:
+                    fits[0].views.append(s.views.pop(k))
+                    fits[0].dets.append(s.dets.pop(k))
+                    moved += 1
+                    touched.update((id(fits[0]), id(s)))
         if not moved:
             return 0
         queue = [t for t in self.tracks if id(t) in touched and t.views]
@@ -368,18 +386,21 @@ class Tracker:
         self._open, self._high = list(range(len(done))), -math.inf
         return moved
 
-    def _fits(self, a: Track, view: View, det: Detection) -> bool:
-        """Whether ``det`` in ``view`` is one more view of the triangulated track ``a``: a has no view of
-        that image, its point projects within ``track_gate`` box sizes of the box, and the joint fit of
-        all its views keeps every view within the reprojection and size gates."""
-        if any(v.stamp_ns == view.stamp_ns for v in a.views):
+    def _fits(self, a: Track, views: Sequence[View], dets: Sequence[Detection]) -> bool:
+        """Whether ``dets`` in ``views`` are more views of the triangulated track ``a``: the same category,
+        no view of the same images, its point projects within ``track_gate`` box sizes of every box, and the
+        joint fit of all the views keeps each within the reprojection and size gates."""
+        stamps = {v.stamp_ns for v in a.views}
+        if any(d.category != a.category for d in dets) or any(v.stamp_ns in stamps for v in views):
             return False
-        p, z = project(a.X[None], view.K, view.T)
-        bs = float(box_size(det.box[None])[0])
-        if z[0] <= 0 or np.linalg.norm(p[0] - centre(det.box[None])[0]) > self.cfg.track_gate * bs:
-            return False
-        X, errs, ratio = fit(a.views + [view], a.dets + [det], self.cfg)
-        return X is not None and errs.max() <= self.cfg.track_gate and ratio <= self.cfg.size_ratio_gate
+        for v, d in zip(views, dets):
+            p, z = project(a.X[None], v.K, v.T)
+            if z[0] <= 0 or np.linalg.norm(p[0] - centre(d.box[None])[0]) > self.cfg.track_gate * float(box_size(d.box[None])[0]):
+                return False
+        views, dets = a.views + list(views), a.dets + list(dets)
+        X, errs, ratio = fit(views, dets, self.cfg)
+        return (X is not None and errs.max() <= self.cfg.track_gate and ratio <= self.cfg.size_ratio_gate
+                and _sigma(X, errs, views, dets) <= self.cfg.max_sigma_m)  # and a stays placed
 
     def _refine(self, t: Track) -> List[Track]:
         """Gate t's views (worst first); returns the removed views as single-view tracks."""
@@ -396,9 +417,7 @@ class Tracker:
             X, errs, _ = fit(t.views, t.dets, cfg)
             if X is not None:
                 t.parallax = parallax_deg(X, np.array([v.T[:3, 3] for v in t.views]))
-                px = errs * box_size(np.array([d.box for d in t.dets]))
-                sigma = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
-                                       max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                sigma = _sigma(X, errs, t.views, t.dets)
                 if t.parallax >= cfg.min_parallax_deg and sigma <= cfg.max_sigma_m:
                     t.X, t.err, t.ok, t.sigma_m = X, float(errs.mean()), True, sigma
                     t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
