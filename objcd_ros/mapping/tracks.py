@@ -99,7 +99,8 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     """(X, per-view reprojection errors in box sizes, size ratio) of a point seen in these views;
     X None when degenerate or behind / outside ``near_m..far_m`` of some camera. A box cut by the
     image border has a biased centre and size: it weighs 0.2 in the triangulation, its error counts
-    at 1 / BORDER_SLACK and it is left out of the size ratio."""
+    at 1 / BORDER_SLACK and it bounds the size ratio from above only (a part of the object is no larger than
+    the whole: a near object's cut box on a far object's ray is no view of it)."""
     boxes = np.array([d.box for d in dets], np.float64)
     uv = centre(boxes)
     cut = np.array([touches_border(d.box, v.size) for v, d in zip(views, dets)])
@@ -117,9 +118,12 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     p = Xc[:, :2] / z[:, None] * Ks[:, [0, 1], [0, 1]] + Ks[:, [0, 1], [2, 2]]
     errs = np.linalg.norm(p - uv, axis=1) / box_size(boxes) / np.where(cut, BORDER_SLACK, 1.0)
     wh = np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-6) * z[:, None] / Ks[:, [0, 1], [0, 1]]
-    sizes = np.sqrt(wh.prod(1))[~cut]
-    ratio = float(sizes.max() / max(sizes.min(), 1e-9)) if len(sizes) else 1.0
-    return X, errs, ratio
+    sizes = np.sqrt(wh.prod(1))
+    whole = sizes[~cut]
+    if not len(whole):
+        return X, errs, 1.0
+    # a cut box shows part of the object: it may be smaller than the whole boxes, never larger
+    return X, errs, float(max(whole.max(), sizes.max()) / max(whole.min(), 1e-9))
 
 
 def _sigma(X: np.ndarray, errs: np.ndarray, views: Sequence[View], dets: Sequence[Detection]) -> float:

@@ -1,4 +1,5 @@
-"""Tracker.absorb: fragments of one object's survey track rejoin it, a look-alike's view does not."""
+"""Survey landmark purity: fragments of one object rejoin it (Tracker.absorb), a look-alike's view does not, a
+near object's border-cut box is no view of a far one."""
 from __future__ import annotations
 
 import math
@@ -112,3 +113,21 @@ def test_a_view_that_would_unplace_its_track_stays():
         tracks, moved = _tracks(survey, absorb=True)
         assert moved == moves
         assert sorted((len(t.views), t.ok) for t in tracks) == ([(1, False), (5, True)] if moves == 0 else [(6, True)])
+
+
+def test_a_near_objects_cut_box_is_no_view_of_a_far_one():
+    """A car 40 m ahead tracked over keyframes 0-6; in keyframe 3 its detection is missing and a near car's
+    box cut by the right image border is there (its centre within the loose gate of a cut box): at the far
+    car's depth that box is a 10 m car. A cut box may be smaller than the whole, never larger: it stays
+    apart, the far car's track keeps its six views."""
+    X, wh = np.array([40.0, 3.0, 0.8]), (1.8, 1.5)
+    views = _views(7)
+    survey = [(v, "camera", [Detection(_box(X, wh, v), "car")]) for v in views]
+    v = views[3]
+    p = project(X[None], v.K, v.T)[0][0]
+    cut = np.array([p[0] - 20.0, p[1] - 100.0, 639.0, p[1] + 100.0])  # 300+ px wide, on the border
+    survey[3] = (v, "camera", [Detection(cut, "car")])
+    tracks, _ = _tracks(survey, absorb=True)
+    assert sorted((len(t.views), t.ok) for t in tracks) == [(1, False), (6, True)]
+    (t,) = [t for t in tracks if t.ok]
+    assert np.linalg.norm(t.X - X) < 0.05
