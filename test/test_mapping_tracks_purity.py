@@ -63,8 +63,9 @@ def test_a_bin_hidden_for_five_keyframes_is_one_landmark():
     assert moved == 5
     (t,) = after
     assert t.ok and len(t.views) == 7 and np.linalg.norm(t.X - X) < 0.05
-    (lm,) = survey_landmarks(survey, MapConfig())  # the survey's landmarks use it
+    (lm,) = survey_landmarks(survey, MapConfig(survey_absorb=1))  # the survey's landmarks with survey_absorb
     assert lm.views == 7 and lm.X is not None
+    assert sorted(lm.views for lm in survey_landmarks(survey, MapConfig())) == [2, 5]  # the default: without
 
 
 def test_a_view_two_anchors_fit_stays_where_it_is():

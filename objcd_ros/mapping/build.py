@@ -165,14 +165,16 @@ def check_support(lms: List[Landmark], views: List[View], cfg: MapConfig) -> int
 def survey_landmarks(survey: List[Tuple[View, str, List[Detection]]], cfg: MapConfig,
                      summ: Optional[BuildSummary] = None) -> List[Landmark]:
     """The survey's landmarks (tentative ones included) from its keyframes' detections: tracked,
-    triangulated and checked against the survey itself (``check_support``)."""
+    triangulated (with ``survey_absorb``, fragments rejoined: ``Tracker.absorb``) and checked against
+    the survey itself (``check_support``)."""
     summ = summ if summ is not None else BuildSummary()
     tracker = Tracker(cfg)
     for k, (view, _fid, dets) in enumerate(survey):
         summ.detections += len(dets)
         tracker.add(view, dets, [(v, d) for v, _f, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
     tracker.finish()
-    tracker.absorb()
+    if cfg.survey_absorb:
+        tracker.absorb()
     lms = landmarks_from_tracks(tracker.tracks)
     summ.demoted = check_support(lms, [v for v, _, _ in survey], cfg)
     return lms
