@@ -42,8 +42,8 @@ def _survey(objects, hidden=(), spacing: float = 3.0, wh=(0.6, 1.0)):
     return out
 
 
-def _tracks(survey, absorb: bool):
-    tr = Tracker(MapConfig())
+def _tracks(survey, absorb: bool, cfg: MapConfig = None):
+    tr = Tracker(cfg or MapConfig())
     for k, (v, _f, dets) in enumerate(survey):
         tr.add(v, dets, [(w, d) for w, _g, d in survey[max(0, k - 2):k] + survey[k + 1:k + 3]])
     tr.finish()
@@ -119,8 +119,8 @@ def test_a_view_that_would_unplace_its_track_stays():
 def test_a_near_objects_cut_box_is_no_view_of_a_far_one():
     """A car 40 m ahead tracked over keyframes 0-6; in keyframe 3 its detection is missing and a near car's
     box cut by the right image border is there (its centre within the loose gate of a cut box): at the far
-    car's depth that box is a 10 m car. A cut box may be smaller than the whole, never larger: it stays
-    apart, the far car's track keeps its six views."""
+    car's depth that box is a car many times its size. A cut box may be smaller than the whole, never larger: with
+    cut_box_size it stays apart, the far car's track keeps its six views."""
     X, wh = np.array([40.0, 3.0, 0.8]), (1.8, 1.5)
     views = _views(7)
     survey = [(v, "camera", [Detection(_box(X, wh, v), "car")]) for v in views]
@@ -128,7 +128,9 @@ def test_a_near_objects_cut_box_is_no_view_of_a_far_one():
     p = project(X[None], v.K, v.T)[0][0]
     cut = np.array([p[0] - 20.0, p[1] - 100.0, 639.0, p[1] + 100.0])  # 300+ px wide, on the border
     survey[3] = (v, "camera", [Detection(cut, "car")])
-    tracks, _ = _tracks(survey, absorb=True)
+    tracks, _ = _tracks(survey, absorb=False, cfg=MapConfig(cut_box_size=1))
     assert sorted((len(t.views), t.ok) for t in tracks) == [(1, False), (6, True)]
     (t,) = [t for t in tracks if t.ok]
     assert np.linalg.norm(t.X - X) < 0.05
+    tracks, _ = _tracks(survey, absorb=False)  # the default: the cut box is left out of the size check
+    assert [len(t.views) for t in tracks] == [7]

@@ -24,6 +24,7 @@ class MapConfig:
     far_m: float = 120.0
     max_sigma_m: float = 2.0  # a triangulated point less certain than this (1 sigma, m) stays tentative
     box_position: int = 0  # 1: a triangulated landmark is its fitted 3D box's centre; 0: its box-centre rays' point
+    cut_box_size: int = 0  # 1: a border-cut box bounds the size ratio from above (0: it is left out of it)
     survey_absorb: int = 0  # 1: the survey's fragments rejoin the triangulated track they fit (Tracker.absorb)
     min_survey_support: float = 0.4  # survey keyframes with the landmark / keyframes that should see it
     ray_min_views_missed: int = 2  # a tentative landmark (rays.py) can be missed once the survey saw it this often

@@ -99,8 +99,9 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     """(X, per-view reprojection errors in box sizes, size ratio) of a point seen in these views;
     X None when degenerate or behind / outside ``near_m..far_m`` of some camera. A box cut by the
     image border has a biased centre and size: it weighs 0.2 in the triangulation, its error counts
-    at 1 / BORDER_SLACK and it bounds the size ratio from above only (a part of the object is no larger than
-    the whole: a near object's cut box on a far object's ray is no view of it)."""
+    at 1 / BORDER_SLACK and it is left out of the size ratio; with ``cut_box_size`` it bounds the ratio from
+    above (a part of the object is no larger than the whole: a near object's cut box on a far object's ray
+    is no view of it)."""
     boxes = np.array([d.box for d in dets], np.float64)
     uv = centre(boxes)
     cut = np.array([touches_border(d.box, v.size) for v, d in zip(views, dets)])
@@ -122,8 +123,8 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     whole = sizes[~cut]
     if not len(whole):
         return X, errs, 1.0
-    # a cut box shows part of the object: it may be smaller than the whole boxes, never larger
-    return X, errs, float(max(whole.max(), sizes.max()) / max(whole.min(), 1e-9))
+    top = sizes.max() if cfg.cut_box_size else whole.max()  # a part of the object is no larger than the whole
+    return X, errs, float(max(whole.max(), top) / max(whole.min(), 1e-9))
 
 
 def _sigma(X: np.ndarray, errs: np.ndarray, views: Sequence[View], dets: Sequence[Detection]) -> float:
