@@ -134,3 +134,17 @@ def test_a_near_objects_cut_box_is_no_view_of_a_far_one():
     assert np.linalg.norm(t.X - X) < 0.05
     tracks, _ = _tracks(survey, absorb=False)  # the default: the cut box is left out of the size check
     assert [len(t.views) for t in tracks] == [7]
+
+
+def test_a_single_view_does_not_join_a_two_view_track():
+    """Two views fix a point and a third view of about that place always fits it (in a row of look-alikes,
+    a neighbour's): a bin placed from keyframes 0-1 alone and one more box of it in keyframe 6 stay apart.
+    One side of a join needs 3 views (here the cost: it is the same bin)."""
+    X = np.array([14.0, 3.0, 0.5])
+    survey = _survey([X], hidden={(k, 0) for k in range(2, 12) if k != 6}, spacing=1.5)
+    tracks, moved = _tracks(survey, absorb=True)
+    assert moved == 0
+    assert sorted((len(t.views), t.ok) for t in tracks) == [(1, False), (2, True)]
+    a = [t for t in tracks if t.ok][0]
+    s = [t for t in tracks if not t.ok][0]
+    assert Tracker(MapConfig())._fits(a, s.views, s.dets)  # the fit alone would join them

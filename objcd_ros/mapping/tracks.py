@@ -350,9 +350,9 @@ class Tracker:
         ``anchor_views`` views or more: a third view always fits a two-view track in a row of look-alikes);
         then each view of the short tracks left (fewer than ``anchor_views`` views) moves to a triangulated
         track of ``anchor_views`` or more views it fits. "Fits" (``_fits``): same category, no view of the same
-        image, the joint fit keeps every view within the reprojection and size gates; and only when exactly
-        one track fits (a look-alike's view between two stays). The tracks that changed are refined again.
-        Returns the views moved."""
+        image, the joint fit keeps every view within the reprojection and size gates and the point within
+        ``max_sigma_m``; and only when exactly one track fits (a look-alike's view between two stays). The
+        tracks that changed are refined again. Returns the views moved."""
         touched: set = set()
         moved = 0
         ok = sorted((t for t in self.tracks if t.ok), key=lambda t: -len(t.views))
@@ -394,18 +394,20 @@ class Tracker:
     def _fits(self, a: Track, views: Sequence[View], dets: Sequence[Detection]) -> bool:
         """Whether ``dets`` in ``views`` are more views of the triangulated track ``a``: the same category,
         no view of the same images, its point projects within ``track_gate`` box sizes of every box, and the
-        joint fit of all the views keeps each within the reprojection and size gates."""
+        joint fit of all the views keeps each within the reprojection and size gates and the point within
+        ``max_sigma_m`` (``a`` stays triangulated)."""
         stamps = {v.stamp_ns for v in a.views}
         if any(d.category != a.category for d in dets) or any(v.stamp_ns in stamps for v in views):
             return False
         for v, d in zip(views, dets):
             p, z = project(a.X[None], v.K, v.T)
-            if z[0] <= 0 or np.linalg.norm(p[0] - centre(d.box[None])[0]) > self.cfg.track_gate * float(box_size(d.box[None])[0]):
+            gate = self.cfg.track_gate * float(box_size(d.box[None])[0])
+            if z[0] <= 0 or np.linalg.norm(p[0] - centre(d.box[None])[0]) > gate:
                 return False
         views, dets = a.views + list(views), a.dets + list(dets)
         X, errs, ratio = fit(views, dets, self.cfg)
         return (X is not None and errs.max() <= self.cfg.track_gate and ratio <= self.cfg.size_ratio_gate
-                and _sigma(X, errs, views, dets) <= self.cfg.max_sigma_m)  # and a stays placed
+                and _sigma(X, errs, views, dets) <= self.cfg.max_sigma_m)
 
     def _refine(self, t: Track) -> List[Track]:
         """Gate t's views (worst first); returns the removed views as single-view tracks."""
