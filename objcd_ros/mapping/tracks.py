@@ -103,7 +103,9 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     """(X, per-view reprojection errors in box sizes, size ratio) of a point seen in these views;
     X None when degenerate or behind / outside ``near_m..far_m`` of some camera. A box cut by the
     image border has a biased centre and size: it weighs 0.2 in the triangulation, its error counts
-    at 1 / BORDER_SLACK and it is left out of the size ratio."""
+    at 1 / BORDER_SLACK and it is left out of the size ratio; with ``cut_box_size`` it bounds the ratio from
+    above (a part of the object is no larger than the whole: a near object's cut box on a far object's ray
+    is no view of it)."""
     boxes = np.array([d.box for d in dets], np.float64)
     uv = centre(boxes)
     cut = np.array([touches_border(d.box, v.size) for v, d in zip(views, dets)])
@@ -121,9 +123,19 @@ def fit(views: Sequence[View], dets: Sequence[Detection], cfg: MapConfig
     p = Xc[:, :2] / z[:, None] * Ks[:, [0, 1], [0, 1]] + Ks[:, [0, 1], [2, 2]]
     errs = np.linalg.norm(p - uv, axis=1) / box_size(boxes) / np.where(cut, BORDER_SLACK, 1.0)
     wh = np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-6) * z[:, None] / Ks[:, [0, 1], [0, 1]]
-    sizes = np.sqrt(wh.prod(1))[~cut]
-    ratio = float(sizes.max() / max(sizes.min(), 1e-9)) if len(sizes) else 1.0
-    return X, errs, ratio
+    sizes = np.sqrt(wh.prod(1))
+    whole = sizes[~cut]
+    if not len(whole):
+        return X, errs, 1.0
+    top = sizes.max() if cfg.cut_box_size else whole.max()  # a part of the object is no larger than the whole
+    return X, errs, float(max(whole.max(), top) / max(whole.min(), 1e-9))
+
+
+def _sigma(X: np.ndarray, errs: np.ndarray, views: Sequence[View], dets: Sequence[Detection]) -> float:
+    """1-sigma position uncertainty (m) of X from these views, at their RMS reprojection error in pixels
+    (at least 1 px)."""
+    px = errs * box_size(np.array([d.box for d in dets]))
+    return position_sigma(X, [v.K for v in views], [v.T for v in views], max(1.0, float(np.sqrt(np.mean(px ** 2)))))
 
 
 def _segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -336,6 +348,71 @@ class Tracker:
         self._open, self._high = list(range(len(done))), -math.inf  # the tracks are in a new order
         return done
 
+    def absorb(self, anchor_views: int = 3) -> int:
+        """After ``finish``: fragments of one object rejoin it. A track that is tentative, or triangulated
+        from fewer views than a triangulated track it fits, joins that track whole (one of the two with
+        ``anchor_views`` views or more: a third view always fits a two-view track in a row of look-alikes);
+        then each view of the short tracks left (fewer than ``anchor_views`` views) moves to a triangulated
+        track of ``anchor_views`` or more views it fits. "Fits" (``_fits``): same category, no view of the same
+        image, the joint fit keeps every view within the reprojection and size gates and the point within
+        ``max_sigma_m``; and only when exactly one track fits (a look-alike's view between two stays). The
+        tracks that changed are refined again. Returns the views moved."""
+        touched: set = set()
+        moved = 0
+        ok = sorted((t for t in self.tracks if t.ok), key=lambda t: -len(t.views))
+        for s in sorted(self.tracks, key=lambda t: len(t.views)):
+            if not s.views or (s.ok and id(s) in touched):
+                continue
+            fits = [a for a in ok if a is not s and a.views and (not s.ok or len(s.views) < len(a.views))
+                    and max(len(a.views), len(s.views)) >= anchor_views and self._fits(a, s.views, s.dets)]
+            if len(fits) == 1:
+                a = fits[0]
+                moved += len(s.views)
+                a.views, a.dets = a.views + s.views, a.dets + s.dets
+                s.views, s.dets = [], []
+                touched.update((id(a), id(s)))
+        anchors = [t for t in ok if len(t.views) >= anchor_views]
+        for s in sorted((t for t in self.tracks if 0 < len(t.views) < anchor_views), key=lambda t: len(t.views)):
+            for k in range(len(s.views) - 1, -1, -1):
+                fits = [a for a in anchors if a is not s and self._fits(a, s.views[k:k + 1], s.dets[k:k + 1])]
+                if len(fits) == 1:
+                    fits[0].views.append(s.views.pop(k))
+                    fits[0].dets.append(s.dets.pop(k))
+                    moved += 1
+                    touched.update((id(fits[0]), id(s)))
+        if not moved:
+            return 0
+        queue = [t for t in self.tracks if id(t) in touched and t.views]
+        done = [t for t in self.tracks if id(t) not in touched]
+        while queue:
+            t = queue.pop()
+            order = np.argsort([v.index for v in t.views], kind="stable")
+            t.views, t.dets = [t.views[i] for i in order], [t.dets[i] for i in order]
+            split = self._refine(t)
+            done.append(t)
+            queue.extend(split)
+        self.tracks = done
+        self._open, self._high = list(range(len(done))), -math.inf
+        return moved
+
+    def _fits(self, a: Track, views: Sequence[View], dets: Sequence[Detection]) -> bool:
+        """Whether ``dets`` in ``views`` are more views of the triangulated track ``a``: the same category,
+        no view of the same images, its point projects within ``track_gate`` box sizes of every box, and the
+        joint fit of all the views keeps each within the reprojection and size gates and the point within
+        ``max_sigma_m`` (``a`` stays triangulated)."""
+        stamps = {v.stamp_ns for v in a.views}
+        if any(d.category != a.category for d in dets) or any(v.stamp_ns in stamps for v in views):
+            return False
+        for v, d in zip(views, dets):
+            p, z = project(a.X[None], v.K, v.T)
+            gate = self.cfg.track_gate * float(box_size(d.box[None])[0])
+            if z[0] <= 0 or np.linalg.norm(p[0] - centre(d.box[None])[0]) > gate:
+                return False
+        views, dets = a.views + list(views), a.dets + list(dets)
+        X, errs, ratio = fit(views, dets, self.cfg)
+        return (X is not None and errs.max() <= self.cfg.track_gate and ratio <= self.cfg.size_ratio_gate
+                and _sigma(X, errs, views, dets) <= self.cfg.max_sigma_m)
+
     def _refine(self, t: Track) -> List[Track]:
         """Gate t's views (worst first); returns the removed views as single-view tracks."""
         cfg = self.cfg
@@ -351,9 +428,7 @@ class Tracker:
             X, errs, _ = fit(t.views, t.dets, cfg)
             if X is not None:
                 t.parallax = parallax_deg(X, np.array([v.T[:3, 3] for v in t.views]))
-                px = errs * box_size(np.array([d.box for d in t.dets]))
-                sigma = position_sigma(X, [v.K for v in t.views], [v.T for v in t.views],
-                                       max(1.0, float(np.sqrt(np.mean(px ** 2)))))
+                sigma = _sigma(X, errs, t.views, t.dets)
                 if t.parallax >= cfg.min_parallax_deg and sigma <= cfg.max_sigma_m:
                     t.X, t.err, t.ok, t.sigma_m = X, float(errs.mean()), True, sigma
                     t.size_m = np.median([metric_size(d.box, project(X[None], v.K, v.T)[1][0], v.K)
