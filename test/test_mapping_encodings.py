@@ -72,7 +72,7 @@ def test_build_stores_one_encoding_per_keyframe(street):
         n = st.con.execute("SELECT COUNT(*), COUNT(DISTINCT model_key), MAX(length(data)) FROM survey_encodings"
                            ).fetchone()
         assert n[0] == len(st.keyframes()) > 0 and n[1] == 1 and 0 < n[2] < E.MAX_BLOB_BYTES
-        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+        assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 5
 
 
 def test_update_from_stored_encodings_equals_re_detecting(street, tmp_path):

@@ -140,6 +140,9 @@ def test_tentative_landmarks_read_near_the_path_give_the_evidence_of_reading_all
 
 #: what schema 4 added (``to_version`` drops it for an older store)
 UNDO_4 = ("ALTER TABLE landmarks DROP COLUMN decision", "ALTER TABLE events DROP COLUMN reason")
+#: what schema 5 added
+UNDO_5 = ("ALTER TABLE evidence DROP COLUMN scored", "ALTER TABLE evidence DROP COLUMN logodds",
+          "ALTER TABLE landmarks DROP COLUMN n_scored", "ALTER TABLE landmarks DROP COLUMN logodds")
 
 
 def to_version(st, version, *statements):
@@ -156,8 +159,8 @@ def to_version(st, version, *statements):
 
 def _downgrade(st):
     """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index, no
-    decision / reason columns (schema 4)."""
-    to_version(st, 2, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
+    decision / reason columns (schema 4), no change-score columns (schema 5)."""
+    to_version(st, 2, *UNDO_5, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
                "DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
 
 
@@ -168,9 +171,9 @@ def test_a_version_2_store_migrates_and_indexes_its_tentative_landmarks(spec):  
         _downgrade(st)
     with open_store(spec) as st:  # opening migrates
         if spec.startswith("postgresql"):
-            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"
+            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "5"
         else:
-            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 5
         assert st.tentative_depth() == 200.0
         got = st.con.execute(RAY_BOXES).fetchall()
         assert [r[0] for r in got] == [r[0] for r in built] == sorted(tentative)

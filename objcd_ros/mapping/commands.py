@@ -227,8 +227,8 @@ def _history(args: argparse.Namespace) -> int:
         lm = lms[0]
         con = st.con
         ev = con.execute("SELECT e.drive_id, d.bag, e.same, e.changed, e.missed, e.appeared, e.first_stamp_ns,"
-                         " e.last_stamp_ns FROM evidence e JOIN drives d ON d.id = e.drive_id WHERE landmark_id = ?"
-                         " ORDER BY e.drive_id", (lid,)).fetchall()
+                         " e.last_stamp_ns, e.scored, e.logodds FROM evidence e JOIN drives d ON d.id = e.drive_id"
+                         " WHERE landmark_id = ? ORDER BY e.drive_id", (lid,)).fetchall()
         events = con.execute("SELECT e.drive_id, d.kind, e.old_status, e.new_status, e.confidence, e.first_stamp_ns,"
                              " e.last_stamp_ns, e.created_utc, e.reason FROM events e JOIN drives d ON"
                              " d.id = e.drive_id WHERE landmark_id = ? ORDER BY e.id", (lid,)).fetchall()
@@ -240,10 +240,14 @@ def _history(args: argparse.Namespace) -> int:
     print(f"landmark {lid}: {lm.category} {pos}, {lm.origin}-born, status {lm.status} "
           f"(confidence {lm.confidence:.2f}); observations " + ", ".join(f"{s} {n}" for s, n in nobs))
     votes = dict(decision["votes"]) if decision else {}
-    for did, bag, s, c, m, a, t0, t1 in ev:
-        v = votes.get(int(did))
+    svotes = dict(decision["score_votes"]) if decision else {}
+    for did, bag, s, c, m, a, t0, t1, ns, lo in ev:
+        v, sv = votes.get(int(did)), svotes.get(int(did))
         say = "" if v is None else f"; votes {v}" if v else "; too few views to vote"
-        print(f"  drive {did} {bag}: same {s}, changed {c}, missed {m}, appeared {a} (stamps {t0}..{t1}){say}")
+        scores = f"; scored {ns}" + (f", mean change log-odds {lo / ns:.2f}" if ns else "")
+        scores += "" if sv is None else f", scores vote {sv}" if sv else ""
+        print(f"  drive {did} {bag}: same {s}, changed {c}, missed {m}, appeared {a} (stamps {t0}..{t1}){say}"
+              f"{scores}")
     if decision:
         print(f"  decision: {decision['reason']}")
     for did, kind, old, new, conf, t0, t1, when, why in events:

@@ -46,6 +46,13 @@ class MapConfig:
     vote_min_views: int = 4  # a drive with this many expected views of a landmark votes on a change (evidence.vote):
     vote_same_share: float = 0.3  # UNCHANGED when more than this share of them were same (a CHANGED / DISAPPEARED of
     # the sums then becomes UNCHANGED), else CHANGE; vote_min_views 0: the sums alone
+    # the change scores (evidence.score_change): a positioned survey landmark the counts leave UNCHANGED is
+    # CHANGED when >= logodds_drives drives have >= logodds_views scored views each and every such drive's mean
+    # change log-odds is >= logodds_drive; logodds_drives 0: off
+    logodds_clip: float = 3.0  # a view's log-odds clipped to +-this (p 0.047 .. 0.953)
+    logodds_drive: float = 0.75  # (p 0.68 as the geometric mean of the odds)
+    logodds_views: int = 6
+    logodds_drives: int = 2
     appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)
     appeared_survey_views: int = 2  # survey keyframes that should have seen it (else UNOBSERVED)
     explain_radius_m: float = 1.5  # an earlier drive's new object this close (x2) explains a new one; replace radius

@@ -5,8 +5,9 @@ map frame, m; None while tentative), ``status`` (UNCHANGED / CHANGED / APPEARED 
 DISAPPEARED / UNOBSERVED), ``confidence`` in [0, 1], ``observations`` (every
 detection associated with it: ``source`` "map" | "drive", ``stamp_ns``, ``box``
 [x1, y1, x2, y2] pixels of that image, ``category``, and ``kind``: survey / same /
-changed / appeared), ``evidence`` (same, changed, missed, appeared summed over the
-drives), ``origin`` (map | drive), ``tentative``, ``sigma_m``, ``size_m`` [w, h],
+changed / appeared; ``change_p``: the change net's probability of a drive view, None
+unscored), ``evidence`` (same, changed, missed, appeared summed over the drives; ``scored``:
+views the change net scored, ``logodds``: the sum of their clipped change log-odds), ``origin`` (map | drive), ``tentative``, ``sigma_m``, ``size_m`` [w, h],
 ``views``, ``survey_views``, ``drives`` (drives with evidence for it).
 """
 from __future__ import annotations
@@ -18,7 +19,8 @@ from typing import IO, Any, Dict, Iterator
 from .store import open_store
 
 CSV_COLUMNS = ("id", "category", "status", "confidence", "x", "y", "z", "sigma_m", "width_m", "height_m", "origin",
-               "tentative", "views", "survey_views", "same", "changed", "missed", "appeared", "observations", "drives")
+               "tentative", "views", "survey_views", "same", "changed", "missed", "appeared", "scored", "logodds",
+               "observations", "drives")
 
 
 def iter_records(db_path: str) -> Iterator[Dict[str, Any]]:
@@ -27,18 +29,21 @@ def iter_records(db_path: str) -> Iterator[Dict[str, Any]]:
     try:
         con = store.con
         obs: Dict[int, list] = {}
-        for lid, src, s, x1, y1, x2, y2, cat, kind in con.execute(
-                "SELECT landmark_id, source, stamp_ns, x1, y1, x2, y2, category, kind FROM observations "
-                "ORDER BY landmark_id, stamp_ns, id"):
+        for lid, src, s, x1, y1, x2, y2, cat, kind, p in con.execute(
+                "SELECT landmark_id, source, stamp_ns, x1, y1, x2, y2, category, kind, change_distance FROM"
+                " observations ORDER BY landmark_id, stamp_ns, id"):
             obs.setdefault(lid, []).append({"source": src, "stamp_ns": int(s), "box": [x1, y1, x2, y2],
-                                            "category": cat, "kind": kind})
+                                            "category": cat, "kind": kind,
+                                            "change_p": None if p is None else float(p)})
         drives = dict(con.execute("SELECT landmark_id, COUNT(*) FROM evidence GROUP BY landmark_id").fetchall())
-        for (i, origin, cat, x, y, z, sig, w, h, tent, views, sv, status, conf, s, c, m, a) in con.execute(
+        for (i, origin, cat, x, y, z, sig, w, h, tent, views, sv, status, conf, s, c, m, a, ns, lo) in con.execute(
                 "SELECT id, origin, category, x, y, z, sigma_m, width_m, height_m, tentative, views, survey_views,"
-                " status, confidence, n_same, n_changed, n_missed, n_appeared FROM landmarks ORDER BY id"):
+                " status, confidence, n_same, n_changed, n_missed, n_appeared, n_scored, logodds FROM landmarks"
+                " ORDER BY id"):
             yield {"id": str(i), "category": cat, "position": None if x is None else [x, y, z], "status": status,
                    "confidence": float(conf), "observations": obs.get(i, []),
-                   "evidence": {"same": s, "changed": c, "missed": m, "appeared": a}, "origin": origin,
+                   "evidence": {"same": s, "changed": c, "missed": m, "appeared": a, "scored": int(ns),
+                                "logodds": round(float(lo), 6)}, "origin": origin,
                    "tentative": bool(tent), "sigma_m": sig, "size_m": [w, h], "views": views, "survey_views": sv,
                    "drives": int(drives.get(i, 0))}
     finally:
@@ -81,7 +86,8 @@ def write_csv(db_path: str, out: IO[str]) -> int:
         ev = rec["evidence"]
         w.writerow([rec["id"], rec["category"], rec["status"], rec["confidence"], *pos, rec["sigma_m"],
                     *rec["size_m"], rec["origin"], int(rec["tentative"]), rec["views"], rec["survey_views"],
-                    ev["same"], ev["changed"], ev["missed"], ev["appeared"], len(rec["observations"]), rec["drives"]])
+                    ev["same"], ev["changed"], ev["missed"], ev["appeared"], ev["scored"], ev["logodds"],
+                    len(rec["observations"]), rec["drives"]])
         n += 1
     return n
 

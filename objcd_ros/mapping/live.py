@@ -182,9 +182,7 @@ class Batch:
 
 
 def _delta(after: Counts, before: Optional[Counts]) -> Counts:
-    b = before or Counts()
-    return Counts(after.same - b.same, after.changed - b.changed, after.missed - b.missed,
-                  after.appeared - b.appeared)
+    return after.minus(before or Counts())
 
 
 def _live_index(live: LiveFrame, box: Tuple[float, ...]) -> int:
@@ -232,7 +230,7 @@ class LiveSession:
     def step(self, live: LiveFrame) -> FrameMap:
         """One processed live frame (with pose and K) into the session; the landmarks it gave evidence for."""
         obs = self.observer
-        before = {lid: Counts(c.same, c.changed, c.missed, c.appeared) for lid, c in obs.evidence.items()}
+        before = {lid: Counts().add(c) for lid, c in obs.evidence.items()}  # copies
         n_obs = {lid: len(v) for lid, v in obs.observations.items()}
         st = obs.step(live)
         self.frames += 1

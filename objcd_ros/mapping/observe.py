@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from .config import MapConfig
-from .evidence import Counts, Landmark, Observation
+from .evidence import Counts, Landmark, Observation, view_logodds
 from .geometry import box_size, centre, iou, parallax_deg, project, projection_matrix, triangulate
 from .rays import RayLandmark, RaySet, ray_landmark, search_box
 from .tracks import Detection, Tracker, View
@@ -53,6 +53,9 @@ class LiveFrame:
     change_distance: Optional[Callable[[List[int], List[int]], np.ndarray]] = None
     change_threshold: float = 0.05
     known_scores: Dict[Tuple[int, int], float] = field(default_factory=dict)  # (kf i, live j): the pipeline's score
+    # the change score is the model's calibrated probability (its ``change_score: probability``): only then
+    # do views carry change log-odds (``evidence.score_change``); a distance does not
+    score_is_probability: bool = True
 
 
 @dataclass
@@ -183,7 +186,7 @@ class Observer:
         self.frames = 0
         self.rays: Optional[List[RayLandmark]] = None  # tentative survey landmarks, read at the first frame
         # per positioned landmark its "changed" observations of this drive: [observation, the frame's
-        # projection matrix, moved to missed]
+        # projection matrix, moved to missed, its change log-odds or None]
         self.changed_views: Dict[int, List[list]] = {}
         self.moved_views = 0
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
@@ -220,9 +223,13 @@ class Observer:
             self._rays = RaySet(self.rays)
         return self._rays
 
-    def _count(self, lid: int, kind: str, stamp: int, obs: Optional[Observation] = None) -> None:
+    def _count(self, lid: int, kind: str, stamp: int, obs: Optional[Observation] = None,
+               logodds: Optional[float] = None) -> None:
         c = self.evidence.setdefault(lid, Counts())
         setattr(c, kind, getattr(c, kind) + 1)
+        if logodds is not None:  # a view of the landmark's category the change net scored
+            c.scored += 1
+            c.logodds += logodds
         a, b = self.stamps.get(lid, (stamp, stamp))
         self.stamps[lid] = (min(a, stamp), max(b, stamp))
         if obs is not None:
@@ -321,10 +328,21 @@ class Observer:
         c = self.evidence.setdefault(lid, Counts())
         c.changed -= len(todo)  # a live session may have written them in an earlier batch: the sum corrects
         c.missed += len(todo)
+        for r in todo:  # and their change scores leave the landmark's with them
+            if r[3] is not None:
+                c.scored -= 1
+                c.logodds -= r[3]
         for r in todo:
             r[2] = True
             self.moved_stamps.setdefault(lid, set()).add(r[0].stamp_ns)
         self.moved_views += len(todo)
+
+    def _logodds(self, lm: Landmark, o: Observation, live: LiveFrame) -> Optional[float]:
+        """A drive view's clipped change log-odds when it counts for ``evidence.score_change``: of the
+        landmark's category, scored by the change net with a probability; else None."""
+        if o.change_distance is None or o.category != lm.category or not live.score_is_probability:
+            return None
+        return view_logodds(o.change_distance, self.cfg.logodds_clip)
 
     def _ray_evidence(self, lms: List[Landmark], live: LiveFrame, owners: List[Optional[np.ndarray]]) -> set:
         """Evidence for the tentative survey landmarks (rays.RaySet: every ray in view at once); the
@@ -450,10 +468,11 @@ class Observer:
             kind = "changed" if changed else "same"
             o = Observation("drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c],
                             float(live.scores[c]), kind, float(self._p[r, c]), d)
-            self._count(lm.id, kind, stamp, o)
+            lo = self._logodds(lm, o, live)
+            self._count(lm.id, kind, stamp, o, lo)
             if changed and lm.X is not None:
                 rows = self.changed_views.setdefault(lm.id, [])
-                rows.append([o, projection_matrix(live.view.K, live.view.T), False])
+                rows.append([o, projection_matrix(live.view.K, live.view.T), False, lo])
                 del rows[:-_PLACE_VIEWS]  # bounded per landmark on a long live drive
                 self._check_place(lm.id)
         st.associated = len(pairs)

@@ -13,7 +13,7 @@ import sqlite3
 from typing import Any, Callable, Dict, List, Union
 
 APPLICATION_ID = 0x6F626A6D  # "objm"
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 #: depth (m) along a tentative landmark's keyframe rays that its index box spans (``tentative_rtree``;
 #: kept in ``meta`` as ``tentative_ray_depth_m``): a query with ``far_m`` beyond it reads them all
 TENTATIVE_RAY_DEPTH_M = 200.0
@@ -39,6 +39,35 @@ def index_tentative(con: Any) -> None:
         ext = tentative_extent(rows, keyframes, TENTATIVE_RAY_DEPTH_M)
         if ext is not None:
             con.execute("INSERT INTO tentative_rtree VALUES (?, ?, ?, ?, ?, ?, ?)", (lid, *ext))
+
+
+def backfill_scores(con: Any) -> None:
+    """Migration 5: each drive evidence row's ``scored`` / ``logodds`` (``evidence.score_change``) from its
+    stored drive observations of the landmark's category with a change score (those are exactly the
+    views an update counted; the clip is the default ``logodds_clip``), and the landmarks' totals.
+    Statuses are not re-decided here: the next drive that sees a landmark decides it with them."""
+    from .config import MapConfig
+    from .evidence import view_logodds
+
+    clip = MapConfig().logodds_clip
+    acc: Dict[tuple, list] = {}
+    for lid, did, p in con.execute(
+            "SELECT o.landmark_id, o.drive_id, o.change_distance FROM observations o JOIN landmarks l ON"
+            " l.id = o.landmark_id WHERE o.source = 'drive' AND o.change_distance IS NOT NULL AND"
+            " o.category = l.category"):
+        a = acc.setdefault((int(lid), int(did)), [0, 0.0])
+        a[0] += 1
+        a[1] += view_logodds(float(p), clip)
+    for (lid, did), (n, lo) in sorted(acc.items()):
+        con.execute("UPDATE evidence SET scored = ?, logodds = ? WHERE landmark_id = ? AND drive_id = ?",
+                    (n, lo, lid, did))
+    per: Dict[int, list] = {}
+    for (lid, _did), (n, lo) in acc.items():
+        t = per.setdefault(lid, [0, 0.0])
+        t[0] += n
+        t[1] += lo
+    for lid, (n, lo) in sorted(per.items()):
+        con.execute("UPDATE landmarks SET n_scored = ?, logodds = ? WHERE id = ?", (n, lo, lid))
 
 
 Step = Union[str, Callable[[Any], None]]
@@ -111,6 +140,15 @@ MIGRATIONS: Dict[int, List[Step]] = {
         # [[drive id, that drive's status or ""], ...]}) and the reason of every status change; NULL before
         """ALTER TABLE landmarks ADD COLUMN decision TEXT""",
         """ALTER TABLE events ADD COLUMN reason TEXT""",
+    ],
+    5: [
+        # per drive and landmark the views of its category the change net scored and the sum of their
+        # clipped change log-odds (``evidence.score_change``); the landmark's totals beside n_same ...
+        """ALTER TABLE evidence ADD COLUMN scored INTEGER NOT NULL DEFAULT 0""",
+        """ALTER TABLE evidence ADD COLUMN logodds REAL NOT NULL DEFAULT 0""",
+        """ALTER TABLE landmarks ADD COLUMN n_scored INTEGER NOT NULL DEFAULT 0""",
+        """ALTER TABLE landmarks ADD COLUMN logodds REAL NOT NULL DEFAULT 0""",
+        backfill_scores,
     ],
 }
 TABLES = ("meta", "drives", "keyframes", "landmarks", "landmark_rtree", "observations", "evidence", "events",

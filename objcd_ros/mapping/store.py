@@ -292,27 +292,30 @@ class MapStore:
         """A landmark's evidence totals, status and confidence from ``verdict`` (``evidence.vote``), its
         per-drive votes and reason in ``decision`` (JSON), ``updated_drive_id`` = ``drive_id``."""
         t = verdict.total
-        decision = json.dumps({"reason": verdict.reason, "votes": [[int(d), s] for d, s in verdict.votes]})
-        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, status = ?,"
-                    " confidence = ?, updated_drive_id = ?, decision = ? WHERE id = ?",
-                    (t.same, t.changed, t.missed, t.appeared, verdict.status, float(verdict.confidence), drive_id,
-                     decision, landmark_id))
+        decision = json.dumps({"reason": verdict.reason, "votes": [[int(d), s] for d, s in verdict.votes],
+                               "score_votes": [[int(d), s] for d, s in verdict.score_votes]})
+        con.execute("UPDATE landmarks SET n_same = ?, n_changed = ?, n_missed = ?, n_appeared = ?, n_scored = ?,"
+                    " logodds = ?, status = ?, confidence = ?, updated_drive_id = ?, decision = ? WHERE id = ?",
+                    (t.same, t.changed, t.missed, t.appeared, t.scored, float(t.logodds), verdict.status,
+                     float(verdict.confidence), drive_id, decision, landmark_id))
 
     def decision(self, landmark_id: int) -> Optional[Dict[str, Any]]:
-        """The stored per-drive vote of a landmark's status ({"reason", "votes"}), None before schema 4 or
-        a drive; a row that is not that JSON reads as {"reason": "unreadable decision", "votes": []}."""
+        """The stored per-drive vote of a landmark's status ({"reason", "votes", "score_votes"}: the last []
+        before schema 5), None before schema 4 or a drive; a row that is not that JSON reads as
+        {"reason": "unreadable decision", "votes": [], "score_votes": []}."""
         r = self.con.execute("SELECT length(decision), substr(decision, 1, 1000000) FROM landmarks WHERE id = ?",
                              (int(landmark_id),)).fetchone()  # a hostile row is not read whole
         if r is None or r[1] is None:
             return None
         if int(r[0]) > 1_000_000:
-            return {"reason": f"unreadable decision ({int(r[0])} characters)", "votes": []}
+            return {"reason": f"unreadable decision ({int(r[0])} characters)", "votes": [], "score_votes": []}
         try:
             d = json.loads(str(r[1]))
             votes = [(int(v[0]), str(v[1])) for v in d["votes"]]
-            return {"reason": str(d["reason"]), "votes": votes}
-        except (ValueError, TypeError, KeyError, IndexError):
-            return {"reason": "unreadable decision", "votes": []}
+            score_votes = [(int(v[0]), str(v[1])) for v in d.get("score_votes", [])]
+            return {"reason": str(d["reason"]), "votes": votes, "score_votes": score_votes}
+        except (ValueError, TypeError, KeyError, IndexError, AttributeError):
+            return {"reason": "unreadable decision", "votes": [], "score_votes": []}
 
     def box_where(self, lo: np.ndarray, hi: np.ndarray) -> Tuple[str, tuple]:
         """(SQL condition on ``landmark_rtree r``, parameters): its box meets [lo, hi] (the R*Tree here)."""
@@ -380,15 +383,15 @@ class MapStore:
         return a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:6]
 
     _COLS = ("id, origin, category, x, y, z, sigma_m, width_m, height_m, views, survey_views, embedding, status,"
-             " confidence, n_same, n_changed, n_missed, n_appeared")
+             " confidence, n_same, n_changed, n_missed, n_appeared, n_scored, logodds")
 
     def _landmark(self, r: tuple) -> Landmark:
-        (i, origin, cat, x, y, z, sig, w, h, views, sv, emb, status, conf, s, c, m, a) = r
+        (i, origin, cat, x, y, z, sig, w, h, views, sv, emb, status, conf, s, c, m, a, ns, lo) = r
         return Landmark(category=cat, X=None if x is None else np.array([x, y, z], np.float64),
                         size_m=np.array([w, h], np.float64), sigma_m=float("inf") if sig is None else float(sig),
                         emb=None if emb is None else np.frombuffer(emb, np.float32).astype(np.float64),
                         origin=origin, id=int(i), views=int(views), survey_views=int(sv), status=status,
-                        confidence=float(conf), counts=Counts(int(s), int(c), int(m), int(a)))
+                        confidence=float(conf), counts=Counts(int(s), int(c), int(m), int(a), int(ns), float(lo)))
 
     def landmarks(self, ids: Optional[Sequence[int]] = None, with_survey_obs: bool = False) -> List[Landmark]:
         """Landmarks by id (all when None), optionally with their survey observations."""
@@ -418,13 +421,16 @@ class MapStore:
         ids = [int(i) for i in ids]
         for k in range(0, len(ids), 500):
             part = ids[k:k + 500]
-            for lid, did, s, c, m, a in self.con.execute(
-                    f"SELECT landmark_id, d, SUM(same), SUM(changed), SUM(missed), SUM(appeared) FROM"
+            for lid, did, s, c, m, a, ns, lo in self.con.execute(
+                    f"SELECT landmark_id, d, SUM(same), SUM(changed), SUM(missed), SUM(appeared), SUM(scored),"
+                    f" SUM(logodds) FROM"
                     f" (SELECT landmark_id, CASE WHEN ROW_NUMBER() OVER (PARTITION BY landmark_id ORDER BY drive_id"
                     f" DESC) <= {int(MAX_DRIVE_VOTES)} THEN drive_id ELSE {int(OLDER_DRIVES)} END AS d, same, changed,"
-                    f" missed, appeared FROM evidence WHERE landmark_id IN ({','.join('?' * len(part))})) AS per_drive"
-                    f" GROUP BY landmark_id, d ORDER BY landmark_id, d", part):
-                out.setdefault(int(lid), []).append((int(did), Counts(int(s), int(c), int(m), int(a))))
+                    f" missed, appeared, scored, logodds FROM evidence WHERE landmark_id IN"
+                    f" ({','.join('?' * len(part))})) AS per_drive GROUP BY landmark_id, d ORDER BY landmark_id, d",
+                    part):
+                out.setdefault(int(lid), []).append((int(did), Counts(int(s), int(c), int(m), int(a), int(ns),
+                                                                      float(lo))))
         return out
 
     def _survey_obs(self, lms: List[Landmark]) -> None:

@@ -96,7 +96,8 @@ def live_frame(frame: Any, res: Any, live_view: Any, pipe: Any) -> LiveFrame:
                      [ch.live.name(i) for i in range(m)], ch.live.scores, seams.embeddings(live_view),
                      res.keyframe.stamp_ns, ch.keyframe.boxes, np.asarray(P, np.float64),
                      dist if kf is not None else None, float(pipe.settings.change_threshold),
-                     {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, _scores(ch))})
+                     {(int(i), int(j)): float(d) for (i, j), d in zip(ch.matches, _scores(ch))},
+                     str(getattr(model.cfg, "change_score", "probability")) == "probability")
 
 
 class LandmarkCache:
@@ -529,18 +530,19 @@ def apply_evidence(store: MapStore, con: Any, did: int, obs: Any, cfg: MapConfig
                     " x2 = ? AND y2 = ? LIMIT 1)", (lid, did, int(o.stamp_ns), o.kind, *(float(v) for v in o.box)))
     for lid, c in obs.evidence.items():
         a, b = obs.stamps.get(lid, (None, None))
-        old = con.execute("SELECT same, changed, missed, appeared, first_stamp_ns, last_stamp_ns FROM evidence"
-                          " WHERE landmark_id = ? AND drive_id = ?", (lid, did)).fetchone()
+        old = con.execute("SELECT same, changed, missed, appeared, scored, logodds, first_stamp_ns, last_stamp_ns"
+                          " FROM evidence WHERE landmark_id = ? AND drive_id = ?", (lid, did)).fetchone()
         if old is None:
-            con.execute("INSERT INTO evidence VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                        (lid, did, c.same, c.changed, c.missed, c.appeared, a, b))
+            con.execute("INSERT INTO evidence(landmark_id, drive_id, same, changed, missed, appeared, scored, logodds,"
+                        " first_stamp_ns, last_stamp_ns) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (lid, did, c.same, c.changed, c.missed, c.appeared, c.scored, float(c.logodds), a, b))
         else:
-            s = Counts(*(int(v) for v in old[:4])).add(c)
-            a = min((x for x in (a, old[4]) if x is not None), default=None)
-            b = max((x for x in (b, old[5]) if x is not None), default=None)
-            con.execute("UPDATE evidence SET same = ?, changed = ?, missed = ?, appeared = ?, first_stamp_ns = ?,"
-                        " last_stamp_ns = ? WHERE landmark_id = ? AND drive_id = ?",
-                        (s.same, s.changed, s.missed, s.appeared, a, b, lid, did))
+            s = Counts(*(int(v) for v in old[:5]), float(old[5])).add(c)
+            a = min((x for x in (a, old[6]) if x is not None), default=None)
+            b = max((x for x in (b, old[7]) if x is not None), default=None)
+            con.execute("UPDATE evidence SET same = ?, changed = ?, missed = ?, appeared = ?, scored = ?, logodds = ?,"
+                        " first_stamp_ns = ?, last_stamp_ns = ? WHERE landmark_id = ? AND drive_id = ?",
+                        (s.same, s.changed, s.missed, s.appeared, s.scored, float(s.logodds), a, b, lid, did))
         store.add_observations(con, lid, did, obs.observations.get(lid, []))
         lm = store.landmarks([lid])[0]  # with its evidence rows per drive, this drive's included
         v = vote(lm, lm.drive_counts, cfg)
