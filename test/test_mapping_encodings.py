@@ -25,7 +25,7 @@ from objcd_ros.mapping.update import update_map
 
 from pg_server import pg_server  # noqa: F401
 from test_mapping_backends import _content, spec  # noqa: F401  (spec: a store on each backend)
-from test_mapping_store_bounds import UNDO_4  # noqa: E402
+from test_mapping_store_bounds import UNDO_4, UNDO_5  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_update_from_stored_encodings_equals_re_detecting(street, tmp_path):
 def test_store_of_schema_1_is_migrated_and_re_detects(street, tmp_path):
     old = _copy(street, tmp_path, "V1.db", "DROP TABLE survey_encodings; DROP TABLE tentative_rtree; "  # a schema-1 store
                 "DROP INDEX observations_landmark_source; DELETE FROM meta WHERE key = 'tentative_ray_depth_m'; "
-                + "; ".join(UNDO_4) + "; PRAGMA user_version = 1;")
+                + "; ".join(UNDO_5 + UNDO_4) + "; PRAGMA user_version = 1;")
     lines = _update(street, old)
     assert sum("holds none (built before schema 2)" in ln for ln in lines) == 1, lines
     with open_store(old) as st:

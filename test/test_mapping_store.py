@@ -160,9 +160,9 @@ def test_export_schema_jsonl_geojson_csv(tmp_path):
                                                             "UNOBSERVED")
         assert 0.0 <= r["confidence"] <= 1.0 and isinstance(r["category"], str)
         assert r["position"] is None or (len(r["position"]) == 3 and all(isinstance(v, float) for v in r["position"]))
-        assert set(r["evidence"]) == {"same", "changed", "missed", "appeared"}
+        assert set(r["evidence"]) == {"same", "changed", "missed", "appeared", "scored", "logodds"}
         for o in r["observations"]:
-            assert o["source"] in ("map", "drive") and isinstance(o["stamp_ns"], int)
+            assert o["source"] in ("map", "drive") and isinstance(o["stamp_ns"], int) and o["change_p"] is None
             assert len(o["box"]) == 4 and isinstance(o["category"], str)
     assert sum(r["position"] is None for r in recs) == 1 and all(r["tentative"] == (r["position"] is None)
                                                                   for r in recs)

@@ -1,7 +1,7 @@
 """The per-drive vote (``evidence.vote``): a change of the sums stands only where every drive that saw the
 landmark enough calls it a change; a drive that saw it less does not veto. Hand-built counts, then drives
 written by the real update path (``update.write_drive``) on both backends, the votes and reason in
-``objcd map history``, and a store of schema version 3 migrated to 4."""
+``objcd map history``, and a store of schema version 3 migrated to the current one."""
 from __future__ import annotations
 
 import argparse
@@ -19,7 +19,7 @@ from objcd_ros.mapping.store import open_store
 
 from pg_server import pg_server  # noqa: F401  (the session's PostgreSQL server)
 from test_mapping_backends import _survey, spec  # noqa: F401
-from test_mapping_store_bounds import UNDO_4, to_version
+from test_mapping_store_bounds import UNDO_4, UNDO_5, to_version
 
 CFG = MapConfig()
 
@@ -111,12 +111,12 @@ def test_a_version_3_store_migrates_and_then_votes(spec, capsys):  # noqa: F811
     with open_store(spec) as st:
         a = next(lm.id for lm in st.landmarks() if lm.X is not None)
         _drive(st, "drive-1", {a: Counts(same=3, changed=1)})
-        to_version(st, 3, *UNDO_4)  # the store as schema 3 wrote it: no decision / reason columns
+        to_version(st, 3, *UNDO_5, *UNDO_4)  # the store as schema 3 wrote it: no decision / reason columns
     with open_store(spec) as st:  # opening migrates; the old rows stay, undecided by a vote
         if spec.startswith("postgresql"):
-            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "4"
+            assert dict(st.con.execute("SELECT key, value FROM meta").fetchall())["schema_version"] == "5"
         else:
-            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 4
+            assert st.con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 5
         assert st.decision(a) is None and st.landmarks([a])[0].status == "UNCHANGED"
     assert "decision:" not in _hist(spec, a, capsys)
     with open_store(spec) as st:

@@ -12,7 +12,9 @@ embeddings, the EGMNet match probabilities against the nearest keyframe) and:
    with the landmark's own box in the nearest keyframe (0 when the landmark has none there);
 3. adds evidence: *same* / *changed* (another category, or the change net's distance
    between the landmark's keyframe RoI and the live RoI above the model's threshold) for
-   associated landmarks, *missed* for visible ones left without a detection;
+   associated landmarks, *missed* for visible ones left without a detection; per landmark
+   the scored views of its category and the sum of their clipped change log-odds
+   (``evidence.score_change``);
 4. hands the detections left over to a ``Tracker`` over the drive's frames: candidate
    new objects, triangulated at ``finish``.
 """
