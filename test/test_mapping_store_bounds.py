@@ -140,8 +140,10 @@ def test_tentative_landmarks_read_near_the_path_give_the_evidence_of_reading_all
 
 #: what schema 4 added (``to_version`` drops it for an older store)
 UNDO_4 = ("ALTER TABLE landmarks DROP COLUMN decision", "ALTER TABLE events DROP COLUMN reason")
-#: what schema 5 added (the association point's columns)
-UNDO_5 = tuple(f"ALTER TABLE landmarks DROP COLUMN assoc_{c}" for c in "xyz")
+#: what schema 5 added (the association point's columns, the change-score columns)
+UNDO_5 = tuple(f"ALTER TABLE landmarks DROP COLUMN assoc_{c}" for c in "xyz") + (
+    "ALTER TABLE evidence DROP COLUMN scored", "ALTER TABLE evidence DROP COLUMN logodds",
+    "ALTER TABLE landmarks DROP COLUMN n_scored", "ALTER TABLE landmarks DROP COLUMN logodds")
 
 
 def to_version(st, version, *statements):
@@ -158,7 +160,7 @@ def to_version(st, version, *statements):
 
 def _downgrade(st):
     """The store as schema version 2 wrote it: no tentative index, no (landmark, source, id) index, no
-    decision / reason columns (schema 4), no association point (schema 5)."""
+    decision / reason columns (schema 4), no association point and no change-score columns (schema 5)."""
     to_version(st, 2, *UNDO_5, *UNDO_4, "DROP TABLE tentative_rtree", "DROP INDEX observations_landmark_source",
                "DELETE FROM meta WHERE key = 'tentative_ray_depth_m'")
 

@@ -1,7 +1,7 @@
 """The per-drive vote (``evidence.vote``): a change of the sums stands only where every drive that saw the
 landmark enough calls it a change; a drive that saw it less does not veto. Hand-built counts, then drives
 written by the real update path (``update.write_drive``) on both backends, the votes and reason in
-``objcd map history``, and a store of schema version 3 migrated to 4."""
+``objcd map history``, and a store of schema version 3 migrated to the current one."""
 from __future__ import annotations
 
 import argparse
