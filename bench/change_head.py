@@ -36,7 +36,7 @@ def frame_ms(model, objects: int, repeats: int, seed: int = 0) -> Dict[str, floa
             if cfg.change_pixels:
                 P1 = roi_pixels(image, boxes, cfg.change_pixel_size)  # the live frame's patches
                 P2 = P1.flip(0)  # the keyframe's are stored with its encoding
-            net(O1, O2, P1, P2)
+            net(O1, O2, P1, P2, boxes, boxes.flip(0))  # the boxes: used by a change combiner
             times.append(time.perf_counter() - t0)
     return {"ms": 1000.0 * float(np.median(times)), "p90_ms": 1000.0 * float(np.percentile(times, 90))}
 

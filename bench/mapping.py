@@ -115,11 +115,15 @@ def live_frames(store: MapStore, keys, length: float, frames: int, change_net, C
         # the shipped change head also compares the objects' pixels (roi_pixels: N x 3 x 16 x 16)
         P_kf, P_live = torch.rand(max(1, len(kf_boxes)), 3, 16, 16), torch.rand(max(1, m), 3, 16, 16)
         pix = getattr(change_net, "pixel_net", None) is not None
+        # and, with a change combiner, the boxes (change_combiner: logistic)
+        B_kf = torch.tensor([[0.0, 0.0, 12.0, 30.0]]).repeat(len(O_kf), 1)
+        B_live = torch.tensor([[0.0, 0.0, 14.0, 28.0]]).repeat(len(O_live), 1)
 
-        def dist(ki, li, O_kf=O_kf, O_live=O_live, P_kf=P_kf, P_live=P_live):
+        def dist(ki, li, O_kf=O_kf, O_live=O_live, P_kf=P_kf, P_live=P_live, B_kf=B_kf, B_live=B_live):
             i, j = torch.as_tensor(ki), torch.as_tensor(li)
             with torch.no_grad():
-                return change_net(O_kf[i], O_live[j], *((P_kf[i], P_live[j]) if pix else ())).distance.numpy()
+                extra = (P_kf[i], P_live[j], B_kf[i], B_live[j]) if pix else ()
+                return change_net(O_kf[i], O_live[j], *extra).distance.numpy()
 
         out.append(LiveFrame(v, np.array(boxes).reshape(-1, 4), cats, np.ones(m), np.array(embs).reshape(m, EMB),
                              keys[k].stamp_ns, kf_boxes, rng.uniform(0, 1, (len(kf_boxes), m)), dist, 0.05))

@@ -212,6 +212,118 @@ def test_train_change_command_writes_a_model_with_a_calibrated_change_probabilit
             assert (c.status.name == "CHANGED") == (c.change_score > m.cfg.change_threshold)
 
 
+def test_change_combiner_features_on_known_cases_and_its_probability():
+    """``model/change_combiner.py``: the features of identical and of differing objects, p = sigmoid(w . f + b),
+    and the head with a combiner takes its probability from it (and needs the boxes and pixels)."""
+    from objcd_ros.model import ModelConfig
+    from objcd_ros.model.change_combiner import COMBINER_FEATURES, ChangeCombiner, pair_features
+    from objcd_ros.model.change_net import ProjectionChangeNet
+
+    torch.manual_seed(2)
+    P = torch.rand(2, 3, 16, 16)
+    B = torch.tensor([[0.0, 0.0, 10.0, 20.0], [5.0, 5.0, 45.0, 25.0]])
+    same = pair_features(torch.tensor([0.1, 0.2]), B, B, P, P)
+    assert same.shape == (2, len(COMBINER_FEATURES))
+    assert torch.allclose(same[:, 1:3], torch.zeros(2, 2)) and torch.allclose(same[:, 5], torch.zeros(2))
+    assert torch.allclose(same[:, 6], torch.ones(2), atol=1e-5)  # a patch correlates perfectly with itself
+    assert torch.allclose(same[:, 3], torch.log(torch.tensor([20.0, 20.0])))
+    assert torch.allclose(same[:, 4], same[:, 0] * same[:, 3])
+    red, blue = torch.zeros(1, 3, 16, 16), torch.zeros(1, 3, 16, 16)
+    red[:, 0], blue[:, 2] = 0.8, 0.8
+    f = pair_features(torch.tensor([0.5]), B[:1], torch.tensor([[0.0, 0.0, 20.0, 20.0]]), red, blue)
+    assert f[0, 1] == pytest.approx(np.log(2.0)) and f[0, 2] == pytest.approx(np.log(2.0))
+    assert f[0, 5] == pytest.approx(np.sqrt(2.0), rel=1e-4)
+    with pytest.raises(ValueError, match="length"):
+        pair_features(torch.tensor([0.5]), B, B, P, P)
+    comb = ChangeCombiner()
+    assert torch.allclose(comb(same[:, 0], B, B, P, P), torch.full((2,), 0.5))  # unfitted: no opinion
+    w = torch.tensor([1.0, 0.5, 0.1, -0.2, 0.3, 2.0, -1.0])
+    comb.set(w, -0.7)
+    assert torch.allclose(comb(f[:, 0], B[:1], torch.tensor([[0.0, 0.0, 20.0, 20.0]]), red, blue),
+                          torch.sigmoid(f @ w - 0.7))
+    with pytest.raises(ValueError, match="finite"):
+        comb.set(torch.tensor([float("nan")] * 7), 0.0)
+    with pytest.raises(ValueError, match="boxes"):
+        comb(same[:, 0], None, B, P, P)
+    head = ProjectionChangeNet(8, hidden=4, dim=16, pixels=True, combiner=True).eval()
+    head.combiner.set(w, -0.7)
+    O1, O2 = torch.randn(2, 8, 7, 7), torch.randn(2, 8, 7, 7)
+    out = head(O1, O2, P, P.flip(0), B, B.flip(0))
+    assert torch.allclose(out.probability, torch.sigmoid(pair_features(out.distance, B, B.flip(0), P, P.flip(0)) @ w
+                                                         - 0.7))
+    with pytest.raises(ValueError, match="boxes"):
+        head(O1, O2, P, P)
+    with pytest.raises(ValueError, match="pixels"):
+        ProjectionChangeNet(8, hidden=4, dim=16, pixels=False, combiner=True)
+    with pytest.raises(ValueError, match="change_combiner"):
+        ModelConfig(change_combiner="mlp")
+    with pytest.raises(ValueError, match="change_pixels"):
+        ModelConfig(change_head="projection", change_combiner="logistic")
+
+
+def test_fit_logistic_recovers_a_separating_direction():
+    from objcd_ros.train.change_combiner import fit_logistic
+    from objcd_ros.train.metrics import roc_auc
+
+    rng = np.random.default_rng(0)
+    y = rng.random(2000) < 0.1  # rare positives, as changed pairs are
+    X = np.stack([rng.normal(2.0 * y, 1.0), rng.normal(0, 1, 2000), 100 + rng.normal(-1.0 * y, 1.0)], 1)
+    w, b = fit_logistic(X, y, 1e-3)
+    assert w[0] > 0 and w[2] < 0 and abs(w[1]) < 0.2 * w[0]
+    z = X @ w + b
+    assert roc_auc(z, y) > 0.9
+    # class-balanced: the two classes' mean logits sit on either side of 0 (p = 0.5 the balanced point)
+    assert z[y].mean() > 0 > z[~y].mean()
+    with pytest.raises(ValueError, match="changed and unchanged"):
+        fit_logistic(X, np.zeros(2000, bool))
+
+
+def test_fit_combiner_command_and_both_scoring_paths_agree(tiny_setup):
+    """``objcd fit-combiner`` on the trained head of the test above: only the two combiner buffers are new,
+    the model without a combiner still loads as before, the pipeline's change scores equal the
+    combiner's formula, and the map's scorer (``mapping.seams``) gives the same scores for the same pairs."""
+    from objcd_ros.data.dataset import load_dataset
+    from objcd_ros.mapping import seams
+    from objcd_ros.model.change_combiner import pair_features
+    from objcd_ros.model.weights import WeightsError, load
+
+    root, _, train, val = tiny_setup
+    head_model = root / "run" / "model" / "default.safetensors"
+    if not head_model.is_file():
+        pytest.skip("needs the train-change test's model")
+    out = root / "comb"
+    env = {"PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    p = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "fit-combiner", "--weights", str(head_model),
+                        "--data", str(train), "--out", str(out), "--threshold", "0.6", "--no-progress"],
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "change combiner on" in p.stdout and "wrote" in p.stdout
+    m, base = load(out / "default.safetensors"), load(head_model)
+    assert m.cfg.change_combiner == "logistic" and m.cfg.change_threshold == 0.6
+    assert base.cfg.change_combiner == "none" and base.change_net.combiner is None
+    sd, sb = m.state_dict(), base.state_dict()
+    assert set(sd) - set(sb) == {"change_net.combiner.weight", "change_net.combiner.bias"}
+    assert all(torch.equal(sd[k], sb[k]) for k in sb)
+    assert torch.isfinite(sd["change_net.combiner.weight"]).all() and sd["change_net.combiner.weight"].abs().sum() > 0
+    with pytest.raises(WeightsError, match="change_combiner"):
+        load(out / "default.safetensors", config=base.cfg)  # a combiner file read with a config without one
+    s = load_dataset(val, load_depth=False)[0]
+    kv, lv = m.encode(s.image0, boxes=s.boxes0), m.encode(s.image1, boxes=s.boxes1)
+    m.cfg.gamma = 0.0
+    r = m.infer(lv, kv, s.F)
+    assert len(r.matches) > 0
+    i, j = torch.as_tensor(r.matches[:, 0]), torch.as_tensor(r.matches[:, 1])
+    f = pair_features(torch.as_tensor(r.distances), kv.boxes[i], lv.boxes[j], kv.pixels[i], lv.pixels[j])
+    want = torch.sigmoid(f @ sd["change_net.combiner.weight"] + sd["change_net.combiner.bias"]).numpy()
+    assert np.allclose(r.change_scores, want, atol=1e-5)
+    mapped = seams.change_distances(m, kv, r.matches[:, 0].tolist(), lv, r.matches[:, 1].tolist())
+    assert np.allclose(mapped, r.change_scores, atol=1e-5)
+    with torch.no_grad():  # no combiner: the head's calibration
+        ch = base.change_net(kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j])
+    assert torch.allclose(ch.probability, torch.sigmoid(base.change_net.logit(ch.raw)))
+    assert np.allclose(ch.distance.numpy(), r.distances, atol=1e-6)  # the combiner leaves d as it was
+
+
 def test_eval_reports_the_change_network_on_correctly_matched_gt_pairs(tiny_setup):
     from objcd_ros.data.dataset import load_dataset
     from objcd_ros.model.weights import load

@@ -35,7 +35,7 @@ class FrameRecord:
 
     live: LiveFrame  # change_distance None: rebuilt by ``to_live`` from the features below
     kf_key: Any  # the nearest keyframe's id (its features: DriveReading.kf_features)
-    live_features: Optional[tuple]  # (RoI features, pixel patches or None) of the live objects; None: no keyframe
+    live_features: Optional[tuple]  # (RoI features, pixel patches or None, boxes) of the live objects; None: no keyframe
 
     def to_live(self, scorer: Any, kf_features: Dict[Any, tuple]) -> LiveFrame:
         lf = self.live
@@ -54,7 +54,7 @@ class DriveReading:
     summary: DriveSummary  # frames read / processed / skipped (the map's counts follow at apply)
     stamps: List[int] = field(default_factory=list)
     records: List[FrameRecord] = field(default_factory=list)
-    kf_features: Dict[Any, tuple] = field(default_factory=dict)  # keyframe id -> (RoI features, pixels)
+    kf_features: Dict[Any, tuple] = field(default_factory=dict)  # keyframe id -> (RoI features, pixels, boxes)
     seconds: float = 0.0
     worker: str = ""
     worker_rss_mb: float = 0.0
@@ -69,8 +69,7 @@ def _np(t: Any) -> np.ndarray:
 
 
 def _features(view: Any) -> tuple:
-    O, pixels = seams.view_features(view)
-    return _np(O), None if pixels is None else _np(pixels)
+    return tuple(None if x is None else _np(x) for x in seams.view_features(view))
 
 
 def rss_mb() -> float:

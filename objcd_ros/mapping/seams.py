@@ -56,9 +56,10 @@ def change_distances(model: Any, kv: Any, ki: List[int], lv: Any, li: List[int])
     return change_scorer(model)(view_features(kv), ki, view_features(lv), li)
 
 
-def view_features(view: Any) -> Tuple[Any, Any]:
-    """What the change head compares of an EncodedView's objects: (RoI features, pixel patches or None)."""
-    return view.O, getattr(view, "pixels", None)
+def view_features(view: Any) -> Tuple[Any, Any, Any]:
+    """What the change head compares of an EncodedView's objects: (RoI features, pixel patches or None,
+    boxes (N, 4): the change combiner's box features)."""
+    return view.O, getattr(view, "pixels", None), getattr(view, "boxes", None)
 
 
 @dataclass
@@ -69,7 +70,7 @@ class ChangeScorer:
     net: Any
     kind: str
 
-    def __call__(self, kf: Tuple[Any, Any], ki: List[int], live: Tuple[Any, Any], li: List[int]) -> np.ndarray:
+    def __call__(self, kf: Tuple[Any, ...], ki: List[int], live: Tuple[Any, ...], li: List[int]) -> np.ndarray:
         import torch
 
         from ..model.change_net import score_pairs
@@ -82,7 +83,7 @@ class ChangeScorer:
                 return x
             return torch.from_numpy(np.require(x, requirements=["W"]))
 
-        out = score_pairs(self.net, self.kind, (t(kf[0]), t(kf[1])), ki, (t(live[0]), t(live[1])), li)
+        out = score_pairs(self.net, self.kind, tuple(t(x) for x in kf), ki, tuple(t(x) for x in live), li)
         return out.detach().cpu().numpy().astype(np.float64)
 
 

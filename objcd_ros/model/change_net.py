@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence
 
 import torch
 from torch import Tensor, nn
+
+from .change_combiner import ChangeCombiner
 
 #: what a projection head's probability is computed from (``change_features``)
 CHANGE_FEATURES = ("distance", "difference")
@@ -59,8 +61,9 @@ class ChangeNet(nn.Module):
         z = O1.new_zeros((0, h, w))
         return ChangeOutput(z, z, O1.new_zeros((0, C)), O1.new_zeros((0, C)), O1.new_zeros((0,)), O1.new_zeros((0,)))
 
-    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
-                ) -> ChangeOutput:
+    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None,
+                B1: Optional[Tensor] = None, B2: Optional[Tensor] = None) -> ChangeOutput:
+        """B1, B2: the objects' boxes (K, 4), used only by a projection head with a combiner."""
         _check_shapes(O1, O2)
         if O1.shape[0] == 0:
             return self._empty(O1)
@@ -84,11 +87,13 @@ class ProjectionChangeNet(ChangeNet):
     with ``z = d`` (``features: distance``) or, with ``features: difference``, z the output of a
     small MLP on ``[(c_1 - c_2)^2, c_1 * c_2, d]`` (its input symmetric in c_1, c_2); ``w_d``, ``b_d``
     are trained with a class-balanced BCE and refit on validation. ``dropout`` (training only)
-    drops channels of the embedded vectors.
+    drops channels of the embedded vectors. With ``combiner`` (``change_combiner: logistic``) the
+    probability is instead the ``ChangeCombiner``'s on d, the boxes and the pixel patches (``logit``,
+    what training uses, stays the head's own).
     """
 
     def __init__(self, channels: int, hidden: int = 64, dim: int = 128, pixels: bool = False,
-                 features: str = "distance", dropout: float = 0.0) -> None:
+                 features: str = "distance", dropout: float = 0.0, combiner: bool = False) -> None:
         super().__init__(dim, hidden, kernel=1)  # 1x1: the CPU budget of issue 16 (a 3x3 cost 5x the time)
         if features not in CHANGE_FEATURES:
             raise ValueError(f"change features must be one of {CHANGE_FEATURES}, got {features!r}")
@@ -107,6 +112,9 @@ class ProjectionChangeNet(ChangeNet):
         start = (8.0, -4.0) if features == "distance" else (1.0, 0.0)
         self.w_d = nn.Parameter(torch.tensor(start[0]))
         self.b_d = nn.Parameter(torch.tensor(start[1]))
+        if combiner and not pixels:
+            raise ValueError("the change combiner compares the objects' pixels: it needs change_pixels")
+        self.combiner = ChangeCombiner() if combiner else None
 
     def logit(self, raw: Tensor) -> Tensor:
         """The calibrated logit of the raw score (``ChangeOutput.raw``: d, or the difference MLP's)."""
@@ -131,8 +139,8 @@ class ProjectionChangeNet(ChangeNet):
             v2 = torch.cat([v2, self._pixel_vector(P2)], 1)
         return b1, b2, self.dropout(v1), self.dropout(v2)
 
-    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None
-                ) -> ChangeOutput:
+    def forward(self, O1: Tensor, O2: Tensor, P1: Optional[Tensor] = None, P2: Optional[Tensor] = None,
+                B1: Optional[Tensor] = None, B2: Optional[Tensor] = None) -> ChangeOutput:
         _check_shapes(O1, O2)
         if O1.shape[0] == 0:
             e = self._empty(self.proj(O1))
@@ -143,6 +151,8 @@ class ProjectionChangeNet(ChangeNet):
         raw = d
         if self.diff_net is not None:
             raw = self.diff_net(torch.cat([(c1 - c2) ** 2, c1 * c2, d[:, None]], 1)).squeeze(1)
+        if self.combiner is not None:
+            return ChangeOutput(b1, b2, c1, c2, d, self.combiner(d, B1, B2, P1, P2), raw)
         return ChangeOutput(b1, b2, c1, c2, d, torch.sigmoid(self.logit(raw)), raw)
 
 
@@ -150,7 +160,8 @@ def build_change_net(channels: int, cfg) -> ChangeNet:
     """The change head a model config names (``change_head``)."""
     if cfg.change_head == "paper":
         return ChangeNet(channels, cfg.change_hidden)
-    return ProjectionChangeNet(channels, cfg.change_hidden, cfg.change_dim, cfg.change_pixels, cfg.change_features)
+    return ProjectionChangeNet(channels, cfg.change_hidden, cfg.change_dim, cfg.change_pixels, cfg.change_features,
+                               combiner=cfg.change_combiner == "logistic")
 
 
 def _check_shapes(O1: Tensor, O2: Tensor) -> None:
@@ -167,19 +178,18 @@ def roi_pixels(image: Tensor, boxes: Tensor, size: int = 16) -> Tensor:
                      aligned=True)
 
 
-def pair_inputs(first: Tuple[Tensor, Optional[Tensor]], i: Tensor, second: Tuple[Tensor, Optional[Tensor]],
-                j: Tensor) -> tuple:
+def pair_inputs(first: tuple, i: Tensor, second: tuple, j: Tensor) -> tuple:
     """The change head's inputs for object pairs (object ``i[k]`` of the first view, ``j[k]`` of the
-    second): (O1, O2, pixels1, pixels2); each view is (RoI features (N, C, h, w), pixel patches or None),
-    and the pixels are None unless both views have them."""
-    (O1, P1), (O2, P2) = first, second
-    if P1 is None or P2 is None:
-        return O1[i], O2[j], None, None
-    return O1[i], O2[j], P1[i], P2[j]
+    second): (O1, O2, pixels1, pixels2, boxes1, boxes2); each view is (RoI features (N, C, h, w), pixel
+    patches or None[, boxes (N, 4) or None]); pixels / boxes are None unless both views have them."""
+    (O1, P1), (O2, P2) = first[:2], second[:2]
+    B1, B2 = (first[2] if len(first) > 2 else None), (second[2] if len(second) > 2 else None)
+    pix = (None, None) if P1 is None or P2 is None else (P1[i], P2[j])
+    box = (None, None) if B1 is None or B2 is None else (B1[i], B2[j])
+    return (O1[i], O2[j]) + pix + box
 
 
-def score_pairs(net: ChangeNet, kind: str, first: Tuple[Tensor, Optional[Tensor]], i: Sequence[int],
-                second: Tuple[Tensor, Optional[Tensor]], j: Sequence[int]) -> Tensor:
+def score_pairs(net: ChangeNet, kind: str, first: tuple, i: Sequence[int], second: tuple, j: Sequence[int]) -> Tensor:
     """The change head's score (``kind``: a model's ``cfg.change_score``, what its change threshold is
     compared with) for the pairs (``i[k]`` of the keyframe view ``first``, ``j[k]`` of the live view
     ``second``): one batch, no gradient; views as in ``pair_inputs``."""

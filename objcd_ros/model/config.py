@@ -28,6 +28,8 @@ EPIPOLAR_NORMS = ("box_j", "box_i")
 POSITION_PRIORS = ("none", "homography")
 CHANGE_HEADS = ("paper", "projection")
 CHANGE_SCORES = ("distance", "probability")
+#: the projection head's probability: its own calibration, or the logistic change combiner
+CHANGE_COMBINERS = ("none", "logistic")
 
 
 @dataclass
@@ -94,6 +96,9 @@ class ModelConfig:
     # projection head: its probability from the distance d ("distance") or from an MLP on the
     # difference and product of the two embedded vectors ("difference")
     change_features: str = "distance"
+    # projection head: its probability from the head alone ("none": sigmoid(w_d d + b_d)) or from a
+    # logistic regression over d, the boxes and the pixel patches ("logistic": model/change_combiner.py)
+    change_combiner: str = "none"
     # what change_threshold compares with: "distance" d in [0, 4] | "probability" (projection head)
     change_score: str = "distance"
     change_threshold: float = 0.05  # changed when the change score (d, or p) > this
@@ -138,6 +143,10 @@ class ModelConfig:
             raise ValueError(f"change_head must be one of {CHANGE_HEADS}, got {self.change_head!r}")
         if self.change_features not in ("distance", "difference"):
             raise ValueError(f"change_features must be 'distance' or 'difference', got {self.change_features!r}")
+        if self.change_combiner not in CHANGE_COMBINERS:
+            raise ValueError(f"change_combiner must be one of {CHANGE_COMBINERS}, got {self.change_combiner!r}")
+        if self.change_combiner != "none" and not (self.change_head == "projection" and self.change_pixels):
+            raise ValueError("change_combiner: logistic needs change_head: projection with change_pixels: true")
         if not 4 <= int(self.change_pixel_size) <= 64:
             raise ValueError(f"change_pixel_size must be 4-64 pixels, got {self.change_pixel_size}")
         if self.change_score not in CHANGE_SCORES:

@@ -396,8 +396,8 @@ def jitter_boxes(boxes: Tensor, size: Tuple[int, int], sigma: float, rng: np.ran
 
 
 def _paired(kv: EncodedView, lv: EncodedView, pairs: Tensor) -> tuple:
-    """The change head's inputs for (keyframe, live) index pairs: (O1, O2, pixels1, pixels2)."""
-    return pair_inputs((kv.O, kv.pixels), pairs[:, 0], (lv.O, lv.pixels), pairs[:, 1])
+    """The change head's inputs for (keyframe, live) index pairs: (O1, O2, pixels1, pixels2, boxes1, boxes2)."""
+    return pair_inputs((kv.O, kv.pixels, kv.boxes), pairs[:, 0], (lv.O, lv.pixels, lv.boxes), pairs[:, 1])
 
 
 def _scale_grad(x: Tensor, scale: float) -> Tensor:

@@ -75,7 +75,7 @@ def load(path: Union[str, Path], config: Optional[Union[str, Path, ModelConfig]]
     # settings that change the architecture must agree; thresholds etc. may be tuned
     arch = ("classes", "backbone", "segnet", "tiny_channels", "tiny_fpn_channels", "change_hidden",
             "normalization", "change_head", "change_dim", "change_pixels", "change_pixel_size",
-            "change_features")
+            "change_features", "change_combiner")
     cur = cfg.to_dict()
     diff = [k for k in arch if k in saved and saved[k] != cur[k]]
     if diff:

@@ -53,6 +53,7 @@ change_dim: 64
 change_pixels: true
 change_pixel_size: 16
 change_features: distance
+change_combiner: logistic
 change_score: probability
 change_threshold: 0.5
 margin: 0.1

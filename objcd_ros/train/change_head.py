@@ -218,7 +218,7 @@ def with_change_head(weights: Path, head, spec: HeadSpec, threshold: float = 0.5
     cfg = dataclasses.replace(base.cfg, change_head="projection", change_dim=spec.dim, change_hidden=spec.hidden,
                               change_pixels=spec.pixels, change_pixel_size=spec.pixel_size,
                               change_features=spec.features, change_score="probability",
-                              change_threshold=threshold)
+                              change_threshold=threshold, change_combiner="none")  # a new head needs a refit combiner
     model = OBJCDNet(cfg, load_pretrained=False)
     state = {k: v for k, v in base.state_dict().items() if not k.startswith("change_net.")}
     state.update({f"change_net.{k}": v for k, v in head.state_dict().items()})

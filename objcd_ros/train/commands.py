@@ -110,6 +110,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.set_defaults(func=_train_change)
 
+    p = sub.add_parser("fit-combiner", help="fit the change combiner (a logistic regression over the change "
+                                            "head's distance, the boxes and the pixel patches) on dataset folders",
+                       description="Score every ground-truth match of DATA with the frozen model of WEIGHTS, fit "
+                                   "the class-balanced logistic change combiner (docs/model.md) and write the "
+                                   "model with change_combiner: logistic to OUT. Fit on folders the change head "
+                                   "never trained on.")
+    p.add_argument("--weights", required=True, help="model .safetensors with a projection change head with pixels")
+    p.add_argument("--data", required=True, help="dataset folder(s), comma-separated")
+    p.add_argument("--out", required=True, help="output folder: default.safetensors + default.yaml")
+    p.add_argument("--lam", type=float, default=1e-2, help="L2 weight on the standardised weights (default 0.01)")
+    p.add_argument("--threshold", type=float, default=0.5, help="change_threshold of the written model "
+                                                                "(default 0.5, the balanced point)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+    p.set_defaults(func=_fit_combiner)
+
     p = sub.add_parser("export-model", help="turn a training checkpoint into shipped model files",
                        description="Write NAME.safetensors + NAME.yaml (objcd_ros.model.weights format) from "
                                    "a checkpoint file or a run folder (its latest checkpoint), or re-export "
@@ -187,6 +203,28 @@ def _train_change(args: argparse.Namespace) -> int:
     print(f"change head: best validation AUC {s['best']['auc']:.3f} at step {s['best']['step']} "
           f"({s['wall_s']:.0f} s); calibrated w_d {s['calibration']['w_d']:.3f}, b_d {s['calibration']['b_d']:.3f}; "
           f"wrote {s['model']}")
+    return 0
+
+
+def _fit_combiner(args: argparse.Namespace) -> int:
+    import torch
+
+    from .change_combiner import run_fit
+
+    torch.set_num_threads(max(1, args.threads))
+    data = [Path(d.strip()) for d in args.data.split(",") if d.strip()]
+    for d in data:
+        if not (d / "dataset.json").is_file():
+            raise FileNotFoundError(f"not a dataset folder (no dataset.json): {d}")
+    if not 0.0 <= args.threshold <= 1.0:
+        raise ValueError(f"--threshold is a probability, got {args.threshold}")
+    s = run_fit(Path(args.weights), data, Path(args.out), args.lam, args.threshold, progress=not args.no_progress)
+    h, c = s["head"], s["combiner"]
+    print(f"change combiner on {s['pairs']} matches ({s['changed']} changed; in sample): AUC {h['auc']:.3f} -> "
+          f"{c['auc']:.3f}, same category {h['auc_same']:.3f} -> {c['auc_same']:.3f}, recall at precision 0.8 "
+          f"{h['r_at_p80']:.3f} -> {c['r_at_p80']:.3f}")
+    print("weights " + ", ".join(f"{k} {v:.4f}" for k, v in s["weights"].items()) + f"; bias {s['bias']:.4f}")
+    print(f"wrote {s['model']}")
     return 0
 
 
