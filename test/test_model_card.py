@@ -48,7 +48,8 @@ def test_matching_on_ground_truth_boxes_floor(card):
 def test_change_network_separates_replaced_from_unchanged_objects(card):
     """On the correctly matched ground-truth pairs the shipped change head scores replaced objects
     above unchanged ones and CHANGED fires; the issue-8 model (the paper's head on frozen features, its
-    distance thresholded at 0.5) fails this: AUC 0.613 on these pairs, no pair ever CHANGED."""
+    distance thresholded at 0.5) fails this: AUC 0.613 on these pairs, no pair ever CHANGED; so does the
+    head without its change combiner (AUC 0.820, P 0.209)."""
     model, rows = card
     a = rows["all"]
     assert model.cfg.change_score == "probability"
@@ -80,4 +81,7 @@ def test_shipped_files_small_safetensors_and_yaml(card):
 # 2026-12-25 (affinity_mu 0.3, the assignment scores, score threshold 0.65; docs/results.md "Session of
 # 2026-12-25"): acc gt 0.876 (0.852 before), change-net AUC 0.820, CHANGED P 0.209 / R 0.375, change F1
 # 0.294, AP50 0.644.
-FLOORS = {"ap50": 0.61, "acc_gt": 0.86, "cn_auc": 0.79, "cn_p": 0.20, "cn_r": 0.33, "change_f1": 0.22}
+# 2026-12-25, the change combiner (change_combiner: logistic, docs/results.md "The change combiner"): change-net
+# AUC 0.912 (0.820 the head alone), CHANGED P 0.333 / R 0.500 (0.209 / 0.375), change F1 0.289 (0.294), AP50
+# 0.644 and acc gt 0.876 unchanged.
+FLOORS = {"ap50": 0.61, "acc_gt": 0.86, "cn_auc": 0.89, "cn_p": 0.30, "cn_r": 0.45, "change_f1": 0.27}
