@@ -261,6 +261,23 @@ def test_change_combiner_features_on_known_cases_and_its_probability():
         ModelConfig(change_head="projection", change_combiner="logistic")
 
 
+def test_change_combiner_is_finite_on_absurd_finite_boxes():
+    """A hostile stored encoding may hold finite boxes whose sides overflow float32: the combiner's
+    probability stays finite (a NaN would fail the whole drive's update)."""
+    from objcd_ros.model.change_combiner import ChangeCombiner, pair_features
+
+    b1 = torch.tensor([[0.0, -3e38, 10.0, 3e38], [5.0, 5.0, 5.0, 5.0]])
+    b2 = torch.tensor([[0.0, 0.0, 10.0, 20.0], [-3e38, 0.0, 3e38, 1e-30]])
+    P = torch.rand(2, 3, 16, 16)
+    f = pair_features(torch.tensor([0.5, 2.0]), b1, b2, P, P.flip(0))
+    assert torch.isfinite(f).all()
+    c = ChangeCombiner()
+    c.weight.copy_(torch.tensor([1.6775, 0.6388, 0.0379, -0.0585, 0.5237, 4.0568, -1.1247]))
+    c.bias.fill_(-1.1786)
+    p = c(torch.tensor([0.5, 2.0]), b1, b2, P, P.flip(0))
+    assert torch.isfinite(p).all() and ((p >= 0) & (p <= 1)).all()
+
+
 def test_fit_logistic_recovers_a_separating_direction():
     from objcd_ros.train.change_combiner import fit_logistic
     from objcd_ros.train.metrics import roc_auc
@@ -322,6 +339,14 @@ def test_fit_combiner_command_and_both_scoring_paths_agree(tiny_setup):
         ch = base.change_net(kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j])
     assert torch.allclose(ch.probability, torch.sigmoid(base.change_net.logit(ch.raw)))
     assert np.allclose(ch.distance.numpy(), r.distances, atol=1e-6)  # the combiner leaves d as it was
+    p = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "fit-combiner", "--weights",  # a refit of
+                        str(out / "default.safetensors"), "--data", str(train), "--out", str(root / "comb2"),
+                        "--threshold", "0.6", "--no-progress"],  # a model that has a combiner already
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    m2 = load(root / "comb2" / "default.safetensors")
+    assert torch.allclose(m2.state_dict()["change_net.combiner.weight"], sd["change_net.combiner.weight"],
+                          atol=1e-4)  # the same features (the head's distance, not the combiner's output)
 
 
 def test_eval_reports_the_change_network_on_correctly_matched_gt_pairs(tiny_setup):

@@ -220,10 +220,14 @@ def test_postgres_foreign_newer_missing_and_unreachable_are_one_line_errors(pg_s
     _survey(newer)
     with psycopg.connect(newer, autocommit=True) as con:
         con.execute("UPDATE meta SET value = %s WHERE key = 'schema_version'", (str(SCHEMA_VERSION + 1),))
+    partial = pg_server.fresh_db()  # a development build's schema 5 with only some of its columns
+    _survey(partial)
+    with psycopg.connect(partial, autocommit=True) as con:
+        con.execute("ALTER TABLE landmarks DROP COLUMN assoc_x")
     empty = pg_server.fresh_db()
     dead = "postgresql://objcd:secret@127.0.0.1:1/none"
     cases = [(foreign, "not an objcd map store"), (newer, "newer"), (empty, "no objcd map store"),
-             (dead, "cannot connect")]
+             (dead, "cannot connect"), (partial, "without columns landmarks.assoc_x")]
     for url, why in cases:
         with pytest.raises(ValueError, match=why):
             open_store(url)

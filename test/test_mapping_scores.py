@@ -186,3 +186,17 @@ def test_schema_5_stores_backfills_a_version_4_store_and_history_and_export_show
     write_csv(spec, buf)
     head = buf.getvalue().splitlines()[0].split(",")
     assert "scored" in head and "logodds" in head
+
+
+def test_a_score_that_is_no_probability_counts_no_scored_view(tmp_path, monkeypatch):
+    """A NaN or out-of-range change score (a hostile encoding, a distance model) adds no log-odds, and the
+    drive is written (a NaN in the sums would fail the update's NOT NULL columns)."""
+    db = str(tmp_path / "MAP.db")
+    ids = _survey_store(db)
+    monkeypatch.setitem(P, "kept", float("nan"))
+    monkeypatch.setitem(P, "sign", 7.5)
+    with MapStore(db) as st:
+        ev = _drive(st, "drive-1", CFG).evidence
+        assert ev[ids["kept"]].scored == 0 and ev[ids["sign"]].scored == 0 and ev[ids["kept"]].same > 0
+        assert ev[ids["replaced"]].scored >= CFG.logodds_views  # the others' scores still count
+        assert all(math.isfinite(lm.counts.logodds) for lm in st.landmarks())

@@ -143,7 +143,15 @@ def test_foreign_corrupt_newer_and_missing_stores_are_one_line_errors(tmp_path):
         MapStore(str(newer))
     with pytest.raises(FileNotFoundError):
         MapStore(str(tmp_path / "nothing.db"))
-    for path in (foreign, corrupt, newer):
+    partial = tmp_path / "partial.db"  # a development build's schema 5 with only some of its columns
+    _survey(partial)
+    con = sqlite3.connect(partial)
+    con.execute("ALTER TABLE landmarks DROP COLUMN n_scored")
+    con.commit()
+    con.close()
+    with pytest.raises(ValueError, match="without columns landmarks.n_scored"):
+        MapStore(str(partial))
+    for path in (foreign, corrupt, newer, partial):
         r = subprocess.run([sys.executable, "-m", "objcd_ros.cli", "map", "show", str(path)], capture_output=True,
                            text=True, timeout=120)
         assert r.returncode == 1 and "Traceback" not in r.stderr

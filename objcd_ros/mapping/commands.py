@@ -198,17 +198,19 @@ def _show(args: argparse.Namespace) -> int:
         per = con.execute("SELECT status, COUNT(*), SUM(tentative) FROM landmarks GROUP BY status "
                           "ORDER BY status").fetchall()
         changes = con.execute(
-            "SELECT id, status, category, x, y, z, confidence, n_same, n_changed, n_missed, n_appeared FROM landmarks"
+            "SELECT id, status, category, x, y, z, confidence, n_same, n_changed, n_missed, n_appeared, n_scored, logodds"
+            " FROM landmarks"
             " WHERE status IN ('CHANGED', 'APPEARED', 'DISAPPEARED') ORDER BY status, id").fetchall()
     total = sum(n for _, n, _ in per)
     print(f"{args.db}: {total} landmarks; bags: " + ", ".join(f"{k} {n}" for k, n in drives))
     for status, n, tent in per:
         print(f"  {status:<12} {n}" + (f" ({tent} tentative)" if tent else ""))
     print(f"confirmed changes: {len(changes)}")
-    for i, status, cat, x, y, z, conf, s, c, m, a in changes:
+    for i, status, cat, x, y, z, conf, s, c, m, a, ns, lo in changes:
         where = "tentative (on its survey ray)" if x is None else f"at ({x:.1f}, {y:.1f}, {z:.1f})"
+        scores = f", {ns} scored views, mean change log-odds {lo / ns:.2f}" if ns else ""
         print(f"  {i:>6} {status:<12} {cat:<14} {where} confidence {conf:.2f} "
-              f"(same {s}, changed {c}, missed {m}, appeared {a})")
+              f"(same {s}, changed {c}, missed {m}, appeared {a}{scores})")
     return 0
 
 

@@ -53,7 +53,8 @@ class MapConfig:
     # CHANGED when >= logodds_drives drives have >= logodds_views scored views each and every such drive's mean
     # change log-odds is >= logodds_drive; logodds_drives 0: off
     logodds_clip: float = 3.0  # a view's log-odds clipped to +-this (p 0.047 .. 0.953)
-    logodds_drive: float = 0.75  # (p 0.68 as the geometric mean of the odds)
+    logodds_drive: float = 0.45  # (p 0.61 as the geometric mean of the odds; 0.75 for a model without the change
+    # combiner: set on streets 21-22 for each calibration, docs/map.md)
     logodds_views: int = 6
     logodds_drives: int = 2
     appeared_min_views: int = 5  # live views of a new object, triangulated consistently (the issue: >= 2)

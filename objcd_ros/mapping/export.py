@@ -5,7 +5,8 @@ map frame, m; None while tentative), ``status`` (UNCHANGED / CHANGED / APPEARED 
 DISAPPEARED / UNOBSERVED), ``confidence`` in [0, 1], ``observations`` (every
 detection associated with it: ``source`` "map" | "drive", ``stamp_ns``, ``box``
 [x1, y1, x2, y2] pixels of that image, ``category``, and ``kind``: survey / same /
-changed / appeared; ``change_p``: the change net's probability of a drive view, None
+changed / appeared; ``change_p``: the change net's score of a drive view (its probability, or its
+distance with a ``change_score: distance`` model), None
 unscored), ``evidence`` (same, changed, missed, appeared summed over the drives; ``scored``:
 views the change net scored, ``logodds``: the sum of their clipped change log-odds), ``origin`` (map | drive), ``tentative``, ``sigma_m``, ``size_m`` [w, h],
 ``views``, ``survey_views``, ``drives`` (drives with evidence for it).

@@ -341,8 +341,10 @@ class Observer:
 
     def _logodds(self, lm: Landmark, o: Observation, live: LiveFrame) -> Optional[float]:
         """A drive view's clipped change log-odds when it counts for ``evidence.score_change``: of the
-        landmark's category, scored by the change net with a probability; else None."""
+        landmark's category, scored by the change net with a probability in [0, 1]; else None."""
         if o.change_distance is None or o.category != lm.category or not live.score_is_probability:
+            return None
+        if not 0.0 <= o.change_distance <= 1.0:  # NaN too: a score that is no probability counts no view
             return None
         return view_logodds(o.change_distance, self.cfg.logodds_clip)
 

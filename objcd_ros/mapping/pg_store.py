@@ -27,7 +27,7 @@ from typing import Any, Iterator, Sequence, Tuple
 
 import numpy as np
 
-from .schema import MIGRATIONS, SCHEMA_VERSION, TABLES
+from .schema import MIGRATIONS, SCHEMA_VERSION, TABLES, missing_columns
 from .store import BUSY_TIMEOUT_MS, MapStore
 
 APPLICATION = "objcd map"
@@ -191,6 +191,12 @@ class PgMapStore(MapStore):
         missing = [t for t in TABLES if t not in _tables(self.con)]
         if missing:
             raise ValueError(f"{self.path}: damaged map store (missing tables {', '.join(missing)})")
+        cols = missing_columns(lambda t: {r[0] for r in self.con.execute(
+            "SELECT column_name FROM information_schema.columns WHERE table_schema = current_schema() AND "
+            "table_name = ?", (t,))})
+        if cols:
+            raise ValueError(f"{self.path}: map store of schema {SCHEMA_VERSION} without columns {', '.join(cols)} "
+                             "(written by a development build?); rebuild it with objcd map build")
 
     def discard(self) -> None:
         """Drop the tables of a map that was just created and could not be filled."""

@@ -43,18 +43,21 @@ def index_tentative(con: Any) -> None:
 
 def backfill_scores(con: Any) -> None:
     """Migration 5: each drive evidence row's ``scored`` / ``logodds`` (``evidence.score_change``) from its
-    stored drive observations of the landmark's category with a change score (those are exactly the
-    views an update counted; the clip is the default ``logodds_clip``), and the landmarks' totals.
-    Statuses are not re-decided here: the next drive that sees a landmark decides it with them."""
+    stored drive observations of the landmark's category with a change score in [0, 1] (the views an
+    update with a probability-scoring model counted; a store written with a distance-scoring model,
+    whose scores leave [0, 1], gets none; the clip is the default ``logodds_clip``), and the landmarks'
+    totals. The scores are those of the model that wrote them (its calibration, not today's). Statuses
+    are not re-decided here: the next drive that sees a landmark decides it with them."""
     from .config import MapConfig
     from .evidence import view_logodds
 
     clip = MapConfig().logodds_clip
     acc: Dict[tuple, list] = {}
-    for lid, did, p in con.execute(
-            "SELECT o.landmark_id, o.drive_id, o.change_distance FROM observations o JOIN landmarks l ON"
-            " l.id = o.landmark_id WHERE o.source = 'drive' AND o.change_distance IS NOT NULL AND"
-            " o.category = l.category"):
+    scored = ("FROM observations o JOIN landmarks l ON l.id = o.landmark_id WHERE o.source = 'drive' AND"
+              " o.change_distance IS NOT NULL AND o.category = l.category")
+    if con.execute(f"SELECT COUNT(*) {scored} AND (o.change_distance < 0 OR o.change_distance > 1)").fetchone()[0]:
+        return  # scores of a distance model: no log-odds (a later drive's probabilities start them)
+    for lid, did, p in con.execute(f"SELECT o.landmark_id, o.drive_id, o.change_distance {scored}"):
         a = acc.setdefault((int(lid), int(did)), [0, 0.0])
         a[0] += 1
         a[1] += view_logodds(float(p), clip)
@@ -68,6 +71,20 @@ def backfill_scores(con: Any) -> None:
         t[1] += lo
     for lid, (n, lo) in sorted(per.items()):
         con.execute("UPDATE landmarks SET n_scored = ?, logodds = ? WHERE id = ?", (n, lo, lid))
+
+
+#: columns a current store must have beyond its tables' first versions (a store of a development build
+#: that wrote ``user_version`` 5 with only some of them is refused in one line, not read with a raw error)
+REQUIRED_COLUMNS: Dict[str, tuple] = {
+    "landmarks": ("decision", "assoc_x", "assoc_y", "assoc_z", "n_scored", "logodds"),
+    "evidence": ("scored", "logodds"),
+    "events": ("reason",),
+}
+
+
+def missing_columns(columns_of: Callable[[str], set]) -> List[str]:
+    """``table.column`` of ``REQUIRED_COLUMNS`` that ``columns_of(table)`` lacks."""
+    return [f"{t}.{c}" for t, cols in REQUIRED_COLUMNS.items() for c in cols if c not in columns_of(t)]
 
 
 Step = Union[str, Callable[[Any], None]]

@@ -26,7 +26,8 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .evidence import Counts, Landmark, Observation
-from .schema import MAX_DRIVE_VOTES, MAX_SURVEY_OBS, OLDER_DRIVES, TABLES, TENTATIVE_RAY_DEPTH_M, migrate
+from .schema import (MAX_DRIVE_VOTES, MAX_SURVEY_OBS, OLDER_DRIVES, TABLES, TENTATIVE_RAY_DEPTH_M, migrate,
+                     missing_columns, SCHEMA_VERSION)
 
 BUSY_TIMEOUT_MS = 120_000
 
@@ -139,6 +140,10 @@ class MapStore:
         missing = [t for t in TABLES if t not in have]
         if missing:
             raise ValueError(f"{self.path}: damaged map store (missing tables {', '.join(missing)})")
+        cols = missing_columns(lambda t: {r[1] for r in self.con.execute(f"PRAGMA table_info({t})")})
+        if cols:
+            raise ValueError(f"{self.path}: map store of schema {SCHEMA_VERSION} without columns {', '.join(cols)} "
+                             "(written by a development build?); rebuild it with objcd map build")
 
     def close(self) -> None:
         self.con.close()

@@ -20,9 +20,16 @@ from torch import Tensor, nn
 COMBINER_FEATURES = ("d", "aspect", "log_area", "log_min_h", "d_log_min_h", "chroma", "ncc")
 
 
+#: box sides are clamped to [1, MAX_SIDE_PX] px: finite but absurd boxes (a hostile stored encoding)
+#: give finite features, never an inf / NaN probability
+MAX_SIDE_PX = 1e5
+
+
 def _wh(boxes: Tensor) -> tuple:
-    b = boxes.float()
-    return (b[:, 2] - b[:, 0]).clamp_min(1.0), (b[:, 3] - b[:, 1]).clamp_min(1.0)
+    b = boxes.double()
+    w = torch.nan_to_num(b[:, 2] - b[:, 0], nan=1.0, posinf=MAX_SIDE_PX, neginf=1.0)
+    h = torch.nan_to_num(b[:, 3] - b[:, 1], nan=1.0, posinf=MAX_SIDE_PX, neginf=1.0)
+    return w.clamp(1.0, MAX_SIDE_PX).float(), h.clamp(1.0, MAX_SIDE_PX).float()
 
 
 def _ncc(P1: Tensor, P2: Tensor) -> Tensor:
@@ -46,9 +53,10 @@ def pair_features(d: Tensor, boxes1: Tensor, boxes2: Tensor, P1: Tensor, P2: Ten
     w2, h2 = _wh(boxes2)
     d = d.float()
     log_min_h = torch.log(torch.minimum(h1, h2))
-    return torch.stack([
+    F = torch.stack([
         d, torch.log((w2 / h2) / (w1 / h1)).abs(), torch.log((w2 * h2) / (w1 * h1)).abs(), log_min_h,
         d * log_min_h, (_chromaticity(P1) - _chromaticity(P2)).norm(dim=1), _ncc(P1, P2)], 1)
+    return torch.nan_to_num(F, nan=0.0, posinf=1e6, neginf=-1e6)
 
 
 class ChangeCombiner(nn.Module):

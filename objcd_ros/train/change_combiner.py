@@ -36,7 +36,7 @@ def collect(model: Any, data: Path, progress: bool = False) -> Dict[str, np.ndar
             i, j = torch.as_tensor(s.matches[:, 0]).long(), torch.as_tensor(s.matches[:, 1]).long()
             if kv.pixels is None or lv.pixels is None:
                 raise ValueError("the change combiner needs a change head with pixels (change_pixels: true)")
-            ch = net(kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j])
+            ch = net(kv.O[i], lv.O[j], kv.pixels[i], lv.pixels[j], kv.boxes[i], lv.boxes[j])
             X.append(pair_features(ch.distance, kv.boxes[i], lv.boxes[j], kv.pixels[i], lv.pixels[j]).numpy())
             p.append(torch.sigmoid(net.logit(ch.raw)).numpy())
         y.append(s.match_changed)
