@@ -479,3 +479,86 @@ def test_landmarks_placed_less_well_than_they_are_apart_keep_the_assignment(tmp_
         _ib, ia, _i = (lm.id for lm in st.landmarks())
     obs, status, born = _run(db, _drive({"bin_b": BINS["bin_b"], "b": b}, frames=12))
     assert obs.evidence[ia].same >= 10 and status[ia] != "DISAPPEARED"
+
+
+SIGN = ((30.0, -4.5, 1.2), (0.6, 0.6), "traffic_sign")
+
+
+def _survey_from(db, objects):
+    """objects: (X, (w, h), category, keyframes, sigma) positioned landmarks seen in those keyframes."""
+    lms = []
+    for X, wh, cat, keys, sigma in objects:
+        lm = Landmark(cat, np.asarray(X, float), np.array(wh), sigma, None, views=len(keys))
+        lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in keys]
+        lms.append(lm)
+    write_survey(db, "/survey", "fp", [(v, "cam") for v in KEYS], lms, {})
+    with MapStore(db) as st:
+        return [lm.id for lm in st.landmarks()]
+
+
+def _near_drive(objects, x0=12.0, frames=20, dx=0.4):
+    """Live frames from x0 on, nearer the objects than ``_drive``'s (objects: (X, wh, category))."""
+    out = []
+    for i in range(frames):
+        T = camera_pose(x0 + dx * i, -1.3 + 0.3 * math.sin(i / 3), 1.45, yaw=math.radians(6 * math.sin(i / 4)))
+        seen = [(_box(X, wh, T), cat) for X, wh, cat in objects if project(np.asarray(X, float)[None], K, T)[1][0] > 1]
+        seen = [(b, c) for b, c in seen if _inside(b)]
+        out.append(LiveFrame(View(5 * 10**9 + i * 10**8, K, T, SIZE, i), np.array([b for b, _ in seen]).reshape(-1, 4),
+                             [c for _, c in seen], np.ones(len(seen)), None))
+    return out
+
+
+def test_a_moved_sign_is_a_removal_and_a_new_sign(tmp_path):
+    """A sign surveyed at 30 m was moved 1.8 m on along the street. Its landmark took every detection of the
+    moved sign as "same" (within the association gate of its projection): UNCHANGED, nothing new. Those same
+    views triangulate 1.8 m on, where their point does not project into the sign's survey boxes and the
+    landmark's position does not project into their boxes (``update.elsewhere``): they leave the landmark
+    (missed: DISAPPEARED) and are a new object (APPEARED) at the moved sign."""
+    (X, wh, cat), bin_b = SIGN, BINS["bin_b"]
+    moved = ((X[0] + 1.8, X[1], X[2]), wh, cat)
+    db = str(tmp_path / "m.db")
+    ids = _survey_from(db, [(X, wh, cat, KEYS[5:8], 0.05), (*bin_b, KEYS[:3], 0.05)])
+    obs, status, born = _run(db, _near_drive([moved, bin_b]))
+    assert obs.evidence[ids[0]].same == 0 and obs.evidence[ids[0]].missed >= 10
+    assert status[ids[0]] == "DISAPPEARED" and status[ids[1]] == "UNCHANGED"
+    assert [b.status for b in born] == ["APPEARED"] and np.linalg.norm(born[0].X - moved[0]) < 0.3
+    assert not [o for o in obs.observations.get(ids[0], []) if o.source == "drive"]
+    db = str(tmp_path / "m2.db")  # the sign where it was: its own views stay its own
+    ids = _survey_from(db, [(X, wh, cat, KEYS[5:8], 0.05), (*bin_b, KEYS[:3], 0.05)])
+    obs, status, born = _run(db, _near_drive([SIGN, bin_b]))
+    assert obs.evidence[ids[0]].same >= 15 and status[ids[0]] == "UNCHANGED" and not born
+
+
+def test_a_landmark_placed_less_well_than_the_move_keeps_its_views(tmp_path):
+    """The same moved sign, its landmark's position 1-sigma 1 m: 1.8 m is within twice that, the two cannot
+    be told apart as two objects (``update.overlaps``), so its same views stay its own."""
+    (X, wh, cat), bin_b = SIGN, BINS["bin_b"]
+    db = str(tmp_path / "m.db")
+    ids = _survey_from(db, [(X, wh, cat, KEYS[5:8], 1.0), (*bin_b, KEYS[:3], 0.05)])
+    obs, status, born = _run(db, _near_drive([((X[0] + 1.8, X[1], X[2]), wh, cat), bin_b]))
+    assert obs.evidence[ids[0]].same >= 15 and status[ids[0]] == "UNCHANGED" and not born
+
+
+def test_drive_views_triangulated_off_along_their_rays_are_the_landmarks_own():
+    """A big object's drive views triangulate metres off along their rays (their box centres shift as the
+    camera passes): that point projects off the survey boxes, but the landmark's own position projects
+    into every drive box; one object, not ``elsewhere``. A point 1.8 m on along the street fails both."""
+    from objcd_ros.mapping.tracks import Detection, Track
+
+    cfg = MapConfig()
+    X, wh, cat = (30.0, -4.5, 1.2), (0.6, 0.6), "traffic_sign"
+    lm = Landmark(cat, np.asarray(X, float), np.array(wh), 0.05, None, views=3)
+    lm.observations = [Observation("map", v.stamp_ns, tuple(_box(X, wh, v.T)), cat) for v in KEYS[5:8]]
+    keyframes = {v.stamp_ns: (v.size, v.K, v.T) for v in KEYS}
+    frames = _near_drive([(X, wh, cat)])
+    t = Track([f.view for f in frames], [Detection(f.boxes[0], cat) for f in frames])
+    cams = np.array([f.view.T[:3, 3] for f in frames])
+    ray = np.asarray(X) - cams.mean(0)
+    t.X = np.asarray(X) - 6.0 * ray / np.linalg.norm(ray)  # 6 m nearer along the drive's mean ray
+    survey = [(o.box, keyframes[o.stamp_ns][1], keyframes[o.stamp_ns][2]) for o in lm.observations]
+    assert U._median_reprojection(t.X, survey, cfg) > cfg.track_gate  # the survey boxes alone would say "elsewhere"
+    assert not U.elsewhere(t, lm, keyframes, cfg)
+    moved = (X[0] + 1.8, X[1], X[2])
+    frames = _near_drive([(moved, wh, cat)])
+    t = Track([f.view for f in frames], [Detection(f.boxes[0], cat) for f in frames], X=np.array(moved))
+    assert U.elsewhere(t, lm, keyframes, cfg)

@@ -36,6 +36,7 @@ _MAX_LOG_SIZE = math.log(3.0)
 
 
 _PLACE_VIEWS = 64  # changed views per landmark kept for _check_place
+_SAME_VIEWS = 256  # same views per survey landmark kept for update.settle_same
 
 
 @dataclass
@@ -186,6 +187,9 @@ class Observer:
         # projection matrix, moved to missed]
         self.changed_views: Dict[int, List[list]] = {}
         self.moved_views = 0
+        # per positioned survey landmark its "same" views of this drive: [observation, view, detection, the
+        # landmark was certain to be missed in that frame without it] (``update.settle_same``)
+        self.same_views: Dict[int, List[list]] = {}
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
         # per landmark every frame of this drive where a live detection was associated to it; unlike
         # ``observations`` a live session's batches never reset it (update._candidates: seen beside)
@@ -356,8 +360,14 @@ class Observer:
     def withdraw_ray_view(self, lid: int, o: Observation, missed: bool) -> None:
         """A ray's "same" view that was another object (its candidate track is not the tentative landmark's
         object: ``update.settle_rays``): it leaves the landmark's observations and counts, as *missed* when
-        the ray's missed test held in that frame without it. A live session's earlier batch may have written it
-        (``withdrawn``; the counts are deltas summed with the drive's row)."""
+        the ray's missed test held in that frame without it (``withdraw_same_view``)."""
+        self.withdraw_same_view(lid, o, missed)
+        self.ray_withdrawn += 1
+
+    def withdraw_same_view(self, lid: int, o: Observation, missed: bool) -> None:
+        """A "same" view that was another object (``update.settle_rays``, ``update.settle_same``): it leaves the
+        landmark's observations and counts, as *missed* when ``missed``. A live session's earlier batch may
+        have written it (``withdrawn``; the counts are deltas summed with the drive's row)."""
         held = self.observations.get(lid, [])
         if any(x is o for x in held):
             self.observations[lid] = [x for x in held if x is not o]
@@ -366,7 +376,6 @@ class Observer:
         c = self.evidence.setdefault(lid, Counts())
         c.same -= 1
         c.missed += int(missed)
-        self.ray_withdrawn += 1
 
     def _kf_index(self, lms: List[Landmark], live: LiveFrame) -> np.ndarray:
         """Per landmark, the index of its own box among the nearest keyframe's detections (-1: none)."""
@@ -451,6 +460,13 @@ class Observer:
             o = Observation("drive", stamp, tuple(float(x) for x in live.boxes[c]), live.categories[c],
                             float(live.scores[c]), kind, float(self._p[r, c]), d)
             self._count(lm.id, kind, stamp, o)
+            if not changed and lm.X is not None and lm.origin == "map":  # its place is settled at the end
+                v = live.view
+                rows = self.same_views.setdefault(lm.id, [])
+                rows.append([o, View(v.stamp_ns, v.K, v.T, v.size, self.frames),
+                             Detection(live.boxes[c], live.categories[c], float(live.scores[c]),
+                                       None if live.emb is None else live.emb[c], c), bool(self._certain[r])])
+                del rows[:-_SAME_VIEWS]  # bounded per landmark on a long live drive
             if changed and lm.X is not None:
                 rows = self.changed_views.setdefault(lm.id, [])
                 rows.append([o, projection_matrix(live.view.K, live.view.T), False])

@@ -30,7 +30,7 @@ from .evidence import Counts, Landmark, Observation, vote
 from .observe import LiveFrame, Observer
 from .schema import MAX_SURVEY_OBS
 from .store import MapStore, open_store
-from .tracks import Detection, Track, View, fit
+from .tracks import Detection, Track, Tracker, View, fit
 from .geometry import box_size, centre, metric_size, project
 from .visibility import VISIBLE, covered_by, visibility
 
@@ -416,6 +416,64 @@ def settle_rays(obs: Any, tracks: List[Track], keyframes: Dict[int, tuple], cfg:
     return out
 
 
+def _median_reprojection(X: np.ndarray, views: List[Tuple[np.ndarray, np.ndarray, np.ndarray]], cfg: MapConfig
+                         ) -> float:
+    """Median distance, in box sizes, of the point ``X``'s projection from each (box, K, T_map_cam)'s box
+    centre; a view with the point behind it (nearer than ``near_m``) counts as infinitely far."""
+    errs = []
+    for box, K, T in views:
+        b = np.asarray(box, np.float64)
+        uv, z = project(np.asarray(X, np.float64)[None], K, T)
+        errs.append(math.inf if z[0] <= cfg.near_m else float(np.linalg.norm(uv[0] - centre(b)) / box_size(b)))
+    return float(np.median(errs)) if errs else 0.0
+
+
+def elsewhere(t: Track, lm: Landmark, keyframes: Dict[int, tuple], cfg: MapConfig) -> bool:
+    """A triangulated track of a survey landmark's "same" views is another object than the landmark's own:
+    the track's point projects off the landmark's survey boxes (median over its keyframes) *and* the
+    landmark's position projects off the track's boxes (median over its views), both by more than
+    ``track_gate`` box sizes. Either alone is no test: a big object's drive views triangulate metres off
+    along their rays (its own car 9.6 m off: 3.6 box sizes from its survey boxes, 0.23 of its drive
+    boxes), and every "same" view was associated within ``assoc_gate`` of the landmark's projection."""
+    survey = [(o.box, keyframes[o.stamp_ns][1], keyframes[o.stamp_ns][2]) for o in lm.observations
+              if o.source == "map" and o.stamp_ns in keyframes]
+    if not survey or t.X is None or lm.X is None:
+        return False
+    drive = [(d.box, v.K, v.T) for v, d in zip(t.views, t.dets)]
+    return (_median_reprojection(t.X, survey, cfg) > cfg.track_gate
+            and _median_reprojection(lm.X, drive, cfg) > cfg.track_gate)
+
+
+def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: DriveSummary) -> List[Track]:
+    """Per positioned survey landmark, its "same" views of this drive (``Observer.same_views``) as one track,
+    refined as the candidate tracker refines its tracks: when the track triangulates with at least
+    ``appeared_min_views`` views, holds at least half of the landmark's same views, could be another object
+    (not ``overlaps``: a sign whose landmark is placed 0.8 m off, sigma 0.7 m, was ``elsewhere`` by its
+    boxes) and is ``elsewhere`` (not the landmark's object), the views leave the landmark (*missed* where it was certain to be missed
+    without them, ``Observer.withdraw_same_view``) and the track is a candidate new object. The synthetic
+    street moves objects (a car 5.6 m on, a sign 2.3 m): the removed object's landmark took the moved one's
+    detections as "same", so neither the removal nor the new object was found. Returns the candidates."""
+    out: List[Track] = []
+    refine = Tracker(cfg)._refine
+    for lid, rows in getattr(obs, "same_views", {}).items():
+        lm = obs.landmarks.get(lid)
+        if lm is None or lm.X is None or len(rows) < cfg.appeared_min_views:
+            continue
+        rows = sorted(rows, key=lambda r: r[1].index)
+        t = Track([r[1] for r in rows], [r[2] for r in rows])
+        refine(t)  # the views it gates out stay the landmark's
+        if (not t.ok or len(t.views) < max(cfg.appeared_min_views, 0.5 * len(rows)) or overlaps(t, lm)
+                or not elsewhere(t, lm, keyframes, cfg)):
+            continue
+        kept = {id(v) for v in t.views}
+        for o, v, _d, missed in rows:
+            if id(v) in kept:
+                obs.withdraw_same_view(lid, o, missed)
+        summ.candidates["a survey landmark's same views of another object: given back"] += len(t.views)
+        out.append(t)
+    return out
+
+
 def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSummary) -> List[Landmark]:
     keyframes = store.keyframes()
     boxes = survey_boxes(store)
@@ -430,6 +488,9 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
     if ray_tracker is not None:
         tracks += settle_rays(obs, ray_tracker.finish(), {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes},
                               cfg, summ)
+    # the landmark keeps its drive stamps in ``seen``: it is "seen beside" its given-back track, so only the
+    # distance rule (overlaps) could explain the track by it, which ``elsewhere`` already ruled out
+    tracks += settle_same(obs, {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}, cfg, summ)
     for t in tracks:
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
