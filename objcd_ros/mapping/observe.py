@@ -463,9 +463,9 @@ class Observer:
             if not changed and lm.X is not None and lm.origin == "map":  # its place is settled at the end
                 v = live.view
                 rows = self.same_views.setdefault(lm.id, [])
-                rows.append([o, View(v.stamp_ns, v.K, v.T, v.size, self.frames),
-                             Detection(live.boxes[c], live.categories[c], float(live.scores[c]),
-                                       None if live.emb is None else live.emb[c], c), bool(self._certain[r])])
+                rows.append([o, View(v.stamp_ns, v.K, v.T, v.size, self.frames),  # copies: no frame's arrays kept
+                             Detection(live.boxes[c].copy(), live.categories[c], float(live.scores[c]),
+                                       None if live.emb is None else live.emb[c].copy(), c), bool(self._certain[r])])
                 del rows[:-_SAME_VIEWS]  # bounded per landmark on a long live drive
             if changed and lm.X is not None:
                 rows = self.changed_views.setdefault(lm.id, [])
