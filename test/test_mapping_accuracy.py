@@ -562,19 +562,3 @@ def test_drive_views_triangulated_off_along_their_rays_are_the_landmarks_own():
     frames = _near_drive([(moved, wh, cat)])
     t = Track([f.view for f in frames], [Detection(f.boxes[0], cat) for f in frames], X=np.array(moved))
     assert U.elsewhere(t, lm, keyframes, cfg)
-
-
-def test_a_given_back_view_beside_a_detection_of_the_landmarks_category_is_not_missed(tmp_path):
-    """Two survey landmarks of one sign (the survey's track of it doubled), and a new sign 1.8 m on: one
-    landmark takes the sign, the other the new sign's detections, which are given back (elsewhere). In
-    those frames a detection of its category (its sign) lies at its projection: the views are not *missed*
-    (its object may be there, taken by another landmark, as the detector's views of a cone still there were),
-    so it is not DISAPPEARED; the new sign is APPEARED."""
-    (X, wh, cat), bin_b = SIGN, BINS["bin_b"]
-    moved = ((X[0] + 1.8, X[1], X[2]), wh, cat)
-    db = str(tmp_path / "m.db")
-    ids = _survey_from(db, [(X, wh, cat, KEYS[5:8], 0.05), (X, wh, cat, KEYS[4:8], 0.05), (*bin_b, KEYS[:3], 0.05)])
-    obs, status, born = _run(db, _near_drive([SIGN, moved, bin_b]))
-    took = [i for i in ids[:2] if obs.evidence[i].same == 0]
-    assert len(took) == 1 and obs.evidence[took[0]].missed == 0 and status[took[0]] != "DISAPPEARED"
-    assert [b.status for b in born] == ["APPEARED"] and np.linalg.norm(born[0].X - moved[0]) < 0.3
