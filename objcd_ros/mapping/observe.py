@@ -188,8 +188,7 @@ class Observer:
         self.changed_views: Dict[int, List[list]] = {}
         self.moved_views = 0
         # per positioned survey landmark its "same" views of this drive: [observation, view, detection, the
-        # landmark was certain to be missed in that frame without it, and no other detection of its category
-        # was near its projection] (``update.settle_same``)
+        # landmark was certain to be missed in that frame without it] (``update.settle_same``)
         self.same_views: Dict[int, List[list]] = {}
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
         # per landmark every frame of this drive where a live detection was associated to it; unlike
@@ -272,14 +271,6 @@ class Observer:
             # car is a front-facing box there)
             self._certain &= ~covered_by(vis.boxes[vis_idx], live.boxes, cfg)
             self._certain &= ~hid
-        # per visible landmark: at most one detection of its category within ``assoc_gate`` box sizes of its
-        # projection (a same view given back is *missed* only then: another one there may be its object)
-        self._alone = np.ones(len(vis_idx), bool)
-        if len(vis_idx) and m:
-            pb = vis.boxes[vis_idx]
-            e = np.linalg.norm(centre(pb)[:, None] - centre(live.boxes)[None], axis=2) / box_size(live.boxes)[None]
-            cat = np.array([[lms[i].category == c for c in live.categories] for i in vis_idx])
-            self._alone = ((e <= cfg.assoc_gate) & cat).sum(1) <= 1
         self._evidence([lms[i] for i in vis_idx], pairs, live, st)
         owners: List[Optional[np.ndarray]] = [None] * m
         for r, c in pairs:
@@ -474,8 +465,7 @@ class Observer:
                 rows = self.same_views.setdefault(lm.id, [])
                 rows.append([o, View(v.stamp_ns, v.K, v.T, v.size, self.frames),  # copies: no frame's arrays kept
                              Detection(live.boxes[c].copy(), live.categories[c], float(live.scores[c]),
-                                       None if live.emb is None else live.emb[c].copy(), c),
-                             bool(self._certain[r] and self._alone[r])])
+                                       None if live.emb is None else live.emb[c].copy(), c), bool(self._certain[r])])
                 del rows[:-_SAME_VIEWS]  # bounded per landmark on a long live drive
             if changed and lm.X is not None:
                 rows = self.changed_views.setdefault(lm.id, [])
