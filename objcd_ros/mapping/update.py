@@ -444,8 +444,7 @@ def elsewhere(t: Track, lm: Landmark, keyframes: Dict[int, tuple], cfg: MapConfi
             and _median_reprojection(lm.X, drive, cfg) > cfg.track_gate)
 
 
-def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: DriveSummary,
-                judge: Callable[[Track], Optional[Landmark]]) -> List[Landmark]:
+def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: DriveSummary) -> List[Track]:
     """Per positioned survey landmark, its "same" views of this drive (``Observer.same_views``) as one track,
     refined as the candidate tracker refines its tracks: when the track triangulates with at least
     ``appeared_min_views`` views, holds at least half of the landmark's same views, could be another object
@@ -466,15 +465,12 @@ def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: Dri
         if (not t.ok or len(t.views) < max(cfg.appeared_min_views, 0.5 * len(rows)) or overlaps(t, lm)
                 or not elsewhere(t, lm, keyframes, cfg)):
             continue
-        new = judge(t)
-        if new is None or new.id:  # explained by a survey landmark, or evidence for one: the views stay
-            continue
         kept = {id(v) for v in t.views}
         for o, v, _d, missed in rows:
             if id(v) in kept:
                 obs.withdraw_same_view(lid, o, missed)
         summ.candidates["a survey landmark's same views of another object: given back"] += len(t.views)
-        out.append(new)
+        out.append(t)
     return out
 
 
@@ -494,8 +490,7 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
                               cfg, summ)
     # the landmark keeps its drive stamps in ``seen``: it is "seen beside" its given-back track, so only the
     # distance rule (overlaps) could explain the track by it, which ``elsewhere`` already ruled out
-    out += settle_same(obs, {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}, cfg, summ,
-                       lambda t: _new_landmark(t, store, keyframes, cfg, summ, seen, boxes))
+    tracks += settle_same(obs, {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}, cfg, summ)
     for t in tracks:
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
