@@ -379,3 +379,52 @@ def test_the_node_map_reads_the_landmarks_of_a_keyframe_that_comes_later(survey,
         nm.stop()
     finally:
         pipe.close()
+
+
+def test_a_dropped_batch_leaves_no_negative_counts_when_the_drive_end_gives_views_back(tmp_path):
+    """A moved sign (``test_a_moved_sign_is_a_removal_and_a_new_sign``) through a live session in 5-frame
+    batches equals ``map update``; with batch 2 dropped (the node's writer too far behind) and forgotten
+    (``Observer.forget``), the drive's end gives back only the views the store got: no negative counts."""
+    import test_mapping_accuracy as A
+    from objcd_ros.mapping.store import MapStore
+
+    (X, wh, cat), bin_b = A.SIGN, A.BINS["bin_b"]
+    base = str(tmp_path / "base.db")
+    ids = A._survey_from(base, [(X, wh, cat, A.KEYS[5:8], 0.05), (*bin_b, A.KEYS[:3], 0.05)])
+    frames = A._near_drive([((X[0] + 1.8, X[1], X[2]), wh, cat), bin_b])
+
+    def sign_row(db):
+        with MapStore(db) as st:
+            return st.con.execute("SELECT same, missed, scored FROM evidence WHERE landmark_id = ? AND drive_id > 1",
+                                  (ids[0],)).fetchall()
+
+    def live(db, drop):
+        cfg = MapConfig()
+        with MapStore(db) as st:
+            lms = L.load_near(st, [(A.K, v.T) for v in A.KEYS], 200.0, 10**6)
+        sess = L.LiveSession(lms, cfg, L.new_drive_id("/t"))
+        with MapStore(db) as st:
+            k = 0
+            for f in frames:
+                sess.step(f)
+                if len(sess.pending) >= 5:
+                    b = sess.take_batch()
+                    k += 1
+                    if k == drop:
+                        sess.observer.forget(b.observations)
+                        continue
+                    L.write_batch(st, sess.drive_id, b, cfg, {})
+            L.write_batch(st, sess.drive_id, sess.take_batch(final=True), cfg, {})
+
+    upd = str(tmp_path / "update.db")
+    shutil.copy(base, upd)
+    A._run(upd, frames)
+    for drop in (None, 2):
+        db = str(tmp_path / f"live{drop}.db")
+        shutil.copy(base, db)
+        live(db, drop)
+        if drop is None:
+            assert sign_row(db) == sign_row(upd) and sign_row(upd)[0][:2] == (0, 20)
+        else:
+            same, missed, _ = sign_row(db)[0]
+            assert same == 0 and missed == 15  # batch 2's five views never counted, never given back

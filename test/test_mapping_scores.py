@@ -200,3 +200,19 @@ def test_a_score_that_is_no_probability_counts_no_scored_view(tmp_path, monkeypa
         assert ev[ids["kept"]].scored == 0 and ev[ids["sign"]].scored == 0 and ev[ids["kept"]].same > 0
         assert ev[ids["replaced"]].scored >= CFG.logodds_views  # the others' scores still count
         assert all(math.isfinite(lm.counts.logodds) for lm in st.landmarks())
+
+
+def test_a_same_view_given_back_takes_its_change_score_with_it():
+    """``update.settle_same`` gives a survey landmark's same views of a moved object back: their change
+    scores were another object's and leave the landmark's scored views and log-odds with them."""
+    obs = Observer(CFG, lambda lo, hi: [])
+    views = [Observation("drive", 5 + k, (1.0, 2.0, 30.0, 40.0), "bin", 1.0, "same", 0.9, p)
+             for k, p in enumerate([0.9, 0.8, 0.2])]
+    for o in views:
+        obs._count(7, "same", o.stamp_ns, o, view_logodds(o.change_distance, CFG.logodds_clip))
+    obs.withdraw_same_view(7, views[0], True, view_logodds(0.9, CFG.logodds_clip))
+    c = obs.evidence[7]
+    assert (c.same, c.missed, c.scored) == (2, 1, 2)
+    assert c.logodds == pytest.approx(view_logodds(0.8, 3.0) + view_logodds(0.2, 3.0))
+    obs.withdraw_same_view(7, views[1], False)  # an unscored view (a ray's): the scores stay
+    assert (obs.evidence[7].same, obs.evidence[7].scored) == (1, 2)

@@ -39,6 +39,9 @@ _MAX_LOG_SIZE = math.log(3.0)
 
 _PLACE_VIEWS = 64  # changed views per landmark kept for _check_place
 _SAME_VIEWS = 256  # same views per survey landmark kept for update.settle_same
+#: same views kept for update.settle_same over all landmarks of a drive (about 1 kB each: a view's pose and
+#: a float32 copy of the detection's embedding); beyond it new ones are not kept (``same_views_unkept``)
+MAX_SAME_VIEW_ROWS = 200_000
 
 
 @dataclass
@@ -196,6 +199,8 @@ class Observer:
         # landmark was certain to be missed in that frame without it, its change log-odds or None]
         # (``update.settle_same``)
         self.same_views: Dict[int, List[list]] = {}
+        self.same_view_rows = 0  # rows of same_views in all (MAX_SAME_VIEW_ROWS)
+        self.same_views_unkept = 0  # same views not kept for settle_same: the budget was spent
         self.moved_stamps: Dict[int, set] = {}  # per landmark the frames of its moved views (update._candidates)
         # per landmark every frame of this drive where a live detection was associated to it; unlike
         # ``observations`` a live session's batches never reset it (update._candidates: seen beside)
@@ -387,6 +392,37 @@ class Observer:
         self.withdraw_same_view(lid, o, missed)
         self.ray_withdrawn += 1
 
+    def _keep_same_view(self, lid: int, o: Observation, live: LiveFrame, c: int, certain: bool,
+                        lo: Optional[float]) -> None:
+        """A positioned survey landmark's same view, kept for ``update.settle_same`` (the latest
+        ``_SAME_VIEWS`` per landmark, ``MAX_SAME_VIEW_ROWS`` in all)."""
+        rows = self.same_views.setdefault(lid, [])
+        if len(rows) < _SAME_VIEWS and self.same_view_rows >= MAX_SAME_VIEW_ROWS:
+            self.same_views_unkept += 1
+            return
+        v = live.view
+        emb = None if live.emb is None else np.asarray(live.emb[c], np.float32).copy()
+        rows.append([o, View(v.stamp_ns, v.K.copy(), v.T.copy(), v.size, self.frames),  # no frame's arrays kept
+                     Detection(live.boxes[c].copy(), live.categories[c], float(live.scores[c]), emb, c), certain, lo])
+        if len(rows) > _SAME_VIEWS:
+            del rows[:-_SAME_VIEWS]  # bounded per landmark on a long live drive
+        else:
+            self.same_view_rows += 1
+
+    def forget(self, observations: Dict[int, List[Observation]]) -> None:
+        """A batch of evidence that will never reach the store (a live session's dropped batch): its views
+        leave what the end of the drive would withdraw or move (``same_views``, ``changed_views``), so
+        no withdrawal subtracts counts the store never got."""
+        for lid, held in observations.items():
+            gone = {id(o) for o in held}
+            for table in (self.same_views, self.changed_views):
+                rows = table.get(lid)
+                if rows:
+                    keep = [r for r in rows if id(r[0]) not in gone]
+                    if table is self.same_views:
+                        self.same_view_rows -= len(rows) - len(keep)
+                    table[lid] = keep
+
     def withdraw_same_view(self, lid: int, o: Observation, missed: bool, logodds: Optional[float] = None) -> None:
         """A "same" view that was another object (``update.settle_rays``, ``update.settle_same``): it leaves the
         landmark's observations and counts (its change log-odds ``logodds`` too, when it was scored), as
@@ -489,13 +525,7 @@ class Observer:
             lo = self._logodds(lm, o, live)
             self._count(lm.id, kind, stamp, o, lo)
             if not changed and lm.X is not None and lm.origin == "map":  # its place is settled at the end
-                v = live.view
-                rows = self.same_views.setdefault(lm.id, [])
-                rows.append([o, View(v.stamp_ns, v.K, v.T, v.size, self.frames),  # copies: no frame's arrays kept
-                             Detection(live.boxes[c].copy(), live.categories[c], float(live.scores[c]),
-                                       None if live.emb is None else live.emb[c].copy(), c), bool(self._certain[r]),
-                             lo])
-                del rows[:-_SAME_VIEWS]  # bounded per landmark on a long live drive
+                self._keep_same_view(lm.id, o, live, c, bool(self._certain[r]), lo)
             if changed and lm.X is not None:
                 rows = self.changed_views.setdefault(lm.id, [])
                 rows.append([o, projection_matrix(live.view.K, live.view.T), False, lo])

@@ -84,7 +84,8 @@ REQUIRED_COLUMNS: Dict[str, tuple] = {
 
 def missing_columns(columns_of: Callable[[str], set]) -> List[str]:
     """``table.column`` of ``REQUIRED_COLUMNS`` that ``columns_of(table)`` lacks."""
-    return [f"{t}.{c}" for t, cols in REQUIRED_COLUMNS.items() for c in cols if c not in columns_of(t)]
+    have = {t: columns_of(t) for t in REQUIRED_COLUMNS}
+    return [f"{t}.{c}" for t, cols in REQUIRED_COLUMNS.items() for c in cols if c not in have[t]]
 
 
 Step = Union[str, Callable[[Any], None]]

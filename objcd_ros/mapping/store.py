@@ -133,7 +133,17 @@ class MapStore:
             self.con.execute("PRAGMA cache_size = -65536")  # 64 MiB of pages: R*Tree nodes stay in memory
             self._check()
         except sqlite3.DatabaseError as exc:
+            self._close_quietly()
             raise ValueError(f"{path}: not a usable map store ({exc})") from None
+        except ValueError:
+            self._close_quietly()
+            raise
+
+    def _close_quietly(self) -> None:
+        con = getattr(self, "con", None)
+        if con is not None:
+            with contextlib.suppress(sqlite3.Error):
+                con.close()
 
     def _check(self) -> None:
         have = {r[0] for r in self.con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}

@@ -17,7 +17,7 @@ import math
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
@@ -455,7 +455,7 @@ def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: Dri
     street moves objects (a car 5.6 m on, a sign 2.3 m): the removed object's landmark took the moved one's
     detections as "same", so neither the removal nor the new object was found. Returns the candidates."""
     out: List[Track] = []
-    refine = Tracker(cfg)._refine
+    refine = Tracker(replace(cfg, box_position=0))._refine  # the decision needs no fitted box (and rejects most)
     for lid, rows in getattr(obs, "same_views", {}).items():
         lm = obs.landmarks.get(lid)
         if lm is None or lm.X is None or len(rows) < cfg.appeared_min_views:
@@ -466,6 +466,8 @@ def settle_same(obs: Any, keyframes: Dict[int, tuple], cfg: MapConfig, summ: Dri
         if (not t.ok or len(t.views) < max(cfg.appeared_min_views, 0.5 * len(rows)) or overlaps(t, lm)
                 or not elsewhere(t, lm, keyframes, cfg)):
             continue
+        if cfg.box_position:
+            Tracker(cfg)._refine(t)  # its reported position: the fitted box (the gates passed: no view leaves)
         kept = {id(v) for v in t.views}
         for o, v, _d, missed, lo in rows:
             if id(v) in kept:

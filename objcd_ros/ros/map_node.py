@@ -232,6 +232,7 @@ class NodeMap:
         self.counts["batches_deferred"] += 1
         if len(sess.pending) >= DROP_AFTER_BATCHES * n:
             b = sess.take_batch()
+            sess.observer.forget(b.observations)  # the drive's end must not withdraw views the store never got
             self.counts["batches_dropped"] += 1
             self.counts["frames_dropped"] += b.frames
             self.log("error", f"map_db: the writer is {DROP_AFTER_BATCHES} batches behind; the evidence of "
