@@ -206,25 +206,23 @@ def score_vote(c: Counts, cfg: MapConfig) -> str:
 
 
 def score_change(lm: Landmark, per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig
-                 ) -> Tuple[bool, List[Tuple[int, str]], str]:
-    """(CHANGED by the change scores, the per-drive ``score_vote``s, why): a positioned survey landmark with
-    at least ``logodds_drives`` voting drives and none voting UNCHANGED."""
+                 ) -> Tuple[bool, List[Tuple[int, str]], str, float]:
+    """(CHANGED by the change scores, the per-drive ``score_vote``s, why, the voting drives' mean log-odds):
+    a positioned survey landmark with at least ``logodds_drives`` voting drives and none voting UNCHANGED."""
     votes = [(int(d), score_vote(c, cfg)) for d, c in per_drive]
     voting = [(d, c) for (d, c), (_d, s) in zip(per_drive, votes) if s]
     if lm.origin != "map" or lm.tentative or not cfg.logodds_drives or len(voting) < cfg.logodds_drives:
-        return False, votes, ""
+        return False, votes, "", 0.0
     if any(s == "UNCHANGED" for _d, s in votes):
-        return False, votes, ""
+        return False, votes, "", 0.0
     n = sum(c.scored for _d, c in voting)
     mean = sum(c.logodds for _d, c in voting) / n
     each = ", ".join(f"drive {d} {c.mean_logodds:.2f} of {c.scored}" for d, c in voting)
-    return True, votes, f"mean change log-odds {mean:.2f} over {n} scored views ({each})"
+    return True, votes, f"mean change log-odds {mean:.2f} over {n} scored views ({each})", mean
 
 
 def _score_verdict(total: Counts, votes: List[Tuple[int, str]], svotes: List[Tuple[int, str]], why: str,
-                   per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig, before: str) -> Verdict:
-    voting = [c for (_d, c), (_e, s) in zip(per_drive, svotes) if s]
-    mean = sum(c.logodds for c in voting) / max(1, sum(c.scored for c in voting))
+                   mean: float, cfg: MapConfig, before: str) -> Verdict:
     sat = min(1.0, total.expected / max(1, cfg.full_confidence_views))
     conf = round(1.0 / (1.0 + math.exp(-mean)) * sat, 4)
     return Verdict("CHANGED", conf, total, votes, f"CHANGED on the change scores ({before}): {why}", svotes)
@@ -239,10 +237,10 @@ def vote(lm: Landmark, per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig) 
     total = total_of(per_drive)
     status, conf = decide(lm, total, cfg)
     votes = [(int(d), drive_vote(c, cfg)) for d, c in per_drive]
-    by_score, svotes, swhy = score_change(lm, per_drive, cfg)
+    by_score, svotes, swhy, smean = score_change(lm, per_drive, cfg)
     if status not in VOTED or not cfg.vote_min_views:
         if status == "UNCHANGED" and by_score:
-            return _score_verdict(total, votes, svotes, swhy, per_drive, cfg, "the counts say UNCHANGED")
+            return _score_verdict(total, votes, svotes, swhy, smean, cfg, "the counts say UNCHANGED")
         return Verdict(status, conf, total, votes, f"{status} on the sums", svotes)
     voting = [d for d, s in votes if s]
     against = [d for d, s in votes if s == "UNCHANGED"]
@@ -254,6 +252,6 @@ def vote(lm: Landmark, per_drive: Sequence[Tuple[int, Counts]], cfg: MapConfig) 
     counts = dict(per_drive)
     why = ", ".join(f"drive {d} saw it unchanged in {counts[d].same} of {counts[d].expected} views" for d in against)
     if status == "CHANGED" and by_score:
-        return _score_verdict(total, votes, svotes, swhy, per_drive, cfg, f"the counts' vote: {why}")
+        return _score_verdict(total, votes, svotes, swhy, smean, cfg, f"the counts' vote: {why}")
     return Verdict("UNCHANGED", round(total.same / n * sat, 4), total, votes,
                    f"UNCHANGED: the sums say {status}, but {why}", svotes)

@@ -35,7 +35,7 @@ import numpy as np
 from .config import MapConfig
 from .evidence import Counts, Landmark, Observation, vote
 from .observe import FrameStats, LiveFrame, Observer
-from .store import index_box
+from .store import index_boxes
 from .update import tentative_ids, tentative_survey
 
 LIVE_BAG_PREFIX = "live:"
@@ -87,7 +87,7 @@ def load_tentative(store: Any, max_landmarks: int, views: Optional[Sequence[Tupl
 
 class HeldLandmarks:
     """The query ``Observer`` needs (landmarks whose index box meets [lo, hi], by id) over landmarks in
-    memory: the same boxes as the store's R*Tree (``store.index_box``: both points +- half the larger side).
+    memory: the same boxes as the store's R*Tree (``store.index_boxes``: both points +- half the larger side).
     ``add`` takes more (landmarks near a keyframe the node got later); ``tentative_near`` gives each
     tentative survey landmark to the observer once, so rays added later are checked from then on."""
 
@@ -102,9 +102,7 @@ class HeldLandmarks:
         have = self.ids()
         new = [lm for lm in landmarks if lm.X is not None and lm.id not in have]
         self.landmarks = sorted(self.landmarks + new, key=lambda lm: lm.id)
-        boxes = [index_box(lm) for lm in self.landmarks]
-        self.lo = np.array([b[0] for b in boxes], np.float64).reshape(-1, 3)
-        self.hi = np.array([b[1] for b in boxes], np.float64).reshape(-1, 3)
+        self.lo, self.hi = index_boxes(self.landmarks)
         if tentative is not None:
             lms, keyframes, prior = tentative
             tent = [lm for lm in lms if lm.id not in have]

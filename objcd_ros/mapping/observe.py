@@ -44,6 +44,13 @@ _SAME_VIEWS = 256  # same views per survey landmark kept for update.settle_same
 MAX_SAME_VIEW_ROWS = 200_000
 
 
+def _unscore(c: Counts, logodds: Optional[float]) -> None:
+    """Take a view's change log-odds (None: it was not scored) back out of ``c``."""
+    if logodds is not None:
+        c.scored -= 1
+        c.logodds -= logodds
+
+
 @dataclass
 class LiveFrame:
     """What the map needs of one processed live frame."""
@@ -341,9 +348,7 @@ class Observer:
         c.changed -= len(todo)  # a live session may have written them in an earlier batch: the sum corrects
         c.missed += len(todo)
         for r in todo:  # and their change scores leave the landmark's with them
-            if r[3] is not None:
-                c.scored -= 1
-                c.logodds -= r[3]
+            _unscore(c, r[3])
         for r in todo:
             r[2] = True
             self.moved_stamps.setdefault(lid, set()).add(r[0].stamp_ns)
@@ -436,9 +441,7 @@ class Observer:
         c = self.evidence.setdefault(lid, Counts())
         c.same -= 1
         c.missed += int(missed)
-        if logodds is not None:  # another object's score is no evidence of this landmark's change
-            c.scored -= 1
-            c.logodds -= logodds
+        _unscore(c, logodds)  # another object's score is no evidence of this landmark's change
 
     def _kf_index(self, lms: List[Landmark], live: LiveFrame) -> np.ndarray:
         """Per landmark, the index of its own box among the nearest keyframe's detections (-1: none)."""

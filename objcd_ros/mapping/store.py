@@ -59,12 +59,19 @@ def tentative_extent(rows: Sequence[Sequence[Any]], keyframes: Dict[int, Tuple[A
     return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2]))
 
 
+def index_boxes(lms: Sequence[Landmark]) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), (N, 3) each, of positioned landmarks' index boxes: both points (association ``X``, reported
+    ``position``) +- half the largest metric side, at least 0.1 m (the store's R*Tree, ``HeldLandmarks``)."""
+    X = np.array([lm.X for lm in lms], np.float64).reshape(-1, 3)
+    P = np.array([lm.position for lm in lms], np.float64).reshape(-1, 3)
+    r = np.maximum(0.1, 0.5 * np.array([np.max(lm.size_m) for lm in lms], np.float64)).reshape(-1, 1)
+    return np.minimum(X, P) - r, np.maximum(X, P) + r
+
+
 def index_box(lm: Landmark) -> Tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) of a positioned landmark's index box: both its points (association ``X``, reported
-    ``position``) +- half its largest metric side, at least 0.1 m (the store's R*Tree, ``HeldLandmarks``)."""
-    r = max(0.1, 0.5 * float(np.max(lm.size_m)))
-    pts = np.array([lm.X, lm.position], np.float64)
-    return pts.min(0) - r, pts.max(0) + r
+    """(lo, hi) of one positioned landmark's index box (``index_boxes``)."""
+    lo, hi = index_boxes([lm])
+    return lo[0], hi[0]
 
 
 def is_url(spec: str) -> bool:

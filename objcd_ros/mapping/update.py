@@ -487,13 +487,13 @@ def _candidates(obs: Observer, store: MapStore, cfg: MapConfig, summ: DriveSumma
             seen[lid] = seen.get(lid, set()) | stamps
     out = []
     tracks = obs.tracker.finish()
+    kf = {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}
     ray_tracker = getattr(obs, "ray_tracker", None)
     if ray_tracker is not None:
-        tracks += settle_rays(obs, ray_tracker.finish(), {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes},
-                              cfg, summ)
+        tracks += settle_rays(obs, ray_tracker.finish(), kf, cfg, summ)
     # the landmark keeps its drive stamps in ``seen``: it is "seen beside" its given-back track, so only the
     # distance rule (overlaps) could explain the track by it, which ``elsewhere`` already ruled out
-    tracks += settle_same(obs, {stamp: (size, K, T) for stamp, _f, size, K, T in keyframes}, cfg, summ)
+    tracks += settle_same(obs, kf, cfg, summ)
     for t in tracks:
         if not t.ok or len(t.views) < cfg.appeared_min_views:
             summ.candidates["not triangulated (1 view or inconsistent)"] += len(t.views)
